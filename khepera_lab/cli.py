@@ -1,0 +1,196 @@
+"""The ``khepera-lab`` command line: run, compare, scenarios, serve, train, surface, report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from khepera_lab.scenario import ScenarioError, builtin_names, load_scenario, save_scenario
+
+
+class CliError(Exception):
+    """A user error the CLI reports in one line, exiting with status 2."""
+
+
+def _scenario_argument(parser: argparse.ArgumentParser, default: str | None = None) -> None:
+    parser.add_argument(
+        "scenario",
+        nargs="?" if default else None,
+        default=default,
+        metavar="SCENARIO_OR_FILE",
+        help=f"a built-in scenario ({', '.join(builtin_names())}) or a YAML/JSON scenario file"
+        + (f" (default: {default})" if default else ""),
+    )
+
+
+def _cooperative_flag(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "--cooperative",
+        dest="cooperative",
+        action="store_true",
+        default=None,
+        help="the leader slows down for the followers (paper eq. 6)",
+    )
+    group.add_argument(
+        "--no-cooperative", dest="cooperative", action="store_false", help="the leader ignores the followers"
+    )
+
+
+# -------------------------------------------------------------------------------------------- run
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "run",
+        help="run a scenario headless and write its trajectory and metrics",
+        description="Run a scenario headless for its duration. Writes DIR/trajectory.csv (one row per robot "
+        "per control step), DIR/trajectory.parquet, DIR/metrics.json and DIR/scenario.yaml (the scenario "
+        "as run), and prints the metrics table.",
+    )
+    _scenario_argument(parser)
+    parser.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    parser.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    parser.add_argument(
+        "--out", type=Path, default=Path("runs/latest"), help="output folder (default: runs/latest)"
+    )
+    parser.add_argument(
+        "--controllers", choices=["villela", "ddpg"], help="use this controller for every robot"
+    )
+    _cooperative_flag(parser)
+    parser.set_defaults(handler=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from khepera_lab.experiment import run_scenario, with_overrides
+    from khepera_lab.metrics import format_metrics
+
+    scenario = with_overrides(
+        load_scenario(args.scenario),
+        cooperative=args.cooperative,
+        controller_set=args.controllers,
+        duration=args.duration,
+        seed=args.seed,
+    )
+    result = run_scenario(scenario)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    recorder = result.recorder()
+    recorder.write_csv(out / "trajectory.csv")
+    recorder.write_parquet(out / "trajectory.parquet")
+    result.metrics.write_json(out / "metrics.json")
+    save_scenario(scenario, out / "scenario.yaml")
+    print(format_metrics(result.metrics))
+    print(f"wrote {out}/trajectory.csv, trajectory.parquet, metrics.json, scenario.yaml")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- compare
+def _add_compare(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "compare",
+        help="run a scenario under several controller sets and print a table like the paper's Table 1",
+        description="Run the same scenario (same starts, same seed) under each controller set and print "
+        "IAE/ISE per robot and in total, with ratios to the first set.",
+    )
+    _scenario_argument(parser)
+    parser.add_argument(
+        "--sets", default="villela,ddpg", help="comma-separated controller sets (default: villela,ddpg)"
+    )
+    parser.add_argument(
+        "--modes",
+        choices=["scenario", "on", "off", "both"],
+        default="scenario",
+        help="cooperation modes to run (default: the scenario's own)",
+    )
+    parser.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    parser.set_defaults(handler=_compare)
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from khepera_lab.experiment import CONTROLLER_SETS, compare, comparison_table
+
+    sets = [s.strip() for s in args.sets.split(",") if s.strip()]
+    unknown = [s for s in sets if s not in CONTROLLER_SETS]
+    if unknown or not sets:
+        raise CliError(f"unknown controller set(s) {unknown} (known: {', '.join(CONTROLLER_SETS)})")
+    modes = {"scenario": None, "on": [True], "off": [False], "both": [False, True]}[args.modes]
+    rows = compare(load_scenario(args.scenario), sets, modes, args.duration)
+    if args.json:
+        print(
+            json.dumps(
+                [
+                    {
+                        "controllers": r.controller_set,
+                        "cooperative": r.cooperative,
+                        "metrics": r.metrics.to_dict(),
+                    }
+                    for r in rows
+                ],
+                indent=2,
+            )
+        )
+    else:
+        print(comparison_table(rows))
+    return 0
+
+
+# -------------------------------------------------------------------------------------- scenarios
+def _add_scenarios(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "scenarios",
+        help="list the built-in scenarios, or write one to a file to edit",
+        description="Without arguments, list the built-in scenarios. With --export NAME FILE, write a "
+        "built-in scenario to a YAML/JSON file that you can edit and run.",
+    )
+    parser.add_argument("--export", nargs=2, metavar=("NAME", "FILE"), help="write a scenario to FILE")
+    parser.set_defaults(handler=_scenarios)
+
+
+def _scenarios(args: argparse.Namespace) -> int:
+    if args.export:
+        name, path = args.export
+        save_scenario(load_scenario(name), path)
+        print(f"wrote {path}")
+        return 0
+    for name in builtin_names():
+        description = " ".join(load_scenario(name).description.split())
+        print(f"{name:<10} {description}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    from app.cli import add_serve_parser
+    from khepera_lab.rl.cli import add_rl_parsers
+
+    parser = argparse.ArgumentParser(
+        prog="khepera-lab",
+        description="Cooperative formation control of Khepera IV robots: a pymunk simulation, the Villela "
+        "and DDPG controllers, and a browser lab (viser).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_run(sub)
+    _add_compare(sub)
+    _add_scenarios(sub)
+    add_serve_parser(sub)
+    add_rl_parsers(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except (ScenarioError, CliError, ValueError, OSError) as error:
+        print(f"khepera-lab {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""What every controller sees and returns, and the registry that builds them from scenario configs."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+from khepera_lab.robot import KheperaIV
+
+
+@dataclass(slots=True, frozen=True)
+class Observation:
+    """One robot's view of the world at one control step.
+
+    ``e`` is the heading error to its target in (-pi, pi] and ``d`` the distance to it (m). ``d_s`` is
+    the followers' summed distance error, non-zero only for a cooperative leader (paper eq. 7).
+    """
+
+    d: float
+    e: float
+    d_s: float = 0.0
+    cooperative: bool = False
+    role: str = "leader"
+    x: float = 0.0
+    y: float = 0.0
+    theta: float = 0.0
+    target_x: float = 0.0
+    target_y: float = 0.0
+    time: float = 0.0
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """Maps one robot's observation to wheel speeds (v_left, v_right) in m/s, before saturation."""
+
+    name: str
+
+    def wheel_speeds(self, observation: Observation) -> tuple[float, float]: ...
+
+    def reset(self) -> None: ...
+
+
+ControllerFactory = Callable[[object, KheperaIV], Controller]
+_REGISTRY: dict[str, ControllerFactory] = {}
+
+
+def register_controller(type_name: str) -> Callable[[ControllerFactory], ControllerFactory]:
+    """Register a factory ``(config, robot) -> Controller`` under the config's ``type`` name."""
+
+    def decorate(factory: ControllerFactory) -> ControllerFactory:
+        _REGISTRY[type_name] = factory
+        return factory
+
+    return decorate
+
+
+def controller_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def make_controller(config: object, robot: KheperaIV) -> Controller:
+    """Build the controller a scenario config describes (its ``type`` field picks the factory)."""
+    type_name = getattr(config, "type", None)
+    factory = _REGISTRY.get(type_name)  # type: ignore[arg-type]
+    if factory is None:
+        raise ValueError(f"unknown controller type {type_name!r} (known: {', '.join(controller_names())})")
+    return factory(config, robot)

@@ -1,0 +1,48 @@
+"""Villela's position control law (paper eq. 4-5) and its cooperative leader form (paper eq. 6).
+
+    V = sat_[0, V_max](K_p·d - K_f·d_s),  K_p = V_max / K_r     (with d_s = 0: V_max if d > K_r,
+    omega = omega_max · sin(e)                                  else V_max·d/K_r, paper eq. 4)
+    v_left, v_right = V ∓ omega·L/2                             (CCW-positive omega)
+
+The robot stops (both wheels 0) inside ``stop_radius`` of its target.
+"""
+
+from __future__ import annotations
+
+import math
+
+from khepera_lab.controllers.base import Observation, register_controller
+from khepera_lab.robot import KheperaIV, unicycle_to_wheels
+from khepera_lab.scenario import VillelaControllerConfig
+
+
+class VillelaController:
+    name = "villela"
+
+    def __init__(self, config: VillelaControllerConfig, axle_length: float) -> None:
+        self.v_max = config.v_max
+        self.omega_max = config.omega_max
+        self.k_r = config.k_r
+        self.k_p = config.v_max / config.k_r
+        self.k_f = config.k_f
+        self.stop_radius = config.stop_radius
+        self.axle_length = axle_length
+
+    def linear_speed(self, d: float, d_s: float = 0.0) -> float:
+        """V of eq. 4, or of eq. 6 when d_s > 0 (only a cooperative leader is given d_s)."""
+        return min(self.v_max, max(0.0, self.k_p * d - self.k_f * d_s))
+
+    def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
+        if observation.d < self.stop_radius:
+            return 0.0, 0.0
+        v = self.linear_speed(observation.d, observation.d_s)
+        omega = self.omega_max * math.sin(observation.e)
+        return unicycle_to_wheels(v, omega, self.axle_length)
+
+    def reset(self) -> None:
+        pass
+
+
+@register_controller("villela")
+def _build(config: VillelaControllerConfig, robot: KheperaIV) -> VillelaController:
+    return VillelaController(config, robot.axle_length)

@@ -1,0 +1,1 @@
+"""Reinforcement learning: Gymnasium and PettingZoo environments over Simulation, DDPG, training."""

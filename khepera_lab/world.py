@@ -1,0 +1,332 @@
+"""The pymunk world: an arena with walls, static box and cylinder obstacles, and N Khepera IV robots.
+
+How a robot is driven (measured on this machine, pymunk 7, see SPEC §2 and ``benchmarks/``):
+
+* A robot in free space gets, once per control period, the constant velocity that moves it along the
+  chord of its exact unicycle arc (:func:`khepera_lab.robot.chord_velocity`) and the commanded angular
+  velocity. After the substeps it stands exactly where the unicycle would, with no Python work per
+  substep.
+* A robot touching something gets instead, before every substep, the force and torque that make
+  pymunk's own velocity update land on the commanded velocity. The contact solver then corrects that
+  velocity, so contacts stay faithful: no tunnelling, and an obstacle dropped onto a robot pushes it out
+  without an explosion. Overwriting velocities every substep would discard that correction.
+* ``collision_slop`` is set for metres (1 mm); pymunk's default of 0.1 is sized for pixels.
+
+IR rays and the nearby-shape check call Chipmunk through pymunk's cffi binding with preallocated
+result structs: the public ``segment_query_first`` builds Python objects on every call and costs
+2.6-6.4 µs a ray here against 1.1 µs. The readings are the same; a test checks it against the public API.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pymunk
+from pymunk._chipmunk_cffi import ffi, lib
+
+from khepera_lab.robot import KheperaIV, chord_velocity, wheels_to_unicycle
+from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
+
+COLLISION_ROBOT = 1
+COLLISION_OBSTACLE = 2
+COLLISION_WALL = 3
+_ALL_BITS = 0xFFFFFFFF
+SLOP = 0.001
+# Heading look-ahead for force control: the velocity set before a substep is integrated into position
+# during the next one, whose mid-point heading lies 1.5 substeps of turning ahead.
+_FORCE_LOOKAHEAD = 1.5
+
+
+class WorldError(ValueError):
+    """An invalid world edit: unknown obstacle, a pose outside the arena, a non-finite value."""
+
+
+@dataclass
+class _Robot:
+    body: pymunk.Body
+    shape: pymunk.Circle
+    query_filter: object  # a cffi cpShapeFilter value that skips this robot's own shape
+    v: float = 0.0
+    omega: float = 0.0
+
+
+@dataclass
+class _ObstacleEntry:
+    spec: BoxObstacle | CylinderObstacle
+    body: pymunk.Body
+    shape: pymunk.Shape
+
+
+class World:
+    """A pymunk space of robots, walls and obstacles, advanced one control period at a time."""
+
+    def __init__(
+        self,
+        robot: KheperaIV,
+        arena: Arena,
+        control_period: float = 0.05,
+        substeps: int = 5,
+        obstacles: Iterable[BoxObstacle | CylinderObstacle] = (),
+    ) -> None:
+        if control_period <= 0 or substeps < 1:
+            raise WorldError("control_period must be > 0 and substeps >= 1")
+        self.robot = robot
+        self.arena = arena
+        self.control_period = control_period
+        self.substeps = substeps
+        self.substep_dt = control_period / substeps
+        self.space = pymunk.Space()
+        self.space.collision_slop = SLOP
+        self._robots: list[_Robot] = []
+        self._shape_to_robot: dict[pymunk.Shape, int] = {}
+        self._contacts: list[set[pymunk.Shape]] = []
+        self.collisions: list[int] = []
+        self._obstacles: dict[str, _ObstacleEntry] = {}
+        self._segment_info = ffi.new("cpSegmentQueryInfo *")
+        self._point_info = ffi.new("cpPointQueryInfo *")
+        angles = robot.ir_angles_rad
+        self._ir_cos = tuple(math.cos(a) for a in angles)
+        self._ir_sin = tuple(math.sin(a) for a in angles)
+        self._ir_reach = robot.ir_mount_radius + robot.ir_range
+        self._add_walls()
+        for obstacle in obstacles:
+            self.add_obstacle(obstacle)
+        self.space.on_collision(COLLISION_ROBOT, None, begin=self._on_begin, separate=self._on_separate)
+
+    # ----------------------------------------------------------------- building
+    def _add_walls(self) -> None:
+        half_w, half_h = self.arena.width / 2, self.arena.height / 2
+        t = self.arena.wall_thickness
+        r = t / 2
+        ox, oy = half_w + r, half_h + r
+        corners = [(-ox, -oy), (ox, -oy), (ox, oy), (-ox, oy)]
+        for a, b in zip(corners, corners[1:] + corners[:1], strict=True):
+            wall = pymunk.Segment(self.space.static_body, a, b, r)
+            wall.collision_type = COLLISION_WALL
+            wall.friction = 0.5
+            self.space.add(wall)
+
+    def add_robot(self, x: float, y: float, theta: float) -> int:
+        """Add a robot at a pose; returns its index (robots are never removed, only reset)."""
+        _check_finite(x=x, y=y, theta=theta)
+        self._check_inside(x, y, self.robot.body_radius, "robot")
+        index = len(self._robots)
+        body = pymunk.Body(self.robot.mass, self.robot.moment)
+        body.position = (x, y)
+        body.angle = theta
+        shape = pymunk.Circle(body, self.robot.body_radius)
+        shape.collision_type = COLLISION_ROBOT
+        shape.friction = 0.3
+        shape.elasticity = 0.0
+        shape.filter = pymunk.ShapeFilter(group=index + 1)
+        query_filter = ffi.new("cpShapeFilter *", (index + 1, _ALL_BITS, _ALL_BITS))[0]
+        self.space.add(body, shape)
+        self._robots.append(_Robot(body, shape, query_filter))
+        self._shape_to_robot[shape] = index
+        self._contacts.append(set())
+        self.collisions.append(0)
+        return index
+
+    def add_obstacle(self, spec: BoxObstacle | CylinderObstacle) -> None:
+        """Add a static obstacle; its name must be new."""
+        if spec.name in self._obstacles:
+            raise WorldError(f"an obstacle named '{spec.name}' exists already")
+        _check_finite(x=spec.x, y=spec.y)
+        self._check_inside(spec.x, spec.y, 0.0, f"obstacle '{spec.name}'")
+        body = pymunk.Body(body_type=pymunk.Body.STATIC)
+        body.position = (spec.x, spec.y)
+        if isinstance(spec, BoxObstacle):
+            body.angle = spec.angle
+            shape: pymunk.Shape = pymunk.Poly.create_box(body, (spec.width, spec.height))
+        else:
+            shape = pymunk.Circle(body, spec.radius)
+        shape.collision_type = COLLISION_OBSTACLE
+        shape.friction = 0.5
+        self.space.add(body, shape)
+        self._obstacles[spec.name] = _ObstacleEntry(spec, body, shape)
+
+    def move_obstacle(self, name: str, x: float, y: float, angle: float | None = None) -> None:
+        """Move an obstacle (a drag in the lab); robots react on the next substep."""
+        entry = self._obstacle(name)
+        _check_finite(x=x, y=y, angle=0.0 if angle is None else angle)
+        self._check_inside(x, y, 0.0, f"obstacle '{name}'")
+        entry.body.position = (x, y)
+        update: dict = {"x": x, "y": y}
+        if angle is not None and isinstance(entry.spec, BoxObstacle):
+            entry.body.angle = angle
+            update["angle"] = angle
+        entry.spec = entry.spec.model_copy(update=update)
+        self.space.reindex_shapes_for_body(entry.body)
+
+    def remove_obstacle(self, name: str) -> None:
+        entry = self._obstacle(name)
+        self.space.remove(entry.shape, entry.body)
+        for contacts in self._contacts:
+            contacts.discard(entry.shape)
+        del self._obstacles[name]
+
+    def _obstacle(self, name: str) -> _ObstacleEntry:
+        try:
+            return self._obstacles[name]
+        except KeyError:
+            known = ", ".join(self._obstacles) or "none"
+            raise WorldError(f"no obstacle named '{name}' (known: {known})") from None
+
+    def _check_inside(self, x: float, y: float, margin: float, what: str) -> None:
+        if not self.arena.contains(x, y, margin):
+            raise WorldError(
+                f"{what} at ({x:.3f}, {y:.3f}) is outside the "
+                f"{self.arena.width} x {self.arena.height} m arena"
+            )
+
+    @property
+    def obstacles(self) -> list[BoxObstacle | CylinderObstacle]:
+        """The obstacles as they are now (moved ones at their new place), in insertion order."""
+        return [entry.spec for entry in self._obstacles.values()]
+
+    @property
+    def robot_count(self) -> int:
+        return len(self._robots)
+
+    def set_robot_pose(self, index: int, x: float, y: float, theta: float) -> None:
+        """Teleport a robot and stop it (used by resets)."""
+        _check_finite(x=x, y=y, theta=theta)
+        self._check_inside(x, y, self.robot.body_radius, "robot")
+        robot = self._robots[index]
+        robot.body.position = (x, y)
+        robot.body.angle = theta
+        robot.body.velocity = (0.0, 0.0)
+        robot.body.angular_velocity = 0.0
+        robot.v = robot.omega = 0.0
+        self.space.reindex_shapes_for_body(robot.body)
+
+    # ----------------------------------------------------------------- contacts
+    def _robots_in(self, arbiter: pymunk.Arbiter) -> Iterable[tuple[int, pymunk.Shape]]:
+        a, b = arbiter.shapes
+        for own, other in ((a, b), (b, a)):
+            index = self._shape_to_robot.get(own)
+            if index is not None:
+                yield index, other
+
+    def _on_begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
+        for index, other in self._robots_in(arbiter):
+            if other not in self._contacts[index]:
+                self._contacts[index].add(other)
+                self.collisions[index] += 1
+
+    def _on_separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
+        for index, other in self._robots_in(arbiter):
+            self._contacts[index].discard(other)
+
+    def in_contact(self, index: int) -> bool:
+        return bool(self._contacts[index])
+
+    # ----------------------------------------------------------------- stepping
+    def step(self, wheel_speeds: Sequence[tuple[float, float]]) -> None:
+        """Advance one control period with each robot's (v_left, v_right), already saturated."""
+        if len(wheel_speeds) != len(self._robots):
+            raise WorldError(f"got {len(wheel_speeds)} wheel commands for {len(self._robots)} robots")
+        axle = self.robot.axle_length
+        period = self.control_period
+        for index, (v_left, v_right) in enumerate(wheel_speeds):
+            robot = self._robots[index]
+            robot.v, robot.omega = wheels_to_unicycle(v_left, v_right, axle)
+            if not self._contacts[index]:
+                robot.body.velocity = chord_velocity(robot.body.angle, robot.v, robot.omega, period)
+                robot.body.angular_velocity = robot.omega
+        dt = self.substep_dt
+        mass = self.robot.mass
+        moment = self.robot.moment
+        contacts = self._contacts
+        for _ in range(self.substeps):
+            for index, robot in enumerate(self._robots):
+                if not contacts[index]:
+                    continue
+                body = robot.body
+                heading = body.angle + _FORCE_LOOKAHEAD * robot.omega * dt
+                vx, vy = body.velocity
+                body.force = (
+                    mass * (robot.v * math.cos(heading) - vx) / dt,
+                    mass * (robot.v * math.sin(heading) - vy) / dt,
+                )
+                body.torque = moment * (robot.omega - body.angular_velocity) / dt
+            self.space.step(dt)
+
+    def poses(self) -> np.ndarray:
+        """True poses, N×3 (x, y, theta), theta unwrapped as pymunk integrates it."""
+        out = np.empty((len(self._robots), 3))
+        for index, robot in enumerate(self._robots):
+            body = robot.body
+            x, y = body.position
+            out[index, 0] = x
+            out[index, 1] = y
+            out[index, 2] = body.angle
+        return out
+
+    def ir_distances(self, poses: np.ndarray | None = None) -> np.ndarray:
+        """Distance each of the 8 IR rays travels from its mount point before it hits a shape, N×8.
+
+        A ray that hits nothing within ``ir_range`` reads ``ir_range``. A robot with no shape within
+        mount radius + range of its centre cannot see anything, so its rays are not cast at all.
+        """
+        poses = self.poses() if poses is None else poses
+        reach = self._ir_reach
+        mount = self.robot.ir_mount_radius
+        ray_range = self.robot.ir_range
+        out = np.full((len(self._robots), 8), ray_range)
+        space = self.space._space
+        segment_info = self._segment_info
+        point_info = self._point_info
+        query = lib.cpSpaceSegmentQueryFirst
+        null = ffi.NULL
+        for index, robot in enumerate(self._robots):
+            x, y, theta = float(poses[index, 0]), float(poses[index, 1]), float(poses[index, 2])
+            near = lib.cpSpacePointQueryNearest(space, (x, y), reach, robot.query_filter, point_info)
+            if near == null:
+                continue
+            cos_t, sin_t = math.cos(theta), math.sin(theta)
+            row = out[index]
+            for k in range(8):
+                dx = cos_t * self._ir_cos[k] - sin_t * self._ir_sin[k]
+                dy = sin_t * self._ir_cos[k] + cos_t * self._ir_sin[k]
+                start = (x + mount * dx, y + mount * dy)
+                end = (x + reach * dx, y + reach * dy)
+                if query(space, start, end, 0.0, robot.query_filter, segment_info) != null:
+                    row[k] = segment_info.alpha * ray_range
+        return out
+
+    def ir_distances_public_api(self, poses: np.ndarray | None = None) -> np.ndarray:
+        """The same as :meth:`ir_distances` through pymunk's public API, slower; for checking."""
+        poses = self.poses() if poses is None else poses
+        mount, ray_range = self.robot.ir_mount_radius, self.robot.ir_range
+        out = np.full((len(self._robots), 8), ray_range)
+        for index, robot in enumerate(self._robots):
+            x, y, theta = poses[index]
+            for k, angle in enumerate(self.robot.ir_angles_rad):
+                dx, dy = math.cos(theta + angle), math.sin(theta + angle)
+                hit = self.space.segment_query_first(
+                    (x + mount * dx, y + mount * dy),
+                    (x + (mount + ray_range) * dx, y + (mount + ray_range) * dy),
+                    0.0,
+                    robot.shape.filter,
+                )
+                if hit is not None:
+                    out[index, k] = hit.alpha * ray_range
+        return out
+
+    def penetration(self, index: int) -> float:
+        """How deep robot ``index`` overlaps the nearest other shape (m); 0 when it overlaps nothing."""
+        robot = self._robots[index]
+        hit = self.space.point_query_nearest(robot.body.position, self.robot.body_radius, robot.shape.filter)
+        if hit is None:
+            return 0.0
+        return max(0.0, self.robot.body_radius - hit.distance)
+
+
+def _check_finite(**values: float) -> None:
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise WorldError(f"{name} must be a finite number, got {value}")
