@@ -269,6 +269,17 @@ class Simulation:
         self.slots = shape_slots(shape, spacing, self.followers)
         self.formation_shape, self.formation_spacing = shape, spacing
 
+    def install_controller(self, index: int, controller: Controller) -> None:
+        """Drive robot ``index`` with a controller object, from the thread that steps.
+
+        For environments and tests that set actions themselves (an object whose ``wheel_speeds`` returns
+        the agent's action). Lab users swap controllers with the :class:`SetController` command instead.
+        """
+        if not 0 <= index < len(self.names):
+            raise CommandError(f"no robot with index {index}")
+        self.controllers[index] = controller
+        self.faults[index] = None
+
     def _resolve(self, who: int | str) -> list[int]:
         if isinstance(who, int):
             if not 0 <= who < len(self.names):
