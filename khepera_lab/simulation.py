@@ -27,7 +27,7 @@ from khepera_lab.scenario import (
     Slot,
 )
 from khepera_lab.sensors import IRNoise, IRResponse, PositionSensor
-from khepera_lab.world import World, WorldError
+from khepera_lab.world import World
 
 
 class CommandError(ValueError):
@@ -222,7 +222,7 @@ class Simulation:
                 return
             try:
                 self._apply(command)
-            except (CommandError, WorldError, ValueError) as error:
+            except Exception as error:  # a bad command (or a policy that won't load) must not kill the loop
                 self._events.append(f"rejected {type(command).__name__}: {error}")
 
     def _apply(self, command: Command) -> None:
