@@ -1,0 +1,147 @@
+"""Figures like the paper's, with matplotlib (Agg backend, no display needed).
+
+* :func:`plot_trajectories`: position histories with time labels and initial-heading arrows (Fig. 8, 11,
+  15, 20, 21), optionally a second run dashed on top (Fig. 21).
+* :func:`plot_rewards`: rewards against time, one panel per robot (Fig. 9, 12, 16).
+* :func:`plot_wheel_speeds`: the leader's wheel speeds against time (Fig. 10, 13, 17).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
+
+from khepera_lab.scenario import BoxObstacle, Scenario
+from khepera_lab.simulation import Frame
+
+# The paper's colours: leader orange, follower 1 blue, follower 2 green.
+ROLE_COLOURS = ["tab:orange", "tab:blue", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink"]
+
+
+def robot_colour(index: int) -> str:
+    return ROLE_COLOURS[index % len(ROLE_COLOURS)]
+
+
+def _times(frames: Sequence[Frame]) -> np.ndarray:
+    return np.array([f.time for f in frames])
+
+
+def plot_trajectories(
+    scenario: Scenario,
+    frames: Sequence[Frame],
+    *,
+    title: str = "",
+    overlay: Sequence[Frame] | None = None,
+    overlay_label: str = "",
+    label: str = "",
+    time_mark_every: float = 5.0,
+) -> Figure:
+    """Position histories: a line per robot, its time every ``time_mark_every`` seconds, an arrow for
+    its initial heading, the target as a cross, obstacles in light brown."""
+    figure, axes = plt.subplots(figsize=(8, 6), layout="constrained")
+    for obstacle in frames[-1].obstacles if frames else scenario.obstacles:
+        if isinstance(obstacle, BoxObstacle):
+            patch = plt.Rectangle(
+                (obstacle.x - obstacle.width / 2, obstacle.y - obstacle.height / 2),
+                obstacle.width,
+                obstacle.height,
+                angle=np.degrees(obstacle.angle),
+                rotation_point="center",
+                color="burlywood",
+                zorder=1,
+            )
+        else:
+            patch = plt.Circle((obstacle.x, obstacle.y), obstacle.radius, color="burlywood", zorder=1)
+        axes.add_patch(patch)
+    runs = [(frames, "-", label)]
+    if overlay is not None:
+        runs.append((overlay, "--", overlay_label))
+    for run_frames, style, run_label in runs:
+        poses = np.array([f.poses for f in run_frames])  # T×N×3
+        times = _times(run_frames)
+        marks = np.flatnonzero(np.diff(np.floor(times / time_mark_every), prepend=-1) > 0)
+        for i, name in enumerate(run_frames[0].names):
+            colour = robot_colour(i)
+            text = f"{name} ({run_label})" if run_label else name
+            axes.plot(poses[:, i, 0], poses[:, i, 1], style, color=colour, label=text, zorder=2)
+            last_mark = None
+            for k in marks:
+                point = poses[k, i, :2]
+                if last_mark is not None and np.hypot(*(point - last_mark)) < 0.05:
+                    continue  # a robot standing still would stack its labels on one spot
+                last_mark = point
+                axes.annotate(
+                    f"{times[k]:.0f}",
+                    poses[k, i, :2],
+                    fontsize=7,
+                    color=colour,
+                    xytext=(3, 3),
+                    textcoords="offset points",
+                )
+                axes.plot(*poses[k, i, :2], ".", color=colour, markersize=3)
+            if style == "-":
+                x, y, theta = poses[0, i]
+                axes.annotate(
+                    "",
+                    xy=(x + 0.12 * np.cos(theta), y + 0.12 * np.sin(theta)),
+                    xytext=(x, y),
+                    arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.2},
+                )
+    target = frames[-1].target
+    axes.plot(*target, "x", color="blue", markersize=12, markeredgewidth=2, label="target")
+    axes.set_xlabel("x (m)")
+    axes.set_ylabel("y (m)")
+    axes.set_aspect("equal", adjustable="datalim")
+    axes.grid(alpha=0.3)
+    axes.legend(fontsize=8, loc="best")
+    axes.set_title(title or f"{scenario.name}: position history (numbers: elapsed time in s)")
+    return figure
+
+
+def plot_rewards(frames: Sequence[Frame], *, title: str = "") -> Figure:
+    """Rewards against time, one panel per robot (leader on top)."""
+    names = frames[0].names
+    figure, axes = plt.subplots(
+        len(names), 1, figsize=(8, 2.2 * len(names)), sharex=True, layout="constrained", squeeze=False
+    )
+    times = _times(frames)
+    rewards = np.array([f.rewards for f in frames])
+    for i, name in enumerate(names):
+        ax = axes[i, 0]
+        ax.plot(times, rewards[:, i], color=robot_colour(i), label=f"{name} ({frames[0].roles[i]})")
+        ax.set_ylabel("reward")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    axes[-1, 0].set_xlabel("time (s)")
+    figure.suptitle(title or "rewards (R_l for the leader, R_f for followers)")
+    return figure
+
+
+def plot_wheel_speeds(frames: Sequence[Frame], robot: int = 0, *, title: str = "") -> Figure:
+    """One robot's left and right wheel speeds against time."""
+    figure, axes = plt.subplots(figsize=(8, 3.2), layout="constrained")
+    times = _times(frames)
+    speeds = np.array([f.wheel_speeds[robot] for f in frames])
+    axes.plot(times, speeds[:, 0], label="v_L (left)", color="tab:red")
+    axes.plot(times, speeds[:, 1], label="v_R (right)", color="tab:blue", linestyle="--")
+    axes.set_xlabel("time (s)")
+    axes.set_ylabel("wheel speed (m/s)")
+    axes.grid(alpha=0.3)
+    axes.legend(fontsize=8)
+    axes.set_title(title or f"{frames[0].names[robot]}: wheel speeds")
+    return figure
+
+
+def save_figure(figure: Figure, path: str | Path, dpi: int = 110) -> Path:
+    """Write a figure (format from the suffix) and close it."""
+    path = Path(path)
+    figure.savefig(path, dpi=dpi)
+    plt.close(figure)
+    return path

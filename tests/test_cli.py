@@ -1,0 +1,83 @@
+"""The command line: help texts, `run` outputs and their columns, `compare`'s table and JSON."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from khepera_lab.cli import main
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "khepera_lab.cli", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+@pytest.mark.parametrize("command", [[], ["run"], ["compare"], ["scenarios"], ["serve"]])
+def test_every_command_explains_itself(command: list[str]) -> None:
+    done = _cli(*command, "--help")
+    assert done.returncode == 0
+    assert "usage: khepera-lab" in done.stdout and len(done.stdout) > 200
+
+
+def test_run_writes_the_trajectory_metrics_and_scenario(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    out = tmp_path / "run"
+    assert main(["run", "formation", "--duration", "2", "--seed", "3", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "IAE" in printed and "follower_2" in printed
+    with (out / "trajectory.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0])[:16] == [
+        "t",
+        "robot",
+        "role",
+        "x",
+        "y",
+        "theta",
+        "v_left",
+        "v_right",
+        *[f"ir_{k}" for k in range(8)],
+    ]
+    assert {"d", "e", "d_s", "reward", "target_x", "target_y"} <= set(rows[0])
+    assert len(rows) == 40 * 3
+    assert [r["robot"] for r in rows[:3]] == ["leader", "follower_1", "follower_2"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["leader"]["iae"] > 0 and len(metrics["robots"]) == 3
+    assert "seed: 3" in (out / "scenario.yaml").read_text()
+    assert (out / "trajectory.parquet").stat().st_size > 0
+
+
+def test_compare_obstacles_prints_iae_and_ise_per_robot() -> None:
+    done = _cli("compare", "obstacles", "--sets", "villela", "--duration", "10")
+    assert done.returncode == 0, done.stderr
+    assert "IAE leader" in done.stdout and "ISE follower_2" in done.stdout and "IAE total" in done.stdout
+
+
+def test_compare_json_is_machine_readable(capsys: pytest.CaptureFixture) -> None:
+    assert (
+        main(["compare", "formation", "--sets", "villela", "--modes", "both", "--duration", "5", "--json"])
+        == 0
+    )
+    rows = json.loads(capsys.readouterr().out)
+    assert [(r["controllers"], r["cooperative"]) for r in rows] == [("villela", False), ("villela", True)]
+    assert rows[0]["metrics"]["robots"][0]["name"] == "leader"
+
+
+def test_unknown_controller_set_is_a_clear_error(capsys: pytest.CaptureFixture) -> None:
+    assert main(["compare", "formation", "--sets", "pid"]) == 2
+    assert "unknown controller set" in capsys.readouterr().err
+
+
+def test_scenarios_lists_and_exports(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["scenarios"]) == 0
+    assert "obstacles" in capsys.readouterr().out
+    assert main(["scenarios", "--export", "single", str(tmp_path / "mine.yaml")]) == 0
+    assert main(["run", str(tmp_path / "mine.yaml"), "--duration", "1", "--out", str(tmp_path / "o")]) == 0

@@ -1,0 +1,129 @@
+"""Villela (paper eq. 4-6) against hand-computed cases, the Braitenberg layer, formation shapes."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from khepera_lab.controllers import BraitenbergLayer, Observation, controller_names, make_controller
+from khepera_lab.formation import position_errors, shape_slots, slot_position
+from khepera_lab.robot import KheperaIV, saturate_wheels, unicycle_to_wheels, wheels_to_unicycle, wrap_angle
+from khepera_lab.scenario import BraitenbergConfig, ConstantControllerConfig, VillelaControllerConfig
+
+L = KheperaIV().axle_length
+VILLELA = make_controller(VillelaControllerConfig(), KheperaIV())
+
+
+def _villela(d: float, e: float, d_s: float = 0.0) -> tuple[float, float]:
+    return VILLELA.wheel_speeds(Observation(d=d, e=e, d_s=d_s, cooperative=d_s > 0))
+
+
+def test_villela_far_from_the_target_drives_at_v_max() -> None:
+    # d = 0.5 > K_r = 0.05: V = V_max = 0.05; e = 0.3: omega = (pi/4)·sin(0.3) = 0.232101...
+    v_left, v_right = _villela(0.5, 0.3)
+    omega = math.pi / 4 * math.sin(0.3)
+    assert v_left == pytest.approx(0.05 - omega * L / 2, abs=1e-12)
+    assert v_right == pytest.approx(0.05 + omega * L / 2, abs=1e-12)
+    assert (v_left + v_right) / 2 == pytest.approx(0.05)
+
+
+def test_villela_inside_the_docking_radius_slows_in_proportion() -> None:
+    # d = 0.03 < K_r: V = V_max·d/K_r = 0.05·0.03/0.05 = 0.03; e = 0: straight.
+    assert _villela(0.03, 0.0) == pytest.approx((0.03, 0.03), abs=1e-12)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_villela_at_a_right_angle_turns_at_omega_max(sign: float) -> None:
+    # e = ±pi/2: sin(e) = ±1, omega = ±pi/4; CCW positive: +pi/2 (target on the left) speeds the right wheel.
+    v_left, v_right = _villela(1.0, sign * math.pi / 2)
+    assert (v_right - v_left) / L == pytest.approx(sign * math.pi / 4, abs=1e-12)
+    assert (v_right + v_left) / 2 == pytest.approx(0.05)
+
+
+def test_villela_stops_inside_the_stop_radius() -> None:
+    assert _villela(0.019, 1.0) == (0.0, 0.0)
+    assert _villela(0.021, 0.0) == pytest.approx((0.021, 0.021))
+
+
+def test_cooperative_villela_leader_applies_eq_6() -> None:
+    # V = sat[0, V_max](K_p·d_l - K_f·d_s), K_p = V_max/K_r = 1, K_f = 2 (default)
+    assert _villela(0.3, 0.0, d_s=0.1) == pytest.approx((0.05, 0.05))  # 0.3 - 0.2 = 0.1 -> saturated
+    assert _villela(0.3, 0.0, d_s=0.13) == pytest.approx((0.04, 0.04))  # 0.3 - 0.26
+    assert _villela(0.3, 0.0, d_s=0.2) == pytest.approx((0.0, 0.0))  # negative -> 0: the leader waits
+    v_left, v_right = _villela(0.3, math.pi / 2, d_s=0.2)
+    assert v_right - v_left == pytest.approx(math.pi / 4 * L)  # it still turns toward the target
+
+
+def test_registry_knows_the_built_in_controllers() -> None:
+    assert {"constant", "villela"} <= set(controller_names())
+    constant = make_controller(ConstantControllerConfig(v_left=0.01, v_right=0.02), KheperaIV())
+    assert constant.wheel_speeds(Observation(d=1.0, e=0.0)) == (0.01, 0.02)
+
+
+def test_kinematic_conversions_are_inverse_and_ccw_positive() -> None:
+    v, omega = wheels_to_unicycle(0.02, 0.06, L)
+    assert v == pytest.approx(0.04) and omega == pytest.approx(0.04 / L) and omega > 0
+    assert unicycle_to_wheels(v, omega, L) == pytest.approx((0.02, 0.06))
+    assert saturate_wheels(0.5, -0.5, 0.1) == (0.1, -0.1)
+    assert wrap_angle(math.pi) == math.pi and wrap_angle(-math.pi) == math.pi
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+
+
+NOTHING = [0.25] * 8
+LAYER = BraitenbergLayer(BraitenbergConfig(), speed_scale=0.05)
+
+
+def test_braitenberg_passes_commands_through_when_nothing_is_seen() -> None:
+    assert LAYER.apply(0.031, -0.02, NOTHING) == (0.031, -0.02)
+    behind = [0.05, 0.25, 0.25, 0.25, 0.25, 0.25, 0.05, 0.05]  # only the back sensors see something
+    assert LAYER.apply(0.031, -0.02, behind) == (0.031, -0.02)
+
+
+def test_braitenberg_turns_away_from_the_side_that_sees_something() -> None:
+    left = list(NOTHING)
+    left[1] = (
+        0.1  # left sensor, closeness 0.5: add 6·0.05·0.5 = 0.15 to the left wheel, take it from the right
+    )
+    v_left, v_right = LAYER.apply(0.05, 0.05, left)
+    assert (v_left, v_right) == pytest.approx((0.2, -0.1))
+    right = list(NOTHING)
+    right[5] = 0.1
+    assert LAYER.apply(0.05, 0.05, right) == pytest.approx((-0.1, 0.2))
+
+
+def test_braitenberg_front_weights_when_the_front_sensor_sees_something() -> None:
+    seen = list(NOTHING)
+    seen[3] = 0.1  # front, c = 0.5
+    seen[2] = 0.15  # front-left, c = 0.25
+    turn = 0.05 * (5 * 0.25 + 3 * 0.5)
+    assert LAYER.apply(0.0, 0.0, seen) == pytest.approx((turn, -turn))
+
+
+def test_named_formation_shapes() -> None:
+    wedge = shape_slots("wedge", 0.5, 2)
+    assert [s.rho for s in wedge] == pytest.approx([0.5, 0.5])
+    assert [s.phi for s in wedge] == pytest.approx([3 * math.pi / 4, -3 * math.pi / 4])
+    assert [s.phi for s in shape_slots("line", 0.4, 2)] == pytest.approx([math.pi / 2, -math.pi / 2])
+    assert [s.rho for s in shape_slots("column", 0.3, 3)] == pytest.approx([0.3, 0.6, 0.9])
+    circle = shape_slots("circle", 0.6, 5)
+    assert all(s.rho == 0.6 for s in circle) and len({round(s.phi, 6) for s in circle}) == 5
+    diamond = shape_slots("diamond", 0.4, 3)
+    positions = [slot_position(0.0, 0.0, 0.0, s) for s in diamond]
+    assert positions[0][1] > 0 > positions[1][1] and positions[2][1] == pytest.approx(0.0)
+    assert positions[2][0] < positions[0][0] < 0  # the tail is behind the two sides
+
+
+def test_slot_and_errors_follow_the_leaders_frame() -> None:
+    slot = shape_slots("wedge", 0.5, 1)[0]
+    x, y = slot_position(1.0, 2.0, math.pi / 2, slot)  # leader heading +y: behind-left is (+x, -y)
+    assert (x, y) == pytest.approx(
+        (
+            1.0 + 0.5 * math.cos(math.pi / 2 + 3 * math.pi / 4),
+            2.0 + 0.5 * math.sin(math.pi / 2 + 3 * math.pi / 4),
+        )
+    )
+    d, e = position_errors(0.0, 0.0, 0.0, -1.0, 0.0)
+    assert d == 1.0 and e == pytest.approx(math.pi)
+    d, e = position_errors(0.0, 0.0, math.pi / 2, 1.0, 0.0)
+    assert e == pytest.approx(-math.pi / 2)
