@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import queue
 from dataclasses import dataclass, field
+from time import perf_counter
 
 import numpy as np
 
@@ -149,6 +150,20 @@ class Frame:
         return len(self.names)
 
 
+@dataclass
+class StepProfile:
+    """Seconds spent in each stage of ``step()`` over ``steps`` steps (``Simulation(profile=True)``).
+
+    ``sensing`` includes applying queued commands, ``frame`` building the Frame.
+    """
+
+    steps: int = 0
+    sensing: float = 0.0
+    control: float = 0.0
+    physics: float = 0.0
+    frame: float = 0.0
+
+
 class _Stopped:
     """What a faulted robot runs until its controller is set again or the simulation resets."""
 
@@ -165,8 +180,9 @@ class _Stopped:
 class Simulation:
     """A running scenario. ``submit()`` is thread-safe; ``step()`` belongs to one thread."""
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, *, profile: bool = False) -> None:
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self.profile: StepProfile | None = StepProfile() if profile else None
         self._build(scenario)
 
     # ------------------------------------------------------------------------- construction
@@ -296,68 +312,62 @@ class Simulation:
     # -------------------------------------------------------------------------------- stepping
     def step(self) -> Frame:
         """Apply queued commands, sense, control, and advance the world one control period."""
+        clock = perf_counter if self.profile is not None else None
+        started = clock() if clock else 0.0
         self._apply_pending()
         scenario = self.scenario
-        robot = scenario.robot
         n = len(self.names)
         true_poses = self.world.poses()
         measured = self.position_sensor.measure(true_poses)
         true_distances = self.world.ir_distances(true_poses)
         raw = self.ir_noise.apply(self.ir_response.raw(true_distances))
         sensed = true_distances if self.ir_noise.std == 0 else self.ir_response.distance_from_raw(raw)
+        sensed_rows = sensed.tolist()
+        if clock:
+            sensing_done = clock()
 
         # Errors: the leader to the goal, each follower to its slot in the leader's measured frame.
-        lx, ly, lt = float(measured[0, 0]), float(measured[0, 1]), float(measured[0, 2])
-        targets = np.empty((n, 2))
-        targets[0] = self.target
-        for i in range(1, n):
-            targets[i] = slot_position(lx, ly, lt, self.slots[i - 1])
+        pose_rows = measured.tolist()
+        lx, ly, lt = pose_rows[0]
+        targets = [self.target]
+        targets.extend(slot_position(lx, ly, lt, slot) for slot in self.slots)
         d = [0.0] * n
         e = [0.0] * n
         for i in range(n):
-            d[i], e[i] = position_errors(
-                float(measured[i, 0]),
-                float(measured[i, 1]),
-                float(measured[i, 2]),
-                float(targets[i, 0]),
-                float(targets[i, 1]),
-            )
+            x, y, theta = pose_rows[i]
+            d[i], e[i] = position_errors(x, y, theta, targets[i][0], targets[i][1])
         d_s = sum(d[1:])
         previous = self._previous_d or d
         period = scenario.control_period
         weights = scenario.rewards
-        rewards = np.empty(n)
-        rewards[0] = leader_reward(e[0], (d[0] - previous[0]) / period, d_s, self.cooperative, weights)
-        for i in range(1, n):
-            rewards[i] = follower_reward(e[i], (d[i] - previous[i]) / period, weights)
+        rewards = [leader_reward(e[0], (d[0] - previous[0]) / period, d_s, self.cooperative, weights)]
+        rewards.extend(follower_reward(e[i], (d[i] - previous[i]) / period, weights) for i in range(1, n))
         self._previous_d = d
 
         # Control: position controller, then Braitenberg, then saturation.
         wheels: list[tuple[float, float]] = []
-        limit = robot.max_wheel_speed
+        limit = scenario.robot.max_wheel_speed
+        cooperative = self.cooperative
         for i in range(n):
+            x, y, theta = pose_rows[i]
+            leader_cooperates = cooperative and i == 0
             observation = Observation(
-                d=d[i],
-                e=e[i],
-                d_s=d_s if (i == 0 and self.cooperative) else 0.0,
-                cooperative=self.cooperative and i == 0,
-                role=self.roles[i],
-                x=float(measured[i, 0]),
-                y=float(measured[i, 1]),
-                theta=float(measured[i, 2]),
-                target_x=float(targets[i, 0]),
-                target_y=float(targets[i, 1]),
-                time=self.time,
+                d[i], e[i], d_s if leader_cooperates else 0.0, leader_cooperates, self.roles[i],
+                x, y, theta, targets[i][0], targets[i][1], self.time,
             )
             v_left, v_right = self._control(i, observation)
             if self.avoidance_enabled:
-                row = sensed[i]
-                v_left, v_right = self.avoidance.apply(v_left, v_right, row)
+                v_left, v_right = self.avoidance.apply(v_left, v_right, sensed_rows[i])
             wheels.append(saturate_wheels(v_left, v_right, limit))
+        if clock:
+            control_done = clock()
 
         self.world.step(wheels)
-        poses = true_poses.copy()
-        poses[:, 2] = [wrap_angle(t) for t in poses[:, 2]]
+        if clock:
+            physics_done = clock()
+
+        poses = true_poses
+        poses[:, 2] = [wrap_angle(t) for t in poses[:, 2].tolist()]
         events, self._events = tuple(self._events), []
         frame = Frame(
             step=self.step_index,
@@ -368,14 +378,14 @@ class Simulation:
             wheel_speeds=_frozen(np.array(wheels)),
             ir_raw=_frozen(raw),
             ir_distance=_frozen(sensed),
-            targets=_frozen(targets),
+            targets=_frozen(np.array(targets)),
             distance_error=_frozen(np.array(d)),
             heading_error=_frozen(np.array(e)),
-            rewards=_frozen(rewards),
+            rewards=_frozen(np.array(rewards)),
             collisions=_frozen(np.array(self.world.collisions)),
             d_s=d_s,
             target=self.target,
-            cooperative=self.cooperative,
+            cooperative=cooperative,
             avoidance=self.avoidance_enabled,
             arrived=d[0] < scenario.target_tolerance,
             controllers=tuple(c.name for c in self.controllers),
@@ -386,6 +396,13 @@ class Simulation:
         self.step_index += 1
         self.time = self.step_index * period
         self.latest = frame
+        if clock:
+            profile = self.profile
+            profile.steps += 1
+            profile.sensing += sensing_done - started
+            profile.control += control_done - sensing_done
+            profile.physics += physics_done - control_done
+            profile.frame += clock() - physics_done
         return frame
 
     def _control(self, index: int, observation: Observation) -> tuple[float, float]:

@@ -235,8 +235,11 @@ class World:
             robot = self._robots[index]
             robot.v, robot.omega = wheels_to_unicycle(v_left, v_right, axle)
             if not self._contacts[index]:
-                robot.body.velocity = chord_velocity(robot.body.angle, robot.v, robot.omega, period)
-                robot.body.angular_velocity = robot.omega
+                # Straight through Chipmunk: pymunk's typed attribute setters cost ~3 µs each here.
+                handle = robot.body._body
+                chord = chord_velocity(lib.cpBodyGetAngle(handle), robot.v, robot.omega, period)
+                lib.cpBodySetVelocity(handle, chord)
+                lib.cpBodySetAngularVelocity(handle, robot.omega)
         dt = self.substep_dt
         mass = self.robot.mass
         moment = self.robot.moment
@@ -257,14 +260,12 @@ class World:
 
     def poses(self) -> np.ndarray:
         """True poses, N×3 (x, y, theta), theta unwrapped as pymunk integrates it."""
-        out = np.empty((len(self._robots), 3))
-        for index, robot in enumerate(self._robots):
-            body = robot.body
-            x, y = body.position
-            out[index, 0] = x
-            out[index, 1] = y
-            out[index, 2] = body.angle
-        return out
+        rows = []
+        for robot in self._robots:
+            handle = robot.body._body
+            position = lib.cpBodyGetPosition(handle)
+            rows.append((position.x, position.y, lib.cpBodyGetAngle(handle)))
+        return np.array(rows, dtype=float).reshape(len(rows), 3)
 
     def ir_distances(self, poses: np.ndarray | None = None) -> np.ndarray:
         """Distance each of the 8 IR rays travels from its mount point before it hits a shape, N×8.

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 from khepera_lab.robot import KheperaIV
 
 
-@dataclass(slots=True, frozen=True)
-class Observation:
-    """One robot's view of the world at one control step.
+class Observation(NamedTuple):
+    """One robot's view of the world at one control step (immutable; a NamedTuple because one is built
+    per robot per step).
 
     ``e`` is the heading error to its target in (-pi, pi] and ``d`` the distance to it (m). ``d_s`` is
     the followers' summed distance error, non-zero only for a cooperative leader (paper eq. 7).
