@@ -1,0 +1,184 @@
+"""The control surface of a controller as a 3D surface beside the arena (paper Fig. 18-19).
+
+Two coloured surfaces, v_L(e, d) and v_R(e, d), sampled by :func:`khepera_lab.surface.control_surface`,
+with the chosen robot's recent (e, d) path drawn on each (its height read off the surface, so the path
+lies on it). The surfaces stand next to the arena in the same 3D scene, so the projector shows robots
+and surface at once; the panel can hide them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import trimesh
+import viser
+
+from khepera_lab.controllers import make_controller
+from khepera_lab.robot import KheperaIV
+from khepera_lab.scenario import Arena, ControllerConfig
+from khepera_lab.surface import ControlSurface, control_surface
+
+SURFACE_WIDTH = 1.2  # metres of scene along e
+SURFACE_DEPTH = 1.0  # metres of scene along d
+SURFACE_HEIGHT = 0.5  # metres of scene from -limit to +limit
+
+
+def _colour_map(values: np.ndarray) -> np.ndarray:
+    """Blue (negative) through white to red (positive), values in [-1, 1], as RGBA uint8."""
+    v = np.clip(values, -1.0, 1.0)
+    rgba = np.full((v.size, 4), 255, dtype=np.uint8)
+    pos, neg = np.clip(v, 0, 1), np.clip(-v, 0, 1)
+    rgba[:, 0] = (255 - 200 * neg).astype(np.uint8)
+    rgba[:, 1] = (255 - 200 * (pos + neg)).astype(np.uint8)
+    rgba[:, 2] = (255 - 200 * pos).astype(np.uint8)
+    return rgba
+
+
+def bilinear(surface: ControlSurface, values: np.ndarray, e: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``values`` (d × e grid of ``surface``) interpolated at the points (e, d), clamped to the grid."""
+    e_grid, d_grid = surface.e, surface.d
+    fe = np.interp(e, e_grid, np.arange(e_grid.size))
+    fd = np.interp(d, d_grid, np.arange(d_grid.size))
+    j0 = np.clip(np.floor(fe).astype(int), 0, e_grid.size - 2)
+    i0 = np.clip(np.floor(fd).astype(int), 0, d_grid.size - 2)
+    te, td = fe - j0, fd - i0
+    top = values[i0, j0] * (1 - te) + values[i0, j0 + 1] * te
+    bottom = values[i0 + 1, j0] * (1 - te) + values[i0 + 1, j0 + 1] * te
+    return top * (1 - td) + bottom * td
+
+
+class SurfaceView:
+    """Both wheel surfaces of one controller, and one robot's (e, d) path on them."""
+
+    def __init__(
+        self, server: viser.ViserServer, *, d_max: float = 1.0, resolution: tuple[int, int] = (49, 33)
+    ):
+        self.scene = server.scene
+        self.d_max = d_max
+        self.resolution = resolution
+        self.surface: ControlSurface | None = None
+        self.visible = True
+        self._wheel_limit = 0.1
+        self._origin = np.zeros(3)
+        self._nodes: list[viser.SceneNodeHandle] = []
+        self._paths: dict[str, viser.LineSegmentsHandle] = {}
+        self.title = ""
+
+    def _to_scene(self, e: np.ndarray, d: np.ndarray, v: np.ndarray, offset_y: float) -> np.ndarray:
+        x = self._origin[0] + (np.asarray(e) / math.pi) * SURFACE_WIDTH / 2
+        y = self._origin[1] + offset_y + (np.asarray(d) / self.d_max - 0.5) * SURFACE_DEPTH
+        z = 0.3 + (np.asarray(v) / self._wheel_limit) * SURFACE_HEIGHT / 2
+        return np.stack([x, y, z], axis=-1)
+
+    def show(
+        self, config: ControllerConfig, robot: KheperaIV, arena: Arena, label: str, d_s: float = 0.0
+    ) -> None:
+        """Sample the controller ``config`` builds and draw its two surfaces beside ``arena``."""
+        controller = make_controller(config, robot)
+        self._wheel_limit = robot.max_wheel_speed
+        self.surface = control_surface(
+            controller,
+            wheel_limit=robot.max_wheel_speed,
+            d_range=(0.0, self.d_max),
+            resolution=self.resolution,
+            d_s=d_s,
+        )
+        self._origin = np.array([arena.width / 2 + 0.25 + SURFACE_WIDTH / 2, 0.0, 0.0])
+        self.title = label
+        self._draw()
+
+    def _clear(self) -> None:
+        for node in self._nodes:
+            node.remove()
+        self._nodes = []
+        for path in self._paths.values():
+            path.remove()
+        self._paths = {}
+
+    def _draw(self) -> None:
+        self._clear()
+        surface = self.surface
+        assert surface is not None
+        e_mesh, d_mesh = np.meshgrid(surface.e, surface.d)
+        n_d, n_e = e_mesh.shape
+        index = np.arange(n_d * n_e).reshape(n_d, n_e)
+        a, b = index[:-1, :-1].ravel(), index[:-1, 1:].ravel()
+        c, d = index[1:, :-1].ravel(), index[1:, 1:].ravel()
+        faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+        for wheel, values, offset in (("v_L", surface.v_left, 0.6), ("v_R", surface.v_right, -0.6)):
+            vertices = self._to_scene(e_mesh.ravel(), d_mesh.ravel(), values.ravel(), offset)
+            mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+            mesh.visual.vertex_colors = _colour_map(values.ravel() / self._wheel_limit)
+            both_sides = trimesh.util.concatenate(
+                [mesh, trimesh.Trimesh(vertices, faces[:, ::-1], process=False)]
+            )
+            both_sides.visual.vertex_colors = np.vstack([mesh.visual.vertex_colors] * 2)
+            self._nodes.append(
+                self.scene.add_mesh_trimesh(
+                    f"/surface/{wheel}", both_sides, visible=self.visible, cast_shadow=False
+                )
+            )
+            corner = self._to_scene(
+                np.array(-math.pi), np.array(self.d_max), np.array(self._wheel_limit), offset
+            )
+            self._nodes.append(
+                self.scene.add_label(
+                    f"/surface/{wheel}_label",
+                    f"{wheel}(e, d) {self.title}",
+                    position=tuple(float(v) for v in corner),
+                    visible=self.visible,
+                )
+            )
+            self._nodes.append(self._axes(wheel, offset))
+
+    def _axes(self, wheel: str, offset: float) -> viser.SceneNodeHandle:
+        """The frame of one surface: e along x, d along y, v up; zero-speed rectangle."""
+        lo = self._to_scene(np.array(-math.pi), np.array(0.0), np.array(0.0), offset)
+        corners = [
+            lo,
+            self._to_scene(np.array(math.pi), np.array(0.0), np.array(0.0), offset),
+            self._to_scene(np.array(math.pi), np.array(self.d_max), np.array(0.0), offset),
+            self._to_scene(np.array(-math.pi), np.array(self.d_max), np.array(0.0), offset),
+        ]
+        segments = np.array([[corners[i], corners[(i + 1) % 4]] for i in range(4)], dtype=np.float32)
+        vertical = np.array(
+            [[lo, self._to_scene(np.array(-math.pi), np.array(0.0), np.array(self._wheel_limit), offset)]],
+            dtype=np.float32,
+        )
+        return self.scene.add_line_segments(
+            f"/surface/{wheel}_axes",
+            np.concatenate([segments, vertical]),
+            (60, 60, 60),
+            thickness=0.004,
+            visible=self.visible,
+        )
+
+    def update_path(self, e: np.ndarray, d: np.ndarray) -> None:
+        """Draw the (e, d) path on both surfaces (points in time order)."""
+        surface = self.surface
+        if surface is None or len(e) < 2 or not self.visible:
+            return
+        d = np.clip(d, 0.0, self.d_max)
+        for wheel, values, offset in (("v_L", surface.v_left, 0.6), ("v_R", surface.v_right, -0.6)):
+            points = self._to_scene(e, d, bilinear(surface, values, e, d), offset)
+            points[:, 2] += 0.01
+            segments = np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
+            # Skip the jumps where e wraps from +pi to -pi.
+            segments = segments[np.abs(np.diff(e)) < math.pi]
+            if len(segments) == 0:
+                continue
+            handle = self._paths.get(wheel)
+            if handle is None:
+                self._paths[wheel] = self.scene.add_line_segments(
+                    f"/surface/{wheel}_path", segments, (20, 20, 20), thickness=0.012
+                )
+            else:
+                handle.points = segments
+
+    def set_visible(self, visible: bool) -> None:
+        self.visible = visible
+        for node in self._nodes:
+            node.visible = visible
+        for path in self._paths.values():
+            path.visible = visible
