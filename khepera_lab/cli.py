@@ -161,6 +161,54 @@ def _scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------------------- report
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "report",
+        help="regenerate the paper's results: figures, Table 1, control surfaces",
+        description="Run every scenario with Villela and the shipped DDPG policies (with and without "
+        "cooperation when it has followers) and write figures like the paper's, Table 1 beside the "
+        "paper's values, per-robot tables and an index.md. Seeded: the same command gives the same numbers.",
+    )
+    parser.add_argument("--out", type=Path, default=Path("report"), help="output folder (default: report)")
+    parser.add_argument(
+        "--scenarios",
+        default="formation,obstacles,single",
+        help="comma-separated built-in names or scenario files (default: formation,obstacles,single)",
+    )
+    parser.add_argument(
+        "--format", default="png", help="comma-separated figure formats: png, svg, pdf (default: png)"
+    )
+    parser.add_argument("--duration", type=float, help="simulated seconds per run (default: each scenario's)")
+    parser.set_defaults(handler=_report)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from khepera_lab.report import report_plan, write_report
+
+    formats = [f.strip().lower() for f in args.format.split(",") if f.strip()]
+    bad = [f for f in formats if f not in ("png", "svg", "pdf")]
+    if bad or not formats:
+        raise CliError(f"unknown figure format(s) {bad} (known: png, svg, pdf)")
+    scenarios = [load_scenario(name.strip()) for name in args.scenarios.split(",") if name.strip()]
+    if not scenarios:
+        raise CliError("--scenarios names no scenario")
+    total = sum(len(report_plan(s)) + 1 for s in scenarios)
+    with tqdm(total=total, desc="report", unit="step") as bar:
+
+        def progress(what: str) -> None:
+            bar.set_postfix_str(what)
+            bar.update()
+
+        index = write_report(
+            scenarios, args.out, formats=formats, duration=args.duration, on_progress=progress
+        )
+    print(f"wrote {index}")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     from app.cli import add_serve_parser
@@ -175,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_compare(sub)
     _add_scenarios(sub)
+    _add_report(sub)
     add_serve_parser(sub)
     add_rl_parsers(sub)
     return parser

@@ -4,6 +4,7 @@
   15, 20, 21), optionally a second run dashed on top (Fig. 21).
 * :func:`plot_rewards`: rewards against time, one panel per robot (Fig. 9, 12, 16).
 * :func:`plot_wheel_speeds`: the leader's wheel speeds against time (Fig. 10, 13, 17).
+* :func:`plot_control_surface`: v_L and v_R over (e, d) with a robot's path on them (Fig. 18, 19).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from matplotlib.figure import Figure
 
 from khepera_lab.scenario import BoxObstacle, Scenario
 from khepera_lab.simulation import Frame
+from khepera_lab.surface import ControlSurface
 
 # The paper's colours: leader orange, follower 1 blue, follower 2 green.
 ROLE_COLOURS = ["tab:orange", "tab:blue", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink"]
@@ -145,3 +147,35 @@ def save_figure(figure: Figure, path: str | Path, dpi: int = 110) -> Path:
     figure.savefig(path, dpi=dpi)
     plt.close(figure)
     return path
+
+
+def plot_control_surface(
+    surface: ControlSurface,
+    *,
+    title: str = "",
+    path_e: Sequence[float] | None = None,
+    path_d: Sequence[float] | None = None,
+    path_wheels: np.ndarray | None = None,
+) -> Figure:
+    """v_L(e, d) and v_R(e, d) as two 3D surfaces on one z scale (paper Fig. 18-19); optionally a robot's
+    (e, d) history drawn on them in blue with its starting point in red."""
+    e_grid, d_grid = np.meshgrid(surface.e, surface.d)
+    limit = max(float(np.abs(surface.v_left).max()), float(np.abs(surface.v_right).max()), 1e-9)
+    figure = plt.figure(figsize=(11, 4.6), layout="constrained")
+    for k, (values, label) in enumerate(((surface.v_left, "v_L"), (surface.v_right, "v_R"))):
+        axes = figure.add_subplot(1, 2, k + 1, projection="3d")
+        axes.plot_surface(e_grid, d_grid, values, cmap="viridis", vmin=-limit, vmax=limit, linewidth=0,
+                          antialiased=True, alpha=0.85 if path_e is not None else 1.0)
+        if path_e is not None and path_d is not None and path_wheels is not None:
+            z = path_wheels[:, k]
+            axes.plot(path_e, path_d, z, color="blue", linewidth=2, label="robot (e, d) history")
+            axes.scatter([path_e[0]], [path_d[0]], [z[0]], color="red", s=40, label="start")
+            axes.legend(fontsize=7, loc="upper left")
+        axes.set_xlabel("e (rad)")
+        axes.set_ylabel("d (m)")
+        axes.set_zlabel(f"{label} (m/s)")
+        axes.set_zlim(-limit, limit)
+        axes.set_title(f"{label} (m/s)")
+        axes.view_init(elev=28, azim=-125)
+    figure.suptitle(title or f"control surface: {surface.controller}")
+    return figure
