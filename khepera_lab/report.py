@@ -26,6 +26,7 @@ import numpy as np
 
 from khepera_lab.controllers import make_controller
 from khepera_lab.experiment import CONTROLLER_SETS, RunResult, role_controllers, run_scenario, with_overrides
+from khepera_lab.metrics import RunMetrics
 from khepera_lab.plotting import (
     plot_control_surface,
     plot_rewards,
@@ -283,58 +284,39 @@ def write_table1(runs: Sequence[ReportRun], out: Path) -> dict | None:
     if source is None:
         return None
     villela, ddpg = (r.result.metrics for r in source)
-    paper_iae = PAPER_TABLE1["ddpg"]["iae"] / PAPER_TABLE1["villela"]["iae"]
-    paper_ise = PAPER_TABLE1["ddpg"]["ise"] / PAPER_TABLE1["villela"]["ise"]
+
+    def figures(m: RunMetrics) -> dict[str, float]:
+        return {
+            "leader_iae": m.leader.iae,
+            "leader_ise": m.leader.ise,
+            "total_iae": m.iae_total,
+            "total_ise": m.ise_total,
+        }
+
+    ours = {"villela": figures(villela), "ddpg": figures(ddpg)}
+    ratios = {key: ours["ddpg"][key] / ours["villela"][key] for key in ours["villela"]}
+    paper_ratios = {
+        index: PAPER_TABLE1["ddpg"][index] / PAPER_TABLE1["villela"][index] for index in ("iae", "ise")
+    }
     summary = {
         "scenario": source[0].scenario,
         "cooperative": source[0].cooperative,
-        "ours": {
-            "villela": {
-                "leader_iae": villela.leader.iae,
-                "leader_ise": villela.leader.ise,
-                "total_iae": villela.iae_total,
-                "total_ise": villela.ise_total,
-            },
-            "ddpg": {
-                "leader_iae": ddpg.leader.iae,
-                "leader_ise": ddpg.leader.ise,
-                "total_iae": ddpg.iae_total,
-                "total_ise": ddpg.ise_total,
-            },
-        },
-        "ratios": {
-            "leader_iae": ddpg.leader.iae / villela.leader.iae,
-            "leader_ise": ddpg.leader.ise / villela.leader.ise,
-            "total_iae": ddpg.iae_total / villela.iae_total,
-            "total_ise": ddpg.ise_total / villela.ise_total,
-        },
-        "paper": {**PAPER_TABLE1, "ratio_iae": paper_iae, "ratio_ise": paper_ise},
+        "ours": ours,
+        "ratios": ratios,
+        "paper": {**PAPER_TABLE1, "ratio_iae": paper_ratios["iae"], "ratio_ise": paper_ratios["ise"]},
     }
     rows = [
-        [
-            "IAE",
-            PAPER_TABLE1["villela"]["iae"],
-            PAPER_TABLE1["ddpg"]["iae"],
-            paper_iae,
-            villela.leader.iae,
-            ddpg.leader.iae,
-            summary["ratios"]["leader_iae"],
-            villela.iae_total,
-            ddpg.iae_total,
-            summary["ratios"]["total_iae"],
-        ],
-        [
-            "ISE",
-            PAPER_TABLE1["villela"]["ise"],
-            PAPER_TABLE1["ddpg"]["ise"],
-            paper_ise,
-            villela.leader.ise,
-            ddpg.leader.ise,
-            summary["ratios"]["leader_ise"],
-            villela.ise_total,
-            ddpg.ise_total,
-            summary["ratios"]["total_ise"],
-        ],
+        [index.upper(), PAPER_TABLE1["villela"][index], PAPER_TABLE1["ddpg"][index], paper_ratios[index]]
+        + [
+            value
+            for scope in ("leader", "total")
+            for value in (
+                ours["villela"][f"{scope}_{index}"],
+                ours["ddpg"][f"{scope}_{index}"],
+                ratios[f"{scope}_{index}"],
+            )
+        ]
+        for index in ("iae", "ise")
     ]
     header = [
         "index",
