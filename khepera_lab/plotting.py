@@ -165,10 +165,10 @@ def plot_control_surface(
     for k, (values, label) in enumerate(((surface.v_left, "v_L"), (surface.v_right, "v_R"))):
         axes = figure.add_subplot(1, 2, k + 1, projection="3d")
         axes.plot_surface(e_grid, d_grid, values, cmap="viridis", vmin=-limit, vmax=limit, linewidth=0,
-                          antialiased=True, alpha=0.85 if path_e is not None else 1.0)
+                          antialiased=True, alpha=0.55 if path_e is not None else 1.0)
         if path_e is not None and path_d is not None and path_wheels is not None:
             z = path_wheels[:, k]
-            axes.plot(path_e, path_d, z, color="blue", linewidth=2, label="robot (e, d) history")
+            axes.plot(path_e, path_d, z, color="blue", linewidth=2.5, label="robot (e, d) history", zorder=10)
             axes.scatter([path_e[0]], [path_d[0]], [z[0]], color="red", s=40, label="start")
             axes.legend(fontsize=7, loc="upper left")
         axes.set_xlabel("e (rad)")
