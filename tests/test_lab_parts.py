@@ -1,0 +1,168 @@
+"""The lab's parts on a real viser server and real Simulations: bounded trails and histories, the running
+metrics against the core's ``compute_metrics``, the control-surface view, the robot meshes, the CLI."""
+
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import viser
+
+from app.cli import lan_addresses
+from app.plots import RingHistory, RunningMetrics
+from app.scene import TrailChunks, khepera_meshes, yaw_from_quaternion, yaw_quaternions
+from app.surface_view import SurfaceView, bilinear
+from khepera_lab.cli import build_parser
+from khepera_lab.metrics import compute_metrics
+from khepera_lab.robot import KheperaIV
+from khepera_lab.scenario import VillelaControllerConfig, load_scenario
+from khepera_lab.simulation import Simulation
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def server():
+    running = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    yield running
+    running.stop()
+
+
+def test_trails_stay_bounded_over_a_long_run(server: viser.ViserServer) -> None:
+    colours = np.array([[255, 0, 0], [0, 0, 255]])
+    trails = TrailChunks(server.scene, colours, prefix="/test_trails", chunk_points=16, max_chunks=5)
+    angle = np.linspace(0, 40 * math.pi, 5000)
+    for a in angle:
+        trails.add(np.array([[math.cos(a), math.sin(a)], [0.5 * math.cos(a), 0.5 * math.sin(a)]]))
+    assert len(trails.chunks) == 5
+    # Five full chunks of 16 segments per robot, plus a tail shorter than a chunk.
+    assert 5 * 16 * 2 <= trails.segment_count < 6 * 16 * 2
+    # The newest chunk ends where the robots were a few points ago (oldest were dropped).
+    newest = trails.chunks[-1].points
+    assert newest.shape == (2 * 16, 2, 3)
+    trails.clear()
+    assert trails.segment_count == 0 and not trails.chunks
+
+
+def test_ring_history_keeps_the_last_samples_in_order() -> None:
+    history = RingHistory(4, {"d": 2})
+    for k in range(10):
+        history.append(float(k), d=np.array([k, -k]))
+    assert history.count == 4
+    assert history.time().tolist() == [6.0, 7.0, 8.0, 9.0]
+    assert history.series("d")[:, 1].tolist() == [-6.0, -7.0, -8.0, -9.0]
+
+
+def test_running_metrics_match_compute_metrics() -> None:
+    scenario = load_scenario("formation")
+    simulation = Simulation(scenario)
+    frames = simulation.run(200)
+    running = RunningMetrics.start(frames[0], scenario.control_period)
+    for frame in frames:
+        running.add(frame)
+    reference = compute_metrics(frames, scenario.control_period, scenario.target_tolerance)
+    assert running.iae == pytest.approx([r.iae for r in reference.robots], rel=1e-12)
+    assert running.ise == pytest.approx([r.ise for r in reference.robots], rel=1e-12)
+    table = running.markdown(frames[-1])
+    assert "follower_2" in table and f"{reference.iae_total:.3f}" in table
+
+
+def test_quaternions_round_trip_the_heading() -> None:
+    theta = np.array([-3.0, -1.0, 0.0, 0.5, 3.1])
+    assert [yaw_from_quaternion(q) for q in yaw_quaternions(theta)] == pytest.approx(theta.tolist())
+
+
+def test_robot_meshes_have_the_khepera_geometry() -> None:
+    robot = KheperaIV()
+    meshes = khepera_meshes(robot)
+    _, body_max = meshes.body.bounds
+    assert body_max[0] == pytest.approx(robot.body_radius, rel=1e-3)
+    assert body_max[2] == pytest.approx(robot.body_height)
+    wheel_min, wheel_max = meshes.wheels.bounds
+    assert wheel_min[2] == pytest.approx(0.0, abs=1e-9) and wheel_max[2] == pytest.approx(
+        2 * robot.wheel_radius
+    )
+    # The heading mark points along +x: its tip is far forward, its back near the centre.
+    heading_min, heading_max = meshes.heading.bounds
+    assert heading_max[0] > 0.5 * robot.body_radius > -heading_min[0]
+
+
+def test_control_surface_view_samples_the_controller(server: viser.ViserServer) -> None:
+    scenario = load_scenario("single")
+    view = SurfaceView(server, resolution=(25, 11))
+    view.show(VillelaControllerConfig(), scenario.robot, scenario.arena, "test")
+    surface = view.surface
+    assert surface is not None and surface.v_left.shape == (11, 25)
+    # Far from the target and facing it, both wheels run at V_max; turned right (e < 0) the left
+    # wheel is faster.
+    assert bilinear(surface, surface.v_left, np.array([0.0]), np.array([1.0]))[0] == pytest.approx(0.05)
+    e, d = np.array([-1.0]), np.array([0.8])
+    assert bilinear(surface, surface.v_left, e, d)[0] > bilinear(surface, surface.v_right, e, d)[0]
+    # Grid nodes are reproduced exactly.
+    assert bilinear(surface, surface.v_right, surface.e[[3]], surface.d[[4]])[0] == pytest.approx(
+        surface.v_right[4, 3]
+    )
+    view.update_path(np.array([-2.0, -1.0, 0.0]), np.array([1.0, 0.8, 0.5]))
+    view.set_visible(False)
+    assert not view.visible
+
+
+def test_serve_defaults_to_this_machine_only() -> None:
+    args = build_parser().parse_args(["serve"])
+    assert (args.host, args.port, args.speed, args.classroom, args.scenario) == (
+        "127.0.0.1",
+        8080,
+        1.0,
+        False,
+        "formation",
+    )
+    assert build_parser().parse_args(["serve", "obstacles", "--classroom"]).classroom is True
+    assert all(not a.startswith("127.") for a in lan_addresses())
+
+
+def test_serve_prints_the_port_it_really_bound_and_stops_on_ctrl_c() -> None:
+    """With the requested port taken, viser moves on; the printed URL must say where."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        process = subprocess.Popen(
+            [sys.executable, "-m", "khepera_lab.cli", "serve", "single", "--port", str(port), "--speed", "2"],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        try:
+            deadline = time.monotonic() + 60
+            url_line = ""
+            assert process.stdout is not None
+            while time.monotonic() < deadline:
+                line = process.stdout.readline()
+                if "the lab is running at" in line:
+                    url_line = line
+                    break
+            assert url_line, "serve printed no URL"
+            bound = int(url_line.rsplit(":", 1)[1].strip().strip("/"))
+            assert bound != port
+            with socket.create_connection(("127.0.0.1", bound), timeout=5):
+                pass
+            process.send_signal(2)  # SIGINT, as Ctrl-C
+            out, _ = process.communicate(timeout=20)
+        finally:
+            if process.poll() is None:
+                process.kill()
+    assert process.returncode == 0
+    assert "stopped" in out
