@@ -3,7 +3,7 @@
 Importing this package registers the built-in controllers (``constant``, ``villela``, ``ddpg``).
 """
 
-from khepera_lab.controllers import constant, villela  # noqa: F401  (registration)
+from khepera_lab.controllers import constant, ddpg, villela  # noqa: F401  (registration)
 from khepera_lab.controllers.base import (
     Controller,
     Observation,

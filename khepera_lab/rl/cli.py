@@ -1,9 +1,150 @@
-"""The ``train`` and ``surface`` subcommands (filled in by the DDPG work)."""
+"""The ``train`` and ``surface`` subcommands. Nothing heavy is imported until a command runs (no torch
+for ``--help``, and none at all for ``surface``)."""
 
 from __future__ import annotations
 
 import argparse
+import math
+import shlex
+from pathlib import Path
 
 
 def add_rl_parsers(sub: argparse._SubParsersAction) -> None:
-    return None
+    """Add ``train`` and ``surface`` to the ``khepera-lab`` command line."""
+    _add_train(sub)
+    _add_surface(sub)
+
+
+# ------------------------------------------------------------------------------------------ train
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "train",
+        help="train the DDPG follower or cooperative leader policy on the CPU",
+        description="Train a DDPG policy (paper §3) and write DIR/policy.safetensors, config.json, "
+        "learning_curve.csv, learning_curve.png and command.txt. 'follower' learns (e, d) -> (v_L, v_R) "
+        "with reward R_f; 'leader' learns (e_l, d_l, d_s) -> (v_L, v_R) with reward R_l, its followers "
+        "driven by a trained follower policy. Needs torch (pip install 'khepera-lab[train]').",
+    )
+    parser.add_argument("role", choices=["follower", "leader"])
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    parser.add_argument("--steps", type=int, help="environment steps (default: the shipped policy's)")
+    parser.add_argument("--out", type=Path, help="output folder (default: runs/train/ROLE)")
+    parser.add_argument(
+        "--follower",
+        default="follower",
+        help="leader only: the follower policy that drives the followers, a shipped name or a checkpoint "
+        "path (default: the shipped follower)",
+    )
+    parser.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=100,
+        help="seeded evaluation episodes after training (default: 100)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise ValueError("training needs torch: pip install 'khepera-lab[train]'") from None
+    from khepera_lab.rl.train import default_ddpg, default_task, run_training
+
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be at least 1, got {args.steps}")
+    out = args.out or Path("runs/train") / args.role
+    task = default_task(args.role)
+    if args.role == "leader":
+        task.follower_policy = args.follower
+    ddpg = default_ddpg(args.role)
+    words = ["khepera-lab", "train", args.role, "--seed", str(args.seed)]
+    if args.steps is not None:
+        words += ["--steps", str(args.steps)]
+    words += ["--out", str(out)]
+    if args.role == "leader" and args.follower != "follower":
+        words += ["--follower", args.follower]
+    summary = run_training(
+        args.role,
+        out,
+        seed=args.seed,
+        steps=args.steps,
+        task=task,
+        ddpg=ddpg,
+        command_line=shlex.join(words),
+        progress=not args.no_progress,
+        eval_episodes=args.eval_episodes,
+    )
+    evaluation = summary.get("evaluation") or {}
+    print(
+        f"trained {args.role} in {summary['wall_time_s']:.0f} s ({summary['episodes']} episodes, "
+        f"{summary['updates_per_s']:.0f} updates/s)"
+        + (
+            f"; evaluation: {evaluation['success_rate']:.0%} reach the target, mean return "
+            f"{evaluation['mean_return']:.1f}"
+            if evaluation
+            else ""
+        )
+    )
+    print(f"wrote {out}/policy.safetensors, config.json, learning_curve.csv, learning_curve.png")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- surface
+def _add_surface(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "surface",
+        help="write a controller's control surface v_L(e, d), v_R(e, d) as PNG or CSV",
+        description="Sample a controller over a grid of heading error e and distance d (paper Fig. 18-19) "
+        "after saturation at the wheel limit, and write the two surfaces as a PNG (3D plots) or a CSV.",
+    )
+    parser.add_argument(
+        "controller",
+        metavar="CONTROLLER",
+        help="villela, ddpg (the shipped policy), or a DDPG policy name or checkpoint path",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="output file, .png or .csv")
+    parser.add_argument(
+        "--wheel-limit", type=float, default=0.1, help="wheel speed saturation in m/s (default: 0.1)"
+    )
+    parser.add_argument(
+        "--d-max", type=float, default=1.0, help="largest distance of the grid in m (default: 1)"
+    )
+    parser.add_argument(
+        "--d-s",
+        type=float,
+        default=0.0,
+        help="followers' summed error d_s for a cooperative leader; > 0 samples the cooperative policy",
+    )
+    parser.add_argument(
+        "--resolution", type=int, nargs=2, default=(61, 41), metavar=("N_E", "N_D"), help="grid points"
+    )
+    parser.set_defaults(handler=_surface)
+
+
+def _surface(args: argparse.Namespace) -> int:
+    from khepera_lab.rl.surface_plot import controller_by_name, write_surface
+    from khepera_lab.robot import KheperaIV
+    from khepera_lab.surface import control_surface
+
+    if args.out.suffix.lower() not in (".png", ".csv"):
+        raise ValueError(f"--out must end in .png or .csv, got {args.out}")
+    if not (args.d_max > 0 and math.isfinite(args.d_max)):
+        raise ValueError(f"--d-max must be a positive distance, got {args.d_max}")
+    if not (args.d_s >= 0 and math.isfinite(args.d_s)):
+        raise ValueError(f"--d-s must be a non-negative distance, got {args.d_s}")
+    robot = KheperaIV(max_wheel_speed=args.wheel_limit)
+    controller = controller_by_name(args.controller, robot, cooperative=args.d_s > 0)
+    surface = control_surface(
+        controller,
+        wheel_limit=args.wheel_limit,
+        d_range=(0.0, args.d_max),
+        resolution=tuple(args.resolution),
+        d_s=args.d_s,
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    title = f"control surface: {args.controller}" + (f" (d_s = {args.d_s:g} m)" if args.d_s > 0 else "")
+    write_surface(surface, args.out, title)
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,249 @@
+"""The DDPG controller: a trained actor MLP evaluated in numpy (no torch at inference, SPEC §5).
+
+A checkpoint is one safetensors file. Its tensors are the actor's layers, ``layer_{k}.weight`` (out×in)
+and ``layer_{k}.bias``; its metadata holds ``format`` (:data:`CHECKPOINT_FORMAT`) and ``actor``, a JSON
+object with everything inference needs, so that a checkpoint that does not fit is refused, not misread:
+
+* ``observation_names``: the inputs in order, e.g. ``["e", "d"]`` or ``["e", "d", "d_s"]``;
+* ``observation_low``/``observation_high``: each input is clipped to this range, then divided by
+  ``observation_scale`` (so e/pi, d/d_clip: inputs beyond the trained range act like its edge);
+* ``hidden_sizes``, ``activation`` (``relu``) and ``wheel_limit``: the output is
+  ``wheel_limit · tanh(last layer)`` = (v_L, v_R) in m/s.
+
+The scenario's ``DDPGControllerConfig`` names the policy that drives the robot from (e, d), and the
+one a cooperative leader uses from (e_l, d_l, d_s); names are shipped policies in ``assets/policies``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from khepera_lab.controllers.base import Observation, register_controller
+from khepera_lab.robot import KheperaIV
+from khepera_lab.scenario import DDPGControllerConfig
+
+CHECKPOINT_FORMAT = "khepera-lab-ddpg-actor/1"
+POSITION_INPUTS = ("e", "d")
+COOPERATIVE_INPUTS = ("e", "d", "d_s")
+_ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "tanh": np.tanh}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and what is wrong with it."""
+
+
+@dataclass(frozen=True)
+class ActorSpec:
+    """What the numpy actor needs besides its weights; stored as JSON in the checkpoint's metadata."""
+
+    observation_names: tuple[str, ...]
+    observation_low: tuple[float, ...]
+    observation_high: tuple[float, ...]
+    observation_scale: tuple[float, ...]
+    hidden_sizes: tuple[int, ...]
+    wheel_limit: float
+    activation: str = "relu"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        data = {
+            "observation_names": list(self.observation_names),
+            "observation_low": list(self.observation_low),
+            "observation_high": list(self.observation_high),
+            "observation_scale": list(self.observation_scale),
+            "hidden_sizes": list(self.hidden_sizes),
+            "wheel_limit": self.wheel_limit,
+            "activation": self.activation,
+            "extra": self.extra,
+        }
+        return json.dumps(data, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str, source: str) -> ActorSpec:
+        try:
+            data = json.loads(text)
+            spec = cls(
+                observation_names=tuple(str(n) for n in data["observation_names"]),
+                observation_low=tuple(float(v) for v in data["observation_low"]),
+                observation_high=tuple(float(v) for v in data["observation_high"]),
+                observation_scale=tuple(float(v) for v in data["observation_scale"]),
+                hidden_sizes=tuple(int(v) for v in data["hidden_sizes"]),
+                wheel_limit=float(data["wheel_limit"]),
+                activation=str(data.get("activation", "relu")),
+                extra=dict(data.get("extra", {})),
+            )
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
+            raise CheckpointError(f"{source}: the actor metadata is malformed ({error!r})") from None
+        n = len(spec.observation_names)
+        for name in ("observation_low", "observation_high", "observation_scale"):
+            if len(getattr(spec, name)) != n:
+                raise CheckpointError(
+                    f"{source}: {name} has {len(getattr(spec, name))} values for {n} inputs"
+                )
+        values = spec.observation_low + spec.observation_high + spec.observation_scale + (spec.wheel_limit,)
+        if not all(math.isfinite(v) for v in values):
+            raise CheckpointError(f"{source}: the actor metadata holds a non-finite number")
+        if any(s <= 0 for s in spec.observation_scale) or spec.wheel_limit <= 0:
+            raise CheckpointError(f"{source}: observation_scale and wheel_limit must be positive")
+        if spec.activation not in _ACTIVATIONS:
+            raise CheckpointError(f"{source}: unknown activation {spec.activation!r}")
+        return spec
+
+
+class NumpyActor:
+    """The deterministic policy a = wheel_limit · tanh(MLP(normalised observation)), in float64 numpy."""
+
+    def __init__(
+        self, spec: ActorSpec, layers: Sequence[tuple[np.ndarray, np.ndarray]], source: str = "actor"
+    ):
+        self.spec = spec
+        self.source = source
+        self.layers = [(np.asarray(w, dtype=np.float64), np.asarray(b, dtype=np.float64)) for w, b in layers]
+        self._low = np.asarray(spec.observation_low)
+        self._high = np.asarray(spec.observation_high)
+        self._scale = np.asarray(spec.observation_scale)
+        self._activation = _ACTIVATIONS[spec.activation]
+
+    @property
+    def observation_names(self) -> tuple[str, ...]:
+        return self.spec.observation_names
+
+    def __call__(self, observation: Sequence[float] | np.ndarray) -> np.ndarray:
+        """(v_L, v_R) in m/s for one observation (or a batch, one observation per row)."""
+        x = np.asarray(observation, dtype=np.float64)
+        if x.shape[-1:] != (len(self._low),):
+            raise ValueError(
+                f"{self.source}: expects {len(self._low)} inputs {list(self.observation_names)}, "
+                f"got shape {x.shape}"
+            )
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{self.source}: observation is not finite: {x.tolist()}")
+        x = np.clip(x, self._low, self._high) / self._scale
+        last = len(self.layers) - 1
+        for k, (weight, bias) in enumerate(self.layers):
+            x = x @ weight.T + bias
+            x = np.tanh(x) if k == last else self._activation(x)
+        return self.spec.wheel_limit * x
+
+
+def save_actor_checkpoint(
+    path: str | Path,
+    spec: ActorSpec,
+    layers: Sequence[tuple[np.ndarray, np.ndarray]],
+    metadata: dict[str, str] | None = None,
+) -> Path:
+    """Write an actor as safetensors (never a pickle); ``metadata`` adds string entries (e.g. the config)."""
+    from safetensors.numpy import save_file
+
+    tensors = {}
+    for k, (weight, bias) in enumerate(layers):
+        tensors[f"layer_{k}.weight"] = np.ascontiguousarray(weight, dtype=np.float32)
+        tensors[f"layer_{k}.bias"] = np.ascontiguousarray(bias, dtype=np.float32)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(
+        tensors, str(tmp), metadata={**(metadata or {}), "format": CHECKPOINT_FORMAT, "actor": spec.to_json()}
+    )
+    tmp.replace(path)
+    return path
+
+
+def load_actor_checkpoint(path: str | Path) -> NumpyActor:
+    """Read and validate an actor checkpoint; raises :class:`CheckpointError` naming the problem."""
+    from safetensors import safe_open
+
+    source = str(path)
+    try:
+        with safe_open(source, framework="numpy") as handle:
+            metadata = handle.metadata() or {}
+            tensors = {key: handle.get_tensor(key) for key in handle.keys()}  # noqa: SIM118
+    except FileNotFoundError:
+        raise CheckpointError(f"{source}: no such checkpoint file") from None
+    except Exception as error:  # safetensors raises its own error types for a truncated or foreign file
+        raise CheckpointError(f"{source}: not a readable safetensors checkpoint ({error})") from None
+    if metadata.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"{source}: not a khepera-lab DDPG actor (format {metadata.get('format')!r}, "
+            f"expected {CHECKPOINT_FORMAT!r})"
+        )
+    spec = ActorSpec.from_json(metadata.get("actor", ""), source)
+    sizes = (len(spec.observation_names), *spec.hidden_sizes, 2)
+    layers = []
+    for k in range(len(sizes) - 1):
+        weight, bias = tensors.get(f"layer_{k}.weight"), tensors.get(f"layer_{k}.bias")
+        if weight is None or bias is None:
+            raise CheckpointError(f"{source}: layer {k} is missing (expected {len(sizes) - 1} layers)")
+        if weight.shape != (sizes[k + 1], sizes[k]) or bias.shape != (sizes[k + 1],):
+            raise CheckpointError(
+                f"{source}: layer {k} has weight {weight.shape} and bias {bias.shape}, expected "
+                f"({sizes[k + 1]}, {sizes[k]}) and ({sizes[k + 1]},) for inputs "
+                f"{list(spec.observation_names)} and hidden sizes {list(spec.hidden_sizes)}"
+            )
+        if not (np.all(np.isfinite(weight)) and np.all(np.isfinite(bias))):
+            raise CheckpointError(f"{source}: layer {k} holds NaN or infinite weights")
+        layers.append((weight, bias))
+    if len(tensors) != 2 * len(layers):
+        raise CheckpointError(
+            f"{source}: unexpected tensors {sorted(tensors)} for a {len(layers)}-layer actor"
+        )
+    return NumpyActor(spec, layers, source)
+
+
+_CACHE: dict[tuple[str, int, int], NumpyActor] = {}
+
+
+def load_policy(name_or_path: str | Path, expected_inputs: Sequence[str] | None = None) -> NumpyActor:
+    """A shipped policy by name or a checkpoint by path, cached, checked against the inputs it must take."""
+    from khepera_lab.rl.assets import resolve_policy
+
+    path = resolve_policy(name_or_path)
+    stat = os.stat(path)
+    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    actor = _CACHE.get(key)
+    if actor is None:
+        actor = load_actor_checkpoint(path)
+        _CACHE[key] = actor
+    if expected_inputs is not None and actor.observation_names != tuple(expected_inputs):
+        raise CheckpointError(
+            f"{path}: the policy takes inputs {list(actor.observation_names)}, but this use needs "
+            f"{list(expected_inputs)}"
+        )
+    return actor
+
+
+class DDPGController:
+    """Wheel speeds from a trained actor: (e, d) -> (v_L, v_R); a cooperative leader uses (e, d, d_s)."""
+
+    name = "ddpg"
+
+    def __init__(self, config: DDPGControllerConfig) -> None:
+        self.policy = load_policy(config.policy, POSITION_INPUTS)
+        self.cooperative_policy = (
+            load_policy(config.cooperative_policy, COOPERATIVE_INPUTS)
+            if config.cooperative_policy is not None
+            else None
+        )
+
+    def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
+        if observation.cooperative and self.cooperative_policy is not None:
+            action = self.cooperative_policy((observation.e, observation.d, observation.d_s))
+        else:
+            action = self.policy((observation.e, observation.d))
+        return float(action[0]), float(action[1])
+
+    def reset(self) -> None:
+        pass
+
+
+@register_controller("ddpg")
+def _build(config: DDPGControllerConfig, robot: KheperaIV) -> DDPGController:
+    return DDPGController(config)

@@ -1,0 +1,334 @@
+"""DDPG (Lillicrap et al. 2016) in torch, in one file that reads top to bottom.
+
+The pieces, in order: a typed config; the actor and critic MLPs; a replay buffer; exploration noise
+(Gaussian or Ornstein-Uhlenbeck); one gradient update (critic on the Bellman target, actor on -Q, soft
+updates of both target networks); the training loop. Everything is seeded from ``config.seed``.
+
+Inputs are normalised the same way the numpy actor of :mod:`khepera_lab.controllers.ddpg` does it (clip
+to ``observation_low..high``, divide by ``observation_scale``), and actions live in [-1, 1] inside the
+networks and are multiplied by the wheel limit for the environment. Rewards are multiplied by
+``reward_scale`` before they enter the buffer: the optimum is unchanged, the critic's targets stay O(1).
+
+Cost on this machine: a gradient update (batch 256) is hundreds of times an environment step, so the
+network size, the batch and the update ratio set the training time, not the simulation.
+
+torch is imported here and only here: the lab runs without it (``pip install khepera-lab[train]``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor
+
+
+# ------------------------------------------------------------------------------------------ config
+@dataclass
+class DDPGConfig:
+    """Hyperparameters of one training run; saved beside the checkpoint."""
+
+    seed: int = 0
+    total_steps: int = 40_000
+    """Environment steps (one transition each)."""
+    learning_starts: int = 2_000
+    """Steps of uniformly random actions before the first update."""
+    batch_size: int = 256
+    buffer_size: int = 200_000
+    gamma: float = 0.99
+    tau: float = 0.005
+    """Soft update rate of the target networks."""
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    actor_hidden: tuple[int, ...] = (64, 64)
+    critic_hidden: tuple[int, ...] = (64, 64)
+    updates_per_step: int = 1
+    """Gradient updates of the critic per environment step."""
+    policy_delay: int = 2
+    """The actor and the targets are updated every ``policy_delay`` critic updates (CleanRL's default)."""
+    noise: Literal["gaussian", "ou"] = "gaussian"
+    noise_sigma: float = 0.2
+    """Exploration noise scale, as a fraction of the wheel limit."""
+    ou_theta: float = 0.15
+    reward_scale: float = 0.01
+    threads: int = 1
+    """torch intra-op threads; 1 is fastest for these small networks and leaves a core free."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------- networks
+def mlp(sizes: tuple[int, ...]) -> nn.Sequential:
+    """Linear layers with ReLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for k in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[k], sizes[k + 1]))
+        if k < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """mu(s) = tanh(MLP(normalised s)) in [-1, 1]^2; times the wheel limit it is (v_L, v_R)."""
+
+    def __init__(self, spec: ActorSpec) -> None:
+        super().__init__()
+        self.net = mlp((len(spec.observation_names), *spec.hidden_sizes, 2))
+        self.register_buffer("low", torch.tensor(spec.observation_low, dtype=torch.float32))
+        self.register_buffer("high", torch.tensor(spec.observation_high, dtype=torch.float32))
+        self.register_buffer("scale", torch.tensor(spec.observation_scale, dtype=torch.float32))
+
+    def normalise(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.clamp(observation, self.low, self.high) / self.scale
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(self.normalise(observation)))
+
+    def layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The weights as numpy (weight, bias) pairs, for the numpy actor and the checkpoint."""
+        linear = [m for m in self.net if isinstance(m, nn.Linear)]
+        return [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for m in linear]
+
+
+class Critic(nn.Module):
+    """Q(s, a) from the normalised observation and the action in [-1, 1]."""
+
+    def __init__(self, spec: ActorSpec, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp((len(spec.observation_names) + 2, *hidden, 1))
+        self.register_buffer("low", torch.tensor(spec.observation_low, dtype=torch.float32))
+        self.register_buffer("high", torch.tensor(spec.observation_high, dtype=torch.float32))
+        self.register_buffer("scale", torch.tensor(spec.observation_scale, dtype=torch.float32))
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        normalised = torch.clamp(observation, self.low, self.high) / self.scale
+        return self.net(torch.cat([normalised, action], dim=1)).squeeze(1)
+
+
+# ----------------------------------------------------------------------------------- replay buffer
+class ReplayBuffer:
+    """A ring buffer of transitions (s, a, r, s', terminated), sampled uniformly."""
+
+    def __init__(self, capacity: int, observation_size: int, rng: np.random.Generator) -> None:
+        self.observations = np.zeros((capacity, observation_size), dtype=np.float32)
+        self.next_observations = np.zeros((capacity, observation_size), dtype=np.float32)
+        self.actions = np.zeros((capacity, 2), dtype=np.float32)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=np.float32)
+        self.capacity = capacity
+        self.size = 0
+        self.position = 0
+        self.rng = rng
+
+    def add(
+        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool
+    ) -> None:
+        k = self.position
+        self.observations[k], self.actions[k], self.rewards[k] = obs, action, reward
+        self.next_observations[k], self.terminated[k] = next_obs, float(done)
+        self.position = (k + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int) -> tuple[torch.Tensor, ...]:
+        index = self.rng.integers(0, self.size, size=batch_size)
+        return tuple(
+            torch.from_numpy(array[index])
+            for array in (
+                self.observations,
+                self.actions,
+                self.rewards,
+                self.next_observations,
+                self.terminated,
+            )
+        )
+
+
+# ------------------------------------------------------------------------------------------- noise
+class ExplorationNoise:
+    """Gaussian noise, or Ornstein-Uhlenbeck (dx = -theta·x·dt + sigma·dW, dt = 1) reset each episode."""
+
+    def __init__(self, kind: str, sigma: float, theta: float, rng: np.random.Generator) -> None:
+        if kind not in ("gaussian", "ou"):
+            raise ValueError(f"unknown exploration noise {kind!r} (gaussian or ou)")
+        self.kind, self.sigma, self.theta, self.rng = kind, sigma, theta, rng
+        self.state = np.zeros(2)
+
+    def reset(self) -> None:
+        self.state = np.zeros(2)
+
+    def __call__(self) -> np.ndarray:
+        if self.kind == "gaussian":
+            return self.rng.normal(0.0, self.sigma, size=2)
+        self.state = self.state - self.theta * self.state + self.sigma * self.rng.normal(size=2)
+        return self.state
+
+
+# ------------------------------------------------------------------------------------------ agent
+class DDPG:
+    """Actor, critic, their targets and optimisers, and the update step."""
+
+    def __init__(self, spec: ActorSpec, config: DDPGConfig) -> None:
+        self.spec = spec
+        self.config = config
+        self.actor = Actor(spec)
+        self.critic = Critic(spec, config.critic_hidden)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
+        self.updates = 0
+
+    def act(self, observation: np.ndarray) -> np.ndarray:
+        """The deterministic action in [-1, 1]^2 for one observation."""
+        with torch.no_grad():
+            return self.actor(torch.from_numpy(np.asarray(observation, dtype=np.float32))[None])[0].numpy()
+
+    def update(self, batch: tuple[torch.Tensor, ...]) -> tuple[float, float | None]:
+        """A critic step on the Bellman target; every ``policy_delay`` steps an actor step, soft updates."""
+        obs, actions, rewards, next_obs, terminated = batch
+        gamma, tau = self.config.gamma, self.config.tau
+        with torch.no_grad():
+            next_q = self.critic_target(next_obs, self.actor_target(next_obs))
+            target = rewards + gamma * (1.0 - terminated) * next_q
+        critic_loss = nn.functional.mse_loss(self.critic(obs, actions), target)
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        self.updates += 1
+        actor_loss_value = None
+        if self.updates % self.config.policy_delay == 0:
+            actor_loss = -self.critic(obs, self.actor(obs)).mean()
+            self.actor_optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor_optimizer.step()
+            actor_loss_value = actor_loss.item()
+            with torch.no_grad():
+                for net, target_net in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
+                    for p, p_target in zip(net.parameters(), target_net.parameters(), strict=True):
+                        p_target.mul_(1.0 - tau).add_(p, alpha=tau)
+        return critic_loss.item(), actor_loss_value
+
+    def numpy_actor(self) -> NumpyActor:
+        return NumpyActor(self.spec, self.actor.layers(), "training actor")
+
+
+# ------------------------------------------------------------------------------------ training loop
+@dataclass
+class Episode:
+    """One row of the learning curve."""
+
+    step: int
+    episode: int
+    episode_return: float
+    length: int
+    final_d: float
+    arrived: bool
+    wall_time: float
+
+
+@dataclass
+class TrainResult:
+    agent: DDPG
+    curve: list[Episode] = field(default_factory=list)
+    wall_time: float = 0.0
+    env_steps_per_second: float = 0.0
+    updates_per_second: float = 0.0
+
+
+EpisodeCallback = Callable[[Episode, DDPG], bool | None]
+"""Called after each episode; return True to stop training early."""
+
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """Seed torch and return the numpy generator the run draws from (buffer sampling, noise)."""
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def train(
+    env: gym.Env,
+    spec: ActorSpec,
+    config: DDPGConfig,
+    *,
+    progress: bool = True,
+    on_episode: EpisodeCallback | None = None,
+) -> TrainResult:
+    """Train a DDPG agent on ``env`` (actions in m/s, bounded by ``spec.wheel_limit``)."""
+    torch.set_num_threads(config.threads)
+    rng = seed_everything(config.seed)
+    env.action_space.seed(config.seed)
+    agent = DDPG(spec, config)
+    buffer = ReplayBuffer(config.buffer_size, len(spec.observation_names), rng)
+    noise = ExplorationNoise(config.noise, config.noise_sigma, config.ou_theta, rng)
+    limit = spec.wheel_limit
+    result = TrainResult(agent)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.total_steps, unit="step", dynamic_ncols=True, mininterval=0.5)
+    start = time.perf_counter()
+    env_time = update_time = 0.0
+    observation, _ = env.reset(seed=config.seed)
+    noise.reset()
+    episode_return, episode_length, episode_count = 0.0, 0, 0
+    for step in range(config.total_steps):
+        if step < config.learning_starts:
+            action = rng.uniform(-1.0, 1.0, size=2)
+        else:
+            action = np.clip(agent.act(observation) + noise(), -1.0, 1.0)
+        tick = time.perf_counter()
+        next_observation, reward, terminated, truncated, info = env.step((action * limit).astype(np.float32))
+        env_time += time.perf_counter() - tick
+        buffer.add(observation, action, reward * config.reward_scale, next_observation, terminated)
+        observation = next_observation
+        episode_return += reward
+        episode_length += 1
+
+        if step >= config.learning_starts:
+            tick = time.perf_counter()
+            for _ in range(config.updates_per_step):
+                agent.update(buffer.sample(config.batch_size))
+            update_time += time.perf_counter() - tick
+
+        if terminated or truncated:
+            episode_count += 1
+            row = Episode(
+                step=step + 1,
+                episode=episode_count,
+                episode_return=float(episode_return),
+                length=episode_length,
+                final_d=float(info.get("d", math.nan)),
+                arrived=bool(info.get("arrived", False)),
+                wall_time=time.perf_counter() - start,
+            )
+            result.curve.append(row)
+            stop = on_episode(row, agent) if on_episode is not None else None
+            if bar is not None:
+                recent = [r.episode_return for r in result.curve[-10:]]
+                bar.set_postfix(ret=f"{np.mean(recent):.0f}", ep=episode_count, refresh=False)
+            observation, _ = env.reset()
+            noise.reset()
+            episode_return, episode_length = 0.0, 0
+            if stop:
+                break
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    result.wall_time = time.perf_counter() - start
+    steps_done = step + 1
+    result.env_steps_per_second = steps_done / env_time if env_time > 0 else 0.0
+    result.updates_per_second = agent.updates / update_time if update_time > 0 else 0.0
+    return result
