@@ -115,20 +115,27 @@ class LivePlots:
         self._tabs: viser.GuiTabGroupHandle | None = None
         self._last_sample = -np.inf
         self._names: tuple[str, ...] = ()
+        # One chart set per robot line-up, hidden when another scenario runs: removing charts while
+        # updates to them are in flight makes the browser log errors, and the line-ups are few.
+        ChartSet = tuple[viser.GuiTabGroupHandle, dict[str, viser.GuiUplotHandle]]
+        self._sets: dict[tuple[str, ...], ChartSet] = {}
 
     def rebuild(self, frame: Frame) -> None:
-        """(Re)create the charts for the robots of ``frame`` (after a reset or a new scenario)."""
-        for handle in self.handles.values():
-            handle.remove()
-        self.handles.clear()
-        if self._tabs is not None:
-            self._tabs.remove()
+        """Show empty charts for the robots of ``frame`` (after a reset or a new scenario)."""
         names = frame.names[: self.max_plotted]
-        roles = frame.roles[: self.max_plotted]
-        self._names = names
         n = len(names)
         self.history = RingHistory(self.capacity, {"d": n + 1, "reward": n, "wheels": 2 * n})
         self._last_sample = -np.inf
+        if self._tabs is not None and names != self._names:
+            self._tabs.visible = False
+        if names in self._sets:
+            self._tabs, self.handles = self._sets[names]
+            self._tabs.visible = True
+            self._names = names
+            return
+        self.handles = {}
+        roles = frame.roles[: self.max_plotted]
+        self._names = names
         colours = [_hex(robot_colour(i, r)) for i, r in enumerate(roles)]
         empty = np.zeros(0)
         x_series = viser.uplot.Series(label="t (s)")
@@ -163,6 +170,7 @@ class LivePlots:
                     legend=legend,
                     aspect=1.6,
                 )
+        self._sets[names] = (self._tabs, self.handles)
 
     def add(self, frame: Frame) -> None:
         """Sample ``frame`` into the history (every ``sample_period`` of simulated time)."""

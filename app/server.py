@@ -103,6 +103,7 @@ class Lab:
         self.latest: Frame | None = None
         self.achieved_rtf = 0.0
         self.frames_rendered = 0
+        self.resets = 0  # simulations (re)started, the first one included
         self.view_flags: dict[str, object] = {}
         self._step_requests = 0
         self._flag_lock = threading.Lock()
@@ -122,6 +123,8 @@ class Lab:
         self.server.gui.configure_theme(
             control_width="large", dark_mode=False, show_logo=False, show_share_button=False
         )
+        # Shadows cost a lot of fill rate on weak (or software) WebGL and add little on a flat floor.
+        self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         self.scene = LabScene(self.server)
         self.scene.on_target_gizmo_added = self._wire_target
         self.scene.on_obstacle_gizmo_added = self._wire_obstacle
@@ -445,6 +448,7 @@ class Lab:
                 self._notify(event, title="Robot stopped" if "stopped" in event else "Simulation")
 
     def _on_new_scenario(self, frame: Frame) -> None:
+        self.resets += 1
         self.scenario = self.simulation.scenario
         self.latest = frame
         with self.server.atomic():
