@@ -25,7 +25,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "with reward R_f; 'leader' learns (e_l, d_l, d_s) -> (v_L, v_R) with reward R_l, its followers "
         "driven by a trained follower policy. Needs torch (pip install 'khepera-lab[train]').",
     )
-    parser.add_argument("role", choices=["follower", "leader"])
+    parser.add_argument(
+        "role",
+        choices=["follower", "leader"],
+        help="follower: (e, d) from scratch; leader: the cooperative leader (e_l, d_l, d_s), started "
+        "from the follower",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument("--steps", type=int, help="environment steps (default: the shipped policy's)")
     parser.add_argument("--out", type=Path, help="output folder (default: runs/train/ROLE)")
@@ -34,6 +39,24 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         default="follower",
         help="leader only: the follower policy that drives the followers, a shipped name or a checkpoint "
         "path (default: the shipped follower)",
+    )
+    parser.add_argument(
+        "--init",
+        metavar="POLICY",
+        help="start the actor from this trained policy, a shipped name or a checkpoint path, or 'none' "
+        "(default: the shipped policy's recipe)",
+    )
+    parser.add_argument(
+        "--obstacle-probability",
+        type=float,
+        help="followers only: share of training episodes with an obstacle on the way, the avoidance "
+        "layer on (default: the shipped policy's)",
+    )
+    parser.add_argument(
+        "--distance-weight",
+        type=float,
+        help="weight w_d of the added reward term -w_d·d (default: the shipped policy's; 0 is the paper's "
+        "reward exactly)",
     )
     parser.add_argument(
         "--eval-episodes",
@@ -58,6 +81,18 @@ def _train(args: argparse.Namespace) -> int:
     task = default_task(args.role)
     if args.role == "leader":
         task.follower_policy = args.follower
+        task.init_policy = args.follower
+    if args.init is not None:
+        task.init_policy = None if args.init == "none" else args.init
+    if args.obstacle_probability is not None:
+        if not 0.0 <= args.obstacle_probability <= 1.0:
+            raise ValueError(f"--obstacle-probability must be in [0, 1], got {args.obstacle_probability}")
+        task.obstacle_probability = args.obstacle_probability
+        task.avoidance = task.avoidance or args.obstacle_probability > 0
+    if args.distance_weight is not None:
+        if not (args.distance_weight >= 0 and math.isfinite(args.distance_weight)):
+            raise ValueError(f"--distance-weight must be >= 0, got {args.distance_weight}")
+        task.distance_weight = args.distance_weight
     ddpg = default_ddpg(args.role)
     words = ["khepera-lab", "train", args.role, "--seed", str(args.seed)]
     if args.steps is not None:
@@ -65,6 +100,12 @@ def _train(args: argparse.Namespace) -> int:
     words += ["--out", str(out)]
     if args.role == "leader" and args.follower != "follower":
         words += ["--follower", args.follower]
+    if args.init is not None:
+        words += ["--init", args.init]
+    if args.obstacle_probability is not None:
+        words += ["--obstacle-probability", f"{args.obstacle_probability:g}"]
+    if args.distance_weight is not None:
+        words += ["--distance-weight", f"{args.distance_weight:g}"]
     summary = run_training(
         args.role,
         out,
@@ -145,6 +186,6 @@ def _surface(args: argparse.Namespace) -> int:
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     title = f"control surface: {args.controller}" + (f" (d_s = {args.d_s:g} m)" if args.d_s > 0 else "")
-    write_surface(surface, args.out, title)
+    write_surface(surface, args.out, title, args.wheel_limit)
     print(f"wrote {args.out}")
     return 0

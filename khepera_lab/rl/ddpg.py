@@ -41,7 +41,9 @@ class DDPGConfig:
     total_steps: int = 40_000
     """Environment steps (one transition each)."""
     learning_starts: int = 2_000
-    """Steps of uniformly random actions before the first update."""
+    """Steps before the first update: uniformly random actions, or the warm-start actor plus noise."""
+    critic_warmup_updates: int = 0
+    """With a warm-started actor: critic-only updates first, so an untrained critic cannot undo it."""
     batch_size: int = 256
     buffer_size: int = 200_000
     gamma: float = 0.99
@@ -206,7 +208,8 @@ class DDPG:
         self.critic_optimizer.step()
         self.updates += 1
         actor_loss_value = None
-        if self.updates % self.config.policy_delay == 0:
+        actor_due = self.updates % self.config.policy_delay == 0
+        if actor_due and self.updates > self.config.critic_warmup_updates:
             actor_loss = -self.critic(obs, self.actor(obs)).mean()
             self.actor_optimizer.zero_grad()
             actor_loss.backward()
@@ -220,6 +223,35 @@ class DDPG:
 
     def numpy_actor(self) -> NumpyActor:
         return NumpyActor(self.spec, self.actor.layers(), "training actor")
+
+    def warm_start(self, initial: NumpyActor) -> None:
+        """Copy a trained actor of the same hidden sizes into the actor and its target.
+
+        Inputs are matched by name; an input the initial actor lacks (d_s, for a leader started from
+        the follower) gets zero weights, so the new actor starts out computing exactly the old one.
+        """
+        if initial.spec.hidden_sizes != self.spec.hidden_sizes:
+            raise ValueError(
+                f"cannot warm-start hidden sizes {list(self.spec.hidden_sizes)} from "
+                f"{list(initial.spec.hidden_sizes)}"
+            )
+        linear = [m for m in self.actor.net if isinstance(m, nn.Linear)]
+        with torch.no_grad():
+            for k, (module, (weight, bias)) in enumerate(zip(linear, initial.layers, strict=True)):
+                if k == 0:
+                    first = torch.zeros_like(module.weight)
+                    for column, name in enumerate(self.spec.observation_names):
+                        if name in initial.observation_names:
+                            source = initial.observation_names.index(name)
+                            # The same physical input may be scaled differently: fold the ratio in.
+                            new_scale = self.spec.observation_scale[column]
+                            ratio = new_scale / initial.spec.observation_scale[source]
+                            first[:, column] = torch.from_numpy(weight[:, source] * ratio).float()
+                    module.weight.copy_(first)
+                else:
+                    module.weight.copy_(torch.from_numpy(weight).float())
+                module.bias.copy_(torch.from_numpy(bias).float())
+        self.actor_target.load_state_dict(self.actor.state_dict())
 
 
 # ------------------------------------------------------------------------------------ training loop
@@ -262,12 +294,16 @@ def train(
     *,
     progress: bool = True,
     on_episode: EpisodeCallback | None = None,
+    initial_actor: NumpyActor | None = None,
 ) -> TrainResult:
-    """Train a DDPG agent on ``env`` (actions in m/s, bounded by ``spec.wheel_limit``)."""
+    """Train a DDPG agent on ``env`` (actions in m/s, bounded by ``spec.wheel_limit``), optionally
+    starting from a trained actor (see :meth:`DDPG.warm_start`)."""
     torch.set_num_threads(config.threads)
     rng = seed_everything(config.seed)
     env.action_space.seed(config.seed)
     agent = DDPG(spec, config)
+    if initial_actor is not None:
+        agent.warm_start(initial_actor)
     buffer = ReplayBuffer(config.buffer_size, len(spec.observation_names), rng)
     noise = ExplorationNoise(config.noise, config.noise_sigma, config.ou_theta, rng)
     limit = spec.wheel_limit
@@ -284,7 +320,7 @@ def train(
     noise.reset()
     episode_return, episode_length, episode_count = 0.0, 0, 0
     for step in range(config.total_steps):
-        if step < config.learning_starts:
+        if step < config.learning_starts and initial_actor is None:
             action = rng.uniform(-1.0, 1.0, size=2)
         else:
             action = np.clip(agent.act(observation) + noise(), -1.0, 1.0)

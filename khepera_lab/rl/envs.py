@@ -35,6 +35,7 @@ from khepera_lab.robot import KheperaIV
 from khepera_lab.scenario import (
     Arena,
     BraitenbergConfig,
+    CylinderObstacle,
     FormationConfig,
     RewardWeights,
     RobotConfig,
@@ -73,6 +74,29 @@ def _wheel_action(action: Sequence[float], limit: float) -> tuple[float, float]:
     return float(clipped[0]), float(clipped[1])
 
 
+def _obstacle_on_the_way(
+    rng: np.random.Generator,
+    start: tuple[float, float],
+    goal: tuple[float, float],
+    keep_clear: Sequence[tuple[float, float]],
+    clearance: float,
+) -> CylinderObstacle | None:
+    """A cylinder part-way along start -> goal, a little off the line, that leaves every point of
+    ``keep_clear`` at least ``clearance`` plus its radius away; None if no such place was found."""
+    for _ in range(20):
+        fraction, offset = rng.uniform(0.3, 0.7), rng.normal(0.0, 0.05)
+        radius = rng.uniform(0.04, 0.1)
+        dx, dy = goal[0] - start[0], goal[1] - start[1]
+        length = math.hypot(dx, dy)
+        if length < 1e-6:
+            return None
+        x = start[0] + fraction * dx - offset * dy / length
+        y = start[1] + fraction * dy + offset * dx / length
+        if all(math.dist((x, y), p) >= radius + clearance for p in keep_clear):
+            return CylinderObstacle(name="obstacle", x=float(x), y=float(y), radius=float(radius))
+    return None
+
+
 def _ir_extra(simulation: Simulation, index: int, poses: np.ndarray) -> np.ndarray:
     sensing_range = simulation.scenario.avoidance.sensing_range
     distances = simulation.world.ir_distances(poses)[index]
@@ -84,8 +108,11 @@ class GoToTargetEnv(gym.Env):
     """One Khepera IV drives to a target point: the follower's (and non-cooperative leader's) task.
 
     ## Description
-    A single robot in an empty rectangular arena (walls, no obstacles) starts at a random pose and must
-    reach a random target point by commanding its two wheel speeds directly (paper §3, Fig. 3). With
+    A single robot in a rectangular arena with walls starts at a random pose and must reach a random
+    target point by commanding its two wheel speeds directly (paper §3, Fig. 3). In a share
+    ``obstacle_probability`` of the episodes a cylinder stands part-way along the straight path; with
+    ``avoidance=True`` the simulation's Braitenberg layer acts after the agent, as in the lab, so the
+    policy learns position control that still works when the avoidance layer deflects it. With
     ``target_speed > 0`` the target moves (in a share ``moving_probability`` of the episodes) at a constant
     random velocity of up to ``target_speed`` m/s and bounces off the arena's inner margin, like a
     follower's slot that moves with its leader.
@@ -117,7 +144,8 @@ class GoToTargetEnv(gym.Env):
 
     ## Starting State
     Robot position uniform in the arena shrunk by ``margin``, heading uniform in (-pi, pi]; target at a
-    distance uniform in ``target_distance`` in a uniform random direction, inside the same margin.
+    distance uniform in ``target_distance`` in a uniform random direction, inside the same margin; the
+    optional obstacle 30-70 % of the way along, radius 4-10 cm, clear of start and target.
 
     ## Episode End
     * Termination: only with ``terminate_on_arrival=True``, when d < ``arrival_tolerance``.
@@ -146,6 +174,7 @@ class GoToTargetEnv(gym.Env):
         extras: Sequence[str] = (),
         avoidance: bool = False,
         distance_weight: float = 0.0,
+        obstacle_probability: float = 0.0,
     ) -> None:
         unknown = [x for x in extras if x != IR_EXTRA]
         if unknown:
@@ -167,6 +196,7 @@ class GoToTargetEnv(gym.Env):
         self.extras = tuple(extras)
         self.avoidance = avoidance
         self.distance_weight = distance_weight
+        self.obstacle_probability = obstacle_probability
         limit = self.robot.max_wheel_speed
         self.wheel_limit = limit
         self.action_space = spaces.Box(-limit, limit, shape=(2,), dtype=np.float32)
@@ -212,12 +242,18 @@ class GoToTargetEnv(gym.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         (x, y, theta), (tx, ty) = self._random_start()
+        obstacles = []
+        if self.obstacle_probability > 0 and self.np_random.uniform() < self.obstacle_probability:
+            clearance = self.robot.body_radius + 0.05
+            obstacle = _obstacle_on_the_way(self.np_random, (x, y), (tx, ty), [(x, y), (tx, ty)], clearance)
+            obstacles = [obstacle] if obstacle is not None else []
         scenario = Scenario(
             name="go-to-target",
             arena=self.arena,
             robot=self.robot,
             robots=[RobotConfig(name="robot", role="leader", x=x, y=y, theta=theta)],
             target=Target(x=tx, y=ty),
+            obstacles=obstacles,
             avoidance=BraitenbergConfig(enabled=self.avoidance),
             rewards=self.reward_weights,
             control_period=self.control_period,

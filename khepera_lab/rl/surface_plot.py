@@ -45,8 +45,11 @@ def write_surface_csv(surface: ControlSurface, path: str | Path) -> Path:
     return path
 
 
-def write_surface_png(surface: ControlSurface, path: str | Path, title: str | None = None) -> Path:
-    """v_L(e, d) and v_R(e, d) as two 3D surfaces side by side, on the same colour and z scale."""
+def write_surface_png(
+    surface: ControlSurface, path: str | Path, title: str | None = None, wheel_limit: float | None = None
+) -> Path:
+    """v_L(e, d) and v_R(e, d) as two 3D surfaces side by side, on the same colour and z scale
+    (± ``wheel_limit`` when given, so that surfaces of different controllers compare at a glance)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -54,7 +57,8 @@ def write_surface_png(surface: ControlSurface, path: str | Path, title: str | No
 
     path = Path(path)
     e_grid, d_grid = np.meshgrid(surface.e, surface.d)
-    limit = max(float(np.abs(surface.v_left).max()), float(np.abs(surface.v_right).max()), 1e-9)
+    largest = max(float(np.abs(surface.v_left).max()), float(np.abs(surface.v_right).max()), 1e-9)
+    limit = wheel_limit or largest
     fig = plt.figure(figsize=(11, 4.6), dpi=110)
     for k, (values, label) in enumerate(((surface.v_left, "v_L"), (surface.v_right, "v_R"))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
@@ -74,11 +78,13 @@ def write_surface_png(surface: ControlSurface, path: str | Path, title: str | No
     return path
 
 
-def write_surface(surface: ControlSurface, path: str | Path, title: str | None = None) -> Path:
+def write_surface(
+    surface: ControlSurface, path: str | Path, title: str | None = None, wheel_limit: float | None = None
+) -> Path:
     """PNG or CSV by the file's suffix."""
     suffix = Path(path).suffix.lower()
     if suffix == ".png":
-        return write_surface_png(surface, path, title)
+        return write_surface_png(surface, path, title, wheel_limit)
     if suffix == ".csv":
         return write_surface_csv(surface, path)
     raise ValueError(f"{path}: a control surface is written as .png or .csv, not {suffix or 'no suffix'!r}")

@@ -32,7 +32,7 @@ from khepera_lab.controllers.ddpg import (
 )
 from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
 from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import RewardWeights
+from khepera_lab.scenario import Arena, RewardWeights
 
 Role = Literal["follower", "leader"]
 
@@ -43,6 +43,10 @@ class TaskConfig:
 
     role: Role = "follower"
     wheel_limit: float = 0.1
+    arena: tuple[float, float] = (4.0, 3.0)
+    """Follower: arena width and height (m)."""
+    margin: float = 0.3
+    """Follower: starts and targets keep this far from the walls (m)."""
     d_clip: float = 1.0
     """Distances (d, d_s) beyond this are fed to the policy as this value (it saturates there anyway)."""
     episode_steps: int = 300
@@ -52,6 +56,16 @@ class TaskConfig:
     target_speed: float = 0.05
     follower_policy: str = "follower"
     """Leader: the follower policy (shipped name or checkpoint path) that drives the followers."""
+    obstacle_probability: float = 0.0
+    """Follower: the share of episodes with an obstacle on the way (the Braitenberg layer on then)."""
+    avoidance: bool = False
+    """Run the simulation's Braitenberg layer after the policy, as the lab does."""
+    follower_offset: float = 0.6
+    """Leader: followers start up to this far from their slots (large values teach waiting)."""
+    init_policy: str | None = None
+    """Start the actor from this trained policy (shipped name or path). The leader starts from the
+    follower (its d_s weights zero): the non-cooperative leader, which then learns to wait; the
+    follower is fine-tuned with obstacles and the avoidance layer from the free-space follower."""
     rewards: dict[str, float] = field(default_factory=lambda: RewardWeights().model_dump())
     """The paper's reward weights (SPEC §5)."""
     distance_weight: float = 0.0
@@ -60,7 +74,7 @@ class TaskConfig:
 
 def actor_spec(task: TaskConfig, hidden: tuple[int, ...]) -> ActorSpec:
     """Input names, clipping and scaling, layer sizes and wheel limit of the policy a task trains."""
-    if task.role == "follower":
+    if task.role != "leader":
         names, high = POSITION_INPUTS, (math.pi, task.d_clip)
     else:
         names, high = COOPERATIVE_INPUTS, (math.pi, task.d_clip, task.d_clip)
@@ -79,8 +93,10 @@ def make_env(task: TaskConfig):
     """The Gymnasium environment a task trains on."""
     robot = KheperaIV(max_wheel_speed=task.wheel_limit)
     weights = RewardWeights(**task.rewards)
-    if task.role == "follower":
+    if task.role != "leader":
         return GoToTargetEnv(
+            arena=Arena(width=task.arena[0], height=task.arena[1]),
+            margin=task.margin,
             target_speed=task.target_speed,
             moving_probability=task.moving_target_fraction,
             robot=robot,
@@ -88,6 +104,8 @@ def make_env(task: TaskConfig):
             max_episode_steps=task.episode_steps,
             target_distance=task.target_distance,
             distance_weight=task.distance_weight,
+            obstacle_probability=task.obstacle_probability,
+            avoidance=task.avoidance,
         )
     follower = load_policy(task.follower_policy, POSITION_INPUTS)
     return CooperativeLeaderEnv(
@@ -97,25 +115,38 @@ def make_env(task: TaskConfig):
         max_episode_steps=task.episode_steps,
         target_distance=task.target_distance,
         distance_weight=task.distance_weight,
+        follower_offset=task.follower_offset,
+        avoidance=task.avoidance,
     )
 
 
 def default_task(role: Role) -> TaskConfig:
-    """The task settings the shipped policies were trained with."""
+    """The task settings the shipped policies were trained with (see ``assets/policies/README.md``).
+
+    * ``follower``: free space, half of the targets moving like slots, reward R_f - 10·d;
+    * ``leader``: started from the follower, followers (driven by the follower) up to 0.6 m off
+      their slots, reward R_l - 5·d_l (with the d_s term).
+    """
     if role == "follower":
-        return TaskConfig(role="follower")
+        return TaskConfig(role="follower", distance_weight=10.0)
     return TaskConfig(
-        role="leader", episode_steps=600, target_distance=(0.3, 2.5), moving_target_fraction=0.0
+        role="leader",
+        episode_steps=600,
+        target_distance=(0.3, 2.5),
+        moving_target_fraction=0.0,
+        distance_weight=5.0,
+        init_policy="follower",
     )
 
 
 def default_ddpg(role: Role) -> Any:
-    """The DDPG settings the shipped policies were trained with."""
+    """The DDPG settings the shipped policies were trained with: from scratch for the follower;
+    for the leader, fine-tuning from the follower (critic-only updates first, a smaller actor rate)."""
     from khepera_lab.rl.ddpg import DDPGConfig
 
     if role == "follower":
         return DDPGConfig(total_steps=40_000)
-    return DDPGConfig(total_steps=60_000)
+    return DDPGConfig(total_steps=40_000, critic_warmup_updates=10_000, actor_lr=3e-4)
 
 
 def evaluate(env, actor, episodes: int, seed: int) -> dict[str, float]:
@@ -207,7 +238,8 @@ def run_training(
         config.learning_starts = min(config.learning_starts, max(steps // 4, 1))
     env = make_env(task)
     spec = actor_spec(task, config.actor_hidden)
-    result = train(env, spec, config, progress=progress)
+    initial = load_policy(task.init_policy, POSITION_INPUTS) if task.init_policy else None
+    result = train(env, spec, config, progress=progress, initial_actor=initial)
     out.mkdir(parents=True, exist_ok=True)
     actor = result.agent.numpy_actor()
     evaluation = evaluate(make_env(task), actor, eval_episodes, seed=10_000) if eval_episodes > 0 else {}

@@ -1,0 +1,185 @@
+"""DDPG: a real tiny training run, its checkpoint's round trip into the lab's numpy controller, and the
+clear errors a bad checkpoint gets."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from khepera_lab.controllers import Observation, make_controller
+from khepera_lab.controllers.ddpg import (
+    ActorSpec,
+    CheckpointError,
+    load_actor_checkpoint,
+    save_actor_checkpoint,
+)
+from khepera_lab.experiment import run_scenario, with_overrides
+from khepera_lab.rl.ddpg import DDPGConfig
+from khepera_lab.rl.train import default_task, run_training
+from khepera_lab.robot import KheperaIV
+from khepera_lab.scenario import DDPGControllerConfig, load_scenario
+
+
+def _tiny_config() -> DDPGConfig:
+    return DDPGConfig(
+        total_steps=400, learning_starts=100, batch_size=64, actor_hidden=(16, 16), critic_hidden=(32, 32)
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("tiny") / "follower"
+    task = default_task("follower")
+    task.episode_steps = 100
+    summary = run_training(
+        "follower", out, seed=5, task=task, ddpg=_tiny_config(), progress=False, eval_episodes=2
+    )
+    return out, summary
+
+
+def test_training_writes_weights_config_and_learning_curve(tiny_run: tuple[Path, dict]) -> None:
+    out, summary = tiny_run
+    for name in ("policy.safetensors", "config.json", "learning_curve.csv", "learning_curve.png"):
+        assert (out / name).stat().st_size > 0, name
+    config = json.loads((out / "config.json").read_text())
+    assert config["ddpg"]["seed"] == 5 and config["ddpg"]["total_steps"] == 400
+    assert config["task"]["rewards"] == {
+        "follower_e": 10.0,
+        "follower_vd": 36.0,
+        "leader_e": 10.0,
+        "leader_vd": 12.0,
+        "leader_ds": 10.0,
+    }
+    rows = (out / "learning_curve.csv").read_text().splitlines()
+    assert rows[0].startswith("step,episode,return") and len(rows) == 1 + 4  # 400 steps of 100-step episodes
+    assert summary["updates_per_s"] > 0
+
+
+def test_training_is_deterministic_by_seed(tiny_run: tuple[Path, dict], tmp_path: Path) -> None:
+    out, _ = tiny_run
+    task = default_task("follower")
+    task.episode_steps = 100
+    run_training(
+        "follower", tmp_path, seed=5, task=task, ddpg=_tiny_config(), progress=False, eval_episodes=0
+    )
+    a, b = (
+        load_actor_checkpoint(out / "policy.safetensors"),
+        load_actor_checkpoint(tmp_path / "policy.safetensors"),
+    )
+    for (wa, ba), (wb, bb) in zip(a.layers, b.layers, strict=True):
+        assert np.array_equal(wa, wb) and np.array_equal(ba, bb)
+
+
+def test_checkpoint_loads_as_the_labs_ddpg_controller(tiny_run: tuple[Path, dict]) -> None:
+    out, _ = tiny_run
+    actor = load_actor_checkpoint(out / "policy.safetensors")
+    assert actor.observation_names == ("e", "d") and actor.spec.hidden_sizes == (16, 16)
+    controller = make_controller(
+        DDPGControllerConfig(policy=str(out / "policy.safetensors"), cooperative_policy=None), KheperaIV()
+    )
+    v_left, v_right = controller.wheel_speeds(Observation(d=0.5, e=0.3))
+    expected = actor(np.array([0.3, 0.5]))
+    assert (v_left, v_right) == pytest.approx(tuple(expected))
+    assert abs(v_left) <= 0.1 and abs(v_right) <= 0.1
+    # ... and drives a real simulation.
+    scenario = load_scenario("single").model_copy(
+        update={
+            "duration": 1.0,
+            "controllers": load_scenario("single").controllers.model_copy(
+                update={
+                    "leader": DDPGControllerConfig(
+                        policy=str(out / "policy.safetensors"), cooperative_policy=None
+                    )
+                }
+            ),
+        }
+    )
+    result = run_scenario(scenario)
+    assert result.frames[-1].controllers == ("ddpg",) and result.frames[-1].faults == (None,)
+
+
+def _spec(inputs: int = 2) -> ActorSpec:
+    names = ("e", "d", "d_s")[:inputs]
+    return ActorSpec(
+        names,
+        (-3.0,) + (0.0,) * (inputs - 1),
+        (3.0,) + (1.0,) * (inputs - 1),
+        (3.0,) + (1.0,) * (inputs - 1),
+        (4,),
+        0.1,
+    )
+
+
+def _layers(inputs: int = 2) -> list[tuple[np.ndarray, np.ndarray]]:
+    rng = np.random.default_rng(0)
+    return [(rng.normal(size=(4, inputs)), rng.normal(size=4)), (rng.normal(size=(2, 4)), rng.normal(size=2))]
+
+
+def test_corrupt_checkpoint_is_rejected_clearly(tmp_path: Path) -> None:
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"\x00\x01 this is not a checkpoint" * 10)
+    with pytest.raises(CheckpointError, match="not a readable safetensors checkpoint"):
+        load_actor_checkpoint(garbage)
+    good = save_actor_checkpoint(tmp_path / "good.safetensors", _spec(), _layers())
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(good.read_bytes()[:-20])
+    with pytest.raises(CheckpointError, match="safetensors"):
+        load_actor_checkpoint(truncated)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_actor_checkpoint(tmp_path / "missing.safetensors")
+
+
+def test_checkpoint_with_wrong_input_size_or_nan_is_rejected(tmp_path: Path) -> None:
+    spec_two, layers_three = _spec(2), _layers(3)
+    with pytest.raises(CheckpointError, match=r"layer 0 has weight \(4, 3\)"):
+        load_actor_checkpoint(save_actor_checkpoint(tmp_path / "shape.safetensors", spec_two, layers_three))
+    leader = save_actor_checkpoint(tmp_path / "leader.safetensors", _spec(3), _layers(3))
+    with pytest.raises(CheckpointError, match=r"takes inputs \['e', 'd', 'd_s'\]"):
+        make_controller(DDPGControllerConfig(policy=str(leader), cooperative_policy=None), KheperaIV())
+    layers = _layers()
+    layers[1][0][0, 0] = np.nan
+    with pytest.raises(CheckpointError, match="NaN"):
+        load_actor_checkpoint(save_actor_checkpoint(tmp_path / "nan.safetensors", spec_two, layers))
+    from safetensors.numpy import save_file
+
+    save_file({"w": np.zeros(2, dtype=np.float32)}, str(tmp_path / "foreign.safetensors"))
+    with pytest.raises(CheckpointError, match="not a khepera-lab DDPG actor"):
+        load_actor_checkpoint(tmp_path / "foreign.safetensors")
+
+
+def test_nan_observation_is_an_error_that_faults_only_that_robot() -> None:
+    actor = load_actor_checkpoint(
+        save_actor_checkpoint(Path("/tmp") / "khepera_nan_obs.safetensors", _spec(), _layers())
+    )
+    with pytest.raises(ValueError, match="not finite"):
+        actor(np.array([np.nan, 0.5]))
+
+
+def test_shipped_policies_drive_the_lab_by_default() -> None:
+    scenario = with_overrides(
+        load_scenario("formation"), controller_set="ddpg", cooperative=True, duration=2.0
+    )
+    frames = run_scenario(scenario).frames
+    assert frames[-1].controllers == ("ddpg", "ddpg", "ddpg") and frames[-1].faults == (None, None, None)
+    assert np.abs(frames[-1].wheel_speeds).max() > 0.0
+
+
+def test_lab_and_cli_help_work_without_torch() -> None:
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "from khepera_lab.cli import build_parser\n"
+        "from khepera_lab.experiment import run_scenario, with_overrides\n"
+        "from khepera_lab.scenario import load_scenario\n"
+        "build_parser().format_help()\n"
+        "r = run_scenario(with_overrides(load_scenario('single'), controller_set='ddpg', duration=1.0))\n"
+        "assert r.frames[-1].controllers == ('ddpg',), r.frames[-1].controllers\n"
+        "print('ok')\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().endswith("ok")
