@@ -102,9 +102,19 @@ class RoleControllers(_Model):
 
 
 class BraitenbergConfig(_Model):
-    """Obstacle avoidance after the position controller (SPEC §3), weights of the authors' code."""
+    """Obstacle avoidance after the position controller (SPEC §3), weights of the authors' code.
+
+    ``mode`` ``add`` adds the weighted turns to the position controller's wheel speeds (the authors'
+    code); ``override`` is the classic Braitenberg vehicle: while a sensor sees something the layer drives
+    alone, at ``speed_scale`` on both wheels plus the same turns. ``hold_time`` keeps the robot driving
+    straight at ``speed_scale`` for that long after the last detection, so that it clears the obstacle
+    before its position controller turns it back (0: the controller's output passes straight through as
+    soon as nothing is seen).
+    """
 
     enabled: bool = True
+    mode: Literal["add", "override"] = "add"
+    hold_time: float = Field(0.0, ge=0.0, le=10.0, description="straight driving after a detection (s)")
     sensing_range: float = Field(0.2, gt=0.0, le=2.0, description="distance of zero closeness (m)")
     speed_scale: float = Field(0.05, gt=0.0, le=1.0, description="V_max the weights multiply (m/s)")
     front_weights: tuple[float, float, float] = (5.0, 3.0, 2.0)

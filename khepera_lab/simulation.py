@@ -357,7 +357,7 @@ class Simulation:
             )
             v_left, v_right = self._control(i, observation)
             if self.avoidance_enabled:
-                v_left, v_right = self.avoidance.apply(v_left, v_right, sensed_rows[i])
+                v_left, v_right = self.avoidance.apply(v_left, v_right, sensed_rows[i], i, self.time)
             wheels.append(saturate_wheels(v_left, v_right, limit))
         if clock:
             control_done = clock()

@@ -127,3 +127,21 @@ def test_slot_and_errors_follow_the_leaders_frame() -> None:
     assert d == 1.0 and e == pytest.approx(math.pi)
     d, e = position_errors(0.0, 0.0, math.pi / 2, 1.0, 0.0)
     assert e == pytest.approx(-math.pi / 2)
+
+
+def test_override_mode_drives_alone_while_it_sees_and_holds_straight_after() -> None:
+    layer = BraitenbergLayer(BraitenbergConfig(mode="override", hold_time=1.0), speed_scale=0.05)
+    seen = list(NOTHING)
+    seen[1] = 0.1  # left sensor, closeness 0.5: turn 6·0.05·0.5 = 0.15
+    # the position controller's (-0.1, 0.1) is ignored: base speed 0.05 on both wheels plus the turn
+    assert layer.apply(-0.1, 0.1, seen, robot=2, time=3.0) == pytest.approx((0.2, -0.1))
+    assert layer.apply(-0.1, 0.1, NOTHING, robot=2, time=3.5) == (0.05, 0.05)  # holding straight
+    assert layer.apply(-0.1, 0.1, NOTHING, robot=1, time=3.5) == (-0.1, 0.1)  # another robot: untouched
+    assert layer.apply(-0.1, 0.1, NOTHING, robot=2, time=4.0) == (-0.1, 0.1)  # the hold is over
+
+
+def test_add_mode_without_hold_passes_through_as_soon_as_nothing_is_seen() -> None:
+    seen = list(NOTHING)
+    seen[5] = 0.1
+    assert LAYER.apply(0.05, 0.05, seen, robot=0, time=1.0) == pytest.approx((-0.1, 0.2))
+    assert LAYER.apply(0.031, 0.02, NOTHING, robot=0, time=1.05) == (0.031, 0.02)

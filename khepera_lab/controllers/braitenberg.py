@@ -5,6 +5,12 @@ when the front sensor sees something, the left wheel gets V·(5·c_FL + 3·c_F +
 wheel the same subtracted; otherwise each side turns the robot away from what it sees, with weight 6 for
 the side sensor and 4 for the diagonal one, each only where that sensor's distance exceeds
 ``min_side_distance`` (the authors' code, as data). With nothing in range the output equals the input.
+
+Two modes (``BraitenbergConfig.mode``): ``add`` adds the turns to the position controller's speeds;
+``override`` replaces them, while something is seen, by ``speed_scale`` on both wheels plus the turns.
+With ``hold_time`` > 0 the robot keeps driving straight at ``speed_scale`` that long after its last
+detection. A sharp controller (the DDPG policy turns in place) and the ``add`` layer can cancel each
+other in front of an obstacle; ``override`` with a hold lets any position controller get round it.
 """
 
 from __future__ import annotations
@@ -17,10 +23,13 @@ LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT, RIGHT = 1, 2, 3, 4, 5
 
 
 class BraitenbergLayer:
+    """The avoidance layer of one simulation; remembers per robot when it last saw something."""
+
     def __init__(self, config: BraitenbergConfig, speed_scale: float) -> None:
         self.config = config
         self.speed_scale = speed_scale
         self.sensing_range = config.sensing_range
+        self._last_seen: dict[int, float] = {}
 
     def closeness(self, distance: float) -> float:
         """0 at or beyond the sensing range, 1 at contact."""
@@ -32,10 +41,22 @@ class BraitenbergLayer:
         limit = self.sensing_range
         return any(distances[k] < limit for k in (LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT, RIGHT))
 
-    def apply(self, v_left: float, v_right: float, distances) -> tuple[float, float]:
-        """Wheel speeds after avoidance, from the 8 sensed distances of one robot."""
+    def apply(
+        self, v_left: float, v_right: float, distances, robot: int = 0, time: float = 0.0
+    ) -> tuple[float, float]:
+        """Wheel speeds after avoidance, from the 8 sensed distances of robot ``robot`` at ``time`` (s)."""
+        cfg = self.config
         if not self.sees_anything(distances):
+            last = self._last_seen.get(robot)
+            if cfg.hold_time > 0 and last is not None and time - last < cfg.hold_time - 1e-9:
+                return self.speed_scale, self.speed_scale
             return v_left, v_right
+        self._last_seen[robot] = time
+        if cfg.mode == "override":
+            v_left = v_right = self.speed_scale
+        return self._turn_away(v_left, v_right, distances)
+
+    def _turn_away(self, v_left: float, v_right: float, distances) -> tuple[float, float]:
         c = self.closeness
         scale = self.speed_scale
         cfg = self.config
