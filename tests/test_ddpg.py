@@ -152,12 +152,12 @@ def test_checkpoint_with_wrong_input_size_or_nan_is_rejected(tmp_path: Path) -> 
         load_actor_checkpoint(tmp_path / "foreign.safetensors")
 
 
-def test_nan_observation_is_an_error_that_faults_only_that_robot() -> None:
-    actor = load_actor_checkpoint(
-        save_actor_checkpoint(Path("/tmp") / "khepera_nan_obs.safetensors", _spec(), _layers())
-    )
+def test_nan_or_misshapen_observation_is_a_clear_error(tmp_path: Path) -> None:
+    actor = load_actor_checkpoint(save_actor_checkpoint(tmp_path / "a.safetensors", _spec(), _layers()))
     with pytest.raises(ValueError, match="not finite"):
         actor(np.array([np.nan, 0.5]))
+    with pytest.raises(ValueError, match=r"expects 2 inputs \['e', 'd'\]"):
+        actor(np.array([0.1, 0.5, 0.2]))
 
 
 def test_shipped_policies_drive_the_lab_by_default() -> None:

@@ -205,7 +205,7 @@ def write_curve_png(curve: list, path: Path, title: str) -> Path:
         smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
         ax.plot(steps[window - 1 :], smooth, "-", lw=2, label=f"mean of {window}")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("return (paper reward, undiscounted)")
+    ax.set_ylabel("episode return (training reward, undiscounted)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
