@@ -90,11 +90,10 @@ def plot_trajectories(
                 axes.plot(*poses[k, i, :2], ".", color=colour, markersize=3)
             if style == "-":
                 x, y, theta = poses[0, i]
+                tip = (x + 0.12 * np.cos(theta), y + 0.12 * np.sin(theta))
+                axes.plot([x, tip[0]], [y, tip[1]], alpha=0.0)  # keeps the arrow inside the axes' limits
                 axes.annotate(
-                    "",
-                    xy=(x + 0.12 * np.cos(theta), y + 0.12 * np.sin(theta)),
-                    xytext=(x, y),
-                    arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.2},
+                    "", xy=tip, xytext=(x, y), arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.2}
                 )
     target = frames[-1].target
     axes.plot(*target, "x", color="blue", markersize=12, markeredgewidth=2, label="target")
