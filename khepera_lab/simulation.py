@@ -353,7 +353,7 @@ class Simulation:
             leader_cooperates = cooperative and i == 0
             observation = Observation(
                 d[i], e[i], d_s if leader_cooperates else 0.0, leader_cooperates, self.roles[i],
-                x, y, theta, targets[i][0], targets[i][1], self.time,
+                x, y, theta, targets[i][0], targets[i][1], self.time, tuple(sensed_rows[i]),
             )
             v_left, v_right = self._control(i, observation)
             if self.avoidance_enabled:

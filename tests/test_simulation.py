@@ -205,3 +205,28 @@ def test_the_recorder_is_bounded_and_writes_csv_and_parquet(tmp_path: Path) -> N
     table = pq.read_table(recorder.write_parquet(tmp_path / "trajectory.parquet"))
     assert table.num_rows == 25 * 3 and table.column_names == COLUMNS
     assert table.column("x").to_pylist()[0] == pytest.approx(float(rows[1][3]))
+
+
+class _Recording:
+    name = "recording"
+
+    def __init__(self) -> None:
+        self.seen: list[Observation] = []
+
+    def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
+        self.seen.append(observation)
+        return 0.0, 0.0
+
+    def reset(self) -> None:
+        pass
+
+
+def test_controllers_see_their_errors_and_ir_distances() -> None:
+    sim = Simulation(load_scenario("formation"))
+    spy = _Recording()
+    sim.install_controller(1, spy)
+    frame = sim.step()
+    (observation,) = spy.seen
+    assert observation.role == "follower" and observation.d_s == 0.0
+    assert observation.d == frame.distance_error[1] and observation.e == frame.heading_error[1]
+    assert observation.ir_distance == tuple(frame.ir_distance[1])

@@ -14,6 +14,7 @@ class Observation(NamedTuple):
 
     ``e`` is the heading error to its target in (-pi, pi] and ``d`` the distance to it (m). ``d_s`` is
     the followers' summed distance error, non-zero only for a cooperative leader (paper eq. 7).
+    ``ir_distance`` lets a controller see obstacles itself (the Braitenberg layer runs after it anyway).
     """
 
     d: float
@@ -27,6 +28,8 @@ class Observation(NamedTuple):
     target_x: float = 0.0
     target_y: float = 0.0
     time: float = 0.0
+    ir_distance: tuple[float, ...] = ()
+    """The 8 distances the IR sensors report (m), in firmware order; for IR-aware controllers."""
 
 
 @runtime_checkable
