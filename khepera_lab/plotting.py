@@ -155,11 +155,16 @@ def plot_control_surface(
     path_e: Sequence[float] | None = None,
     path_d: Sequence[float] | None = None,
     path_wheels: np.ndarray | None = None,
+    z_limit: float | None = None,
 ) -> Figure:
     """v_L(e, d) and v_R(e, d) as two 3D surfaces on one z scale (paper Fig. 18-19); optionally a robot's
-    (e, d) history drawn on them in blue with its starting point in red."""
+    (e, d) history drawn on them in blue with its starting point in red.
+
+    ``z_limit`` (e.g. the wheel limit) fixes the z and colour scale to ±z_limit, so that surfaces of
+    different controllers compare at a glance; by default it is the surface's own largest value."""
     e_grid, d_grid = np.meshgrid(surface.e, surface.d)
-    limit = max(float(np.abs(surface.v_left).max()), float(np.abs(surface.v_right).max()), 1e-9)
+    largest = max(float(np.abs(surface.v_left).max()), float(np.abs(surface.v_right).max()), 1e-9)
+    limit = z_limit or largest
     figure = plt.figure(figsize=(11, 4.6), layout="constrained")
     for k, (values, label) in enumerate(((surface.v_left, "v_L"), (surface.v_right, "v_R"))):
         axes = figure.add_subplot(1, 2, k + 1, projection="3d")

@@ -194,7 +194,8 @@ def _write_surfaces(runs: Sequence[ReportRun], folder: Path, formats: Sequence[s
         label = f"{run.scenario}: {run.controller_set} control surface, path of {name}"
         for fmt in formats:
             figure = plot_control_surface(
-                surface, title=label, path_e=path_e, path_d=path_d, path_wheels=wheels
+                surface, title=label, path_e=path_e, path_d=path_d, path_wheels=wheels,
+                z_limit=scenario.robot.max_wheel_speed,
             )
             path = save_figure(figure, folder / f"surface_{run.controller_set}.{fmt}")
             entries.append(

@@ -9,8 +9,6 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-import numpy as np
-
 from khepera_lab.controllers import Controller, make_controller
 from khepera_lab.robot import KheperaIV
 from khepera_lab.scenario import DDPGControllerConfig, VillelaControllerConfig
@@ -50,32 +48,9 @@ def write_surface_png(
 ) -> Path:
     """v_L(e, d) and v_R(e, d) as two 3D surfaces side by side, on the same colour and z scale
     (± ``wheel_limit`` when given, so that surfaces of different controllers compare at a glance)."""
-    import matplotlib
+    from khepera_lab.plotting import plot_control_surface, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    e_grid, d_grid = np.meshgrid(surface.e, surface.d)
-    largest = max(float(np.abs(surface.v_left).max()), float(np.abs(surface.v_right).max()), 1e-9)
-    limit = wheel_limit or largest
-    fig = plt.figure(figsize=(11, 4.6), dpi=110)
-    for k, (values, label) in enumerate(((surface.v_left, "v_L"), (surface.v_right, "v_R"))):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        ax.plot_surface(
-            e_grid, d_grid, values, cmap="viridis", vmin=-limit, vmax=limit, linewidth=0, antialiased=True
-        )
-        ax.set_xlabel("e (rad)")
-        ax.set_ylabel("d (m)")
-        ax.set_zlabel(f"{label} (m/s)")
-        ax.set_zlim(-limit, limit)
-        ax.set_title(label)
-        ax.view_init(elev=28, azim=-125)
-    fig.suptitle(title or f"control surface: {surface.controller}")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(plot_control_surface(surface, title=title or "", z_limit=wheel_limit), path)
 
 
 def write_surface(
