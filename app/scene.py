@@ -285,23 +285,20 @@ class LabScene:
             batched_colors=self._body_colours(frame.faults),
             lod="off",
         )
-        self._wheels = self.scene.add_batched_meshes_simple(
-            "/robots/wheels",
-            meshes.wheels.vertices,
-            meshes.wheels.faces,
-            wxyzs,
-            positions,
-            batched_colors=(35, 35, 35),
-            lod="off",
-        )
-        self._headings = self.scene.add_batched_meshes_simple(
-            "/robots/headings",
-            meshes.heading.vertices,
-            meshes.heading.faces,
-            wxyzs,
-            positions,
-            batched_colors=(250, 250, 250),
-            lod="off",
+        self._wheels, self._headings = (
+            self.scene.add_batched_meshes_simple(
+                f"/robots/{part}",
+                mesh.vertices,
+                mesh.faces,
+                wxyzs,
+                positions,
+                batched_colors=colour,
+                lod="off",
+            )
+            for part, mesh, colour in (
+                ("wheels", meshes.wheels, (35, 35, 35)),
+                ("headings", meshes.heading, (250, 250, 250)),
+            )
         )
         self.trails = TrailChunks(
             self.scene, self._colours, chunk_points=self.chunk_points, max_chunks=self.max_chunks

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from khepera_lab.cli import main
+from khepera_lab.recorder import COLUMNS
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -35,17 +36,7 @@ def test_run_writes_the_trajectory_metrics_and_scenario(
     assert "IAE" in printed and "follower_2" in printed
     with (out / "trajectory.csv").open() as handle:
         rows = list(csv.DictReader(handle))
-    assert list(rows[0])[:16] == [
-        "t",
-        "robot",
-        "role",
-        "x",
-        "y",
-        "theta",
-        "v_left",
-        "v_right",
-        *[f"ir_{k}" for k in range(8)],
-    ]
+    assert list(rows[0]) == COLUMNS  # whose first 16 the simulation tests pin to the list
     assert {"d", "e", "d_s", "reward", "target_x", "target_y"} <= set(rows[0])
     assert len(rows) == 40 * 3
     assert [r["robot"] for r in rows[:3]] == ["leader", "follower_1", "follower_2"]
