@@ -20,7 +20,9 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.parametrize("command", [[], ["run"], ["compare"], ["scenarios"], ["serve"]])
+@pytest.mark.parametrize(
+    "command", [[], ["run"], ["compare"], ["scenarios"], ["report"], ["serve"], ["train"], ["surface"]]
+)
 def test_every_command_explains_itself(command: list[str]) -> None:
     done = _cli(*command, "--help")
     assert done.returncode == 0
