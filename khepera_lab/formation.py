@@ -7,6 +7,8 @@ A follower's target point is its slot, ``p_leader + rho·(cos(theta_leader + phi
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import NamedTuple
 
 from khepera_lab.robot import wrap_angle
 from khepera_lab.scenario import FormationConfig, FormationShape, Slot
@@ -51,14 +53,14 @@ def shape_slots(shape: FormationShape, spacing: float, followers: int) -> list[S
     return slots
 
 
-def formation_slots(config: FormationConfig, followers: int) -> list[Slot]:
+def formation_slots(config: FormationConfig, followers: int) -> tuple[Slot, ...]:
     """Explicit slots when given, else the named shape's."""
     if config.slots is not None:
         if len(config.slots) != followers:
             raise ValueError(f"{len(config.slots)} explicit slots for {followers} followers")
-        return list(config.slots)
+        return tuple(config.slots)
     assert config.shape is not None
-    return shape_slots(config.shape, config.spacing, followers)
+    return tuple(shape_slots(config.shape, config.spacing, followers))
 
 
 def slot_position(x: float, y: float, theta: float, slot: Slot) -> tuple[float, float]:
@@ -73,3 +75,33 @@ def position_errors(
     """(d, e): distance to the target, and heading error wrap(atan2(dy, dx) - theta) in (-pi, pi]."""
     dx, dy = target_x - x, target_y - y
     return math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - theta)
+
+
+class FormationErrors(NamedTuple):
+    """Every robot's target point and errors at one instant (lists, one entry per robot, leader first)."""
+
+    target_points: list[tuple[float, float]]
+    d: list[float]
+    e: list[float]
+    d_s: float
+    """The followers' summed distance error (paper eq. 7)."""
+
+
+def formation_errors(
+    poses: Sequence[Sequence[float]], goal: tuple[float, float], slots: Sequence[Slot]
+) -> FormationErrors:
+    """The leader's errors to ``goal`` and each follower's to its slot in the leader's frame.
+
+    This is the one place d, e and d_s are computed: the Simulation's Frames and the environments'
+    observations and rewards both come from here.
+    """
+    lx, ly, lt = poses[0]
+    targets = [goal]
+    targets.extend(slot_position(lx, ly, lt, slot) for slot in slots)
+    n = len(poses)
+    d = [0.0] * n
+    e = [0.0] * n
+    for i in range(n):
+        x, y, theta = poses[i]
+        d[i], e[i] = position_errors(x, y, theta, targets[i][0], targets[i][1])
+    return FormationErrors(targets, d, e, sum(d[1:]))

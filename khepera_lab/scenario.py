@@ -25,7 +25,9 @@ class ScenarioError(ValueError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    """Scenario parts are immutable once validated: a running Simulation and every Frame can share them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class Arena(_Model):
@@ -147,7 +149,7 @@ FormationShape = Literal["wedge", "line", "column", "diamond", "circle"]
 class FormationConfig(_Model):
     shape: FormationShape | None = "wedge"
     spacing: float = Field(0.4, gt=0.0, le=20.0)
-    slots: list[Slot] | None = None
+    slots: tuple[Slot, ...] | None = None
     cooperative: bool = False
 
     @model_validator(mode="after")
@@ -185,10 +187,10 @@ class Scenario(_Model):
     description: str = ""
     arena: Arena = Field(default_factory=Arena)
     robot: KheperaIV = Field(default_factory=KheperaIV)
-    robots: list[RobotConfig] = Field(min_length=1)
+    robots: tuple[RobotConfig, ...] = Field(min_length=1)
     formation: FormationConfig = Field(default_factory=FormationConfig)
     target: Target
-    obstacles: list[Obstacle] = Field(default_factory=list)
+    obstacles: tuple[Obstacle, ...] = ()
     controllers: RoleControllers = Field(default_factory=RoleControllers)
     avoidance: BraitenbergConfig = Field(default_factory=BraitenbergConfig)
     sensors: SensorNoise = Field(default_factory=SensorNoise)
@@ -227,10 +229,15 @@ class Scenario(_Model):
         return max(1, round(self.duration / self.control_period))
 
     def controller_for(self, index: int) -> ControllerConfig:
+        """Robot ``index``'s own controller if it has one, else its role's."""
         robot = self.robots[index]
         if robot.controller is not None:
             return robot.controller
         return self.controllers.leader if robot.role == "leader" else self.controllers.follower
+
+    def controllers_by_robot(self) -> tuple[ControllerConfig, ...]:
+        """Every robot's controller config, in robot order."""
+        return tuple(self.controller_for(i) for i in range(len(self.robots)))
 
 
 def _unique(names: list[str], what: str) -> None:

@@ -1,153 +1,44 @@
 """The simulation loop: one object owns the world and advances it one control period per ``step()``.
 
 Per step, for every robot (paper Fig. 3-4): position sensor → errors (d, e) → position controller →
-Braitenberg layer → saturation → motors. Commands queued from any thread (a web UI's callbacks) are
-applied between steps, by the thread that calls ``step()``; nothing else touches the world. Each step
-hands out an immutable :class:`Frame`.
+Braitenberg layer → saturation → motors. Commands (:mod:`khepera_lab.commands`) queued from any thread
+are applied between steps, by the thread that calls ``step()``; nothing else touches the world. Each
+step hands out an immutable :class:`~khepera_lab.frame.Frame`, the only thing readers look at.
 """
 
 from __future__ import annotations
 
 import math
 import queue
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from time import perf_counter
 
 import numpy as np
 
-from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
-from khepera_lab.formation import formation_slots, position_errors, shape_slots, slot_position
-from khepera_lab.rewards import follower_reward, leader_reward
-from khepera_lab.robot import saturate_wheels, wrap_angle
-from khepera_lab.scenario import (
-    BoxObstacle,
-    ControllerConfig,
-    CylinderObstacle,
-    FormationShape,
-    Scenario,
-    Slot,
+from khepera_lab.commands import (
+    AddObstacle,
+    Command,
+    CommandError,
+    MoveObstacle,
+    RemoveObstacle,
+    Reset,
+    SetAvoidance,
+    SetController,
+    SetCooperative,
+    SetFormation,
+    SetTarget,
+    precheck,
 )
+from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
+from khepera_lab.formation import FormationErrors, formation_errors, formation_slots, shape_slots
+from khepera_lab.frame import Event, FormationState, Frame, frozen
+from khepera_lab.rewards import step_rewards
+from khepera_lab.robot import saturate_wheels, wrap_angle
+from khepera_lab.scenario import ControllerConfig, Scenario, Slot
 from khepera_lab.sensors import IRNoise, IRResponse, PositionSensor
 from khepera_lab.world import World
 
-
-class CommandError(ValueError):
-    """A command that cannot be applied; the message says why. The world is left unchanged."""
-
-
-# ----------------------------------------------------------------------------------------- commands
-@dataclass(frozen=True)
-class SetTarget:
-    """Move the leader's target point."""
-
-    x: float
-    y: float
-
-
-@dataclass(frozen=True)
-class MoveObstacle:
-    name: str
-    x: float
-    y: float
-    angle: float | None = None
-
-
-@dataclass(frozen=True)
-class AddObstacle:
-    obstacle: BoxObstacle | CylinderObstacle
-
-
-@dataclass(frozen=True)
-class RemoveObstacle:
-    name: str
-
-
-@dataclass(frozen=True)
-class SetController:
-    """Swap the controller of one robot (by index or name) or of a role (``leader``/``followers``)."""
-
-    who: int | str
-    config: ControllerConfig
-
-
-@dataclass(frozen=True)
-class SetCooperative:
-    cooperative: bool
-
-
-@dataclass(frozen=True)
-class SetAvoidance:
-    enabled: bool
-
-
-@dataclass(frozen=True)
-class SetFormation:
-    """A named shape with spacing, or explicit slots (then ``shape`` is ignored)."""
-
-    shape: FormationShape | None = None
-    spacing: float | None = None
-    slots: tuple[Slot, ...] | None = None
-
-
-@dataclass(frozen=True)
-class Reset:
-    """Start over from the scenario (a new one if given), seed included."""
-
-    scenario: Scenario | None = None
-
-
-Command = (
-    SetTarget
-    | MoveObstacle
-    | AddObstacle
-    | RemoveObstacle
-    | SetController
-    | SetCooperative
-    | SetAvoidance
-    | SetFormation
-    | Reset
-)
-
-
-# -------------------------------------------------------------------------------------------- frame
-def _frozen(array: np.ndarray) -> np.ndarray:
-    array.flags.writeable = False
-    return array
-
-
-@dataclass(frozen=True)
-class Frame:
-    """The state at ``time`` and the wheel speeds applied from it for one control period.
-
-    Arrays have one row per robot, in scenario order, and are read-only.
-    """
-
-    step: int
-    time: float
-    names: tuple[str, ...]
-    roles: tuple[str, ...]
-    poses: np.ndarray  # N×3: x, y, theta (wrapped to (-pi, pi])
-    wheel_speeds: np.ndarray  # N×2: v_left, v_right after avoidance and saturation (m/s)
-    ir_raw: np.ndarray  # N×8: readings 0..1023
-    ir_distance: np.ndarray  # N×8: distance each sensor reports (m)
-    targets: np.ndarray  # N×2: each robot's target point (the leader's goal, or a follower's slot)
-    distance_error: np.ndarray  # N: d
-    heading_error: np.ndarray  # N: e
-    rewards: np.ndarray  # N: R_l for the leader, R_f for followers
-    collisions: np.ndarray  # N: contacts begun so far
-    d_s: float
-    target: tuple[float, float]
-    cooperative: bool
-    avoidance: bool
-    arrived: bool
-    controllers: tuple[str, ...]
-    faults: tuple[str | None, ...]
-    events: tuple[str, ...] = ()
-    obstacles: tuple[BoxObstacle | CylinderObstacle, ...] = field(default=())
-
-    @property
-    def robot_count(self) -> int:
-        return len(self.names)
+__all__ = ["CommandError", "Simulation", "StepProfile", "WorldView"]
 
 
 @dataclass
@@ -164,8 +55,20 @@ class StepProfile:
     frame: float = 0.0
 
 
+@dataclass(frozen=True)
+class WorldView:
+    """The world as it is now, noise-free, from :meth:`Simulation.observe` (for environments)."""
+
+    poses: np.ndarray
+    """N×3 true poses (x, y, theta unwrapped)."""
+    errors: FormationErrors
+    """Target points, d, e and d_s, computed as the next Frame computes them (without sensor noise)."""
+    ir_distance: np.ndarray | None
+    """N×8 true IR distances (m), when asked for."""
+
+
 class _Stopped:
-    """What a faulted robot runs until its controller is set again or the simulation resets."""
+    """What a failed robot runs until its controller is set again or the simulation resets."""
 
     name = "stopped"
 
@@ -176,9 +79,8 @@ class _Stopped:
         pass
 
 
-# ------------------------------------------------------------------------------------- simulation
 class Simulation:
-    """A running scenario. ``submit()`` is thread-safe; ``step()`` belongs to one thread."""
+    """A running scenario. ``submit()`` is thread-safe; ``step()`` and ``observe()`` belong to one thread."""
 
     def __init__(self, scenario: Scenario, *, profile: bool = False) -> None:
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
@@ -197,18 +99,20 @@ class Simulation:
         self.names = tuple(r.name for r in scenario.robots)
         self.roles = tuple(r.role for r in scenario.robots)
         self.followers = len(self.names) - 1
-        self.controller_configs: list[ControllerConfig] = [
-            scenario.controller_for(i) for i in range(len(self.names))
+        self._controller_configs: list[ControllerConfig | None] = list(scenario.controllers_by_robot())
+        self.controllers: list[Controller] = [
+            make_controller(c, robot) for c in scenario.controllers_by_robot()
         ]
-        self.controllers: list[Controller] = [make_controller(c, robot) for c in self.controller_configs]
-        self.faults: list[str | None] = [None] * len(self.names)
-        self.slots: list[Slot] = formation_slots(scenario.formation, self.followers)
-        self.formation_shape = scenario.formation.shape
-        self.formation_spacing = scenario.formation.spacing
+        self._controller_failures: list[str | None] = [None] * len(self.names)
+        self._formation = FormationState(
+            scenario.formation.shape,
+            scenario.formation.spacing,
+            formation_slots(scenario.formation, self.followers),
+        )
         self.cooperative = scenario.formation.cooperative
         self.avoidance_enabled = scenario.avoidance.enabled
-        self.avoidance = BraitenbergLayer(scenario.avoidance, scenario.avoidance.speed_scale)
-        self.target = (scenario.target.x, scenario.target.y)
+        self.avoidance_layer = BraitenbergLayer(scenario.avoidance, scenario.avoidance.speed_scale)
+        self.goal = (scenario.target.x, scenario.target.y)
         self.ir_response = IRResponse(robot.ir_max_reading)
         seeds = np.random.SeedSequence(scenario.seed).spawn(2)
         self.ir_noise = IRNoise(
@@ -220,14 +124,18 @@ class Simulation:
         self.step_index = 0
         self.time = 0.0
         self._previous_d: list[float] | None = None
-        self._events: list[str] = []
+        self._events: list[Event] = []
         self._obstacles_cache: tuple = tuple(self.world.obstacles)
         self.latest: Frame | None = None
+
+    @property
+    def slots(self) -> tuple[Slot, ...]:
+        return self._formation.slots
 
     # ---------------------------------------------------------------------------- commands
     def submit(self, command: Command) -> None:
         """Queue a command for the next step; safe from any thread. Obviously bad values raise now."""
-        _precheck(command, self.scenario)
+        precheck(command, self.scenario)
         self._commands.put(command)
 
     def _apply_pending(self) -> None:
@@ -239,16 +147,17 @@ class Simulation:
             try:
                 self._apply(command)
             except Exception as error:  # a bad command (or a policy that won't load) must not kill the loop
-                self._events.append(f"rejected {type(command).__name__}: {error}")
+                name = type(command).__name__
+                self._events.append(Event("rejected", f"{name}: {error}", command=name))
 
     def _apply(self, command: Command) -> None:
         if isinstance(command, Reset):
             self._build(command.scenario or self.scenario)
-            self._events.append("reset")
+            self._events.append(Event("reset", f"started scenario '{self.scenario.name}' over"))
         elif isinstance(command, SetTarget):
             if not self.scenario.arena.contains(command.x, command.y):
                 raise CommandError(f"target ({command.x:.3f}, {command.y:.3f}) is outside the arena")
-            self.target = (float(command.x), float(command.y))
+            self.goal = (float(command.x), float(command.y))
         elif isinstance(command, MoveObstacle):
             self.world.move_obstacle(command.name, command.x, command.y, command.angle)
             self._obstacles_cache = tuple(self.world.obstacles)
@@ -262,8 +171,8 @@ class Simulation:
             for index in self._resolve(command.who):
                 controller = make_controller(command.config, self.scenario.robot)
                 self.controllers[index] = controller
-                self.controller_configs[index] = command.config
-                self.faults[index] = None
+                self._controller_configs[index] = command.config
+                self._controller_failures[index] = None
         elif isinstance(command, SetCooperative):
             self.cooperative = bool(command.cooperative)
         elif isinstance(command, SetAvoidance):
@@ -274,16 +183,15 @@ class Simulation:
             raise CommandError(f"unknown command {command!r}")
 
     def _apply_formation(self, command: SetFormation) -> None:
+        current = self._formation
         if command.slots is not None:
             if len(command.slots) != self.followers:
                 raise CommandError(f"{len(command.slots)} slots for {self.followers} followers")
-            self.slots = list(command.slots)
-            self.formation_shape = None
+            self._formation = FormationState(None, current.spacing, tuple(command.slots))
             return
-        shape = command.shape or self.formation_shape or "wedge"
-        spacing = command.spacing if command.spacing is not None else self.formation_spacing
-        self.slots = shape_slots(shape, spacing, self.followers)
-        self.formation_shape, self.formation_spacing = shape, spacing
+        shape = command.shape or current.shape or "wedge"
+        spacing = command.spacing if command.spacing is not None else current.spacing
+        self._formation = FormationState(shape, spacing, tuple(shape_slots(shape, spacing, self.followers)))
 
     def install_controller(self, index: int, controller: Controller) -> None:
         """Drive robot ``index`` with a controller object, from the thread that steps.
@@ -294,7 +202,8 @@ class Simulation:
         if not 0 <= index < len(self.names):
             raise CommandError(f"no robot with index {index}")
         self.controllers[index] = controller
-        self.faults[index] = None
+        self._controller_configs[index] = None
+        self._controller_failures[index] = None
 
     def _resolve(self, who: int | str) -> list[int]:
         if isinstance(who, int):
@@ -308,6 +217,17 @@ class Simulation:
         if who in self.names:
             return [self.names.index(who)]
         raise CommandError(f"no robot or role named {who!r}")
+
+    # -------------------------------------------------------------------------------- observing
+    def observe(self, *, ir: bool = False) -> WorldView:
+        """The current true poses and the errors the next step will see (no noise, no side effects).
+
+        Environments read this after ``step()`` to build observations and rewards from the same code
+        path as the Frames (:func:`khepera_lab.formation.formation_errors`).
+        """
+        poses = self.world.poses()
+        errors = formation_errors(poses.tolist(), self.goal, self._formation.slots)
+        return WorldView(poses, errors, self.world.ir_distances(poses) if ir else None)
 
     # -------------------------------------------------------------------------------- stepping
     def step(self) -> Frame:
@@ -328,36 +248,36 @@ class Simulation:
 
         # Errors: the leader to the goal, each follower to its slot in the leader's measured frame.
         pose_rows = measured.tolist()
-        lx, ly, lt = pose_rows[0]
-        targets = [self.target]
-        targets.extend(slot_position(lx, ly, lt, slot) for slot in self.slots)
-        d = [0.0] * n
-        e = [0.0] * n
-        for i in range(n):
-            x, y, theta = pose_rows[i]
-            d[i], e[i] = position_errors(x, y, theta, targets[i][0], targets[i][1])
-        d_s = sum(d[1:])
-        previous = self._previous_d or d
-        period = scenario.control_period
-        weights = scenario.rewards
-        rewards = [leader_reward(e[0], (d[0] - previous[0]) / period, d_s, self.cooperative, weights)]
-        rewards.extend(follower_reward(e[i], (d[i] - previous[i]) / period, weights) for i in range(1, n))
+        targets, d, e, d_s = formation_errors(pose_rows, self.goal, self._formation.slots)
+        cooperative = self.cooperative
+        rewards = step_rewards(
+            e, d, self._previous_d or d, d_s, cooperative, scenario.rewards, scenario.control_period
+        )
         self._previous_d = d
 
         # Control: position controller, then Braitenberg, then saturation.
         wheels: list[tuple[float, float]] = []
         limit = scenario.robot.max_wheel_speed
-        cooperative = self.cooperative
         for i in range(n):
             x, y, theta = pose_rows[i]
             leader_cooperates = cooperative and i == 0
             observation = Observation(
-                d[i], e[i], d_s if leader_cooperates else 0.0, leader_cooperates, self.roles[i],
-                x, y, theta, targets[i][0], targets[i][1], self.time, tuple(sensed_rows[i]),
+                d=d[i],
+                e=e[i],
+                d_s=d_s if leader_cooperates else 0.0,
+                cooperative=leader_cooperates,
+                role=self.roles[i],
+                x=x,
+                y=y,
+                theta=theta,
+                target_x=targets[i][0],
+                target_y=targets[i][1],
+                time=self.time,
+                ir_distance=tuple(sensed_rows[i]),
             )
             v_left, v_right = self._control(i, observation)
             if self.avoidance_enabled:
-                v_left, v_right = self.avoidance.apply(v_left, v_right, sensed_rows[i], i, self.time)
+                v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
             wheels.append(saturate_wheels(v_left, v_right, limit))
         if clock:
             control_done = clock()
@@ -372,29 +292,32 @@ class Simulation:
         frame = Frame(
             step=self.step_index,
             time=self.time,
+            scenario=scenario,
             names=self.names,
             roles=self.roles,
-            poses=_frozen(poses),
-            wheel_speeds=_frozen(np.array(wheels)),
-            ir_raw=_frozen(raw),
-            ir_distance=_frozen(sensed),
-            targets=_frozen(np.array(targets)),
-            distance_error=_frozen(np.array(d)),
-            heading_error=_frozen(np.array(e)),
-            rewards=_frozen(np.array(rewards)),
-            collisions=_frozen(np.array(self.world.collisions)),
+            poses=frozen(poses),
+            wheel_speeds=frozen(np.array(wheels)),
+            ir_raw=frozen(raw),
+            ir_distance=frozen(sensed),
+            target_points=frozen(np.array(targets)),
+            distance_error=frozen(np.array(d)),
+            heading_error=frozen(np.array(e)),
+            rewards=frozen(np.array(rewards)),
+            collisions=frozen(np.array(self.world.collisions)),
             d_s=d_s,
-            target=self.target,
+            goal=self.goal,
+            formation=self._formation,
             cooperative=cooperative,
-            avoidance=self.avoidance_enabled,
+            avoidance_enabled=self.avoidance_enabled,
             arrived=d[0] < scenario.target_tolerance,
             controllers=tuple(c.name for c in self.controllers),
-            faults=tuple(self.faults),
+            controller_configs=tuple(self._controller_configs),
+            controller_failures=tuple(self._controller_failures),
             events=events,
             obstacles=self._obstacles_cache,
         )
         self.step_index += 1
-        self.time = self.step_index * period
+        self.time = self.step_index * scenario.control_period
         self.latest = frame
         if clock:
             profile = self.profile
@@ -411,38 +334,20 @@ class Simulation:
             v_left, v_right = self.controllers[index].wheel_speeds(observation)
             v_left, v_right = float(v_left), float(v_right)
         except Exception as error:  # a user's or a policy's bug must not stop the other robots
-            return self._fault(index, f"{type(error).__name__}: {error}")
+            return self._stop_robot(index, f"{type(error).__name__}: {error}")
         if not (math.isfinite(v_left) and math.isfinite(v_right)):
-            return self._fault(index, f"returned non-finite wheel speeds ({v_left}, {v_right})")
+            return self._stop_robot(index, f"returned non-finite wheel speeds ({v_left}, {v_right})")
         return v_left, v_right
 
-    def _fault(self, index: int, why: str) -> tuple[float, float]:
-        message = f"robot '{self.names[index]}' stopped: controller '{self.controllers[index].name}' {why}"
-        self.faults[index] = message
+    def _stop_robot(self, index: int, why: str) -> tuple[float, float]:
+        name = self.names[index]
+        message = f"robot '{name}' stopped: controller '{self.controllers[index].name}' {why}"
+        self._controller_failures[index] = message
         self.controllers[index] = _Stopped()
-        self._events.append(message)
+        self._events.append(Event("robot_stopped", message, robot=name))
         return 0.0, 0.0
 
     def run(self, steps: int | None = None) -> list[Frame]:
         """Step ``steps`` times (the scenario's whole duration by default); returns those frames."""
         count = self.scenario.steps if steps is None else steps
         return [self.step() for _ in range(count)]
-
-
-def _precheck(command: Command, scenario: Scenario) -> None:
-    """Reject commands whose values are plainly wrong before they reach the simulation thread."""
-    numbers: dict[str, float] = {}
-    if isinstance(command, SetTarget | MoveObstacle):
-        numbers = {"x": command.x, "y": command.y}
-        if isinstance(command, MoveObstacle) and command.angle is not None:
-            numbers["angle"] = command.angle
-    for name, value in numbers.items():
-        if not isinstance(value, int | float) or not math.isfinite(value):
-            raise CommandError(f"{type(command).__name__}.{name} must be a finite number, got {value!r}")
-    if isinstance(command, SetTarget | MoveObstacle) and not scenario.arena.contains(command.x, command.y):
-        raise CommandError(
-            f"{type(command).__name__}: ({command.x:.3f}, {command.y:.3f}) is outside the "
-            f"{scenario.arena.width} x {scenario.arena.height} m arena"
-        )
-    if isinstance(command, SetFormation) and command.spacing is not None and not command.spacing > 0:
-        raise CommandError(f"formation spacing must be > 0, got {command.spacing}")

@@ -12,9 +12,10 @@ How a robot is driven (measured on this machine, pymunk 7, see SPEC §2 and ``be
   without an explosion. Overwriting velocities every substep would discard that correction.
 * ``collision_slop`` is set for metres (1 mm); pymunk's default of 0.1 is sized for pixels.
 
-IR rays and the nearby-shape check call Chipmunk through pymunk's cffi binding with preallocated
-result structs: the public ``segment_query_first`` builds Python objects on every call and costs
-2.6-6.4 µs a ray here against 1.1 µs. The readings are the same; a test checks it against the public API.
+IR rays, the nearby-shape check and the per-step body reads and writes go through
+:mod:`khepera_lab._chipmunk` (Chipmunk straight through pymunk's cffi binding): the public
+``segment_query_first`` builds Python objects on every call and costs 2.6-6.4 µs a ray here against
+1.1 µs. The readings are the same; a test checks them against the public API.
 """
 
 from __future__ import annotations
@@ -25,15 +26,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import pymunk
-from pymunk._chipmunk_cffi import ffi, lib
 
+from khepera_lab import _chipmunk
 from khepera_lab.robot import KheperaIV, chord_velocity, wheels_to_unicycle
 from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
 
 COLLISION_ROBOT = 1
 COLLISION_OBSTACLE = 2
 COLLISION_WALL = 3
-_ALL_BITS = 0xFFFFFFFF
 SLOP = 0.001
 # Heading look-ahead for force control: the velocity set before a substep is integrated into position
 # during the next one, whose mid-point heading lies 1.5 substeps of turning ahead.
@@ -85,8 +85,7 @@ class World:
         self._contacts: list[set[pymunk.Shape]] = []
         self.collisions: list[int] = []
         self._obstacles: dict[str, _ObstacleEntry] = {}
-        self._segment_info = ffi.new("cpSegmentQueryInfo *")
-        self._point_info = ffi.new("cpPointQueryInfo *")
+        self._queries = _chipmunk.Queries(self.space)
         angles = robot.ir_angles_rad
         self._ir_cos = tuple(math.cos(a) for a in angles)
         self._ir_sin = tuple(math.sin(a) for a in angles)
@@ -122,7 +121,7 @@ class World:
         shape.friction = 0.3
         shape.elasticity = 0.0
         shape.filter = pymunk.ShapeFilter(group=index + 1)
-        query_filter = ffi.new("cpShapeFilter *", (index + 1, _ALL_BITS, _ALL_BITS))[0]
+        query_filter = _chipmunk.shape_filter(index + 1)
         self.space.add(body, shape)
         self._robots.append(_Robot(body, shape, query_filter))
         self._shape_to_robot[shape] = index
@@ -235,11 +234,8 @@ class World:
             robot = self._robots[index]
             robot.v, robot.omega = wheels_to_unicycle(v_left, v_right, axle)
             if not self._contacts[index]:
-                # Straight through Chipmunk: pymunk's typed attribute setters cost ~3 µs each here.
-                handle = robot.body._body
-                chord = chord_velocity(lib.cpBodyGetAngle(handle), robot.v, robot.omega, period)
-                lib.cpBodySetVelocity(handle, chord)
-                lib.cpBodySetAngularVelocity(handle, robot.omega)
+                chord = chord_velocity(_chipmunk.body_angle(robot.body), robot.v, robot.omega, period)
+                _chipmunk.set_body_velocity(robot.body, chord, robot.omega)
         dt = self.substep_dt
         mass = self.robot.mass
         moment = self.robot.moment
@@ -260,11 +256,7 @@ class World:
 
     def poses(self) -> np.ndarray:
         """True poses, N×3 (x, y, theta), theta unwrapped as pymunk integrates it."""
-        rows = []
-        for robot in self._robots:
-            handle = robot.body._body
-            position = lib.cpBodyGetPosition(handle)
-            rows.append((position.x, position.y, lib.cpBodyGetAngle(handle)))
+        rows = [_chipmunk.body_pose(robot.body) for robot in self._robots]
         return np.array(rows, dtype=float).reshape(len(rows), 3)
 
     def ir_distances(self, poses: np.ndarray | None = None) -> np.ndarray:
@@ -278,15 +270,11 @@ class World:
         mount = self.robot.ir_mount_radius
         ray_range = self.robot.ir_range
         out = np.full((len(self._robots), 8), ray_range)
-        space = self.space._space
-        segment_info = self._segment_info
-        point_info = self._point_info
-        query = lib.cpSpaceSegmentQueryFirst
-        null = ffi.NULL
+        anything_within = self._queries.anything_within
+        ray_fraction = self._queries.ray_fraction
         for index, robot in enumerate(self._robots):
             x, y, theta = float(poses[index, 0]), float(poses[index, 1]), float(poses[index, 2])
-            near = lib.cpSpacePointQueryNearest(space, (x, y), reach, robot.query_filter, point_info)
-            if near == null:
+            if not anything_within(x, y, reach, robot.query_filter):
                 continue
             cos_t, sin_t = math.cos(theta), math.sin(theta)
             row = out[index]
@@ -295,8 +283,9 @@ class World:
                 dy = sin_t * self._ir_cos[k] + cos_t * self._ir_sin[k]
                 start = (x + mount * dx, y + mount * dy)
                 end = (x + reach * dx, y + reach * dy)
-                if query(space, start, end, 0.0, robot.query_filter, segment_info) != null:
-                    row[k] = segment_info.alpha * ray_range
+                fraction = ray_fraction(start, end, robot.query_filter)
+                if fraction is not None:
+                    row[k] = fraction * ray_range
         return out
 
     def ir_distances_public_api(self, poses: np.ndarray | None = None) -> np.ndarray:

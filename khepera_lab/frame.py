@@ -1,0 +1,107 @@
+"""The Frame: the immutable snapshot a Simulation hands out every control step, and its typed Events.
+
+A Frame is the contract between the simulation and everything downstream: the recorder, the metrics,
+the report, the environments and the browser lab read Frames and nothing else of a running Simulation.
+So it carries, besides the per-robot arrays, what a reader needs to interpret them: the (immutable)
+scenario the run started from, the formation as it is now, and each robot's controller config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from khepera_lab.scenario import (
+    BoxObstacle,
+    ControllerConfig,
+    CylinderObstacle,
+    FormationShape,
+    Scenario,
+    Slot,
+)
+
+EventKind = Literal["reset", "rejected", "robot_stopped"]
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something that happened between two frames.
+
+    * ``reset``: the simulation started over (``message`` names the scenario);
+    * ``rejected``: a command could not be applied (``command`` is its class name);
+    * ``robot_stopped``: a controller raised or returned non-finite wheel speeds (``robot`` names it).
+    """
+
+    kind: EventKind
+    message: str
+    command: str | None = None
+    robot: str | None = None
+
+    def __str__(self) -> str:
+        return self.message
+
+
+@dataclass(frozen=True)
+class FormationState:
+    """The formation as it is at one step: a named shape and spacing, or explicit slots (shape None)."""
+
+    shape: FormationShape | None
+    spacing: float
+    slots: tuple[Slot, ...]
+
+
+def frozen(array: np.ndarray) -> np.ndarray:
+    """The same array, made read-only (a Frame's arrays must not change under its readers)."""
+    array.flags.writeable = False
+    return array
+
+
+@dataclass(frozen=True)
+class Frame:
+    """The state at ``time`` and the wheel speeds applied from it for one control period.
+
+    Arrays have one row per robot, in scenario order, and are read-only. A robot's *target point* is
+    the leader's goal for the leader and its formation slot for a follower; ``distance_error`` (d) and
+    ``heading_error`` (e) are measured to it.
+    """
+
+    step: int
+    time: float
+    scenario: Scenario
+    """The scenario this run started from (arena, robot model, Ts, tolerances); immutable."""
+    names: tuple[str, ...]
+    roles: tuple[str, ...]
+    poses: np.ndarray  # N×3: x, y, theta (wrapped to (-pi, pi])
+    wheel_speeds: np.ndarray  # N×2: v_left, v_right after avoidance and saturation (m/s)
+    ir_raw: np.ndarray  # N×8: readings 0..1023
+    ir_distance: np.ndarray  # N×8: distance each sensor reports (m)
+    target_points: np.ndarray  # N×2: each robot's target point (the goal, or a follower's slot)
+    distance_error: np.ndarray  # N: d
+    heading_error: np.ndarray  # N: e
+    rewards: np.ndarray  # N: R_l for the leader, R_f for followers
+    collisions: np.ndarray  # N: contacts begun so far
+    d_s: float
+    goal: tuple[float, float]
+    """The leader's goal (where the formation is going)."""
+    formation: FormationState
+    cooperative: bool
+    avoidance_enabled: bool
+    arrived: bool
+    controllers: tuple[str, ...]
+    """The name each robot's running controller reports (``stopped`` after a fault)."""
+    controller_configs: tuple[ControllerConfig | None, ...]
+    """The config each robot's controller was built from (None for one installed as an object)."""
+    controller_failures: tuple[str | None, ...]
+    """Why each robot's controller was stopped (it raised or returned NaN), None while it runs."""
+    events: tuple[Event, ...] = ()
+    obstacles: tuple[BoxObstacle | CylinderObstacle, ...] = field(default=())
+
+    @property
+    def robot_count(self) -> int:
+        return len(self.names)
+
+    @property
+    def control_period(self) -> float:
+        return self.scenario.control_period
