@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from khepera_lab.scenario import ScenarioError, builtin_names, load_scenario, save_scenario
@@ -209,9 +210,88 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------- surface
+def _add_surface(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "surface",
+        help="write a controller's control surface v_L(e, d), v_R(e, d) as PNG or CSV",
+        description="Sample a controller over a grid of heading error e and distance d (paper Fig. 18-19) "
+        "after saturation at the wheel limit, and write the two surfaces as a PNG (3D plots) or a CSV.",
+    )
+    parser.add_argument(
+        "controller",
+        metavar="CONTROLLER",
+        help="villela, ddpg (the shipped policy), or a DDPG policy name or checkpoint path",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="output file, .png or .csv")
+    parser.add_argument(
+        "--wheel-limit", type=float, default=0.1, help="wheel speed saturation in m/s (default: 0.1)"
+    )
+    parser.add_argument(
+        "--d-max", type=float, default=1.0, help="largest distance of the grid in m (default: 1)"
+    )
+    parser.add_argument(
+        "--d-s",
+        type=float,
+        default=0.0,
+        help="followers' summed error d_s for a cooperative leader; > 0 samples the cooperative policy",
+    )
+    parser.add_argument(
+        "--resolution", type=int, nargs=2, default=(61, 41), metavar=("N_E", "N_D"), help="grid points"
+    )
+    parser.set_defaults(handler=_surface)
+
+
+def _surface(args: argparse.Namespace) -> int:
+    from khepera_lab.robot import KheperaIV
+    from khepera_lab.surface import control_surface, controller_by_name, write_surface_csv
+
+    suffix = args.out.suffix.lower()
+    if suffix not in (".png", ".csv"):
+        raise CliError(f"--out must end in .png or .csv, got {args.out}")
+    if not (args.d_max > 0 and math.isfinite(args.d_max)):
+        raise CliError(f"--d-max must be a positive distance, got {args.d_max}")
+    if not (args.d_s >= 0 and math.isfinite(args.d_s)):
+        raise CliError(f"--d-s must be a non-negative distance, got {args.d_s}")
+    robot = KheperaIV(max_wheel_speed=args.wheel_limit)
+    controller = controller_by_name(args.controller, robot, cooperative=args.d_s > 0)
+    surface = control_surface(
+        controller,
+        wheel_limit=args.wheel_limit,
+        d_range=(0.0, args.d_max),
+        resolution=tuple(args.resolution),
+        d_s=args.d_s,
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".csv":
+        write_surface_csv(surface, args.out)
+    else:
+        from khepera_lab.plotting import plot_control_surface, save_figure
+
+        title = f"control surface: {args.controller}" + (f" (d_s = {args.d_s:g} m)" if args.d_s > 0 else "")
+        save_figure(plot_control_surface(surface, title=title, z_limit=args.wheel_limit), args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------- main
+def _serve_parser() -> Callable[[argparse._SubParsersAction], None]:
+    """The browser lab's ``serve`` parser: the only place the core reaches the lab (``app/``).
+
+    In a wheel the lab is the package ``khepera_lab_app``; in a checkout it is the ``app/`` folder
+    beside ``khepera_lab/``.
+    """
+    try:
+        from khepera_lab_app.cli import add_serve_parser  # type: ignore[import-not-found]
+    except ModuleNotFoundError as error:
+        if error.name != "khepera_lab_app":
+            raise
+        from app.cli import add_serve_parser
+    return add_serve_parser
+
+
 def build_parser() -> argparse.ArgumentParser:
-    from app.cli import add_serve_parser
+    """The whole ``khepera-lab`` command line."""
     from khepera_lab.rl.cli import add_rl_parsers
 
     parser = argparse.ArgumentParser(
@@ -224,8 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_compare(sub)
     _add_scenarios(sub)
     _add_report(sub)
-    add_serve_parser(sub)
+    _serve_parser()(sub)
     add_rl_parsers(sub)
+    _add_surface(sub)
     return parser
 
 

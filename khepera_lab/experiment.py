@@ -9,31 +9,14 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from khepera_lab.controllers.sets import CONTROLLER_SETS, role_controllers
+from khepera_lab.frame import Frame
 from khepera_lab.metrics import RunMetrics, compute_metrics
 from khepera_lab.recorder import Recorder
-from khepera_lab.scenario import (
-    ControllerConfig,
-    DDPGControllerConfig,
-    Scenario,
-    VillelaControllerConfig,
-)
-from khepera_lab.simulation import Frame, Simulation
+from khepera_lab.scenario import Scenario
+from khepera_lab.simulation import Simulation
 
-CONTROLLER_SETS = ("villela", "ddpg")
-
-
-def role_controllers(scenario: Scenario, controller_set: str) -> tuple[ControllerConfig, ControllerConfig]:
-    """(leader, follower) configs for a named set; the scenario's own tuning is kept where it matches."""
-    configs = scenario.controllers
-    if controller_set == "villela":
-        kinds = (VillelaControllerConfig, VillelaControllerConfig)
-    elif controller_set == "ddpg":
-        kinds = (DDPGControllerConfig, DDPGControllerConfig)
-    else:
-        raise ValueError(f"unknown controller set {controller_set!r} (known: {', '.join(CONTROLLER_SETS)})")
-    leader = configs.leader if isinstance(configs.leader, kinds[0]) else kinds[0]()
-    follower = configs.follower if isinstance(configs.follower, kinds[1]) else kinds[1]()
-    return leader, follower
+__all__ = ["CONTROLLER_SETS", "ComparisonRow", "RunResult", "compare", "run_scenario", "with_overrides"]
 
 
 def with_overrides(
@@ -82,7 +65,7 @@ def run_scenario(scenario: Scenario, on_step: Callable[[Frame], None] | None = N
         frames.append(frame)
         if on_step is not None:
             on_step(frame)
-    metrics = compute_metrics(frames, scenario.control_period, scenario.target_tolerance, scenario.name)
+    metrics = compute_metrics(frames)
     return RunResult(scenario, frames, metrics)
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from khepera_lab.simulation import Frame
+from khepera_lab.frame import Frame
 
 
 @dataclass(frozen=True)
@@ -59,16 +59,17 @@ class RunMetrics:
         return path
 
 
-def compute_metrics(
-    frames: Sequence[Frame], control_period: float, tolerance: float, scenario: str = ""
-) -> RunMetrics:
-    """Metrics of a run from its frames (in time order).
+def compute_metrics(frames: Sequence[Frame]) -> RunMetrics:
+    """Metrics of a run from its frames (in time order); Ts and the tolerance are the scenario's.
 
     ``settle_time`` is the first time from which the leader has arrived and every robot stays within
-    ``tolerance`` of its target until the end of the run; None if that never happens.
+    the scenario's ``target_tolerance`` of its target until the end of the run; None if that never
+    happens.
     """
     if not frames:
         raise ValueError("no frames to compute metrics from")
+    scenario = frames[-1].scenario
+    control_period, tolerance = scenario.control_period, scenario.target_tolerance
     d = np.array([f.distance_error for f in frames])  # T×N
     xy = np.array([f.poses[:, :2] for f in frames])  # T×N×2
     d_s = np.array([f.d_s for f in frames])
@@ -97,7 +98,7 @@ def compute_metrics(
         first = 0 if outside.size == 0 else int(outside[-1]) + 1
         settle = frames[first].time
     return RunMetrics(
-        scenario=scenario,
+        scenario=scenario.name,
         cooperative=last.cooperative,
         duration=float(last.time + control_period),
         robots=robots,

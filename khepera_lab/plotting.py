@@ -19,8 +19,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
+from khepera_lab.frame import Frame
 from khepera_lab.scenario import BoxObstacle, Scenario
-from khepera_lab.simulation import Frame
 from khepera_lab.surface import ControlSurface
 
 # The paper's colours: leader orange, follower 1 blue, follower 2 green.
@@ -95,7 +95,7 @@ def plot_trajectories(
                 axes.annotate(
                     "", xy=tip, xytext=(x, y), arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.2}
                 )
-    target = frames[-1].target
+    target = frames[-1].goal
     axes.plot(*target, "x", color="blue", markersize=12, markeredgewidth=2, label="target")
     axes.set_xlabel("x (m)")
     axes.set_ylabel("y (m)")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from khepera_lab.simulation import Frame
+from khepera_lab.frame import Frame
 
 IR_COLUMNS = [f"ir_{k}" for k in range(8)]
 COLUMNS = [
@@ -60,7 +60,7 @@ class Recorder:
                     *frame.poses[i].tolist(),
                     *frame.wheel_speeds[i].tolist(),
                     *frame.ir_raw[i].tolist(),
-                    *frame.targets[i].tolist(),
+                    *frame.target_points[i].tolist(),
                     float(frame.distance_error[i]),
                     float(frame.heading_error[i]),
                     frame.d_s,

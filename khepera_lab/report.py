@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from khepera_lab.controllers import make_controller
-from khepera_lab.experiment import CONTROLLER_SETS, RunResult, role_controllers, run_scenario, with_overrides
+from khepera_lab.controllers.sets import CONTROLLER_SETS, role_controllers
+from khepera_lab.experiment import RunResult, run_scenario, with_overrides
 from khepera_lab.metrics import RunMetrics
 from khepera_lab.plotting import (
     plot_control_surface,
@@ -36,6 +37,7 @@ from khepera_lab.plotting import (
 )
 from khepera_lab.scenario import DDPGControllerConfig, Scenario
 from khepera_lab.surface import control_surface
+from khepera_lab.tables import markdown_table
 
 PAPER_TABLE1 = {"villela": {"iae": 32.27, "ise": 28.63}, "ddpg": {"iae": 13.93, "ise": 8.91}}
 """Paper Table 1 (cooperative obstacle scenario, CoppeliaSim): its DRL column is our ``ddpg`` set."""
@@ -194,7 +196,11 @@ def _write_surfaces(runs: Sequence[ReportRun], folder: Path, formats: Sequence[s
         label = f"{run.scenario}: {run.controller_set} control surface, path of {name}"
         for fmt in formats:
             figure = plot_control_surface(
-                surface, title=label, path_e=path_e, path_d=path_d, path_wheels=wheels,
+                surface,
+                title=label,
+                path_e=path_e,
+                path_d=path_d,
+                path_wheels=wheels,
                 z_limit=scenario.robot.max_wheel_speed,
             )
             path = save_figure(figure, folder / f"surface_{run.controller_set}.{fmt}")
@@ -249,15 +255,8 @@ def _write_table(rows: Sequence[Sequence], folder: Path, stem: str, title: str) 
         writer = csv.writer(handle)
         writer.writerow(TABLE_COLUMNS)
         writer.writerows(rows)
-    lines = [f"# {title}", "", "| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
-    for row in rows:
-        cells = [
-            f"{v:.3f}" if isinstance(v, float) else ("on" if v is True else "off" if v is False else str(v))
-            for v in row
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
     md_path = folder / f"{stem}.md"
-    md_path.write_text("\n".join(lines) + "\n")
+    md_path.write_text(f"# {title}\n\n" + markdown_table(TABLE_COLUMNS, rows) + "\n")
     return md_path, csv_path
 
 
@@ -342,11 +341,8 @@ def write_table1(runs: Sequence[ReportRun], out: Path) -> dict | None:
         "The paper's values come from CoppeliaSim with unpublished starting positions, so only the ratios "
         "compare. 'total' sums the three robots (the formation).",
         "",
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
+        markdown_table(header, rows, digits=2),
     ]
-    for row in rows:
-        lines.append("| " + " | ".join([row[0]] + [f"{v:.2f}" for v in row[1:]]) + " |")
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     return summary
 
@@ -418,20 +414,23 @@ def _write_index(
             f"{p['ratio_iae']:.2f}, ISE {p['ratio_ise']:.2f}.",
             "",
         ]
-    lines += [
-        "## Runs",
-        "",
-        "| scenario | controllers | cooperative | IAE total | ISE total | leader arrival (s) |"
-        " d_s max (m) | collisions |",
-        "|---|---|---|---|---|---|---|---|",
+    header = [
+        "scenario",
+        "controllers",
+        "cooperative",
+        "IAE total",
+        "ISE total",
+        "leader arrival (s)",
+        "d_s max (m)",
+        "collisions",
     ]
+    rows = []
     for run in runs:
         m = run.result.metrics
         arrival = "never" if m.leader_arrival_time is None else f"{m.leader_arrival_time:.2f}"
-        lines.append(
-            f"| {run.scenario} | {run.controller_set} | {'on' if run.cooperative else 'off'} | "
-            f"{m.iae_total:.3f} | {m.ise_total:.3f} | {arrival} | {m.d_s_max:.3f} | {m.collisions} |"
-        )
+        cells = [run.scenario, run.controller_set, run.cooperative, m.iae_total, m.ise_total]
+        rows.append([*cells, arrival, m.d_s_max, m.collisions])
+    lines += ["## Runs", "", markdown_table(header, rows)]
     for scenario in scenarios:
         lines += [
             "",

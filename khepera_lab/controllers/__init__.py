@@ -10,6 +10,7 @@ from khepera_lab.controllers.base import (
     controller_names,
     make_controller,
     register_controller,
+    unregister_controller,
 )
 from khepera_lab.controllers.braitenberg import BraitenbergLayer
 
@@ -20,4 +21,5 @@ __all__ = [
     "controller_names",
     "make_controller",
     "register_controller",
+    "unregister_controller",
 ]

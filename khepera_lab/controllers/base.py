@@ -57,7 +57,13 @@ def register_controller(type_name: str) -> Callable[[ControllerFactory], Control
     return decorate
 
 
+def unregister_controller(type_name: str) -> None:
+    """Forget a registered controller type (tests and plugins that clean up after themselves)."""
+    _REGISTRY.pop(type_name, None)
+
+
 def controller_names() -> list[str]:
+    """The registered controller type names."""
     return sorted(_REGISTRY)
 
 

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from khepera_lab.assets import resolve_policy
 from khepera_lab.controllers.base import Observation, register_controller
 from khepera_lab.robot import KheperaIV
 from khepera_lab.scenario import DDPGControllerConfig
@@ -203,8 +204,6 @@ _CACHE: dict[tuple[str, int, int], NumpyActor] = {}
 
 def load_policy(name_or_path: str | Path, expected_inputs: Sequence[str] | None = None) -> NumpyActor:
     """A shipped policy by name or a checkpoint by path, cached, checked against the inputs it must take."""
-    from khepera_lab.rl.assets import resolve_policy
-
     path = resolve_policy(name_or_path)
     stat = os.stat(path)
     key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)

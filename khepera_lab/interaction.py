@@ -1,0 +1,80 @@
+"""What a user's gestures mean for the world, as commands: the rules any front end shares.
+
+A drag or a click lands somewhere (clamped into the arena); a new obstacle gets a free name and a place
+between the leader and its goal; picking "Villela" or "DDPG" for a role means a particular controller
+config. The browser lab calls these and submits what they return; they read only Frames.
+"""
+
+from __future__ import annotations
+
+import math
+
+from khepera_lab.commands import AddObstacle, SetController
+from khepera_lab.controllers.sets import role_controller
+from khepera_lab.frame import Frame
+from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
+
+CONTROLLER_CHOICES = {"Villela": "villela", "DDPG": "ddpg"}
+"""The labels a user picks from, and the controller set each stands for."""
+OBSTACLE_KINDS = ("box", "cylinder")
+NEW_BOX_SIZE = 0.15
+NEW_CYLINDER_RADIUS = 0.07
+
+
+def clamp_to_arena(arena: Arena, x: float, y: float, margin: float = 0.0) -> tuple[float, float]:
+    """(x, y) moved onto the arena (shrunk by ``margin``) if outside; non-finite values pass through,
+    for the command's own check to refuse with a message."""
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return x, y
+    half_w, half_h = arena.width / 2 - margin, arena.height / 2 - margin
+    return min(max(float(x), -half_w), half_w), min(max(float(y), -half_h), half_h)
+
+
+def controller_label(name: str) -> str | None:
+    """The choice label of a running controller's name, or None for one users cannot pick."""
+    lowered = name.lower()
+    for label, controller_set in CONTROLLER_CHOICES.items():
+        if lowered.startswith(controller_set):
+            return label
+    return None
+
+
+def set_role_controller(frame: Frame, role: str, label: str) -> SetController:
+    """The command that drives ``role`` (``leader`` or ``followers``) with the controller ``label``."""
+    if label not in CONTROLLER_CHOICES:
+        raise ValueError(f"unknown controller {label!r} (known: {', '.join(CONTROLLER_CHOICES)})")
+    config = role_controller(
+        frame.scenario, "leader" if role == "leader" else "follower", CONTROLLER_CHOICES[label]
+    )
+    return SetController(role, config)
+
+
+def new_obstacle(frame: Frame, kind: str) -> AddObstacle:
+    """A new box or cylinder, named ``<kind>_<n>`` with the first free n, halfway between the leader and
+    its goal (kept 0.1 m inside the walls)."""
+    if kind not in OBSTACLE_KINDS:
+        raise ValueError(f"unknown obstacle kind {kind!r} (known: {', '.join(OBSTACLE_KINDS)})")
+    taken = {o.name for o in frame.obstacles}
+    number = 1
+    while f"{kind}_{number}" in taken:
+        number += 1
+    name = f"{kind}_{number}"
+    x = (float(frame.poses[0, 0]) + frame.goal[0]) / 2
+    y = (float(frame.poses[0, 1]) + frame.goal[1]) / 2
+    x, y = clamp_to_arena(frame.scenario.arena, x, y, 0.1)
+    obstacle: BoxObstacle | CylinderObstacle
+    if kind == "box":
+        obstacle = BoxObstacle(name=name, x=x, y=y, width=NEW_BOX_SIZE, height=NEW_BOX_SIZE)
+    else:
+        obstacle = CylinderObstacle(name=name, x=x, y=y, radius=NEW_CYLINDER_RADIUS)
+    return AddObstacle(obstacle)
+
+
+def floor_point(
+    ray_origin: tuple[float, float, float], ray_direction: tuple[float, float, float]
+) -> tuple[float, float] | None:
+    """Where a view ray meets the floor (z = 0), or None if it does not come down to it."""
+    if not ray_direction[2] < -1e-9:
+        return None
+    t = -ray_origin[2] / ray_direction[2]
+    return ray_origin[0] + t * ray_direction[0], ray_origin[1] + t * ray_direction[1]
