@@ -1,5 +1,4 @@
-"""The ``train`` and ``surface`` subcommands. Nothing heavy is imported until a command runs (no torch
-for ``--help``, and none at all for ``surface``)."""
+"""The ``train`` subcommand. Nothing heavy is imported until it runs (no torch for ``--help``)."""
 
 from __future__ import annotations
 
@@ -10,9 +9,8 @@ from pathlib import Path
 
 
 def add_rl_parsers(sub: argparse._SubParsersAction) -> None:
-    """Add ``train`` and ``surface`` to the ``khepera-lab`` command line."""
+    """Add ``train`` to the ``khepera-lab`` command line."""
     _add_train(sub)
-    _add_surface(sub)
 
 
 # ------------------------------------------------------------------------------------------ train
@@ -73,7 +71,8 @@ def _train(args: argparse.Namespace) -> int:
         import torch  # noqa: F401
     except ImportError:
         raise ValueError("training needs torch: pip install 'khepera-lab[train]'") from None
-    from khepera_lab.rl.train import default_ddpg, default_task, run_training
+    from khepera_lab.rl.config import default_ddpg, default_task
+    from khepera_lab.rl.train import run_training
 
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be at least 1, got {args.steps}")
@@ -129,63 +128,4 @@ def _train(args: argparse.Namespace) -> int:
         )
     )
     print(f"wrote {out}/policy.safetensors, config.json, learning_curve.csv, learning_curve.png")
-    return 0
-
-
-# ---------------------------------------------------------------------------------------- surface
-def _add_surface(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser(
-        "surface",
-        help="write a controller's control surface v_L(e, d), v_R(e, d) as PNG or CSV",
-        description="Sample a controller over a grid of heading error e and distance d (paper Fig. 18-19) "
-        "after saturation at the wheel limit, and write the two surfaces as a PNG (3D plots) or a CSV.",
-    )
-    parser.add_argument(
-        "controller",
-        metavar="CONTROLLER",
-        help="villela, ddpg (the shipped policy), or a DDPG policy name or checkpoint path",
-    )
-    parser.add_argument("--out", type=Path, required=True, help="output file, .png or .csv")
-    parser.add_argument(
-        "--wheel-limit", type=float, default=0.1, help="wheel speed saturation in m/s (default: 0.1)"
-    )
-    parser.add_argument(
-        "--d-max", type=float, default=1.0, help="largest distance of the grid in m (default: 1)"
-    )
-    parser.add_argument(
-        "--d-s",
-        type=float,
-        default=0.0,
-        help="followers' summed error d_s for a cooperative leader; > 0 samples the cooperative policy",
-    )
-    parser.add_argument(
-        "--resolution", type=int, nargs=2, default=(61, 41), metavar=("N_E", "N_D"), help="grid points"
-    )
-    parser.set_defaults(handler=_surface)
-
-
-def _surface(args: argparse.Namespace) -> int:
-    from khepera_lab.rl.surface_plot import controller_by_name, write_surface
-    from khepera_lab.robot import KheperaIV
-    from khepera_lab.surface import control_surface
-
-    if args.out.suffix.lower() not in (".png", ".csv"):
-        raise ValueError(f"--out must end in .png or .csv, got {args.out}")
-    if not (args.d_max > 0 and math.isfinite(args.d_max)):
-        raise ValueError(f"--d-max must be a positive distance, got {args.d_max}")
-    if not (args.d_s >= 0 and math.isfinite(args.d_s)):
-        raise ValueError(f"--d-s must be a non-negative distance, got {args.d_s}")
-    robot = KheperaIV(max_wheel_speed=args.wheel_limit)
-    controller = controller_by_name(args.controller, robot, cooperative=args.d_s > 0)
-    surface = control_surface(
-        controller,
-        wheel_limit=args.wheel_limit,
-        d_range=(0.0, args.d_max),
-        resolution=tuple(args.resolution),
-        d_s=args.d_s,
-    )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    title = f"control surface: {args.controller}" + (f" (d_s = {args.d_s:g} m)" if args.d_s > 0 else "")
-    write_surface(surface, args.out, title, args.wheel_limit)
-    print(f"wrote {args.out}")
     return 0

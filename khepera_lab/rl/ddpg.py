@@ -1,8 +1,9 @@
 """DDPG (Lillicrap et al. 2016) in torch, in one file that reads top to bottom.
 
-The pieces, in order: a typed config; the actor and critic MLPs; a replay buffer; exploration noise
-(Gaussian or Ornstein-Uhlenbeck); one gradient update (critic on the Bellman target, actor on -Q, soft
-updates of both target networks); the training loop. Everything is seeded from ``config.seed``.
+The pieces, in order (the typed config is :class:`khepera_lab.rl.config.DDPGConfig`): the actor and
+critic MLPs; a replay buffer; exploration noise (Gaussian or Ornstein-Uhlenbeck); one gradient update
+(critic on the Bellman target, actor on -Q, soft updates of both target networks); the training loop.
+Everything is seeded from ``config.seed``.
 
 Inputs are normalised the same way the numpy actor of :mod:`khepera_lab.controllers.ddpg` does it (clip
 to ``observation_low..high``, divide by ``observation_scale``), and actions live in [-1, 1] inside the
@@ -21,8 +22,7 @@ import copy
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
@@ -30,43 +30,9 @@ import torch
 from torch import nn
 
 from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor
+from khepera_lab.rl.config import DDPGConfig
 
-
-# ------------------------------------------------------------------------------------------ config
-@dataclass
-class DDPGConfig:
-    """Hyperparameters of one training run; saved beside the checkpoint."""
-
-    seed: int = 0
-    total_steps: int = 40_000
-    """Environment steps (one transition each)."""
-    learning_starts: int = 2_000
-    """Steps before the first update: uniformly random actions, or the warm-start actor plus noise."""
-    critic_warmup_updates: int = 0
-    """With a warm-started actor: critic-only updates first, so an untrained critic cannot undo it."""
-    batch_size: int = 256
-    buffer_size: int = 200_000
-    gamma: float = 0.99
-    tau: float = 0.005
-    """Soft update rate of the target networks."""
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
-    actor_hidden: tuple[int, ...] = (64, 64)
-    critic_hidden: tuple[int, ...] = (64, 64)
-    updates_per_step: int = 1
-    """Gradient updates of the critic per environment step."""
-    policy_delay: int = 2
-    """The actor and the targets are updated every ``policy_delay`` critic updates (CleanRL's default)."""
-    noise: Literal["gaussian", "ou"] = "gaussian"
-    noise_sigma: float = 0.2
-    """Exploration noise scale, as a fraction of the wheel limit."""
-    ou_theta: float = 0.15
-    reward_scale: float = 0.01
-    threads: int = 1
-    """torch intra-op threads; 1 is fastest for these small networks and leaves a core free."""
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+__all__ = ["DDPG", "DDPGConfig", "Episode", "TrainResult", "train"]
 
 
 # ---------------------------------------------------------------------------------------- networks

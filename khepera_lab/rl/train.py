@@ -17,9 +17,9 @@ import csv
 import json
 import math
 import platform
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -27,50 +27,16 @@ from khepera_lab.controllers.ddpg import (
     COOPERATIVE_INPUTS,
     POSITION_INPUTS,
     ActorSpec,
+    NumpyActor,
     load_policy,
     save_actor_checkpoint,
 )
+from khepera_lab.rl.config import DDPGConfig, Role, TaskConfig, default_ddpg, default_task
 from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
 from khepera_lab.robot import KheperaIV
 from khepera_lab.scenario import Arena, RewardWeights
 
-Role = Literal["follower", "leader"]
-
-
-@dataclass
-class TaskConfig:
-    """The environment side of a run: what the policy sees and how episodes start."""
-
-    role: Role = "follower"
-    wheel_limit: float = 0.1
-    arena: tuple[float, float] = (4.0, 3.0)
-    """Follower: arena width and height (m)."""
-    margin: float = 0.3
-    """Follower: starts and targets keep this far from the walls (m)."""
-    d_clip: float = 1.0
-    """Distances (d, d_s) beyond this are fed to the policy as this value (it saturates there anyway)."""
-    episode_steps: int = 300
-    target_distance: tuple[float, float] = (0.1, 1.2)
-    moving_target_fraction: float = 0.5
-    """Follower: the share of episodes whose target moves (slot-like), at up to ``target_speed``."""
-    target_speed: float = 0.05
-    follower_policy: str = "follower"
-    """Leader: the follower policy (shipped name or checkpoint path) that drives the followers."""
-    obstacle_probability: float = 0.0
-    """Follower: the share of episodes with an obstacle on the way (the Braitenberg layer on then)."""
-    avoidance: bool = False
-    """Run the simulation's Braitenberg layer after the policy, as the lab does."""
-    follower_offset: float = 0.6
-    """Leader: followers start up to this far from their slots (large values teach waiting)."""
-    init_policy: str | None = None
-    """Start the actor from this trained policy (shipped name or path). The leader starts from the
-    follower (its d_s weights zero): the non-cooperative leader, which then learns to wait; the
-    follower is fine-tuned with obstacles and the avoidance layer from the free-space follower."""
-    rewards: dict[str, float] = field(default_factory=lambda: RewardWeights().model_dump())
-    """The paper's reward weights (SPEC §5)."""
-    distance_weight: float = 0.0
-    """Added term -distance_weight·d (the IAE integrand); 0 is the paper's reward."""
-
+__all__ = ["TaskConfig", "actor_spec", "default_ddpg", "default_task", "evaluate", "make_env", "run_training"]
 
 def actor_spec(task: TaskConfig, hidden: tuple[int, ...]) -> ActorSpec:
     """Input names, clipping and scaling, layer sizes and wheel limit of the policy a task trains."""
@@ -89,7 +55,7 @@ def actor_spec(task: TaskConfig, hidden: tuple[int, ...]) -> ActorSpec:
     )
 
 
-def make_env(task: TaskConfig):
+def make_env(task: TaskConfig) -> GoToTargetEnv | CooperativeLeaderEnv:
     """The Gymnasium environment a task trains on."""
     robot = KheperaIV(max_wheel_speed=task.wheel_limit)
     weights = RewardWeights(**task.rewards)
@@ -120,36 +86,9 @@ def make_env(task: TaskConfig):
     )
 
 
-def default_task(role: Role) -> TaskConfig:
-    """The task settings the shipped policies were trained with (see ``assets/policies/README.md``).
-
-    * ``follower``: free space, half of the targets moving like slots, reward R_f - 10·d;
-    * ``leader``: started from the follower, followers (driven by the follower) up to 0.6 m off
-      their slots, reward R_l - 5·d_l (with the d_s term).
-    """
-    if role == "follower":
-        return TaskConfig(role="follower", distance_weight=10.0)
-    return TaskConfig(
-        role="leader",
-        episode_steps=600,
-        target_distance=(0.3, 2.5),
-        moving_target_fraction=0.0,
-        distance_weight=5.0,
-        init_policy="follower",
-    )
-
-
-def default_ddpg(role: Role) -> Any:
-    """The DDPG settings the shipped policies were trained with: from scratch for the follower;
-    for the leader, fine-tuning from the follower (critic-only updates first, a smaller actor rate)."""
-    from khepera_lab.rl.ddpg import DDPGConfig
-
-    if role == "follower":
-        return DDPGConfig(total_steps=40_000)
-    return DDPGConfig(total_steps=40_000, critic_warmup_updates=10_000, actor_lr=3e-4)
-
-
-def evaluate(env, actor, episodes: int, seed: int) -> dict[str, float]:
+def evaluate(
+    env: GoToTargetEnv | CooperativeLeaderEnv, actor: NumpyActor, episodes: int, seed: int
+) -> dict[str, float]:
     """Run the deterministic actor for ``episodes`` seeded episodes: success rate, mean return, mean IAE."""
     arrived, returns, iae = [], [], []
     for k in range(episodes):
@@ -158,7 +97,7 @@ def evaluate(env, actor, episodes: int, seed: int) -> dict[str, float]:
         while not done:
             observation, reward, terminated, truncated, info = env.step(actor(observation).astype(np.float32))
             total += reward
-            errors += info["d"] * env.control_period if hasattr(env, "control_period") else info["d"] * 0.05
+            errors += info["d"] * env.control_period
             reached = reached or info["arrived"]
             done = terminated or truncated
         arrived.append(reached)
@@ -222,7 +161,7 @@ def run_training(
     seed: int = 0,
     steps: int | None = None,
     task: TaskConfig | None = None,
-    ddpg: Any = None,
+    ddpg: DDPGConfig | None = None,
     command_line: str = "",
     progress: bool = True,
     eval_episodes: int = 100,
