@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ipaddress
 import signal
 import socket
 import threading
@@ -41,8 +43,23 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_serve)
 
 
+def usable_addresses(candidates: list[str]) -> list[str]:
+    """The candidates other computers could open: IPv4, not loopback, not link-local, each once."""
+    usable: list[str] = []
+    for text in candidates:
+        try:
+            address = ipaddress.ip_address(text)
+        except ValueError:
+            continue
+        if address.version != 4 or address.is_loopback or address.is_link_local or address.is_unspecified:
+            continue
+        if text not in usable:
+            usable.append(text)
+    return usable
+
+
 def lan_addresses() -> list[str]:
-    """This machine's non-loopback IPv4 addresses, best effort and without sending any packet."""
+    """This machine's addresses that students can open, best effort and without sending any packet."""
     found: list[str] = []
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
@@ -50,18 +67,14 @@ def lan_addresses() -> list[str]:
             found.append(probe.getsockname()[0])
     except OSError:
         pass
-    try:
-        for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET):
-            address = str(info[4][0])
-            if address not in found:
-                found.append(address)
-    except OSError:
-        pass
-    return [a for a in found if not a.startswith("127.")]
+    with contextlib.suppress(OSError):
+        infos = socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)
+        found.extend(str(info[4][0]) for info in infos)
+    return usable_addresses(found)
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from app.server import Lab
+    from .server import Lab
 
     host = "0.0.0.0" if args.classroom else args.host
     if not args.speed > 0:

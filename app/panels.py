@@ -1,44 +1,43 @@
 """The GUI panels: scenario, run controls, formation control, obstacles, view, plots, metrics, surface.
 
-Every control is created on the server's GUI, so its state is shared by every connected browser (the
-projector and the students' laptops see the same switches). Callbacks run in viser's thread pool: they
-only call :class:`app.server.Lab` methods that enqueue commands or set plain flags. When the simulation
-changes a state itself (a reset restores the scenario's cooperative mode, a controller is rejected),
-``sync`` writes it back to the controls; callbacks ignore those server-side writes (``event.client`` is
-None), so a sync never turns into a command.
+Every control is created on the GUI it is given (the server's, so its state is shared by every connected
+browser: the projector and the students' laptops see the same switches). Callbacks run in viser's
+thread pool: they only call a :class:`~app.controls.LabControls` (which enqueues commands or sets plain
+flags) or write the :class:`~app.controls.ViewState`. When the simulation changes a state itself (a
+reset, a rejected controller), ``sync_state`` writes it back to the controls; callbacks ignore those
+server-side writes (``event.client`` is None), so a sync never turns into a command.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import viser
 
-from khepera_lab.simulation import Frame
+from khepera_lab.frame import Frame
+from khepera_lab.interaction import CONTROLLER_CHOICES, controller_label
+from khepera_lab.scenario import FormationShape
 
-if TYPE_CHECKING:
-    from app.server import Lab
+from .controls import LabControls, ViewState
 
-CONTROLLER_LABELS = ("Villela", "DDPG")
-FORMATION_SHAPES = ("wedge", "line", "column", "diamond", "circle")
-
-
-def controller_label(name: str) -> str | None:
-    """The dropdown label of a running controller's name, or None for one the lab cannot pick."""
-    lowered = name.lower()
-    if lowered.startswith("villela"):
-        return "Villela"
-    if lowered.startswith("ddpg"):
-        return "DDPG"
-    return None
+CONTROLLER_LABELS = tuple(CONTROLLER_CHOICES)
+FORMATION_SHAPES: tuple[FormationShape, ...] = ("wedge", "line", "column", "diamond", "circle")
+SPACING_RANGE = (0.2, 1.5)
 
 
 class Panels:
-    """Builds the control panel and keeps it in step with the simulation's frames."""
+    """Builds the control panel, turns its events into LabControls calls, and shows what frames say."""
 
-    def __init__(self, lab: Lab, scenario_choices: list[str], initial_choice: str) -> None:
-        self.lab = lab
-        gui = lab.server.gui
+    def __init__(
+        self,
+        gui: viser.GuiApi,
+        controls: LabControls,
+        view: ViewState,
+        scenario_choices: list[str],
+        initial_choice: str,
+        *,
+        speed: float = 1.0,
+    ) -> None:
+        self.controls = controls
+        self.view = view
         gui.set_panel_label("khepera-lab · Khepera IV formation lab")
 
         with gui.add_folder("Simulation"):
@@ -47,7 +46,7 @@ class Panels:
             )
             self.run_buttons = gui.add_button_group("Run", ("Play", "Pause", "Step", "Reset"))
             self.speed = gui.add_slider(
-                "Speed ×", min=0.1, max=10.0, step=0.1, initial_value=float(lab.speed)
+                "Speed ×", min=0.1, max=10.0, step=0.1, initial_value=float(speed)
             )
             self.status = gui.add_markdown("starting…")
 
@@ -64,7 +63,7 @@ class Panels:
             )
             self.formation_shape = gui.add_dropdown("Shape", FORMATION_SHAPES, initial_value="wedge")
             self.formation_spacing = gui.add_slider(
-                "Spacing (m)", min=0.2, max=1.5, step=0.05, initial_value=0.5
+                "Spacing (m)", min=SPACING_RANGE[0], max=SPACING_RANGE[1], step=0.05, initial_value=0.5
             )
 
         with gui.add_folder("Target & obstacles"):
@@ -102,116 +101,123 @@ class Panels:
 
     # ---------------------------------------------------------------------------- callbacks
     def _wire(self) -> None:
-        lab = self.lab
+        controls = self.controls
+        view = self.view
 
         @self.scenario.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                lab.load_scenario(self.scenario.value, event.client)
+                controls.load_scenario(self.scenario.value, event.client)
 
         @self.run_buttons.on_click
         def _(event: viser.GuiEvent) -> None:
             choice = self.run_buttons.value
             if choice == "Play":
-                lab.play()
+                controls.play()
             elif choice == "Pause":
-                lab.pause()
+                controls.pause()
             elif choice == "Step":
-                lab.request_step()
+                controls.request_step()
             elif choice == "Reset":
-                lab.reset()
+                controls.reset()
 
         @self.speed.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                lab.set_speed(float(self.speed.value))
+                controls.set_speed(float(self.speed.value))
 
         @self.cooperative.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                lab.set_cooperative(bool(self.cooperative.value), event.client)
+                controls.set_cooperative(bool(self.cooperative.value), event.client)
 
         @self.leader_controller.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                lab.set_controller("leader", self.leader_controller.value, event.client)
+                controls.set_controller("leader", self.leader_controller.value, event.client)
 
         @self.follower_controller.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                lab.set_controller("followers", self.follower_controller.value, event.client)
+                controls.set_controller("followers", self.follower_controller.value, event.client)
 
         @self.avoidance.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                lab.set_avoidance(bool(self.avoidance.value), event.client)
+                controls.set_avoidance(bool(self.avoidance.value), event.client)
 
         @self.formation_shape.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                lab.set_formation(
+                controls.set_formation(
                     self.formation_shape.value, float(self.formation_spacing.value), event.client
                 )
 
         @self.formation_spacing.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                lab.set_formation(
+                controls.set_formation(
                     self.formation_shape.value, float(self.formation_spacing.value), event.client
                 )
 
         @self.add_obstacle.on_click
         def _(event: viser.GuiEvent) -> None:
-            lab.add_obstacle("box" if self.add_obstacle.value == "Box" else "cylinder", event.client)
+            controls.add_obstacle("box" if self.add_obstacle.value == "Box" else "cylinder", event.client)
 
         @self.remove_obstacle.on_click
         def _(event: viser.GuiEvent) -> None:
             if self.obstacle_choice.value != "(none)":
-                lab.remove_obstacle(self.obstacle_choice.value, event.client)
+                controls.remove_obstacle(self.obstacle_choice.value, event.client)
+
+        @self.click_places_target.on_update
+        def _(event: viser.GuiEvent) -> None:
+            view.click_places_target = bool(self.click_places_target.value)
 
         @self.show_trails.on_update
         def _(event: viser.GuiEvent) -> None:
-            lab.view_flags["trails"] = bool(self.show_trails.value)
+            view.trails = bool(self.show_trails.value)
 
         @self.clear_trails.on_click
         def _(event: viser.GuiEvent) -> None:
-            lab.view_flags["clear_trails"] = True
+            view.trail_clears += 1
 
         @self.show_slots.on_update
         def _(event: viser.GuiEvent) -> None:
-            lab.view_flags["slots"] = bool(self.show_slots.value)
+            view.slots = bool(self.show_slots.value)
 
         @self.show_ir.on_update
         def _(event: viser.GuiEvent) -> None:
-            lab.view_flags["ir"] = bool(self.show_ir.value)
+            view.ir_rays = bool(self.show_ir.value)
 
         @self.show_surface.on_update
         def _(event: viser.GuiEvent) -> None:
-            lab.view_flags["surface"] = bool(self.show_surface.value)
+            view.surface = bool(self.show_surface.value)
 
         @self.surface_robot.on_update
         def _(event: viser.GuiEvent) -> None:
-            lab.view_flags["surface_robot"] = self.surface_robot.value
+            view.surface_robot = self.surface_robot.value
 
     # -------------------------------------------------------------------------------- sync
-    def on_new_scenario(self, frame: Frame, scenario_name: str | None) -> None:
+    def on_new_scenario(self, frame: Frame) -> None:
         """Bring every control to the state of a freshly (re)started simulation."""
-        lab = self.lab
         self.sync_state(frame)
-        self.formation_shape.value = lab.simulation.formation_shape or self.formation_shape.value
-        self.formation_spacing.value = float(min(1.5, max(0.2, lab.simulation.formation_spacing)))
-        if scenario_name is not None and scenario_name in self.scenario.options:
-            self.scenario.value = scenario_name
+        formation = frame.formation
+        self.formation_shape.value = formation.shape or self.formation_shape.value
+        low, high = SPACING_RANGE
+        self.formation_spacing.value = float(min(high, max(low, formation.spacing)))
+        if frame.scenario.name in self.scenario.options:
+            self.scenario.value = frame.scenario.name
         if frame.names != self._names:
             self._names = frame.names
             self.surface_robot.options = frame.names
             self.surface_robot.value = frame.names[0]
+        self.view.surface_robot = frame.names[0]
         self.sync_obstacles(frame)
 
     def sync_state(self, frame: Frame) -> None:
         """Cooperative, Braitenberg and controller choices as the simulation has them."""
         self.cooperative.value = frame.cooperative
-        self.avoidance.value = frame.avoidance
+        self.avoidance.value = frame.avoidance_enabled
         leader = controller_label(frame.controllers[0])
         if leader is not None:
             self.leader_controller.value = leader
@@ -229,3 +235,28 @@ class Panels:
         current = self.obstacle_choice.value
         self.obstacle_choice.options = options
         self.obstacle_choice.value = current if current in options else options[-1]
+
+    # ----------------------------------------------------------------------------- showing
+    def show_status(self, markdown: str) -> None:
+        self.status.content = markdown
+
+    def show_metrics(self, markdown: str) -> None:
+        self.metrics.content = markdown
+
+    def show_surface_note(self, text: str) -> None:
+        self.surface_note.content = text
+
+
+def status_text(frame: Frame, *, paused: bool, achieved_rtf: float, speed: float, behind: bool) -> str:
+    """The panel's status line: time, achieved vs requested speed, arrival, stopped robots."""
+    if paused:
+        pace = "**paused**"
+    else:
+        pace = f"real time × {achieved_rtf:.2f} (asked × {speed:.1f})"
+        if behind:
+            pace += " — **falling behind**"
+    arrived = "leader arrived" if frame.arrived else f"leader d = {frame.distance_error[0]:.3f} m"
+    stopped = sum(f is not None for f in frame.controller_failures)
+    stopped_text = f" · **{stopped} robot(s) stopped**" if stopped else ""
+    mode = "cooperative" if frame.cooperative else "non-cooperative"
+    return f"t = {frame.time:.1f} s · {pace}  \n{mode} · {arrived} · d_s = {frame.d_s:.3f} m{stopped_text}"

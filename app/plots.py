@@ -17,8 +17,10 @@ import numpy as np
 import viser
 import viser.uplot
 
-from app.scene import robot_colour
-from khepera_lab.simulation import Frame
+from khepera_lab.frame import Frame
+from khepera_lab.tables import markdown_table
+
+from .look import robot_colour
 
 
 def _hex(colour: tuple[int, int, int]) -> str:
@@ -72,9 +74,9 @@ class RunningMetrics:
     steps: int = 0
 
     @classmethod
-    def start(cls, frame: Frame, control_period: float) -> RunningMetrics:
+    def start(cls, frame: Frame) -> RunningMetrics:
         n = frame.robot_count
-        return cls(frame.names, frame.roles, control_period, np.zeros(n), np.zeros(n))
+        return cls(frame.names, frame.roles, frame.control_period, np.zeros(n), np.zeros(n))
 
     def add(self, frame: Frame) -> None:
         d = np.asarray(frame.distance_error)
@@ -84,15 +86,16 @@ class RunningMetrics:
 
     def markdown(self, frame: Frame | None, max_rows: int = 12) -> str:
         """The table as Markdown: robot, role, controller, IAE, ISE, and the totals."""
-        lines = ["| robot | controller | IAE | ISE |", "|---|---|---:|---:|"]
+        rows: list[list] = []
         for i, name in enumerate(self.names[:max_rows]):
             controller = frame.controllers[i] if frame is not None and i < frame.robot_count else ""
-            lines.append(f"| {name} | {controller} | {self.iae[i]:.3f} | {self.ise[i]:.3f} |")
+            rows.append([name, controller, float(self.iae[i]), float(self.ise[i])])
         if len(self.names) > max_rows:
-            lines.append(f"| … {len(self.names) - max_rows} more | | | |")
-        lines.append(f"| **total** | | **{self.iae.sum():.3f}** | **{self.ise.sum():.3f}** |")
+            rows.append([f"… {len(self.names) - max_rows} more", "", None, None])
+        rows.append(["**total**", "", f"**{self.iae.sum():.3f}**", f"**{self.ise.sum():.3f}**"])
+        table = markdown_table(("robot", "controller", "IAE", "ISE"), rows, right_aligned=(2, 3))
         seconds = self.steps * self.control_period
-        return "\n".join(lines) + f"\n\nover {seconds:.1f} s simulated since the last reset"
+        return table + f"\n\nover {seconds:.1f} s simulated since the last reset"
 
 
 class LivePlots:
@@ -100,13 +103,13 @@ class LivePlots:
 
     def __init__(
         self,
-        server: viser.ViserServer,
+        gui: viser.GuiApi,
         *,
         capacity: int = 600,
         sample_period: float = 0.1,
         max_plotted: int = 6,
     ) -> None:
-        self.server = server
+        self.gui = gui
         self.capacity = capacity
         self.sample_period = sample_period
         self.max_plotted = max_plotted
@@ -154,7 +157,7 @@ class LivePlots:
             viser.uplot.Series(label=f"R {name}", stroke=c, width=2)
             for name, c in zip(names, colours, strict=True)
         ]
-        self._tabs = self.server.gui.add_tab_group(order=None)
+        self._tabs = self.gui.add_tab_group(order=None)
         specs = {
             "distance": ("Distance errors d (m)", distance_series, "Distance"),
             "wheels": ("Wheel speeds (m/s)", wheel_series, "Wheels"),
@@ -162,7 +165,7 @@ class LivePlots:
         }
         for key, (title, series, tab_label) in specs.items():
             with self._tabs.add_tab(tab_label):
-                self.handles[key] = self.server.gui.add_uplot(
+                self.handles[key] = self.gui.add_uplot(
                     data=tuple([empty] * (len(series) + 1)),
                     series=(x_series, *series),
                     title=title,

@@ -52,9 +52,9 @@ class SurfaceView:
     """Both wheel surfaces of one controller, and one robot's (e, d) path on them."""
 
     def __init__(
-        self, server: viser.ViserServer, *, d_max: float = 1.0, resolution: tuple[int, int] = (49, 33)
-    ):
-        self.scene = server.scene
+        self, scene: viser.SceneApi, *, d_max: float = 1.0, resolution: tuple[int, int] = (49, 33)
+    ) -> None:
+        self.scene = scene
         self.d_max = d_max
         self.resolution = resolution
         self.surface: ControlSurface | None = None

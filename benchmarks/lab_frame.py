@@ -99,21 +99,23 @@ def frame_cost(robots: int, frames: int = 300) -> None:
     lab = Lab(crowd(robots), port=free_port(), speed=1.0)
     clients = start_clients(lab, 1)
     try:
-        frame = lab.simulation.step()
-        lab._on_new_scenario(frame)
+        # The runner's thread is not started: this loop plays its part, frame by frame.
+        simulation = lab.runner.simulation
+        frame = simulation.step()
+        lab.on_frame(frame)
         step_ms, lab_ms, slow_ms = [], [], []
         for k in range(frames):
             t0 = time.perf_counter()
-            frame = lab.simulation.step()
+            frame = simulation.step()
             t1 = time.perf_counter()
-            lab._after_step(frame)
-            lab._render(frame, slow_parts=False)
+            lab.on_frame(frame)
+            lab.on_render(frame, slow_parts=False)
             t2 = time.perf_counter()
             step_ms.append((t1 - t0) * 1e3)
             lab_ms.append((t2 - t1) * 1e3)
             if k % 10 == 0:
                 t3 = time.perf_counter()
-                lab._render(frame, slow_parts=True)
+                lab.on_render(frame, slow_parts=True)
                 slow_ms.append((time.perf_counter() - t3) * 1e3)
             time.sleep(0.002)  # let the event loop send
         segments = lab.scene.trails.segment_count if lab.scene.trails else 0

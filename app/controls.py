@@ -1,0 +1,59 @@
+"""The seam between the panels and the lab: what a control can ask for, and what the viewer wants shown.
+
+:class:`Panels` builds the GUI and calls a :class:`LabControls` (the :class:`~app.server.Lab` implements
+it); it never reaches into the lab, the server or the simulation. :class:`ViewState` holds the viewer's
+display choices, written by GUI callbacks and read by the render step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import viser
+
+Client = viser.ClientHandle | None
+"""The browser a request comes from (None: the server itself); errors are shown to it."""
+
+
+class LabControls(Protocol):
+    """Everything the panels can ask of a running lab; each call only queues a command or sets a flag."""
+
+    def play(self) -> None: ...
+
+    def pause(self) -> None: ...
+
+    def request_step(self) -> None: ...
+
+    def reset(self) -> None: ...
+
+    def set_speed(self, speed: float) -> None: ...
+
+    def load_scenario(self, name: str, client: Client = None) -> None: ...
+
+    def set_cooperative(self, cooperative: bool, client: Client = None) -> None: ...
+
+    def set_avoidance(self, enabled: bool, client: Client = None) -> None: ...
+
+    def set_controller(self, role: str, label: str, client: Client = None) -> None: ...
+
+    def set_formation(self, shape: str, spacing: float, client: Client = None) -> None: ...
+
+    def add_obstacle(self, kind: str, client: Client = None) -> None: ...
+
+    def remove_obstacle(self, name: str, client: Client = None) -> None: ...
+
+
+@dataclass
+class ViewState:
+    """What the viewer wants shown. Plain attributes, each written whole by one GUI callback."""
+
+    trails: bool = True
+    slots: bool = True
+    ir_rays: bool = False
+    surface: bool = True
+    surface_robot: str | None = None
+    """The robot whose control surface and (e, d) path are shown (None: the leader)."""
+    click_places_target: bool = True
+    trail_clears: int = 0
+    """Bumped by "Clear trails"; the render step clears when it sees a new value."""
