@@ -1,9 +1,10 @@
-# Two entry points: `make serve` (install the lab, run it) and `make test` (install everything, run the suite).
+# Entry points: `make serve` (install the lab, run it), `make test-all` (install everything, run the whole
+# suite, as CI does) and `make test` (the same without the tests marked slow: a developer's quick run).
 PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: serve test lint bench clean
+.PHONY: serve test test-all lint bench clean
 
 $(VENV)/.base: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +20,10 @@ serve: $(VENV)/.base
 	$(BIN)/khepera-lab serve $(ARGS)
 
 test: $(VENV)/.dev
+	$(BIN)/ruff check .
+	$(BIN)/pytest -m "not slow" $(PYTEST_ARGS)
+
+test-all: $(VENV)/.dev
 	bash scripts/ensure-chromium.sh
 	$(BIN)/ruff check .
 	$(BIN)/pytest $(PYTEST_ARGS)

@@ -1,12 +1,18 @@
-"""Small builders shared by the core tests (real scenarios, real worlds; nothing mocked)."""
+"""Small helpers shared by the tests (real scenarios, real worlds, real servers; nothing mocked)."""
 
 from __future__ import annotations
 
+import socket
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from khepera_lab.scenario import Scenario
 
 DATA = Path(__file__).parent / "data"
+ROOT = Path(__file__).resolve().parents[1]
+T = TypeVar("T")
 
 
 def scenario(**fields) -> Scenario:
@@ -19,3 +25,22 @@ def scenario(**fields) -> Scenario:
     }
     data.update(fields)
     return Scenario.model_validate(data)
+
+
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def wait_for(condition: Callable[[], T], timeout: float = 15.0, what: str = "condition") -> T:
+    """Poll ``condition`` until it returns something truthy (returned), or fail after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)

@@ -100,7 +100,7 @@ def test_checkpoint_loads_as_the_labs_ddpg_controller(tiny_run: tuple[Path, dict
         }
     )
     result = run_scenario(scenario)
-    assert result.frames[-1].controllers == ("ddpg",) and result.frames[-1].faults == (None,)
+    assert result.frames[-1].controllers == ("ddpg",) and result.frames[-1].controller_failures == (None,)
 
 
 def _spec(inputs: int = 2) -> ActorSpec:
@@ -165,7 +165,8 @@ def test_shipped_policies_drive_the_lab_by_default() -> None:
         load_scenario("formation"), controller_set="ddpg", cooperative=True, duration=2.0
     )
     frames = run_scenario(scenario).frames
-    assert frames[-1].controllers == ("ddpg", "ddpg", "ddpg") and frames[-1].faults == (None, None, None)
+    assert frames[-1].controllers == ("ddpg", "ddpg", "ddpg")
+    assert frames[-1].controller_failures == (None, None, None)
     assert np.abs(frames[-1].wheel_speeds).max() > 0.0
 
 

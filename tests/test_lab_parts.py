@@ -8,29 +8,24 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import viser
 
-from app.cli import lan_addresses
+from app.cli import lan_addresses, usable_addresses
+from app.look import khepera_meshes, yaw_from_quaternion, yaw_quaternions
 from app.plots import RingHistory, RunningMetrics
-from app.scene import TrailChunks, khepera_meshes, yaw_from_quaternion, yaw_quaternions
 from app.surface_view import SurfaceView, bilinear
+from app.trails import TrailChunks
 from khepera_lab.cli import build_parser
 from khepera_lab.metrics import compute_metrics
 from khepera_lab.robot import KheperaIV
 from khepera_lab.scenario import VillelaControllerConfig, load_scenario
 from khepera_lab.simulation import Simulation
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
+from .helpers import ROOT as REPO
+from .helpers import free_port
 
 
 @pytest.fixture(scope="module")
@@ -69,10 +64,10 @@ def test_running_metrics_match_compute_metrics() -> None:
     scenario = load_scenario("formation")
     simulation = Simulation(scenario)
     frames = simulation.run(200)
-    running = RunningMetrics.start(frames[0], scenario.control_period)
+    running = RunningMetrics.start(frames[0])
     for frame in frames:
         running.add(frame)
-    reference = compute_metrics(frames, scenario.control_period, scenario.target_tolerance)
+    reference = compute_metrics(frames)
     assert running.iae == pytest.approx([r.iae for r in reference.robots], rel=1e-12)
     assert running.ise == pytest.approx([r.ise for r in reference.robots], rel=1e-12)
     table = running.markdown(frames[-1])
@@ -101,7 +96,7 @@ def test_robot_meshes_have_the_khepera_geometry() -> None:
 
 def test_control_surface_view_samples_the_controller(server: viser.ViserServer) -> None:
     scenario = load_scenario("single")
-    view = SurfaceView(server, resolution=(25, 11))
+    view = SurfaceView(server.scene, resolution=(25, 11))
     view.show(VillelaControllerConfig(), scenario.robot, scenario.arena, "test")
     surface = view.surface
     assert surface is not None and surface.v_left.shape == (11, 25)
@@ -129,7 +124,12 @@ def test_serve_defaults_to_this_machine_only() -> None:
         "formation",
     )
     assert build_parser().parse_args(["serve", "obstacles", "--classroom"]).classroom is True
-    assert all(not a.startswith("127.") for a in lan_addresses())
+
+
+def test_students_are_shown_only_addresses_they_can_open() -> None:
+    candidates = ["127.0.0.1", "10.1.2.3", "10.1.2.3", "169.254.9.9", "::1", "0.0.0.0", "junk", "192.168.0.7"]
+    assert usable_addresses(candidates) == ["10.1.2.3", "192.168.0.7"]
+    assert usable_addresses(lan_addresses()) == lan_addresses()
 
 
 def test_serve_prints_the_port_it_really_bound_and_stops_on_ctrl_c() -> None:

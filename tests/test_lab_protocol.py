@@ -9,111 +9,17 @@ rejected commands and faulted controllers, and that a second client sees a first
 from __future__ import annotations
 
 import math
-import socket
-import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
-import msgspec
 import numpy as np
 import pytest
-import viser
-import zstandard
 from viser import _messages
-from websockets.sync.client import connect
 
 from app.server import Lab
-from khepera_lab.controllers import register_controller
-from khepera_lab.simulation import SetController
+from khepera_lab.commands import SetController
 
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
-def wait_for(condition: Callable[[], object], timeout: float = 10.0, what: str = "condition") -> object:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-class WireClient:
-    """A minimal viser client: sends client→server messages, decodes and keeps server→client ones."""
-
-    def __init__(self, port: int) -> None:
-        self.socket = connect(
-            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
-        )
-        self.received: list[dict] = []
-        self._lock = threading.Lock()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-        # viser counts a client as connected once it reports its camera, as a browser does on load.
-        self.send(
-            _messages.ViewerCameraMessage(
-                wxyz=(1.0, 0.0, 0.0, 0.0),
-                position=(0.0, -3.0, 3.0),
-                fov=1.0,
-                near=0.01,
-                far=100.0,
-                image_height=720,
-                image_width=1280,
-                look_at=(0.0, 0.0, 0.0),
-                up_direction=(0.0, 0.0, 1.0),
-            )
-        )
-
-    def _read(self) -> None:
-        decompressor = zstandard.ZstdDecompressor()
-        try:
-            for raw in self.socket:
-                assert isinstance(raw, bytes)
-                size = int.from_bytes(raw[:8], "little")
-                compressed = int.from_bytes(raw[8:16], "little")
-                payload = decompressor.decompress(raw[16 : 16 + compressed], max_output_size=size)
-                batch = msgspec.msgpack.decode(payload)
-                with self._lock:
-                    self.received.extend(batch["messages"])
-        except Exception:
-            return  # closed
-
-    def send(self, message: _messages.Message) -> None:
-        self.socket.send(msgspec.msgpack.encode(message.as_serializable_dict()))
-
-    def messages(self, type_name: str) -> list[dict]:
-        with self._lock:
-            return [m for m in self.received if m.get("type") == type_name]
-
-    def notifications(self) -> list[str]:
-        return [
-            f"{m['props']['title']}: {m['props']['body']}" for m in self.messages("NotificationShowMessage")
-        ]
-
-    def close(self) -> None:
-        self.socket.close()
-
-
-def drag(client: WireClient, name: str, positions: list[tuple[float, float]], end: bool = True) -> None:
-    """A gizmo drag as the browser sends it: start, one update per position, end."""
-    client.send(_messages.TransformControlsDragStartMessage(name=name))
-    for x, y in positions:
-        client.send(
-            _messages.TransformControlsUpdateMessage(
-                name=name, wxyz=(1.0, 0.0, 0.0, 0.0), position=(x, y, 0.0)
-            )
-        )
-    if end:
-        client.send(_messages.TransformControlsDragEndMessage(name=name))
-
-
-def gui_set(client: WireClient, handle: viser.GuiInputHandle, value: object) -> None:
-    client.send(_messages.GuiUpdateMessage(uuid=handle._impl.uuid, updates={"value": value}))
+from .helpers import free_port, wait_for
+from .wire import WireClient, drag, gui_set
 
 
 @pytest.fixture
@@ -132,16 +38,16 @@ def client(lab: Lab) -> Iterator[WireClient]:
 
 def test_dragging_the_target_moves_the_leaders_goal(lab: Lab, client: WireClient) -> None:
     drag(client, "/target", [(0.2, 0.3), (0.6, 0.7), (1.0, 0.8)])
-    wait_for(lambda: lab.latest.target == (1.0, 0.8), what="the new target in a frame")
+    wait_for(lambda: lab.latest.goal == (1.0, 0.8), what="the new target in a frame")
     # The leader's own goal (row 0 of targets) is the target; the followers' slots follow the leader.
-    assert tuple(lab.latest.targets[0]) == (1.0, 0.8)
+    assert tuple(lab.latest.target_points[0]) == (1.0, 0.8)
     assert lab.active_drags() == frozenset()
 
 
 def test_a_drag_beyond_the_walls_is_clamped_into_the_arena(lab: Lab, client: WireClient) -> None:
     drag(client, "/target", [(7.5, -9.0)])
     half_w, half_h = lab.scenario.arena.width / 2, lab.scenario.arena.height / 2
-    wait_for(lambda: lab.latest.target == (half_w, -half_h), what="the clamped target")
+    wait_for(lambda: lab.latest.goal == (half_w, -half_h), what="the clamped target")
     # The lab keeps stepping.
     t = lab.latest.time
     wait_for(lambda: lab.latest.time > t + 0.2, what="time to advance")
@@ -155,7 +61,7 @@ def test_dragging_an_obstacle_moves_it_in_the_world(lab: Lab, client: WireClient
         return (spec.x, spec.y) == (0.5, 1.0)
 
     wait_for(moved, what="the obstacle to move")
-    assert lab.simulation.world.obstacles  # still there, and the world still steps
+    assert len(lab.latest.obstacles) == 2  # both still there, and the world still steps
     t = lab.latest.time
     wait_for(lambda: lab.latest.time > t + 0.2, what="time to advance")
 
@@ -170,7 +76,7 @@ def test_a_browser_closing_mid_drag_breaks_nothing(lab: Lab) -> None:
     second = WireClient(lab.port)
     try:
         drag(second, "/target", [(-0.4, 0.4)])
-        wait_for(lambda: lab.latest.target == (-0.4, 0.4), what="a new drag from another browser")
+        wait_for(lambda: lab.latest.goal == (-0.4, 0.4), what="a new drag from another browser")
         assert lab.error is None
     finally:
         second.close()
@@ -183,13 +89,14 @@ def test_gui_toggles_and_run_controls_take_effect(lab: Lab, client: WireClient) 
     gui_set(client, panels.cooperative, True)
     wait_for(lambda: lab.latest.cooperative is True, what="cooperative on")
     gui_set(client, panels.avoidance, False)
-    wait_for(lambda: lab.latest.avoidance is False, what="Braitenberg off")
+    wait_for(lambda: lab.latest.avoidance_enabled is False, what="Braitenberg off")
 
     gui_set(client, panels.run_buttons, "Pause")
     wait_for(lambda: lab.paused, what="pause")
-    time.sleep(0.3)
     paused_at = lab.latest.time
-    time.sleep(0.4)
+    # The paused lab keeps redrawing (2 Hz) without stepping: two redraws later time has not moved.
+    rendered = lab.frames_rendered
+    wait_for(lambda: lab.frames_rendered >= rendered + 2, what="two paused redraws")
     assert lab.latest.time == paused_at
     gui_set(client, panels.run_buttons, "Step")
     wait_for(lambda: lab.latest.time == pytest.approx(paused_at + 0.05), what="one step")
@@ -201,20 +108,31 @@ def test_gui_toggles_and_run_controls_take_effect(lab: Lab, client: WireClient) 
 
 
 def test_switching_the_follower_controller(lab: Lab, client: WireClient) -> None:
-    """DDPG is taken when the policy loads, or refused with a notification in the browser."""
+    """The shipped DDPG policy takes over both followers, and Villela (the scenario's tuning) comes back."""
     gui_set(client, lab.panels.follower_controller, "DDPG")
-
-    def settled() -> bool:
-        took = lab.latest.controllers[1].lower().startswith("ddpg")
-        refused = any("Controller not changed" in n for n in client.notifications())
-        return took or refused
-
-    wait_for(settled, what="DDPG to run or to be refused")
-    if not lab.latest.controllers[1].lower().startswith("ddpg"):
-        # Refused: the dropdown goes back to what the robot really runs, in every browser.
-        wait_for(lambda: lab.panels.follower_controller.value == "Villela", what="the dropdown to revert")
+    wait_for(lambda: lab.latest.controllers[1:] == ("ddpg", "ddpg"), what="DDPG on both followers")
+    assert lab.latest.controllers[0] == "villela"
+    assert not any("Controller not changed" in n for n in client.notifications())
     gui_set(client, lab.panels.follower_controller, "Villela")
-    wait_for(lambda: lab.latest.controllers[1] == "villela", what="Villela back")
+    wait_for(lambda: lab.latest.controllers[1:] == ("villela", "villela"), what="Villela back")
+    assert lab.latest.controller_configs[1] == lab.scenario.controllers.follower
+
+
+def test_a_controller_that_cannot_load_is_refused_and_the_dropdown_reverts(
+    lab: Lab, client: WireClient, registered_controller
+) -> None:
+    def refuse(config, robot):
+        raise ValueError("no policy for this test")
+
+    registered_controller("unloadable_test", refuse)
+    lab.panels.follower_controller.value = "DDPG"  # as a browser's pick would leave it
+    lab.submit(SetController("followers", _Config("unloadable_test")))  # type: ignore[arg-type]
+    wait_for(
+        lambda: any("Controller not changed: no policy for this test" in n for n in client.notifications()),
+        what="the refusal in the browser",
+    )
+    assert lab.latest.controllers[1:] == ("villela", "villela")
+    assert lab.panels.follower_controller.value == "Villela"
 
 
 class _Exploding:
@@ -245,32 +163,30 @@ class _NaN:
         pass
 
 
-register_controller("exploding_test")(lambda config, robot: _Exploding())
-register_controller("nan_test")(lambda config, robot: _NaN())
-
-
 class _Config:
     def __init__(self, type_name: str) -> None:
         self.type = type_name
 
 
-def test_a_controller_error_or_nan_stops_only_that_robot_and_notifies(lab: Lab, client: WireClient) -> None:
+def test_a_controller_error_or_nan_stops_only_that_robot_and_notifies(
+    lab: Lab, client: WireClient, registered_controller
+) -> None:
+    registered_controller("exploding_test", lambda config, robot: _Exploding())
+    registered_controller("nan_test", lambda config, robot: _NaN())
     lab.submit(SetController("follower_1", _Config("exploding_test")))  # type: ignore[arg-type]
     lab.submit(SetController("follower_2", _Config("nan_test")))  # type: ignore[arg-type]
-    wait_for(
-        lambda: lab.latest.faults[1] is not None and lab.latest.faults[2] is not None, what="both faults"
-    )
+    wait_for(lambda: None not in lab.latest.controller_failures[1:], what="both followers stopped")
     wait_for(
         lambda: len([n for n in client.notifications() if "Robot stopped" in n]) >= 2, what="notifications"
     )
     stopped = lab.latest.poses[1:].copy()
     leader_before = lab.latest.poses[0].copy()
-    time.sleep(0.6)
-    frame = lab.latest
+    t = lab.latest.time
+    frame = wait_for(lambda: lab.latest if lab.latest.time > t + 1.0 else None, what="a second to pass")
     assert np.allclose(frame.wheel_speeds[1:], 0.0)
     assert np.allclose(frame.poses[1:, :2], stopped[:, :2], atol=1e-3)
     assert np.linalg.norm(frame.poses[0, :2] - leader_before[:2]) > 1e-3 or frame.arrived
-    assert "boom" in frame.faults[1] and "non-finite" in frame.faults[2]
+    assert "boom" in frame.controller_failures[1] and "non-finite" in frame.controller_failures[2]
 
 
 def test_a_second_browser_sees_the_first_ones_change(lab: Lab, client: WireClient) -> None:
@@ -307,7 +223,7 @@ def test_scene_click_on_the_floor_places_the_target(lab: Lab, client: WireClient
             modifier=None,
         )
     )
-    wait_for(lambda: lab.latest.target == pytest.approx((0.7, -0.2)), what="the clicked target")
+    wait_for(lambda: lab.latest.goal == pytest.approx((0.7, -0.2)), what="the clicked target")
 
 
 def test_add_and_remove_obstacles_from_the_panel(lab: Lab, client: WireClient) -> None:

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from khepera_lab.commands import SetAvoidance, SetCooperative
 from khepera_lab.experiment import RunResult, run_scenario, with_overrides
-from khepera_lab.plotting import plot_trajectories, save_figure
 from khepera_lab.scenario import load_scenario
-from khepera_lab.simulation import SetAvoidance, SetCooperative, Simulation
+from khepera_lab.simulation import Simulation
 
 TOLERANCE = 0.05
 
@@ -40,7 +38,7 @@ def _slowest_cruise(result: RunResult) -> float:
 
 
 def test_non_cooperative_leader_does_not_wait_and_the_wedge_reforms_at_the_target(
-    formation_runs: dict[bool, RunResult], tmp_path: Path
+    formation_runs: dict[bool, RunResult],
 ) -> None:
     run = formation_runs[False]
     arrival = _arrival_index(run)
@@ -50,14 +48,10 @@ def test_non_cooperative_leader_does_not_wait_and_the_wedge_reforms_at_the_targe
     assert leader_speed == pytest.approx(0.05, abs=1e-3)  # and it drove at V_max from the start
     assert run.metrics.settle_time is not None and run.metrics.settle_time > arrived_frame.time + 5
     assert np.all(run.frames[-1].distance_error < TOLERANCE)  # re-formed at the target
-    save_figure(
-        plot_trajectories(run.scenario, run.frames, title="formation, non-cooperative"),
-        tmp_path / "formation_noncoop.png",
-    )
 
 
 def test_cooperative_leader_slows_down_for_the_followers(
-    formation_runs: dict[bool, RunResult], tmp_path: Path
+    formation_runs: dict[bool, RunResult],
 ) -> None:
     without, with_cooperation = formation_runs[False].metrics, formation_runs[True].metrics
     assert with_cooperation.d_s_max < 0.75 * without.d_s_max
@@ -67,16 +61,10 @@ def test_cooperative_leader_slows_down_for_the_followers(
     assert _slowest_cruise(formation_runs[True]) < 0.025  # it slows down (waits) for the followers
     assert _slowest_cruise(formation_runs[False]) > 0.049  # without cooperation it never does
     assert with_cooperation.collisions == 0 and without.collisions == 0
-    save_figure(
-        plot_trajectories(
-            formation_runs[True].scenario, formation_runs[True].frames, title="formation, cooperative"
-        ),
-        tmp_path / "formation_coop.png",
-    )
 
 
 def test_obstacles_every_follower_avoids_its_obstacle_and_the_formation_reforms(
-    obstacle_run: RunResult, tmp_path: Path
+    obstacle_run: RunResult,
 ) -> None:
     metrics = obstacle_run.metrics
     assert obstacle_run.scenario.formation.cooperative
@@ -88,10 +76,6 @@ def test_obstacles_every_follower_avoids_its_obstacle_and_the_formation_reforms(
     for follower in (1, 2):
         assert ir[:, follower].min() < sensing / 2  # each follower's IR saw its obstacle up close
     assert ir[:, 0].min() >= sensing  # the leader's lane is clear
-    save_figure(
-        plot_trajectories(obstacle_run.scenario, obstacle_run.frames, title="obstacles, cooperative"),
-        tmp_path / "obstacles.png",
-    )
 
 
 def test_obstacles_lie_on_the_followers_paths_without_avoidance() -> None:

@@ -16,6 +16,7 @@ from khepera_lab.report import run_report_experiments
 from khepera_lab.scenario import load_scenario, save_scenario
 
 DURATION = 8.0
+pytestmark = pytest.mark.slow  # the whole report, with figures: about 20 s
 
 
 @pytest.fixture(scope="module")

@@ -97,3 +97,34 @@ def test_formation_rewards_include_d_s_only_when_cooperative() -> None:
             follower_reward(infos["follower_1"]["e"], v_df, RewardWeights())
         )
         assert not any(truncations.values())
+
+
+@pytest.mark.parametrize("env_id", ["KheperaGoToTarget-v0", "KheperaCooperativeLeader-v0"])
+def test_gymnasium_make_finds_the_environments_by_id(env_id: str) -> None:
+    import gymnasium
+
+    import khepera_lab  # noqa: F401  (registers the ids)
+
+    env = gymnasium.make(env_id, max_episode_steps=40)
+    _check(env.unwrapped)
+    observation, _ = env.reset(seed=0)
+    assert env.observation_space.contains(observation)
+    _, reward, *_ = env.step(env.action_space.sample())
+    assert np.isfinite(reward)
+    env.close()
+
+
+def test_the_rl_configs_import_without_torch() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "from khepera_lab.rl.config import DDPGConfig, TaskConfig, default_ddpg, default_task\n"
+        "assert default_ddpg('leader').critic_warmup_updates > 0\n"
+        "assert default_task('follower').role == 'follower' and TaskConfig().wheel_limit == 0.1\n"
+        "print(DDPGConfig().to_dict()['batch_size'])"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "256"

@@ -11,15 +11,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from khepera_lab.controllers import Observation
-from khepera_lab.recorder import COLUMNS, Recorder
-from khepera_lab.scenario import (
-    ConstantControllerConfig,
-    CylinderObstacle,
-    VillelaControllerConfig,
-    load_scenario,
-)
-from khepera_lab.simulation import (
+from khepera_lab.commands import (
     AddObstacle,
     CommandError,
     MoveObstacle,
@@ -30,8 +22,16 @@ from khepera_lab.simulation import (
     SetCooperative,
     SetFormation,
     SetTarget,
-    Simulation,
 )
+from khepera_lab.controllers import Observation
+from khepera_lab.recorder import COLUMNS, Recorder
+from khepera_lab.scenario import (
+    ConstantControllerConfig,
+    CylinderObstacle,
+    VillelaControllerConfig,
+    load_scenario,
+)
+from khepera_lab.simulation import Simulation
 
 from .helpers import scenario
 
@@ -53,9 +53,9 @@ def test_set_target_applies_on_the_next_step_not_before() -> None:
     sim = Simulation(scenario())
     sim.step()
     sim.submit(SetTarget(-1.0, 0.5))
-    assert sim.target == (1.0, 0.0)  # queued, not applied by the caller's thread
+    assert sim.goal == (1.0, 0.0)  # queued, not applied by the caller's thread
     frame = sim.step()
-    assert frame.target == (-1.0, 0.5)
+    assert frame.goal == (-1.0, 0.5)
     assert frame.distance_error[0] == pytest.approx(
         math.hypot(-1.0 - frame.poses[0, 0], 0.5 - frame.poses[0, 1]), abs=0.01
     )
@@ -77,8 +77,9 @@ def test_commands_that_fail_when_applied_become_events_and_change_nothing() -> N
     sim.submit(RemoveObstacle("also_missing"))
     sim.submit(SetController("nobody", VillelaControllerConfig()))
     frame = sim.step()
-    assert len(frame.events) == 3 and all(e.startswith("rejected") for e in frame.events)
-    assert "no_such_obstacle" in frame.events[0]
+    assert [e.kind for e in frame.events] == ["rejected"] * 3
+    assert [e.command for e in frame.events] == ["MoveObstacle", "RemoveObstacle", "SetController"]
+    assert "no_such_obstacle" in frame.events[0].message
     assert [o.name for o in frame.obstacles] == ["obstacle_1", "obstacle_2"]
 
 
@@ -110,14 +111,14 @@ def test_set_controller_swaps_one_robot_or_a_role_between_steps() -> None:
 def test_toggles_and_formation_changes_take_effect_next_step() -> None:
     sim = Simulation(load_scenario("formation"))
     frame = sim.step()
-    assert frame.cooperative is False and frame.avoidance is True
+    assert frame.cooperative is False and frame.avoidance_enabled is True
     sim.submit(SetCooperative(True))
     sim.submit(SetAvoidance(False))
     sim.submit(SetFormation(shape="line", spacing=0.3))
     frame = sim.step()
-    assert frame.cooperative is True and frame.avoidance is False
+    assert frame.cooperative is True and frame.avoidance_enabled is False
     leader = frame.poses[0]
-    slot = frame.targets[1]
+    slot = frame.target_points[1]
     assert math.hypot(slot[0] - leader[0], slot[1] - leader[1]) == pytest.approx(0.3)
 
 
@@ -128,7 +129,7 @@ def test_reset_restores_the_start_and_replays_the_same_trajectory() -> None:
     sim.step()
     sim.submit(Reset())
     replay = [sim.step().poses for _ in range(40)]
-    assert sim.target == (0.3, 0.0)
+    assert sim.goal == (0.3, 0.0)
     assert all(np.array_equal(a, b) for a, b in zip(first, replay, strict=True))
 
 
@@ -170,14 +171,15 @@ def test_a_failing_controller_stops_only_its_robot(failure: str) -> None:
     sim = Simulation(load_scenario("formation"))
     sim.install_controller(1, _Exploding(failure))
     frame = sim.step()
-    assert frame.faults[1] is not None and "follower_1" in frame.faults[1]
-    assert frame.events and frame.events[0] == frame.faults[1]
+    assert frame.controller_failures[1] is not None and "follower_1" in frame.controller_failures[1]
+    assert [(e.kind, e.robot) for e in frame.events] == [("robot_stopped", "follower_1")]
+    assert frame.events[0].message == frame.controller_failures[1]
     np.testing.assert_array_equal(frame.wheel_speeds[1], [0.0, 0.0])
     later = [sim.step() for _ in range(20)][-1]
     assert later.controllers[1] == "stopped"
     assert np.linalg.norm(later.poses[0, :2] - frame.poses[0, :2]) > 0.03  # the leader drives on
     sim.submit(SetController(1, VillelaControllerConfig()))
-    assert sim.step().faults[1] is None
+    assert sim.step().controller_failures[1] is None
 
 
 def test_the_recorder_is_bounded_and_writes_csv_and_parquet(tmp_path: Path) -> None:

@@ -86,7 +86,7 @@ def test_the_arena_walls_hold_at_the_hardware_limit() -> None:
 def test_an_obstacle_dropped_onto_a_robot_pushes_it_out_without_exploding() -> None:
     sim = Simulation(scenario(controllers={"leader": {"type": "constant", "v_left": 0.05, "v_right": 0.05}}))
     sim.step()
-    from khepera_lab.simulation import AddObstacle
+    from khepera_lab.commands import AddObstacle
 
     sim.submit(AddObstacle(BoxObstacle(name="dropped", x=0.03, y=0.01, width=0.3, height=0.2)))
     sim.submit(AddObstacle(CylinderObstacle(name="dropped_too", x=-0.05, y=0.0, radius=0.1)))

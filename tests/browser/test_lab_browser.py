@@ -1,12 +1,8 @@
-"""The lab in a real browser: headless Chromium on a real lab server, clicking what a teacher clicks.
-
-Each test saves a screenshot in its tmp_path (``pytest --basetemp DIR`` keeps them somewhere known).
-"""
+"""The lab in a real browser: headless Chromium on a real lab server, clicking what a teacher clicks."""
 
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -14,11 +10,10 @@ import pytest
 from PIL import Image
 
 from app.server import Lab
-from khepera_lab.controllers import register_controller
-from khepera_lab.simulation import SetController
+from khepera_lab.commands import SetController
 from tests.browser.conftest import LabPage, wait_for
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 
 def orange_pixels(path: Path) -> int:
@@ -40,49 +35,42 @@ def test_page_loads_with_scene_and_panels(lab_page: LabPage, tmp_path: Path) -> 
     # Let the robots drive a little so trails exist, then look at the picture.
     start = lab_page.lab.latest.time
     wait_for(lambda: lab_page.lab.latest.time > start + 3.0, what="the simulation to run")
-    time.sleep(1.0)
-    shot = lab_page.screenshot(tmp_path / "lab_loaded.png")
-    assert orange_pixels(shot) > 30, "the leader and its trail should be visible"
+    wait_for(
+        lambda: orange_pixels(lab_page.screenshot(tmp_path / "lab_loaded.png")) > 30,
+        what="the leader and its trail to be drawn",
+    )
     assert lab_page.errors == []
 
 
-def test_cooperative_toggle_takes_effect(lab_page: LabPage, lab: Lab, tmp_path: Path) -> None:
+def test_cooperative_toggle_takes_effect(lab_page: LabPage, lab: Lab) -> None:
     checkbox = lab_page.page.get_by_label("Cooperative")
     before = lab.latest.cooperative
     checkbox.click()
     wait_for(lambda: lab.latest.cooperative is (not before), what="cooperative to flip")
     checkbox.click()
     wait_for(lambda: lab.latest.cooperative is before, what="cooperative to flip back")
-    lab_page.screenshot(tmp_path / "cooperative.png")
     assert lab_page.errors == []
 
 
-def test_switching_a_controller_takes_effect(lab_page: LabPage, lab: Lab, tmp_path: Path) -> None:
+def test_switching_a_controller_takes_effect(lab_page: LabPage, lab: Lab) -> None:
     page = lab_page.page
     page.get_by_label("Followers").click()
     page.get_by_role("option", name="DDPG").click()
-    # DDPG runs when its policy loads; otherwise the browser says why and the dropdown reverts.
-    wait_for(
-        lambda: (
-            lab.latest.controllers[1].startswith("ddpg")
-            or page.get_by_text("Controller not changed").count() > 0
-        ),
-        what="DDPG to run or be refused",
-    )
-    lab_page.screenshot(tmp_path / "followers_ddpg.png")
+    wait_for(lambda: lab.latest.controllers[1:] == ("ddpg", "ddpg"), what="the shipped DDPG policy to run")
+    assert page.get_by_text("Controller not changed").count() == 0
     page.get_by_label("Followers").click()
     page.get_by_role("option", name="Villela").click()
     wait_for(lambda: lab.latest.controllers[1] == "villela", what="Villela back")
     assert lab_page.errors == []
 
 
-def test_play_pause_step_and_reset(lab_page: LabPage, lab: Lab, tmp_path: Path) -> None:
+def test_play_pause_step_and_reset(lab_page: LabPage, lab: Lab) -> None:
     page = lab_page.page
     page.get_by_role("button", name="Pause").click()
     wait_for(lambda: lab.paused, what="pause")
-    time.sleep(0.3)
     paused_at = lab.latest.time
-    time.sleep(0.5)
+    rendered = lab.frames_rendered
+    wait_for(lambda: lab.frames_rendered >= rendered + 2, what="two paused redraws")
     assert lab.latest.time == paused_at
     page.get_by_text("paused").first.wait_for()
     page.get_by_role("button", name="Step").click()
@@ -90,20 +78,20 @@ def test_play_pause_step_and_reset(lab_page: LabPage, lab: Lab, tmp_path: Path) 
     page.get_by_role("button", name="Reset").click()
     wait_for(lambda: lab.latest.time == 0.0, what="the reset")
     assert np.allclose(lab.latest.poses[0, :2], (-0.8, 0.0))
-    lab_page.screenshot(tmp_path / "reset.png")
     page.get_by_role("button", name="Play").click()
     wait_for(lambda: lab.latest.time > 0.5, what="play")
     assert lab_page.errors == []
 
 
-def test_dragging_the_target_turns_the_leader(lab_page: LabPage, lab: Lab, tmp_path: Path) -> None:
+def test_dragging_the_target_turns_the_leader(lab_page: LabPage, lab: Lab) -> None:
     """Grab the target gizmo's y arrow with the mouse and pull it to the leader's left."""
     page = lab_page.page
     resets = lab.resets
     page.get_by_role("button", name="Reset").click()
     wait_for(lambda: lab.resets > resets, what="a fresh run")
-    time.sleep(0.5)
-    tx, ty = lab.latest.target
+    rendered = lab.frames_rendered
+    wait_for(lambda: lab.frames_rendered > rendered + 5, what="the fresh run to be drawn")
+    tx, ty = lab.latest.goal
     arm = 0.3 * 0.75  # along the arrow of a gizmo of scale 0.3
     grab = lab_page.project((tx, ty + arm, 0.0))
     drop = lab_page.project((tx, ty + arm + 0.9, 0.0))
@@ -113,17 +101,16 @@ def test_dragging_the_target_turns_the_leader(lab_page: LabPage, lab: Lab, tmp_p
     for k in range(1, 11):
         page.mouse.move(grab[0] + (drop[0] - grab[0]) * k / 10, grab[1] + (drop[1] - grab[1]) * k / 10)
     page.mouse.up()
-    wait_for(lambda: lab.latest.target[1] > 0.5, what="the target to move to +y")
-    x, y = lab.latest.target
+    wait_for(lambda: lab.latest.goal[1] > 0.5, what="the target to move to +y")
+    x, y = lab.latest.goal
     assert abs(x - tx) < 0.2, "the drag follows the y arrow"
-    assert lab.latest.targets[0][1] == pytest.approx(y)
+    assert lab.latest.target_points[0][1] == pytest.approx(y)
     # The goal went to the leader's left (its heading was +x): it turns left, towards the new goal.
     assert math.atan2(y - leader_before[1], x - leader_before[0]) > 0.3
     wait_for(
         lambda: float(lab.latest.poses[0, 2]) > float(leader_before[2]) + 0.3, what="the leader to turn left"
     )
     wait_for(lambda: float(lab.latest.poses[0, 1]) > float(leader_before[1]) + 0.05, what="it to drive to +y")
-    lab_page.screenshot(tmp_path / "dragged_target.png")
     assert lab_page.errors == []
 
 
@@ -137,27 +124,24 @@ class _FailingController:
         pass
 
 
-register_controller("failing_browser_test")(lambda config, robot: _FailingController())
-
-
 class _Config:
     type = "failing_browser_test"
 
 
-def test_a_failing_controller_shows_a_notification(lab_page: LabPage, lab: Lab, tmp_path: Path) -> None:
+def test_a_failing_controller_shows_a_notification(
+    lab_page: LabPage, lab: Lab, registered_controller
+) -> None:
+    registered_controller("failing_browser_test", lambda config, robot: _FailingController())
     lab.submit(SetController("follower_2", _Config()))  # type: ignore[arg-type]
     lab_page.page.get_by_text("deliberate failure").first.wait_for(timeout=15_000)
-    assert lab.latest.faults[2] is not None and lab.latest.faults[1] is None
+    assert lab.latest.controller_failures[2] is not None and lab.latest.controller_failures[1] is None
     start = lab.latest.time
     wait_for(lambda: lab.latest.time > start + 0.5, what="the others to run on")
-    lab_page.screenshot(tmp_path / "fault.png")
     lab.submit(SetController("follower_2", lab.scenario.controllers.follower))
-    wait_for(lambda: lab.latest.faults[2] is None, what="the robot back")
+    wait_for(lambda: lab.latest.controller_failures[2] is None, what="the robot back")
 
 
-def test_two_browsers_see_the_same_change(
-    lab_page: LabPage, second_page: LabPage, lab: Lab, tmp_path: Path
-) -> None:
+def test_two_browsers_see_the_same_change(lab_page: LabPage, second_page: LabPage, lab: Lab) -> None:
     first, second = lab_page.page.get_by_label("Cooperative"), second_page.page.get_by_label("Cooperative")
     before = lab.latest.cooperative
     assert second.is_checked() == before
@@ -167,8 +151,6 @@ def test_two_browsers_see_the_same_change(
     # And the other way round, for the run controls' status line.
     second_page.page.get_by_role("button", name="Pause").click()
     lab_page.page.get_by_text("paused").first.wait_for(timeout=10_000)
-    second_page.screenshot(tmp_path / "second_browser.png")
-    lab_page.screenshot(tmp_path / "first_browser.png")
     second_page.page.get_by_role("button", name="Play").click()
     wait_for(lambda: not lab.paused, what="play")
     assert lab_page.errors == [] and second_page.errors == []

@@ -1,0 +1,88 @@
+"""A minimal viser client for tests: it speaks viser's websocket wire format, as a browser would.
+
+Used by the protocol, stress and classroom tests to drive a real lab without a browser, and to forge the
+messages a hostile client could send.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import msgspec
+import viser
+import zstandard
+from viser import _messages
+from websockets.sync.client import connect
+
+
+class WireClient:
+    """A minimal viser client: sends client→server messages, decodes and keeps server→client ones."""
+
+    def __init__(self, port: int) -> None:
+        self.socket = connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+        )
+        self.received: list[dict] = []
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        # viser counts a client as connected once it reports its camera, as a browser does on load.
+        self.send(
+            _messages.ViewerCameraMessage(
+                wxyz=(1.0, 0.0, 0.0, 0.0),
+                position=(0.0, -3.0, 3.0),
+                fov=1.0,
+                near=0.01,
+                far=100.0,
+                image_height=720,
+                image_width=1280,
+                look_at=(0.0, 0.0, 0.0),
+                up_direction=(0.0, 0.0, 1.0),
+            )
+        )
+
+    def _read(self) -> None:
+        decompressor = zstandard.ZstdDecompressor()
+        try:
+            for raw in self.socket:
+                assert isinstance(raw, bytes)
+                size = int.from_bytes(raw[:8], "little")
+                compressed = int.from_bytes(raw[8:16], "little")
+                payload = decompressor.decompress(raw[16 : 16 + compressed], max_output_size=size)
+                batch = msgspec.msgpack.decode(payload)
+                with self._lock:
+                    self.received.extend(batch["messages"])
+        except Exception:
+            return  # closed
+
+    def send(self, message: _messages.Message) -> None:
+        self.socket.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+
+    def messages(self, type_name: str) -> list[dict]:
+        with self._lock:
+            return [m for m in self.received if m.get("type") == type_name]
+
+    def notifications(self) -> list[str]:
+        return [
+            f"{m['props']['title']}: {m['props']['body']}" for m in self.messages("NotificationShowMessage")
+        ]
+
+    def close(self) -> None:
+        self.socket.close()
+
+
+def drag(client: WireClient, name: str, positions: list[tuple[float, float]], end: bool = True) -> None:
+    """A gizmo drag as the browser sends it: start, one update per position, end."""
+    client.send(_messages.TransformControlsDragStartMessage(name=name))
+    for x, y in positions:
+        client.send(
+            _messages.TransformControlsUpdateMessage(
+                name=name, wxyz=(1.0, 0.0, 0.0, 0.0), position=(x, y, 0.0)
+            )
+        )
+    if end:
+        client.send(_messages.TransformControlsDragEndMessage(name=name))
+
+
+def gui_set(client: WireClient, handle: viser.GuiInputHandle, value: object) -> None:
+    client.send(_messages.GuiUpdateMessage(uuid=handle._impl.uuid, updates={"value": value}))
