@@ -31,6 +31,11 @@ def _default(section: str, key: str):
     return calibration()[section][key]
 
 
+def _rim_acceleration() -> float:
+    """Webots' wheel motor acceleration (rad/s²) times the wheel radius: m/s² at the rim."""
+    return _default("wheels", "max_acceleration_rad_s2") * _default("wheels", "radius_m")
+
+
 class KheperaIV(BaseModel):
     """Geometry and limits of one Khepera IV, validated.
 
@@ -51,6 +56,15 @@ class KheperaIV(BaseModel):
     ir_mount_radius: float = Field(default_factory=lambda: _default("ir", "mount_radius_m"), gt=0)
     ir_range: float = Field(default_factory=lambda: _default("ir", "range_m"), gt=0, le=2.0)
     ir_max_reading: int = Field(default_factory=lambda: _default("ir", "max_reading"), gt=0)
+    limit_acceleration: bool = False
+    """Ramp each wheel towards its command at ``wheel_acceleration`` (off: wheels take a command at once,
+    the ideal the paper and the shipped policies assume)."""
+    wheel_acceleration: float = Field(
+        default_factory=lambda: _rim_acceleration(),
+        gt=0,
+        le=100.0,
+        description="the most a wheel's rim speed changes per second (m/s²); Webots' motor model by default",
+    )
 
     @field_validator("ir_angles_deg")
     @classmethod

@@ -121,6 +121,7 @@ class Simulation:
         self.position_sensor = PositionSensor(
             scenario.sensors.position_std, scenario.sensors.heading_std, int(seeds[1].generate_state(1)[0])
         )
+        self._applied_wheels: list[tuple[float, float]] = [(0.0, 0.0)] * len(self.names)
         self.step_index = 0
         self.time = 0.0
         self._previous_d: list[float] | None = None
@@ -279,6 +280,8 @@ class Simulation:
             if self.avoidance_enabled:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
             wheels.append(saturate_wheels(v_left, v_right, limit))
+        if scenario.robot.limit_acceleration:
+            wheels = self._ramp(wheels, scenario.robot.wheel_acceleration * scenario.control_period)
         if clock:
             control_done = clock()
 
@@ -327,6 +330,19 @@ class Simulation:
             profile.physics += physics_done - control_done
             profile.frame += clock() - physics_done
         return frame
+
+    def _ramp(self, wheels: list[tuple[float, float]], most: float) -> list[tuple[float, float]]:
+        """Each wheel moved from its last applied speed towards its command by at most ``most`` (m/s)."""
+        ramped = []
+        for (left, right), (last_left, last_right) in zip(wheels, self._applied_wheels, strict=True):
+            ramped.append(
+                (
+                    last_left + min(most, max(-most, left - last_left)),
+                    last_right + min(most, max(-most, right - last_right)),
+                )
+            )
+        self._applied_wheels = ramped
+        return ramped
 
     def _control(self, index: int, observation: Observation) -> tuple[float, float]:
         """The controller's wheel speeds; a controller that raises or returns non-finite stops its robot."""

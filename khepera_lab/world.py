@@ -10,6 +10,18 @@ How a robot is driven (measured on this machine, pymunk 7, see SPEC §2 and ``be
   pymunk's own velocity update land on the commanded velocity. The contact solver then corrects that
   velocity, so contacts stay faithful: no tunnelling, and an obstacle dropped onto a robot pushes it out
   without an explosion. Overwriting velocities every substep would discard that correction.
+* In contact a robot's wheels hold it (measured on the issue's contact cases): its heading follows the
+  commanded turn rate only (the body has an infinite moment of inertia, so a contact cannot spin it like
+  a puck); the force that drives it along its heading is capped at what its motors and tyres give
+  (:data:`DRIVE_TRACTION` · m · g), and across its heading its wheels hold with up to
+  :data:`HOLD_TRACTION` · m · g, more than any robot can push: a robot pushed side-on is not slid away.
+* Enough substeps that two robots closing at twice the wheel limit overlap by less than 1 cm
+  (:func:`substeps_for`); at the lab's 0.1 m/s that is the scenario's 5.
+* A contact counts as a new collision only after the two shapes were apart for
+  :data:`COLLISION_GAP` s, so one push that flickers is one collision.
+* The walls are thick boxes behind the arena's inner faces, so nothing is pushed through them; a robot
+  squeezed into a wall (an obstacle dropped onto it) is put back so that it overlaps the wall by at most
+  :data:`WALL_OVERLAP`.
 * ``collision_slop`` is set for metres (1 mm); pymunk's default of 0.1 is sized for pixels.
 
 IR rays, the nearby-shape check and the per-step body reads and writes go through
@@ -38,6 +50,25 @@ SLOP = 0.001
 # Heading look-ahead for force control: the velocity set before a substep is integrated into position
 # during the next one, whose mid-point heading lies 1.5 substeps of turning ahead.
 _FORCE_LOOKAHEAD = 1.5
+DRIVE_TRACTION = 0.5
+"""A touching robot pushes (or brakes) along its heading with at most DRIVE_TRACTION·m·g."""
+HOLD_TRACTION = 1.0
+"""A touching robot's wheels resist sideways motion with up to HOLD_TRACTION·m·g (rubber on the floor)."""
+GRAVITY = 9.81
+MAX_CLOSING_STEP = 0.008
+"""The most two robots may close in on each other within one substep (m)."""
+COLLISION_GAP = 0.5
+"""Seconds two shapes must be apart before touching again counts as a new collision."""
+WALL_BACKING = 0.5
+"""How far the walls' collision boxes reach behind the arena's inner faces (m)."""
+WALL_OVERLAP = 0.01
+"""The deepest a robot may be pressed into a wall (m) before it is put back."""
+
+
+def substeps_for(control_period: float, max_wheel_speed: float, requested: int) -> int:
+    """Physics substeps per control period: the requested number, or more if two robots at the wheel
+    limit would close in by more than :data:`MAX_CLOSING_STEP` within one substep."""
+    return max(requested, math.ceil(2.0 * max_wheel_speed * control_period / MAX_CLOSING_STEP))
 
 
 class WorldError(ValueError):
@@ -51,6 +82,7 @@ class _Robot:
     query_filter: object  # a cffi cpShapeFilter value that skips this robot's own shape
     v: float = 0.0
     omega: float = 0.0
+    slide: float = 0.0  # sideways drift (m) since the wheels last gripped, undone while they hold
 
 
 @dataclass
@@ -76,14 +108,18 @@ class World:
         self.robot = robot
         self.arena = arena
         self.control_period = control_period
-        self.substeps = substeps
-        self.substep_dt = control_period / substeps
+        self.substeps = substeps_for(control_period, robot.max_wheel_speed, substeps)
+        self.substep_dt = control_period / self.substeps
         self.space = pymunk.Space()
         self.space.collision_slop = SLOP
         self._robots: list[_Robot] = []
         self._shape_to_robot: dict[pymunk.Shape, int] = {}
         self._contacts: list[set[pymunk.Shape]] = []
+        self._last_apart: list[dict[pymunk.Shape, float]] = []
         self.collisions: list[int] = []
+        self.time = 0.0
+        self._drive_force = DRIVE_TRACTION * robot.mass * GRAVITY
+        self._hold_force = HOLD_TRACTION * robot.mass * GRAVITY
         self._obstacles: dict[str, _ObstacleEntry] = {}
         self._queries = _chipmunk.Queries(self.space)
         angles = robot.ir_angles_rad
@@ -97,13 +133,18 @@ class World:
 
     # ----------------------------------------------------------------- building
     def _add_walls(self) -> None:
+        """Four boxes whose inner faces are the arena's edges, reaching WALL_BACKING behind them."""
         half_w, half_h = self.arena.width / 2, self.arena.height / 2
-        t = self.arena.wall_thickness
-        r = t / 2
-        ox, oy = half_w + r, half_h + r
-        corners = [(-ox, -oy), (ox, -oy), (ox, oy), (-ox, oy)]
-        for a, b in zip(corners, corners[1:] + corners[:1], strict=True):
-            wall = pymunk.Segment(self.space.static_body, a, b, r)
+        depth = max(WALL_BACKING, self.arena.wall_thickness)
+        outer_w, outer_h = half_w + depth, half_h + depth
+        boxes = [
+            (-outer_w, half_h, outer_w, outer_h),  # north
+            (-outer_w, -outer_h, outer_w, -half_h),  # south
+            (half_w, -half_h, outer_w, half_h),  # east
+            (-outer_w, -half_h, -half_w, half_h),  # west
+        ]
+        for x0, y0, x1, y1 in boxes:
+            wall = pymunk.Poly(self.space.static_body, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
             wall.collision_type = COLLISION_WALL
             wall.friction = 0.5
             self.space.add(wall)
@@ -113,7 +154,8 @@ class World:
         _check_finite(x=x, y=y, theta=theta)
         self._check_inside(x, y, self.robot.body_radius, "robot")
         index = len(self._robots)
-        body = pymunk.Body(self.robot.mass, self.robot.moment)
+        # An infinite moment: contacts cannot turn the robot, only its wheels can (see the module docs).
+        body = pymunk.Body(self.robot.mass, math.inf)
         body.position = (x, y)
         body.angle = theta
         shape = pymunk.Circle(body, self.robot.body_radius)
@@ -126,6 +168,7 @@ class World:
         self._robots.append(_Robot(body, shape, query_filter))
         self._shape_to_robot[shape] = index
         self._contacts.append(set())
+        self._last_apart.append({})
         self.collisions.append(0)
         return index
 
@@ -165,6 +208,8 @@ class World:
         self.space.remove(entry.shape, entry.body)
         for contacts in self._contacts:
             contacts.discard(entry.shape)
+        for apart in self._last_apart:
+            apart.pop(entry.shape, None)
         del self._obstacles[name]
 
     def _obstacle(self, name: str) -> _ObstacleEntry:
@@ -214,11 +259,14 @@ class World:
         for index, other in self._robots_in(arbiter):
             if other not in self._contacts[index]:
                 self._contacts[index].add(other)
-                self.collisions[index] += 1
+                apart_since = self._last_apart[index].get(other)
+                if apart_since is None or self.time - apart_since > COLLISION_GAP:
+                    self.collisions[index] += 1
 
     def _on_separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
         for index, other in self._robots_in(arbiter):
             self._contacts[index].discard(other)
+            self._last_apart[index][other] = self.time
 
     def in_contact(self, index: int) -> bool:
         return bool(self._contacts[index])
@@ -237,22 +285,53 @@ class World:
                 chord = chord_velocity(_chipmunk.body_angle(robot.body), robot.v, robot.omega, period)
                 _chipmunk.set_body_velocity(robot.body, chord, robot.omega)
         dt = self.substep_dt
-        mass = self.robot.mass
-        moment = self.robot.moment
         contacts = self._contacts
         for _ in range(self.substeps):
             for index, robot in enumerate(self._robots):
-                if not contacts[index]:
-                    continue
-                body = robot.body
-                heading = body.angle + _FORCE_LOOKAHEAD * robot.omega * dt
-                vx, vy = body.velocity
-                body.force = (
-                    mass * (robot.v * math.cos(heading) - vx) / dt,
-                    mass * (robot.v * math.sin(heading) - vy) / dt,
-                )
-                body.torque = moment * (robot.omega - body.angular_velocity) / dt
+                if contacts[index]:
+                    self._drive_in_contact(robot, dt)
+                else:
+                    robot.slide = 0.0
             self.space.step(dt)
+            self.time += dt
+        self._keep_inside()
+
+    def _keep_inside(self) -> None:
+        """Put back any robot pressed more than WALL_OVERLAP into a wall (and stop it moving outwards)."""
+        limit_x = self.arena.width / 2 - self.robot.body_radius + WALL_OVERLAP
+        limit_y = self.arena.height / 2 - self.robot.body_radius + WALL_OVERLAP
+        for robot in self._robots:
+            x, y, _ = _chipmunk.body_pose(robot.body)
+            if abs(x) <= limit_x and abs(y) <= limit_y:
+                continue
+            vx, vy = robot.body.velocity
+            if abs(x) > limit_x:
+                x, vx = math.copysign(limit_x, x), 0.0
+            if abs(y) > limit_y:
+                y, vy = math.copysign(limit_y, y), 0.0
+            robot.body.position = (x, y)
+            robot.body.velocity = (vx, vy)
+            self.space.reindex_shapes_for_body(robot.body)
+
+    def _drive_in_contact(self, robot: _Robot, dt: float) -> None:
+        """The force that brings a touching robot's velocity to the commanded one, within what its wheels
+        can push (along its heading) and hold (across it); its turn rate is the commanded one."""
+        body = robot.body
+        heading = body.angle + _FORCE_LOOKAHEAD * robot.omega * dt
+        cos_h, sin_h = math.cos(heading), math.sin(heading)
+        vx, vy = body.velocity
+        mass, drive, hold = self.robot.mass, self._drive_force, self._hold_force
+        along = min(drive, max(-drive, mass * (robot.v - (vx * cos_h + vy * sin_h)) / dt))
+        # Across the heading (unit vector (sin h, -cos h)) the wheels grip like static friction: they
+        # undo the sideways drift since they last gripped, unless that needs more than they can hold.
+        sideways = vx * sin_h - vy * cos_h
+        robot.slide += sideways * dt
+        wanted = -mass * (sideways + robot.slide / dt) / dt
+        if abs(wanted) > hold:
+            robot.slide = 0.0  # sliding: the wheels grip again wherever this ends
+        across = min(hold, max(-hold, wanted))
+        body.force = (along * cos_h + across * sin_h, along * sin_h - across * cos_h)
+        body.angular_velocity = robot.omega
 
     def poses(self) -> np.ndarray:
         """True poses, N×3 (x, y, theta), theta unwrapped as pymunk integrates it."""
