@@ -4,16 +4,28 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from khepera_lab.robot import HARDWARE_MAX_WHEEL_SPEED
 from khepera_lab.scenario import ScenarioError, builtin_names, load_scenario, save_scenario
+from khepera_lab.validation import InputError, cli_float, cli_int, cli_path, one_line
+
+DURATION = cli_float("--duration", 0.0, 86_400.0, low_open=True)
+SEED = cli_int("--seed", 0, 2**63 - 1)
 
 
 class CliError(Exception):
     """A user error the CLI reports in one line, exiting with status 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line (``prog: error: ...``) and exit with status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {one_line(message)}\n")
+        raise SystemExit(2)
 
 
 def _scenario_argument(parser: argparse.ArgumentParser, default: str | None = None) -> None:
@@ -51,10 +63,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "as run), and prints the metrics table.",
     )
     _scenario_argument(parser)
-    parser.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
-    parser.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    parser.add_argument("--duration", type=DURATION, help="simulated seconds (default: the scenario's)")
+    parser.add_argument("--seed", type=SEED, help="random seed (default: the scenario's)")
     parser.add_argument(
-        "--out", type=Path, default=Path("runs/latest"), help="output folder (default: runs/latest)"
+        "--out",
+        type=cli_path("--out"),
+        default=Path("runs/latest"),
+        help="output folder (default: runs/latest)",
     )
     parser.add_argument(
         "--controllers", choices=["villela", "ddpg"], help="use this controller for every robot"
@@ -64,8 +79,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from khepera_lab.experiment import run_scenario, with_overrides
+    from khepera_lab.experiment import stream_scenario, with_overrides
     from khepera_lab.metrics import format_metrics
+    from khepera_lab.recorder import TrajectoryWriter
 
     scenario = with_overrides(
         load_scenario(args.scenario),
@@ -74,15 +90,13 @@ def _run(args: argparse.Namespace) -> int:
         duration=args.duration,
         seed=args.seed,
     )
-    result = run_scenario(scenario)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    recorder = result.recorder()
-    recorder.write_csv(out / "trajectory.csv")
-    recorder.write_parquet(out / "trajectory.parquet")
-    result.metrics.write_json(out / "metrics.json")
+    with TrajectoryWriter(out / "trajectory.csv", out / "trajectory.parquet") as writer:
+        metrics = stream_scenario(scenario, writer.write)
+    metrics.write_json(out / "metrics.json")
     save_scenario(scenario, out / "scenario.yaml")
-    print(format_metrics(result.metrics))
+    print(format_metrics(metrics))
     print(f"wrote {out}/trajectory.csv, trajectory.parquet, metrics.json, scenario.yaml")
     return 0
 
@@ -105,7 +119,7 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
         default="scenario",
         help="cooperation modes to run (default: the scenario's own)",
     )
-    parser.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    parser.add_argument("--duration", type=DURATION, help="simulated seconds (default: the scenario's)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of the table")
     parser.set_defaults(handler=_compare)
 
@@ -171,7 +185,9 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
         "cooperation when it has followers) and write figures like the paper's, Table 1 beside the "
         "paper's values, per-robot tables and an index.md. Seeded: the same command gives the same numbers.",
     )
-    parser.add_argument("--out", type=Path, default=Path("report"), help="output folder (default: report)")
+    parser.add_argument(
+        "--out", type=cli_path("--out"), default=Path("report"), help="output folder (default: report)"
+    )
     parser.add_argument(
         "--scenarios",
         default="formation,obstacles,single",
@@ -180,7 +196,9 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--format", default="png", help="comma-separated figure formats: png, svg, pdf (default: png)"
     )
-    parser.add_argument("--duration", type=float, help="simulated seconds per run (default: each scenario's)")
+    parser.add_argument(
+        "--duration", type=DURATION, help="simulated seconds per run (default: each scenario's)"
+    )
     parser.set_defaults(handler=_report)
 
 
@@ -210,6 +228,81 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------- evaluate
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "evaluate",
+        help="run the evaluation suite: random formation layouts under controller sets and modes",
+        description="Run a seeded family of random formation layouts (2-4 followers, wedge/line/column, "
+        "0-4 obstacles, some across the followers' lanes, slots near walls) under each controller set and "
+        "cooperation mode, and write DIR/runs.csv (one row per layout, set and mode), DIR/summary.json, "
+        "DIR/summary.md and DIR/evaluation.png. The same seed gives the same table.",
+    )
+    parser.add_argument(
+        "--layouts", type=cli_int("--layouts", 1, 10_000), default=50, help="how many layouts (default: 50)"
+    )
+    parser.add_argument("--seed", type=SEED, default=2025, help="the suite's seed (default: 2025)")
+    parser.add_argument(
+        "--sets", default="villela,ddpg", help="comma-separated controller sets (default: villela,ddpg)"
+    )
+    parser.add_argument(
+        "--set-file",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a YAML file with your own controller set (name, leader, follower); may be repeated",
+    )
+    parser.add_argument(
+        "--modes", choices=["on", "off", "both"], default="both", help="cooperation modes (default: both)"
+    )
+    parser.add_argument(
+        "--out",
+        type=cli_path("--out"),
+        default=Path("runs/evaluate"),
+        help="output folder (default: runs/evaluate)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=_evaluate)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from khepera_lab.controllers.sets import CONTROLLER_SETS, load_controller_set
+    from khepera_lab.evaluation import (
+        SUMMARY_HEADER,
+        SuiteConfig,
+        layout_jobs,
+        run_suite,
+        summarise,
+        summary_rows,
+        write_evaluation,
+    )
+    from khepera_lab.tables import markdown_table
+
+    if not 1 <= args.layouts <= 10_000:
+        raise CliError(f"--layouts must be between 1 and 10000, got {args.layouts}")
+    sets: list = [s.strip() for s in args.sets.split(",") if s.strip()]
+    unknown = [s for s in sets if s not in CONTROLLER_SETS]
+    if unknown:
+        raise CliError(f"unknown controller set(s) {unknown} (known: {', '.join(CONTROLLER_SETS)})")
+    sets += [load_controller_set(path) for path in args.set_file]
+    if not sets:
+        raise CliError("--sets and --set-file name no controller set")
+    names = [s if isinstance(s, str) else s.name for s in sets]
+    if len(set(names)) != len(names):
+        raise CliError(f"controller set names must be unique, got {names}")
+    modes = {"on": [True], "off": [False], "both": [False, True]}[args.modes]
+    config = SuiteConfig(seed=args.seed, layouts=args.layouts)
+    total = len(layout_jobs(config, sets, modes))
+    with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
+        runs = run_suite(config, sets, modes, on_run=lambda run: bar.update())
+    paths = write_evaluation(runs, config, args.out)
+    print(markdown_table(SUMMARY_HEADER, summary_rows(summarise(runs))))
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
 # ---------------------------------------------------------------------------------------- surface
 def _add_surface(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
@@ -223,21 +316,32 @@ def _add_surface(sub: argparse._SubParsersAction) -> None:
         metavar="CONTROLLER",
         help="villela, ddpg (the shipped policy), or a DDPG policy name or checkpoint path",
     )
-    parser.add_argument("--out", type=Path, required=True, help="output file, .png or .csv")
+    parser.add_argument("--out", type=cli_path("--out"), required=True, help="output file, .png or .csv")
     parser.add_argument(
-        "--wheel-limit", type=float, default=0.1, help="wheel speed saturation in m/s (default: 0.1)"
+        "--wheel-limit",
+        type=cli_float("--wheel-limit", 0.0, HARDWARE_MAX_WHEEL_SPEED, low_open=True),
+        default=0.1,
+        help="wheel speed saturation in m/s (default: 0.1)",
     )
     parser.add_argument(
-        "--d-max", type=float, default=1.0, help="largest distance of the grid in m (default: 1)"
+        "--d-max",
+        type=cli_float("--d-max", 0.0, 100.0, low_open=True),
+        default=1.0,
+        help="largest distance of the grid in m (default: 1)",
     )
     parser.add_argument(
         "--d-s",
-        type=float,
+        type=cli_float("--d-s", 0.0, 100.0),
         default=0.0,
         help="followers' summed error d_s for a cooperative leader; > 0 samples the cooperative policy",
     )
     parser.add_argument(
-        "--resolution", type=int, nargs=2, default=(61, 41), metavar=("N_E", "N_D"), help="grid points"
+        "--resolution",
+        type=cli_int("--resolution", 2, 401),
+        nargs=2,
+        default=(61, 41),
+        metavar=("N_E", "N_D"),
+        help="grid points along e and d (2-401 each)",
     )
     parser.set_defaults(handler=_surface)
 
@@ -249,10 +353,6 @@ def _surface(args: argparse.Namespace) -> int:
     suffix = args.out.suffix.lower()
     if suffix not in (".png", ".csv"):
         raise CliError(f"--out must end in .png or .csv, got {args.out}")
-    if not (args.d_max > 0 and math.isfinite(args.d_max)):
-        raise CliError(f"--d-max must be a positive distance, got {args.d_max}")
-    if not (args.d_s >= 0 and math.isfinite(args.d_s)):
-        raise CliError(f"--d-s must be a non-negative distance, got {args.d_s}")
     robot = KheperaIV(max_wheel_speed=args.wheel_limit)
     controller = controller_by_name(args.controller, robot, cooperative=args.d_s > 0)
     surface = control_surface(
@@ -294,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The whole ``khepera-lab`` command line."""
     from khepera_lab.rl.cli import add_rl_parsers
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="khepera-lab",
         description="Cooperative formation control of Khepera IV robots: a pymunk simulation, the Villela "
         "and DDPG controllers, and a browser lab (viser).",
@@ -304,6 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_compare(sub)
     _add_scenarios(sub)
     _add_report(sub)
+    _add_evaluate(sub)
     _serve_parser()(sub)
     add_rl_parsers(sub)
     _add_surface(sub)
@@ -315,11 +416,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.handler(args) or 0)
-    except (ScenarioError, CliError, ValueError, OSError) as error:
-        print(f"khepera-lab {args.command}: error: {error}", file=sys.stderr)
+    except (ScenarioError, CliError, InputError, ValueError, OSError) as error:
+        print(f"khepera-lab {args.command}: error: {one_line(str(error))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as error:  # a bug of ours: still one line, and a different status
+        print(
+            f"khepera-lab {args.command}: internal error: {type(error).__name__}: {one_line(str(error))}",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

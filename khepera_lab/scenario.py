@@ -18,6 +18,23 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from khepera_lab.robot import KheperaIV
+from khepera_lab.validation import (
+    MAX_OBSTACLES,
+    MAX_ROBOT_STEPS,
+    MAX_ROBOTS,
+    NAME_PATTERN,
+    InputError,
+    check_depth,
+    one_line,
+    read_text_file,
+    shown,
+)
+
+Name = Annotated[str, Field(pattern=NAME_PATTERN)]
+"""Names of scenarios, robots and obstacles: safe as parts of file and scene paths."""
+Coordinate = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+Angle = Annotated[float, Field(ge=-100.0, le=100.0, description="rad")]
+Weight = Annotated[float, Field(ge=-1e6, le=1e6)]
 
 
 class ScenarioError(ValueError):
@@ -27,7 +44,7 @@ class ScenarioError(ValueError):
 class _Model(BaseModel):
     """Scenario parts are immutable once validated: a running Simulation and every Frame can share them."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Arena(_Model):
@@ -43,20 +60,29 @@ class Arena(_Model):
 
 class BoxObstacle(_Model):
     kind: Literal["box"] = "box"
-    name: str = Field(min_length=1)
-    x: float
-    y: float
+    name: Name
+    x: Coordinate
+    y: Coordinate
     width: float = Field(gt=0.0, le=100.0)
     height: float = Field(gt=0.0, le=100.0)
-    angle: float = 0.0
+    angle: Angle = 0.0
+
+    @property
+    def reach(self) -> float:
+        """The radius of the circle around its centre that holds it (m)."""
+        return 0.5 * math.hypot(self.width, self.height)
 
 
 class CylinderObstacle(_Model):
     kind: Literal["cylinder"] = "cylinder"
-    name: str = Field(min_length=1)
-    x: float
-    y: float
+    name: Name
+    x: Coordinate
+    y: Coordinate
     radius: float = Field(gt=0.0, le=50.0)
+
+    @property
+    def reach(self) -> float:
+        return self.radius
 
 
 Obstacle = Annotated[BoxObstacle | CylinderObstacle, Field(discriminator="kind")]
@@ -66,8 +92,8 @@ class ConstantControllerConfig(_Model):
     """Fixed wheel speeds, for kinematics checks and teaching."""
 
     type: Literal["constant"] = "constant"
-    v_left: float = 0.0
-    v_right: float = 0.0
+    v_left: float = Field(0.0, ge=-10.0, le=10.0)
+    v_right: float = Field(0.0, ge=-10.0, le=10.0)
 
 
 class VillelaControllerConfig(_Model):
@@ -76,9 +102,11 @@ class VillelaControllerConfig(_Model):
     type: Literal["villela"] = "villela"
     v_max: float = Field(0.05, gt=0.0, le=1.0)
     omega_max: float = Field(math.pi / 4, gt=0.0, le=20.0)
-    k_r: float = Field(0.05, gt=0.0, description="docking radius (m)")
-    stop_radius: float = Field(0.02, ge=0.0)
-    k_f: float = Field(2.0, ge=0.0, description="cooperative gain on d_s (paper eq. 6), used by a leader")
+    k_r: float = Field(0.05, gt=0.0, le=10.0, description="docking radius (m)")
+    stop_radius: float = Field(0.02, ge=0.0, le=10.0)
+    k_f: float = Field(
+        2.0, ge=0.0, le=100.0, description="cooperative gain on d_s (paper eq. 6), used by a leader"
+    )
 
 
 class DDPGControllerConfig(_Model):
@@ -89,8 +117,8 @@ class DDPGControllerConfig(_Model):
     """
 
     type: Literal["ddpg"] = "ddpg"
-    policy: str = "follower"
-    cooperative_policy: str | None = "leader"
+    policy: str = Field("follower", min_length=1, max_length=300, pattern=r"^[^\x00-\x1f]+$")
+    cooperative_policy: str | None = Field("leader", min_length=1, max_length=300, pattern=r"^[^\x00-\x1f]+$")
 
 
 ControllerConfig = Annotated[
@@ -119,18 +147,22 @@ class BraitenbergConfig(_Model):
     hold_time: float = Field(0.0, ge=0.0, le=10.0, description="straight driving after a detection (s)")
     sensing_range: float = Field(0.2, gt=0.0, le=2.0, description="distance of zero closeness (m)")
     speed_scale: float = Field(0.05, gt=0.0, le=1.0, description="V_max the weights multiply (m/s)")
-    front_weights: tuple[float, float, float] = (5.0, 3.0, 2.0)
-    side_weight: float = 6.0
-    diagonal_weight: float = 4.0
-    min_side_distance: float = Field(0.0, ge=0.0)
+    front_weights: tuple[
+        Annotated[float, Field(ge=-100.0, le=100.0)],
+        Annotated[float, Field(ge=-100.0, le=100.0)],
+        Annotated[float, Field(ge=-100.0, le=100.0)],
+    ] = (5.0, 3.0, 2.0)
+    side_weight: float = Field(6.0, ge=-100.0, le=100.0)
+    diagonal_weight: float = Field(4.0, ge=-100.0, le=100.0)
+    min_side_distance: float = Field(0.0, ge=0.0, le=2.0)
 
 
 class RobotConfig(_Model):
-    name: str = Field(min_length=1)
+    name: Name
     role: Literal["leader", "follower"]
-    x: float
-    y: float
-    theta: float = 0.0
+    x: Coordinate
+    y: Coordinate
+    theta: Angle = 0.0
     controller: ControllerConfig | None = Field(
         None, description="overrides the role's controller for this robot"
     )
@@ -140,17 +172,32 @@ class Slot(_Model):
     """A follower's place relative to the leader's pose: distance rho (m) and bearing phi (rad)."""
 
     rho: float = Field(gt=0.0, le=50.0)
-    phi: float
+    phi: Angle
 
 
 FormationShape = Literal["wedge", "line", "column", "diamond", "circle"]
 
 
 class FormationConfig(_Model):
+    """The formation's shape, and how a cooperative leader hears about its followers.
+
+    With cooperation on, the leader is told d_s (paper eq. 7) over the followers it waits for: a
+    follower within ``slot_tolerance`` of its slot adds only what exceeds it, and one that has not come
+    ``wait_progress`` closer to its slot in the last ``wait_timeout`` seconds (it cannot: a slot behind
+    a wall, an obstacle in the way, a broken robot) is left out until it does, so the leader never waits
+    forever. ``wait_timeout: null`` and ``slot_tolerance: 0`` give eq. 7 exactly. The Frames' ``d_s``
+    is always eq. 7's; what the leader was told is ``d_s_seen``.
+    """
+
     shape: FormationShape | None = "wedge"
     spacing: float = Field(0.4, gt=0.0, le=20.0)
-    slots: tuple[Slot, ...] | None = None
+    slots: tuple[Slot, ...] | None = Field(None, max_length=MAX_ROBOTS)
     cooperative: bool = False
+    slot_tolerance: float = Field(0.0, ge=0.0, le=1.0, description="m of slot error the leader ignores")
+    wait_timeout: float | None = Field(
+        10.0, gt=0.0, le=600.0, description="s a follower may go without progress before it is not waited for"
+    )
+    wait_progress: float = Field(0.02, gt=0.0, le=1.0, description="m of progress that counts")
 
     @model_validator(mode="after")
     def _shape_or_slots(self) -> FormationConfig:
@@ -160,37 +207,39 @@ class FormationConfig(_Model):
 
 
 class Target(_Model):
-    x: float
-    y: float
+    x: Coordinate
+    y: Coordinate
 
 
 class SensorNoise(_Model):
-    ir_std: float = Field(0.0, ge=0.0, description="Gaussian noise on raw IR readings (0..1023 units)")
-    position_std: float = Field(0.0, ge=0.0, description="position sensor noise (m)")
-    heading_std: float = Field(0.0, ge=0.0, description="position sensor heading noise (rad)")
+    ir_std: float = Field(
+        0.0, ge=0.0, le=1023.0, description="Gaussian noise on raw IR readings (0..1023 units)"
+    )
+    position_std: float = Field(0.0, ge=0.0, le=1.0, description="position sensor noise (m)")
+    heading_std: float = Field(0.0, ge=0.0, le=math.pi, description="position sensor heading noise (rad)")
 
 
 class RewardWeights(_Model):
     """Reward weights of SPEC §5: R_f = -w_e e² - w_vd v_d;  R_l = -w_e e² - w_vd v_d - w_ds d_s²."""
 
-    follower_e: float = 10.0
-    follower_vd: float = 36.0
-    leader_e: float = 10.0
-    leader_vd: float = 12.0
-    leader_ds: float = 10.0
+    follower_e: Weight = 10.0
+    follower_vd: Weight = 36.0
+    leader_e: Weight = 10.0
+    leader_vd: Weight = 12.0
+    leader_ds: Weight = 10.0
 
 
 class Scenario(_Model):
     """One experiment, complete: load with :func:`load_scenario`, run with ``Simulation(scenario)``."""
 
-    name: str = Field(min_length=1)
-    description: str = ""
+    name: Name
+    description: str = Field("", max_length=4000)
     arena: Arena = Field(default_factory=Arena)
     robot: KheperaIV = Field(default_factory=KheperaIV)
-    robots: tuple[RobotConfig, ...] = Field(min_length=1)
+    robots: tuple[RobotConfig, ...] = Field(min_length=1, max_length=MAX_ROBOTS)
     formation: FormationConfig = Field(default_factory=FormationConfig)
     target: Target
-    obstacles: tuple[Obstacle, ...] = ()
+    obstacles: tuple[Obstacle, ...] = Field((), max_length=MAX_OBSTACLES)
     controllers: RoleControllers = Field(default_factory=RoleControllers)
     avoidance: BraitenbergConfig = Field(default_factory=BraitenbergConfig)
     sensors: SensorNoise = Field(default_factory=SensorNoise)
@@ -198,8 +247,10 @@ class Scenario(_Model):
     duration: float = Field(60.0, gt=0.0, le=86400.0, description="seconds of simulated time")
     control_period: float = Field(0.05, ge=0.001, le=1.0, description="Ts (s)")
     substeps: int = Field(5, ge=1, le=100, description="physics substeps per control period")
-    seed: int = Field(0, ge=0)
-    target_tolerance: float = Field(0.05, gt=0.0, description="leader distance that counts as arrived (m)")
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    target_tolerance: float = Field(
+        0.05, gt=0.0, le=10.0, description="leader distance that counts as arrived (m)"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
@@ -216,6 +267,19 @@ class Scenario(_Model):
                 raise ValueError(f"robot '{robot.name}' at ({robot.x}, {robot.y}) is outside the arena")
         if not self.arena.contains(self.target.x, self.target.y):
             raise ValueError(f"target ({self.target.x}, {self.target.y}) is outside the arena")
+        for obstacle in self.obstacles:
+            if not self.arena.contains(obstacle.x, obstacle.y):
+                raise ValueError(
+                    f"obstacle '{obstacle.name}' at ({obstacle.x}, {obstacle.y}) is outside the arena"
+                )
+            if 2 * obstacle.reach > min(self.arena.width, self.arena.height):
+                raise ValueError(f"obstacle '{obstacle.name}' is larger than the arena")
+        work = self.steps * len(self.robots) * max(1, self.substeps // 5)
+        if work > MAX_ROBOT_STEPS:
+            raise ValueError(
+                f"duration {self.duration:g} s with {len(self.robots)} robots asks for {work} robot-steps, "
+                f"more than {MAX_ROBOT_STEPS}"
+            )
         followers = len(self.robots) - 1
         if self.formation.slots is not None and len(self.formation.slots) != followers:
             raise ValueError(
@@ -254,15 +318,56 @@ def builtin_names() -> list[str]:
     return sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
-def _format_error(source: str, error: ValidationError) -> str:
+def format_validation_error(source: str, error: ValidationError, what: str = "scenario") -> str:
+    """A pydantic error as one line: ``source: invalid <what>: field.path: problem (got value); ...``.
+
+    At most three problems are listed; locations and values are cut short and kept on one line.
+    """
     problems = []
-    for item in error.errors():
-        location = ".".join(str(part) for part in item["loc"]) or "(top level)"
-        message = item["msg"].removeprefix("Value error, ")
+    items = error.errors()
+    for item in items[:3]:
+        parts = [part if isinstance(part, int) else one_line(str(part), 40) for part in item["loc"]]
+        location = ".".join(str(part) for part in parts) or "(top level)"
+        message = one_line(item["msg"].removeprefix("Value error, "), 200)
         given = item.get("input")
-        shown = "" if isinstance(given, dict | list) or given is None else f" (got {given!r})"
-        problems.append(f"{location}: {message}{shown}")
-    return f"{source}: invalid scenario: " + "; ".join(problems)
+        value = "" if isinstance(given, dict | list | tuple) or given is None else f" (got {shown(given)})"
+        problems.append(f"{location}: {message}{value}")
+    if len(items) > 3:
+        problems.append(f"and {len(items) - 3} more")
+    return f"{one_line(source, 200)}: invalid {what}: " + "; ".join(problems)
+
+
+class _PlainLoader(yaml.SafeLoader):
+    """PyYAML's safe loader without aliases: an alias can make a small file explode in memory."""
+
+    def compose_node(self, parent, index):  # type: ignore[no-untyped-def]
+        if self.check_event(yaml.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise yaml.YAMLError(f"aliases (*name) are not allowed, at line {mark.line + 1}")
+        return super().compose_node(parent, index)
+
+
+def parse_document(text: str, source: str, *, json_syntax: bool = False) -> object:
+    """YAML (or JSON) text as plain data; any syntax problem, alias, bomb or deep nesting in one line."""
+    try:
+        data = json.loads(text) if json_syntax else yaml.load(text, Loader=_PlainLoader)
+    except json.JSONDecodeError as error:
+        where = f"line {error.lineno}, column {error.colno}"
+        raise ScenarioError(f"{source}: not valid JSON at {where}: {error.msg}") from None
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise ScenarioError(f"{source}: not valid YAML{where}: {one_line(problem, 200)}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: nested too deeply") from None
+    except (ValueError, OverflowError) as error:  # e.g. an integer of thousands of digits
+        raise ScenarioError(f"{source}: a value cannot be read: {one_line(str(error), 120)}") from None
+    try:
+        check_depth(data, source)
+    except InputError as error:
+        raise ScenarioError(str(error)) from None
+    return data
 
 
 def scenario_from_dict(data: object, source: str = "scenario") -> Scenario:
@@ -270,9 +375,12 @@ def scenario_from_dict(data: object, source: str = "scenario") -> Scenario:
     if not isinstance(data, dict):
         raise ScenarioError(f"{source}: a scenario must be a mapping of fields, got {type(data).__name__}")
     try:
+        check_depth(data, source)
         return Scenario.model_validate(data)
     except ValidationError as error:
-        raise ScenarioError(_format_error(source, error)) from None
+        raise ScenarioError(format_validation_error(source, error)) from None
+    except (InputError, RecursionError) as error:
+        raise ScenarioError(one_line(str(error) or f"{source}: nested too deeply")) from None
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -282,24 +390,16 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         text = resources.files("khepera_lab.scenarios").joinpath(f"{text_name}.yaml").read_text()
         return scenario_from_dict(yaml.safe_load(text), f"built-in scenario '{text_name}'")
     path = Path(name_or_path)
-    if not path.is_file():
-        raise ScenarioError(
-            f"{path}: no such scenario file, and not a built-in scenario ({', '.join(builtin_names())})"
-        )
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as error:
-        raise ScenarioError(f"{path}: cannot read: {error}") from None
-    try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
-    except json.JSONDecodeError as error:
-        where = f"line {error.lineno}, column {error.colno}"
-        raise ScenarioError(f"{path}: not valid JSON at {where}: {error.msg}") from None
-    except yaml.YAMLError as error:
-        mark = getattr(error, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
-        raise ScenarioError(f"{path}: not valid YAML{where}: {problem}") from None
+        text = read_text_file(path, "scenario")
+    except InputError as error:
+        if not path.exists():
+            raise ScenarioError(
+                f"{shown(text_name)}: no such scenario file, and not a built-in scenario "
+                f"({', '.join(builtin_names())})"
+            ) from None
+        raise ScenarioError(str(error)) from None
+    data = parse_document(text, str(path), json_syntax=path.suffix.lower() == ".json")
     return scenario_from_dict(data, str(path))
 
 

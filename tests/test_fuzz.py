@@ -1,0 +1,222 @@
+"""Property-based fuzzing of what comes from outside: scenario files and command-line options.
+
+Every case must end in one of two outcome classes: a clean one-line error (exit status 2, one line on
+stderr, no traceback), or a run whose every output is finite. ``FUZZ_CASES`` cases run by default; the
+slow run (``make test-all``) runs ``FUZZ_CASES_SLOW``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from khepera_lab.cli import main
+from khepera_lab.scenario import builtin_names, load_scenario
+
+FUZZ_CASES = int(os.environ.get("KHEPERA_FUZZ_CASES", "1000"))
+FUZZ_CASES_SLOW = int(os.environ.get("KHEPERA_FUZZ_CASES_SLOW", "10000"))
+
+HOSTILE_NUMBERS = [
+    math.nan,
+    math.inf,
+    -math.inf,
+    1e308,
+    -1e308,
+    5e-324,
+    0.0,
+    -0.0,
+    -1.0,
+    1e-9,
+    1e9,
+    2**64,
+    -(2**63),
+]
+HOSTILE_VALUES = [
+    None,
+    True,
+    "",
+    "abc",
+    "../../etc/passwd",
+    "a\nb",
+    "x" * 5000,
+    [],
+    {},
+    [1, 2, 3],
+    {"nested": {"deeper": [1, {"x": 1}]}},
+]
+
+
+def scalar() -> st.SearchStrategy:
+    return st.one_of(
+        st.sampled_from(HOSTILE_NUMBERS + HOSTILE_VALUES),
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.integers(min_value=-(2**70), max_value=2**70),
+        st.text(max_size=40),
+    )
+
+
+def paths_of(data: object, prefix: tuple = ()) -> list[tuple]:
+    """Every path to a value inside nested dicts and lists."""
+    found = [prefix] if prefix else []
+    if isinstance(data, dict):
+        for key, value in data.items():
+            found += paths_of(value, (*prefix, key))
+    elif isinstance(data, list):
+        for index, value in enumerate(data):
+            found += paths_of(value, (*prefix, index))
+    return found
+
+
+def set_path(data: object, path: tuple, value: object) -> None:
+    for part in path[:-1]:
+        data = data[part]  # type: ignore[index]
+    data[path[-1]] = value  # type: ignore[index]
+
+
+BASES = {name: load_scenario(name).model_dump(mode="json") for name in builtin_names()}
+
+
+@st.composite
+def hostile_scenario(draw: st.DrawFn) -> object:
+    """A built-in scenario with 1-4 values replaced by hostile ones, keys added, or lists stretched."""
+    data = json.loads(json.dumps(BASES[draw(st.sampled_from(sorted(BASES)))]))
+    data["duration"] = draw(st.sampled_from([0.5, 1.0, 2.0]))
+    for _ in range(draw(st.integers(1, 4))):
+        paths = paths_of(data)
+        path = draw(st.sampled_from(paths))
+        action = draw(st.sampled_from(["value", "value", "value", "key", "grow", "drop"]))
+        if action == "value":
+            set_path(data, path, draw(scalar()))
+        elif action == "key":
+            target = data
+            for part in path[:-1]:
+                target = target[part]
+            if isinstance(target, dict):
+                target[draw(st.text(max_size=12))] = draw(scalar())
+        elif action == "grow":
+            set_path(data, path, [draw(scalar())] * draw(st.sampled_from([2, 9, 300])))
+        elif isinstance(data, dict) and len(path) == 1:
+            data.pop(path[0], None)
+    return data
+
+
+def check_outcome(code: int, out: Path, captured: pytest.CaptureFixture) -> str:
+    err = captured.readouterr().err
+    if code == 2:
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert len(lines) == 1, err
+        assert "Traceback" not in err and "error:" in lines[0]
+        return "error"
+    assert code == 0, f"exit {code}: {err}"
+    metrics = json.loads((out / "metrics.json").read_text(), parse_constant=_no_constants)
+    assert all(math.isfinite(v) for v in _numbers(metrics))
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    for row in rows[1:]:
+        for cell in row.split(","):
+            assert cell.lower() not in ("nan", "inf", "-inf"), row
+    return "ran"
+
+
+def _no_constants(name: str) -> float:
+    raise AssertionError(f"metrics.json holds {name}")
+
+
+def _numbers(data: object) -> list[float]:
+    if isinstance(data, bool):
+        return []
+    if isinstance(data, int | float):
+        return [float(data)]
+    if isinstance(data, dict):
+        return [v for value in data.values() for v in _numbers(value)]
+    if isinstance(data, list):
+        return [v for value in data for v in _numbers(value)]
+    return []
+
+
+def _run_case(data: object, tmp_path: Path, capsys: pytest.CaptureFixture, as_json: bool) -> None:
+    path = tmp_path / ("case.json" if as_json else "case.yaml")
+    try:
+        text = json.dumps(data, allow_nan=True) if as_json else yaml.safe_dump(data, allow_unicode=True)
+    except (ValueError, OverflowError):
+        return
+    path.write_text(text)
+    out = tmp_path / "out"
+    code = main(["run", str(path), "--out", str(out)])
+    check_outcome(code, out, capsys)
+
+
+def _fuzz(cases: int):
+    return settings(
+        max_examples=cases,
+        deadline=None,
+        suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+        derandomize=True,
+        database=None,
+    )
+
+
+@_fuzz(FUZZ_CASES)
+@given(data=hostile_scenario(), as_json=st.booleans())
+def test_hostile_scenario_files_end_in_a_one_line_error_or_a_finite_run(
+    data: object, as_json: bool, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    _run_case(data, tmp_path, capsys, as_json)
+
+
+@pytest.mark.slow
+@_fuzz(FUZZ_CASES_SLOW)
+@given(data=hostile_scenario(), as_json=st.booleans())
+def test_many_more_hostile_scenario_files(
+    data: object, as_json: bool, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    _run_case(data, tmp_path, capsys, as_json)
+
+
+OPTION_VALUES = st.one_of(
+    st.sampled_from(["nan", "inf", "-1", "0", "1e308", "9" * 5000, "", "abc", "\n", "-0", "0.0001", "70000"]),
+    st.integers(-(10**6), 10**6).map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(str),
+    st.text(max_size=20),
+)
+COMMANDS = {
+    "run": (["run", "single"], ["--duration", "--seed", "--out", "--controllers"]),
+    "compare": (["compare", "single"], ["--duration", "--sets", "--modes"]),
+    "surface": (["surface", "villela"], ["--wheel-limit", "--d-max", "--d-s", "--resolution"]),
+    "evaluate": (["evaluate", "--no-progress"], ["--layouts", "--seed", "--sets", "--modes"]),
+    "train": (["train", "follower", "--no-progress"], ["--steps", "--seed", "--eval-episodes"]),
+}
+
+
+@_fuzz(max(200, FUZZ_CASES // 4))
+@given(
+    command=st.sampled_from(sorted(COMMANDS)),
+    options=st.lists(st.tuples(st.integers(0, 10), OPTION_VALUES), min_size=1, max_size=3),
+)
+def test_hostile_command_line_options_are_refused_in_one_line(
+    command: str, options: list, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    base, names = COMMANDS[command]
+    argv = list(base)
+    for which, value in options:
+        name = names[which % len(names)]
+        argv += [name, value] + ([value] if name == "--resolution" else [])
+    if command == "surface":
+        argv += ["--out", str(tmp_path / "s.csv")]
+    # Only refusals are exercised here: a valid combination is skipped rather than run at length.
+    from khepera_lab.cli import build_parser
+
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:
+        err = capsys.readouterr().err
+        assert stop.code == 2
+        assert len([line for line in err.splitlines() if line.strip()]) == 1, err
+        return
+    assert args.command == command
