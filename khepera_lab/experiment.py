@@ -9,21 +9,29 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from khepera_lab.controllers.sets import CONTROLLER_SETS, role_controllers
+from khepera_lab.controllers.sets import CONTROLLER_SETS, ControllerSet, resolve_set
 from khepera_lab.frame import Frame
-from khepera_lab.metrics import RunMetrics, compute_metrics
+from khepera_lab.metrics import MetricsAccumulator, RunMetrics, compute_metrics
 from khepera_lab.recorder import Recorder
 from khepera_lab.scenario import Scenario
 from khepera_lab.simulation import Simulation
 
-__all__ = ["CONTROLLER_SETS", "ComparisonRow", "RunResult", "compare", "run_scenario", "with_overrides"]
+__all__ = [
+    "CONTROLLER_SETS",
+    "ComparisonRow",
+    "RunResult",
+    "compare",
+    "run_scenario",
+    "stream_scenario",
+    "with_overrides",
+]
 
 
 def with_overrides(
     scenario: Scenario,
     *,
     cooperative: bool | None = None,
-    controller_set: str | None = None,
+    controller_set: str | ControllerSet | None = None,
     duration: float | None = None,
     seed: int | None = None,
 ) -> Scenario:
@@ -37,8 +45,8 @@ def with_overrides(
     if seed is not None:
         data["seed"] = seed
     if controller_set is not None:
-        leader, follower = role_controllers(scenario, controller_set)
-        data["controllers"] = {"leader": leader.model_dump(), "follower": follower.model_dump()}
+        chosen = resolve_set(scenario, controller_set)
+        data["controllers"] = {"leader": chosen.leader.model_dump(), "follower": chosen.follower.model_dump()}
         for robot in data["robots"]:
             robot["controller"] = None
     return Scenario.model_validate(data)
@@ -67,6 +75,17 @@ def run_scenario(scenario: Scenario, on_step: Callable[[Frame], None] | None = N
             on_step(frame)
     metrics = compute_metrics(frames)
     return RunResult(scenario, frames, metrics)
+
+
+def stream_scenario(scenario: Scenario, on_frame: Callable[[Frame], None]) -> RunMetrics:
+    """Run the whole duration handing each frame to ``on_frame`` and keeping none (flat memory)."""
+    simulation = Simulation(scenario)
+    metrics = MetricsAccumulator()
+    for _ in range(scenario.steps):
+        frame = simulation.step()
+        metrics.add(frame)
+        on_frame(frame)
+    return metrics.result()
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ the leader, its slot for a follower). ``total`` sums them over all robots: the f
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import math
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -59,57 +60,98 @@ class RunMetrics:
         return path
 
 
-def compute_metrics(frames: Sequence[Frame]) -> RunMetrics:
-    """Metrics of a run from its frames (in time order); Ts and the tolerance are the scenario's.
+class MetricsAccumulator:
+    """The run metrics, added up frame by frame in constant memory (for runs of any length, and the lab).
 
     ``settle_time`` is the first time from which the leader has arrived and every robot stays within
     the scenario's ``target_tolerance`` of its target until the end of the run; None if that never
     happens.
     """
-    if not frames:
-        raise ValueError("no frames to compute metrics from")
-    scenario = frames[-1].scenario
-    control_period, tolerance = scenario.control_period, scenario.target_tolerance
-    d = np.array([f.distance_error for f in frames])  # T×N
-    xy = np.array([f.poses[:, :2] for f in frames])  # T×N×2
-    d_s = np.array([f.d_s for f in frames])
-    last = frames[-1]
-    step_lengths = (
-        np.linalg.norm(np.diff(xy, axis=0), axis=2) if len(frames) > 1 else np.zeros((1, d.shape[1]))
-    )
-    robots = tuple(
-        RobotMetrics(
-            name=last.names[i],
-            role=last.roles[i],
-            controller=last.controllers[i],
-            iae=float(np.sum(np.abs(d[:, i])) * control_period),
-            ise=float(np.sum(d[:, i] ** 2) * control_period),
-            path_length=float(step_lengths[:, i].sum()),
-            collisions=int(last.collisions[i]),
-            final_distance=float(d[-1, i]),
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self._last: Frame | None = None
+        self._iae: np.ndarray | None = None
+        self._ise: np.ndarray | None = None
+        self._path: np.ndarray | None = None
+        self._previous_xy: np.ndarray | None = None
+        self._d_s_sum = 0.0
+        self._d_s_max = -math.inf
+        self._arrival: float | None = None
+        self._settle: float | None = None
+
+    def add(self, frame: Frame) -> None:
+        """Count one frame (frames in time order, all of one run)."""
+        d = frame.distance_error
+        xy = frame.poses[:, :2]
+        if self._iae is None:
+            n = frame.robot_count
+            self._iae, self._ise, self._path = np.zeros(n), np.zeros(n), np.zeros(n)
+        else:
+            self._path += np.linalg.norm(xy - self._previous_xy, axis=1)
+        period = frame.control_period
+        self._iae += np.abs(d) * period
+        self._ise += d * d * period
+        self._previous_xy = xy
+        self._d_s_sum += frame.d_s
+        self._d_s_max = max(self._d_s_max, frame.d_s)
+        if self._arrival is None and frame.arrived:
+            self._arrival = frame.time
+        inside = bool(np.all(d < frame.scenario.target_tolerance))
+        if not inside:
+            self._settle = None
+        elif self._settle is None:
+            self._settle = frame.time
+        self._last = frame
+        self.frames += 1
+
+    @property
+    def iae(self) -> np.ndarray:
+        return np.zeros(0) if self._iae is None else self._iae
+
+    @property
+    def ise(self) -> np.ndarray:
+        return np.zeros(0) if self._ise is None else self._ise
+
+    def result(self) -> RunMetrics:
+        """The metrics of the frames added so far."""
+        last = self._last
+        if last is None:
+            raise ValueError("no frames to compute metrics from")
+        robots = tuple(
+            RobotMetrics(
+                name=last.names[i],
+                role=last.roles[i],
+                controller=last.controllers[i],
+                iae=float(self._iae[i]),
+                ise=float(self._ise[i]),
+                path_length=float(self._path[i]),
+                collisions=int(last.collisions[i]),
+                final_distance=float(last.distance_error[i]),
+            )
+            for i in range(last.robot_count)
         )
-        for i in range(d.shape[1])
-    )
-    arrival = next((f.time for f in frames if f.arrived), None)
-    inside = np.all(d < tolerance, axis=1)
-    settle = None
-    if inside[-1]:
-        outside = np.flatnonzero(~inside)
-        first = 0 if outside.size == 0 else int(outside[-1]) + 1
-        settle = frames[first].time
-    return RunMetrics(
-        scenario=scenario.name,
-        cooperative=last.cooperative,
-        duration=float(last.time + control_period),
-        robots=robots,
-        iae_total=float(sum(r.iae for r in robots)),
-        ise_total=float(sum(r.ise for r in robots)),
-        d_s_mean=float(d_s.mean()),
-        d_s_max=float(d_s.max()),
-        leader_arrival_time=arrival,
-        settle_time=settle,
-        collisions=int(sum(r.collisions for r in robots)),
-    )
+        return RunMetrics(
+            scenario=last.scenario.name,
+            cooperative=last.cooperative,
+            duration=float(last.time + last.control_period),
+            robots=robots,
+            iae_total=float(sum(r.iae for r in robots)),
+            ise_total=float(sum(r.ise for r in robots)),
+            d_s_mean=self._d_s_sum / self.frames,
+            d_s_max=float(self._d_s_max),
+            leader_arrival_time=self._arrival,
+            settle_time=self._settle,
+            collisions=int(sum(r.collisions for r in robots)),
+        )
+
+
+def compute_metrics(frames: Iterable[Frame]) -> RunMetrics:
+    """Metrics of a run from its frames (in time order); see :class:`MetricsAccumulator`."""
+    accumulator = MetricsAccumulator()
+    for frame in frames:
+        accumulator.add(frame)
+    return accumulator.result()
 
 
 def format_metrics(metrics: RunMetrics) -> str:
