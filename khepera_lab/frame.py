@@ -83,6 +83,9 @@ class Frame:
     rewards: np.ndarray  # N: R_l for the leader, R_f for followers
     collisions: np.ndarray  # N: contacts begun so far
     d_s: float
+    """The followers' summed distance error (paper eq. 7): the formation error."""
+    d_s_seen: float
+    """What a cooperative leader was told d_s is (:mod:`khepera_lab.cooperation`: the guards)."""
     goal: tuple[float, float]
     """The leader's goal (where the formation is going)."""
     formation: FormationState
@@ -97,6 +100,12 @@ class Frame:
     """Why each robot's controller was stopped (it raised or returned NaN), None while it runs."""
     events: tuple[Event, ...] = ()
     obstacles: tuple[BoxObstacle | CylinderObstacle, ...] = field(default=())
+    preview: bool = False
+    """A still picture of the world after edits made while paused (:meth:`Simulation.preview`): no time
+    passed, nothing moved on its own, wheels and rewards are 0; metrics and histories skip it."""
+    commands_applied: int = 0
+    """How many commands the simulation had taken when it made this frame (a front end compares it with
+    :attr:`Simulation.commands_submitted` to tell a frame that predates a user's edit)."""
 
     @property
     def robot_count(self) -> int:

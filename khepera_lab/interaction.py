@@ -12,7 +12,7 @@ import math
 from khepera_lab.commands import AddObstacle, SetController
 from khepera_lab.controllers.sets import role_controller
 from khepera_lab.frame import Frame
-from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
+from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle, Scenario
 
 CONTROLLER_CHOICES = {"Villela": "villela", "DDPG": "ddpg"}
 """The labels a user picks from, and the controller set each stands for."""
@@ -78,3 +78,29 @@ def floor_point(
         return None
     t = -ray_origin[2] / ray_direction[2]
     return ray_origin[0] + t * ray_direction[0], ray_origin[1] + t * ray_direction[1]
+
+
+def live_scenario(frame: Frame, *, robots_at: str = "start") -> Scenario:
+    """The scenario of ``frame`` with what users changed live: goal, obstacles, cooperation, avoidance,
+    formation and each robot's controller; the robots at their start poses (``robots_at="start"``, what
+    Reset restarts from) or where they are now (``"now"``, the layout to save)."""
+    scenario = frame.scenario
+    data = scenario.model_dump()
+    data["target"] = {"x": frame.goal[0], "y": frame.goal[1]}
+    data["obstacles"] = [o.model_dump() for o in frame.obstacles]
+    data["avoidance"]["enabled"] = frame.avoidance_enabled
+    formation = frame.formation
+    data["formation"].update(
+        cooperative=frame.cooperative,
+        shape=formation.shape,
+        spacing=formation.spacing,
+        slots=None if formation.shape is not None else [s.model_dump() for s in formation.slots],
+    )
+    for index, robot in enumerate(data["robots"]):
+        config = frame.controller_configs[index]
+        if config is not None and config != scenario.controller_for(index):
+            robot["controller"] = config.model_dump()
+        if robots_at == "now":
+            x, y, theta = (float(v) for v in frame.poses[index])
+            robot.update(x=x, y=y, theta=theta)
+    return Scenario.model_validate(data)

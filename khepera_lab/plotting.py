@@ -168,8 +168,17 @@ def plot_control_surface(
     figure = plt.figure(figsize=(11, 4.6), layout="constrained")
     for k, (values, label) in enumerate(((surface.v_left, "v_L"), (surface.v_right, "v_R"))):
         axes = figure.add_subplot(1, 2, k + 1, projection="3d")
-        axes.plot_surface(e_grid, d_grid, values, cmap="viridis", vmin=-limit, vmax=limit, linewidth=0,
-                          antialiased=True, alpha=0.55 if path_e is not None else 1.0)
+        axes.plot_surface(
+            e_grid,
+            d_grid,
+            values,
+            cmap="viridis",
+            vmin=-limit,
+            vmax=limit,
+            linewidth=0,
+            antialiased=True,
+            alpha=0.55 if path_e is not None else 1.0,
+        )
         if path_e is not None and path_d is not None and path_wheels is not None:
             z = path_wheels[:, k]
             axes.plot(path_e, path_d, z, color="blue", linewidth=2.5, label="robot (e, d) history", zorder=10)
@@ -182,4 +191,38 @@ def plot_control_surface(
         axes.set_title(f"{label} (m/s)")
         axes.view_init(elev=28, azim=-125)
     figure.suptitle(title or f"control surface: {surface.controller}")
+    return figure
+
+
+def plot_evaluation(runs: Sequence) -> Figure:
+    """The evaluation suite at a glance: each set's total IAE against the first set's, layout by layout,
+    one panel per cooperation mode (points below the diagonal beat the baseline; crosses never arrived)."""
+    modes = sorted({r.cooperative for r in runs})
+    sets = list(dict.fromkeys(r.controllers for r in runs))
+    baseline = sets[0]
+    figure, axes = plt.subplots(
+        1, len(modes), figsize=(6 * len(modes), 5.2), layout="constrained", squeeze=False
+    )
+    for k, mode in enumerate(modes):
+        ax = axes[0, k]
+        base = {r.layout: r for r in runs if r.controllers == baseline and r.cooperative == mode}
+        top = max([r.total_iae for r in runs if r.cooperative == mode] + [1.0])
+        ax.plot([0, top], [0, top], color="grey", lw=1, ls="--", label="equal")
+        for j, name in enumerate(sets[1:] or sets):
+            own = [r for r in runs if r.controllers == name and r.cooperative == mode and r.layout in base]
+            x = np.array([base[r.layout].total_iae for r in own])
+            y = np.array([r.total_iae for r in own])
+            arrived = np.array([r.arrived for r in own], dtype=bool)
+            colour = robot_colour(j + 1)
+            ax.scatter(x[arrived], y[arrived], s=18, color=colour, label=f"{name} (arrived)")
+            if (~arrived).any():
+                ax.scatter(
+                    x[~arrived], y[~arrived], s=40, marker="x", color=colour, label=f"{name} (never arrived)"
+                )
+        ax.set_xlabel(f"{baseline}: total IAE (m·s)")
+        ax.set_ylabel("total IAE (m·s)")
+        ax.set_title(f"{'cooperative' if mode else 'non-cooperative'}: {len(base)} layouts")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    figure.suptitle("evaluation suite: formation total IAE, layout by layout")
     return figure

@@ -71,6 +71,7 @@ class Runner:
         self.achieved_rtf = 0.0
         self.frames_rendered = 0
         self.listener_errors = 0
+        self.settled = False
         self._step_requests = 0
         self._lock = threading.Lock()
         self._wake: Callable[[], None] = lambda: None
@@ -87,9 +88,12 @@ class Runner:
 
     def play(self) -> None:
         self.paused = False
+        self.settled = False
         self._wake()
 
     def pause(self) -> None:
+        """Stop stepping; ``settled`` turns true once no step is in flight any more."""
+        self.settled = False
         self.paused = True
 
     def request_step(self) -> None:
@@ -100,10 +104,15 @@ class Runner:
         self._wake()
 
     def reset(self, scenario: Scenario | None = None) -> None:
-        """Start the current (or the given) scenario over; when paused the reset state is shown."""
+        """Start the current (or the given) scenario over; when paused the reset state is shown (a
+        preview frame) without a step."""
         self.simulation.submit(Reset(scenario))
-        with self._lock:
-            self._step_requests += 1 if self.paused else 0
+        self._wake()
+
+    def request_redraw(self) -> None:
+        """Draw the latest frame again soon, slow parts included (a browser joined, a view changed)."""
+        self._last_render = -math.inf
+        self._last_slow = -math.inf
         self._wake()
 
     def set_speed(self, speed: float) -> None:
@@ -137,7 +146,8 @@ class Runner:
         self.latest = frame
         if frame.time == 0.0 or (self._rtf_window and frame.time < self._rtf_window[-1][1]):
             self._rtf_window.clear()  # a reset: simulated time starts over
-        self._rtf_window.append((now, frame.time))
+        if not frame.preview:
+            self._rtf_window.append((now, frame.time))
         window = self._rtf_window
         if len(window) >= 2 and window[-1][0] > window[0][0]:
             self.achieved_rtf = (window[-1][1] - window[0][1]) / (window[-1][0] - window[0][0])
@@ -173,8 +183,13 @@ class Runner:
             self._rtf_window.clear()
             self.achieved_rtf = 0.0
             if self._take_step_request():
+                self.settled = False
                 self._emit(self.simulation.step(), now)
                 return now
+            if self.simulation.has_pending:  # edits while paused show at once
+                self._emit(self.simulation.preview(), now, force_slow=True)
+                return now
+            self.settled = True
             if now - self._last_render >= 1.0 / PAUSED_REDRAW_HZ:
                 self._render(self.latest, now)
             self._next_tick = now

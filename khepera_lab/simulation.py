@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import queue
+import threading
 from dataclasses import dataclass
 from time import perf_counter
 
@@ -30,6 +31,7 @@ from khepera_lab.commands import (
     precheck,
 )
 from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
+from khepera_lab.cooperation import WaitGuard
 from khepera_lab.formation import FormationErrors, formation_errors, formation_slots, shape_slots
 from khepera_lab.frame import Event, FormationState, Frame, frozen
 from khepera_lab.rewards import step_rewards
@@ -63,6 +65,8 @@ class WorldView:
     """N×3 true poses (x, y, theta unwrapped)."""
     errors: FormationErrors
     """Target points, d, e and d_s, computed as the next Frame computes them (without sensor noise)."""
+    d_s_seen: float
+    """The d_s a cooperative leader would be told now (see :mod:`khepera_lab.cooperation`)."""
     ir_distance: np.ndarray | None
     """N×8 true IR distances (m), when asked for."""
 
@@ -84,6 +88,9 @@ class Simulation:
 
     def __init__(self, scenario: Scenario, *, profile: bool = False) -> None:
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self._submit_lock = threading.Lock()
+        self.commands_submitted = 0
+        self.commands_applied = 0
         self.profile: StepProfile | None = StepProfile() if profile else None
         self._build(scenario)
 
@@ -110,6 +117,7 @@ class Simulation:
             formation_slots(scenario.formation, self.followers),
         )
         self.cooperative = scenario.formation.cooperative
+        self.wait_guard = WaitGuard(scenario.formation, self.followers)
         self.avoidance_enabled = scenario.avoidance.enabled
         self.avoidance_layer = BraitenbergLayer(scenario.avoidance, scenario.avoidance.speed_scale)
         self.goal = (scenario.target.x, scenario.target.y)
@@ -137,7 +145,9 @@ class Simulation:
     def submit(self, command: Command) -> None:
         """Queue a command for the next step; safe from any thread. Obviously bad values raise now."""
         precheck(command, self.scenario)
-        self._commands.put(command)
+        with self._submit_lock:
+            self.commands_submitted += 1
+            self._commands.put(command)
 
     def _apply_pending(self) -> None:
         while True:
@@ -145,6 +155,7 @@ class Simulation:
                 command = self._commands.get_nowait()
             except queue.Empty:
                 return
+            self.commands_applied += 1
             try:
                 self._apply(command)
             except Exception as error:  # a bad command (or a policy that won't load) must not kill the loop
@@ -228,7 +239,58 @@ class Simulation:
         """
         poses = self.world.poses()
         errors = formation_errors(poses.tolist(), self.goal, self._formation.slots)
-        return WorldView(poses, errors, self.world.ir_distances(poses) if ir else None)
+        d_s_seen = self.wait_guard.d_s_seen(errors.d[1:])
+        return WorldView(poses, errors, d_s_seen, self.world.ir_distances(poses) if ir else None)
+
+    @property
+    def has_pending(self) -> bool:
+        """Whether commands wait to be applied."""
+        return not self._commands.empty()
+
+    def preview(self) -> Frame:
+        """Apply queued commands now and return the world as it is, without stepping (edits made while
+        paused show at once). Sensors read without noise, so a preview draws nothing from the seeded
+        noise generators; the Frame is marked ``preview``."""
+        self._apply_pending()
+        scenario = self.scenario
+        poses = self.world.poses()
+        distances = self.world.ir_distances(poses)
+        targets, d, e, d_s = formation_errors(poses.tolist(), self.goal, self._formation.slots)
+        n = len(self.names)
+        poses[:, 2] = [wrap_angle(t) for t in poses[:, 2].tolist()]
+        events, self._events = tuple(self._events), []
+        frame = Frame(
+            step=self.step_index,
+            time=self.time,
+            scenario=scenario,
+            names=self.names,
+            roles=self.roles,
+            poses=frozen(poses),
+            wheel_speeds=frozen(np.zeros((n, 2))),
+            ir_raw=frozen(self.ir_response.raw(distances)),
+            ir_distance=frozen(distances),
+            target_points=frozen(np.array(targets)),
+            distance_error=frozen(np.array(d)),
+            heading_error=frozen(np.array(e)),
+            rewards=frozen(np.zeros(n)),
+            collisions=frozen(np.array(self.world.collisions)),
+            d_s=d_s,
+            d_s_seen=self.wait_guard.d_s_seen(d[1:]),
+            goal=self.goal,
+            formation=self._formation,
+            cooperative=self.cooperative,
+            avoidance_enabled=self.avoidance_enabled,
+            arrived=d[0] < scenario.target_tolerance,
+            controllers=tuple(c.name for c in self.controllers),
+            controller_configs=tuple(self._controller_configs),
+            controller_failures=tuple(self._controller_failures),
+            events=events,
+            obstacles=self._obstacles_cache,
+            preview=True,
+            commands_applied=self.commands_applied,
+        )
+        self.latest = frame
+        return frame
 
     # -------------------------------------------------------------------------------- stepping
     def step(self) -> Frame:
@@ -250,6 +312,8 @@ class Simulation:
         # Errors: the leader to the goal, each follower to its slot in the leader's measured frame.
         pose_rows = measured.tolist()
         targets, d, e, d_s = formation_errors(pose_rows, self.goal, self._formation.slots)
+        self.wait_guard.update(self.time, d[1:])
+        d_s_seen = self.wait_guard.d_s_seen(d[1:])
         cooperative = self.cooperative
         rewards = step_rewards(
             e, d, self._previous_d or d, d_s, cooperative, scenario.rewards, scenario.control_period
@@ -265,7 +329,7 @@ class Simulation:
             observation = Observation(
                 d=d[i],
                 e=e[i],
-                d_s=d_s if leader_cooperates else 0.0,
+                d_s=d_s_seen if leader_cooperates else 0.0,
                 cooperative=leader_cooperates,
                 role=self.roles[i],
                 x=x,
@@ -308,6 +372,7 @@ class Simulation:
             rewards=frozen(np.array(rewards)),
             collisions=frozen(np.array(self.world.collisions)),
             d_s=d_s,
+            d_s_seen=d_s_seen,
             goal=self.goal,
             formation=self._formation,
             cooperative=cooperative,
@@ -318,6 +383,7 @@ class Simulation:
             controller_failures=tuple(self._controller_failures),
             events=events,
             obstacles=self._obstacles_cache,
+            commands_applied=self.commands_applied,
         )
         self.step_index += 1
         self.time = self.step_index * scenario.control_period

@@ -51,8 +51,15 @@ def test_cooperative_villela_leader_applies_eq_6() -> None:
     assert _villela(0.3, 0.0, d_s=0.1) == pytest.approx((0.05, 0.05))  # 0.3 - 0.2 = 0.1 -> saturated
     assert _villela(0.3, 0.0, d_s=0.13) == pytest.approx((0.04, 0.04))  # 0.3 - 0.26
     assert _villela(0.3, 0.0, d_s=0.2) == pytest.approx((0.0, 0.0))  # negative -> 0: the leader waits
-    v_left, v_right = _villela(0.3, math.pi / 2, d_s=0.2)
-    assert v_right - v_left == pytest.approx(math.pi / 4 * L)  # it still turns toward the target
+    # The guard: a leader that waits does not turn in place either (it would swing every slot round)...
+    assert _villela(0.3, math.pi / 2, d_s=0.2) == pytest.approx((0.0, 0.0))
+    # ... and one slowed to 80 % of eq. 4's speed turns at 80 % of omega_max·sin(e).
+    v_left, v_right = _villela(0.3, math.pi / 2, d_s=0.13)
+    assert (v_left + v_right) / 2 == pytest.approx(0.04)
+    assert v_right - v_left == pytest.approx(0.8 * math.pi / 4 * L)
+    # Without cooperation (d_s = 0) it turns at omega_max·sin(e) whatever its speed.
+    v_left, v_right = _villela(0.03, math.pi / 2)
+    assert v_right - v_left == pytest.approx(math.pi / 4 * L)
 
 
 def test_registry_knows_the_built_in_controllers() -> None:

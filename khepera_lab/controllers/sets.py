@@ -1,17 +1,26 @@
 """Controller sets: which controller config drives which role, by the names users pick.
 
-``villela`` and ``ddpg`` are the two sets of the paper. A set keeps the scenario's own tuning where it
-already names that kind (the built-in scenarios tune Villela's stop radius, for instance). The CLI's
-``--controllers``, ``compare``, ``report`` and the lab's Leader/Followers dropdowns all choose here.
+``villela`` and ``ddpg`` are the two sets of the paper. A named set keeps the scenario's own tuning where
+it already names that kind (the built-in scenarios tune Villela's stop radius, for instance). A
+:class:`ControllerSet` file (YAML: ``name``, ``leader``, ``follower``) brings a user's own controllers to
+``compare`` and ``evaluate``. The CLI, the report, the evaluation suite and the lab's Leader/Followers
+dropdowns all choose here.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from khepera_lab.scenario import (
     ControllerConfig,
     DDPGControllerConfig,
     Scenario,
+    ScenarioError,
     VillelaControllerConfig,
+    format_validation_error,
 )
 
 CONTROLLER_SETS = ("villela", "ddpg")
@@ -43,3 +52,36 @@ def role_controllers(scenario: Scenario, controller_set: str) -> tuple[Controlle
         role_controller(scenario, "leader", controller_set),
         role_controller(scenario, "follower", controller_set),
     )
+
+
+class ControllerSet(BaseModel):
+    """A leader's and the followers' controller configs under one name (for your own controllers)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str = Field(min_length=1, max_length=40, pattern=r"^[A-Za-z0-9_.-]+$")
+    leader: ControllerConfig
+    follower: ControllerConfig
+
+
+def load_controller_set(path: str | Path) -> ControllerSet:
+    """A controller set from a YAML/JSON file; errors name the file and the field."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
+        raise ScenarioError(f"{path}: cannot read a controller set: {str(error).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path}: a controller set is a mapping with name, leader and follower")
+    try:
+        return ControllerSet.model_validate(data)
+    except ValidationError as error:
+        raise ScenarioError(format_validation_error(f"{path}", error, "controller set")) from None
+
+
+def resolve_set(scenario: Scenario, controller_set: str | ControllerSet) -> ControllerSet:
+    """A named set applied to ``scenario`` (its own tuning kept), or a given set as it is."""
+    if isinstance(controller_set, ControllerSet):
+        return controller_set
+    leader, follower = role_controllers(scenario, controller_set)
+    return ControllerSet(name=controller_set, leader=leader, follower=follower)

@@ -1,9 +1,13 @@
 """Villela's position control law (paper eq. 4-5) and its cooperative leader form (paper eq. 6).
 
     V = sat_[0, V_max](K_p·d - K_f·d_s),  K_p = V_max / K_r     (with d_s = 0: V_max if d > K_r,
-    omega = omega_max · sin(e)                                  else V_max·d/K_r, paper eq. 4)
+    omega = omega_max · sin(e) · V / V_0                        else V_max·d/K_r, paper eq. 4)
     v_left, v_right = V ∓ omega·L/2                             (CCW-positive omega)
 
+V_0 is eq. 4's speed (d_s = 0), so V / V_0 is 1 for a follower or a leader that need not wait. A waiting
+cooperative leader (V / V_0 < 1) also turns that much slower, and stands still while V = 0: turning in
+place would swing every slot around it (the followers would chase slots that keep moving) and, with the
+Braitenberg layer reacting to a follower beside it, can cancel out into a standstill that never ends.
 The robot stops (both wheels 0) inside ``stop_radius`` of its target.
 """
 
@@ -37,6 +41,9 @@ class VillelaController:
             return 0.0, 0.0
         v = self.linear_speed(observation.d, observation.d_s)
         omega = self.omega_max * math.sin(observation.e)
+        if observation.d_s > 0.0:
+            free = self.linear_speed(observation.d)
+            omega *= v / free if free > 0.0 else 0.0
         return unicycle_to_wheels(v, omega, self.axle_length)
 
     def reset(self) -> None:
