@@ -15,6 +15,7 @@ from khepera_lab.controllers import Observation, make_controller
 from khepera_lab.controllers.ddpg import (
     ActorSpec,
     CheckpointError,
+    input_values,
     load_actor_checkpoint,
     save_actor_checkpoint,
 )
@@ -78,12 +79,16 @@ def test_training_is_deterministic_by_seed(tiny_run: tuple[Path, dict], tmp_path
 def test_checkpoint_loads_as_the_labs_ddpg_controller(tiny_run: tuple[Path, dict]) -> None:
     out, _ = tiny_run
     actor = load_actor_checkpoint(out / "policy.safetensors")
-    assert actor.observation_names == ("e", "d") and actor.spec.hidden_sizes == (16, 16)
+    assert actor.observation_names == default_task("follower").features
+    assert actor.spec.hidden_sizes == (16, 16)
     controller = make_controller(
         DDPGControllerConfig(policy=str(out / "policy.safetensors"), cooperative_policy=None), KheperaIV()
     )
-    v_left, v_right = controller.wheel_speeds(Observation(d=0.5, e=0.3))
-    expected = actor(np.array([0.3, 0.5]))
+    ir = (0.02, 0.05, 0.1, 0.2, 0.2, 0.2, 0.15, 0.03)
+    observation = Observation(d=0.5, e=0.3, ir_distance=ir)
+    v_left, v_right = controller.wheel_speeds(observation)
+    assert input_values(actor.observation_names, observation) == [0.3, 0.5, 0.5, *ir]
+    expected = actor(np.array([0.3, 0.5, 0.5, *ir]))
     assert (v_left, v_right) == pytest.approx(tuple(expected))
     assert abs(v_left) <= 0.1 and abs(v_right) <= 0.1
     # ... and drives a real simulation.
@@ -139,7 +144,7 @@ def test_checkpoint_with_wrong_input_size_or_nan_is_rejected(tmp_path: Path) -> 
     with pytest.raises(CheckpointError, match=r"layer 0 has weight \(4, 3\)"):
         load_actor_checkpoint(save_actor_checkpoint(tmp_path / "shape.safetensors", spec_two, layers_three))
     leader = save_actor_checkpoint(tmp_path / "leader.safetensors", _spec(3), _layers(3))
-    with pytest.raises(CheckpointError, match=r"takes inputs \['e', 'd', 'd_s'\]"):
+    with pytest.raises(CheckpointError, match=r"a position policy must not take d_s, got \['e', 'd', 'd_s'\]"):
         make_controller(DDPGControllerConfig(policy=str(leader), cooperative_policy=None), KheperaIV())
     layers = _layers()
     layers[1][0][0, 0] = np.nan

@@ -40,7 +40,7 @@ def test_formation_env_passes_pettingzoo_parallel_api_test(options: dict) -> Non
 
 def test_go_to_target_is_seeded_and_its_reward_is_the_papers() -> None:
     def rollout(seed: int) -> tuple[list, list]:
-        env = GoToTargetEnv(max_episode_steps=25, target_speed=0.04)
+        env = GoToTargetEnv(max_episode_steps=25, target_speed=0.04, reward="paper")
         observation, info = env.reset(seed=seed)
         observations, rewards = [observation], []
         previous_d = info["d"]
@@ -60,8 +60,26 @@ def test_go_to_target_is_seeded_and_its_reward_is_the_papers() -> None:
     assert not np.array_equal(a[0][0], c[0][0])
 
 
+def test_the_shaped_reward_is_the_papers_plus_the_documented_terms() -> None:
+    env = GoToTargetEnv(max_episode_steps=60, target_distance=(0.02, 0.2), conflict_weight=50.0, avoidance=True)
+    _, info = env.reset(seed=5)
+    previous_d = info["d"]
+    rng = np.random.default_rng(1)
+    for _ in range(60):
+        _, reward, _, _, info = env.step(rng.uniform(-0.1, 0.1, 2))
+        d, e = info["d"], info["e"]
+        fade = min(1.0, d / 0.05)
+        expected = -10.0 * fade * e * e - 36.0 * (d - previous_d) / 0.05 - 10.0 * d - 50.0 * info["conflict"]
+        if d < 0.02:
+            expected += 2.0
+        assert reward == pytest.approx(expected)
+        previous_d = d
+    with pytest.raises(ValueError, match="reward must be"):
+        GoToTargetEnv(reward="curiosity")  # type: ignore[arg-type]
+
+
 def test_go_to_target_observation_is_the_simulations_error_and_actions_are_clipped() -> None:
-    env = GoToTargetEnv(max_episode_steps=10)
+    env = GoToTargetEnv(max_episode_steps=10, reward="paper")
     observation, info = env.reset(seed=11)
     assert env.observation_space.contains(observation)
     assert observation[1] == pytest.approx(info["d"], abs=1e-6)

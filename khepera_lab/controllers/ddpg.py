@@ -4,7 +4,9 @@ A checkpoint is one safetensors file. Its tensors are the actor's layers, ``laye
 and ``layer_{k}.bias``; its metadata holds ``format`` (:data:`CHECKPOINT_FORMAT`) and ``actor``, a JSON
 object with everything inference needs, so that a checkpoint that does not fit is refused, not misread:
 
-* ``observation_names``: the inputs in order, e.g. ``["e", "d"]`` or ``["e", "d", "d_s"]``;
+* ``observation_names``: the inputs in order, each one of :data:`INPUTS`: ``e`` and ``d`` (the
+  heading and distance errors), ``d_fine`` (d again, for a finer input scale near the target), ``d_s``
+  (what a cooperative leader is told of its followers), ``ir_0`` .. ``ir_7`` (the IR distances, m);
 * ``observation_low``/``observation_high``: each input is clipped to this range, then divided by
   ``observation_scale`` (so e/pi, d/d_clip: inputs beyond the trained range act like its edge);
 * ``hidden_sizes``, ``activation`` (``relu``) and ``wheel_limit``: the output is
@@ -30,11 +32,33 @@ from khepera_lab.assets import resolve_policy
 from khepera_lab.controllers.base import Observation, register_controller
 from khepera_lab.robot import KheperaIV
 from khepera_lab.scenario import DDPGControllerConfig
+from khepera_lab.validation import nesting_depth, shown
 
 CHECKPOINT_FORMAT = "khepera-lab-ddpg-actor/1"
 POSITION_INPUTS = ("e", "d")
 COOPERATIVE_INPUTS = ("e", "d", "d_s")
+IR_INPUTS = tuple(f"ir_{k}" for k in range(8))
+INPUTS = ("e", "d", "d_fine", "d_s", *IR_INPUTS)
+"""Every input a policy may take, by name."""
+MAX_METADATA_BYTES = 200_000
+MAX_HIDDEN = 1024
+MAX_LAYERS = 8
 _ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "tanh": np.tanh}
+
+
+def input_values(names: Sequence[str], observation: Observation) -> list[float]:
+    """The values of the named inputs for one robot's observation."""
+    values = []
+    for name in names:
+        if name == "e":
+            values.append(observation.e)
+        elif name in ("d", "d_fine"):
+            values.append(observation.d)
+        elif name == "d_s":
+            values.append(observation.d_s)
+        else:  # ir_k (checked against INPUTS when the checkpoint was read)
+            values.append(observation.ir_distance[int(name[3:])])
+    return values
 
 
 class CheckpointError(ValueError):
@@ -69,8 +93,12 @@ class ActorSpec:
 
     @classmethod
     def from_json(cls, text: str, source: str) -> ActorSpec:
+        if len(text) > MAX_METADATA_BYTES:
+            raise CheckpointError(f"{source}: the actor metadata is larger than {MAX_METADATA_BYTES} bytes")
         try:
             data = json.loads(text)
+            if nesting_depth(data) > 4:
+                raise CheckpointError(f"{source}: the actor metadata is nested too deeply")
             spec = cls(
                 observation_names=tuple(str(n) for n in data["observation_names"]),
                 observation_low=tuple(float(v) for v in data["observation_low"]),
@@ -81,9 +109,25 @@ class ActorSpec:
                 activation=str(data.get("activation", "relu")),
                 extra=dict(data.get("extra", {})),
             )
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
-            raise CheckpointError(f"{source}: the actor metadata is malformed ({error!r})") from None
+        except CheckpointError:
+            raise
+        except (
+            json.JSONDecodeError,
+            KeyError,
+            TypeError,
+            ValueError,
+            RecursionError,
+            AttributeError,
+        ) as error:
+            raise CheckpointError(f"{source}: the actor metadata is malformed ({shown(error)})") from None
         n = len(spec.observation_names)
+        unknown = [name for name in spec.observation_names if name not in INPUTS]
+        if unknown or not 1 <= n <= len(INPUTS):
+            raise CheckpointError(
+                f"{source}: unknown policy inputs {shown(unknown)} (known: {', '.join(INPUTS)})"
+            )
+        if len(spec.hidden_sizes) > MAX_LAYERS or any(not 1 <= h <= MAX_HIDDEN for h in spec.hidden_sizes):
+            raise CheckpointError(f"{source}: hidden sizes {shown(list(spec.hidden_sizes))} are out of range")
         for name in ("observation_low", "observation_high", "observation_scale"):
             if len(getattr(spec, name)) != n:
                 raise CheckpointError(
@@ -219,24 +263,39 @@ def load_policy(name_or_path: str | Path, expected_inputs: Sequence[str] | None 
     return actor
 
 
+def check_role(actor: NumpyActor, cooperative: bool) -> NumpyActor:
+    """A position policy starts with (e, d) and takes no d_s; a cooperative one takes d_s."""
+    names = actor.observation_names
+    if names[:2] != POSITION_INPUTS:
+        raise CheckpointError(f"{actor.source}: a policy's first inputs must be e, d, got {list(names)}")
+    if cooperative and "d_s" not in names:
+        raise CheckpointError(
+            f"{actor.source}: a cooperative leader's policy must take d_s, got {list(names)}"
+        )
+    if not cooperative and "d_s" in names:
+        raise CheckpointError(f"{actor.source}: a position policy must not take d_s, got {list(names)}")
+    return actor
+
+
 class DDPGController:
-    """Wheel speeds from a trained actor: (e, d) -> (v_L, v_R); a cooperative leader uses (e, d, d_s)."""
+    """Wheel speeds from a trained actor: (e, d, ...) -> (v_L, v_R); a cooperative leader uses the
+    cooperative policy, which also takes d_s. Each policy's inputs are read off its checkpoint."""
 
     name = "ddpg"
 
     def __init__(self, config: DDPGControllerConfig) -> None:
-        self.policy = load_policy(config.policy, POSITION_INPUTS)
+        self.policy = check_role(load_policy(config.policy), cooperative=False)
         self.cooperative_policy = (
-            load_policy(config.cooperative_policy, COOPERATIVE_INPUTS)
+            check_role(load_policy(config.cooperative_policy), cooperative=True)
             if config.cooperative_policy is not None
             else None
         )
 
     def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
+        actor = self.policy
         if observation.cooperative and self.cooperative_policy is not None:
-            action = self.cooperative_policy((observation.e, observation.d, observation.d_s))
-        else:
-            action = self.policy((observation.e, observation.d))
+            actor = self.cooperative_policy
+        action = actor(input_values(actor.observation_names, observation))
         return float(action[0]), float(action[1])
 
     def reset(self) -> None:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import math
 import shlex
 from pathlib import Path
+
+from khepera_lab.validation import cli_float, cli_int, cli_path
 
 
 def add_rl_parsers(sub: argparse._SubParsersAction) -> None:
@@ -29,9 +30,15 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="follower: (e, d) from scratch; leader: the cooperative leader (e_l, d_l, d_s), started "
         "from the follower",
     )
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    parser.add_argument("--steps", type=int, help="environment steps (default: the shipped policy's)")
-    parser.add_argument("--out", type=Path, help="output folder (default: runs/train/ROLE)")
+    parser.add_argument(
+        "--seed", type=cli_int("--seed", 0, 2**31 - 1), default=0, help="random seed (default: 0)"
+    )
+    parser.add_argument(
+        "--steps",
+        type=cli_int("--steps", 1, 10_000_000),
+        help="environment steps (default: the shipped policy's)",
+    )
+    parser.add_argument("--out", type=cli_path("--out"), help="output folder (default: runs/train/ROLE)")
     parser.add_argument(
         "--follower",
         default="follower",
@@ -46,21 +53,35 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--obstacle-probability",
-        type=float,
+        type=cli_float("--obstacle-probability", 0.0, 1.0),
         help="followers only: share of training episodes with an obstacle on the way, the avoidance "
         "layer on (default: the shipped policy's)",
     )
     parser.add_argument(
         "--distance-weight",
-        type=float,
+        type=cli_float("--distance-weight", 0.0, 1000.0),
         help="weight w_d of the added reward term -w_d·d (default: the shipped policy's; 0 is the paper's "
         "reward exactly)",
     )
     parser.add_argument(
         "--eval-episodes",
-        type=int,
+        type=cli_int("--eval-episodes", 0, 10_000),
         default=100,
         help="seeded evaluation episodes after training (default: 100)",
+    )
+    parser.add_argument(
+        "--task",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set a TaskConfig field (e.g. conflict_weight=20); may be repeated",
+    )
+    parser.add_argument(
+        "--ddpg",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set a DDPGConfig field (e.g. total_steps=20000, noise=gaussian); may be repeated",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_train)
@@ -71,11 +92,9 @@ def _train(args: argparse.Namespace) -> int:
         import torch  # noqa: F401
     except ImportError:
         raise ValueError("training needs torch: pip install 'khepera-lab[train]'") from None
-    from khepera_lab.rl.config import default_ddpg, default_task
+    from khepera_lab.rl.config import apply_overrides, default_ddpg, default_task
     from khepera_lab.rl.train import run_training
 
-    if args.steps is not None and args.steps < 1:
-        raise ValueError(f"--steps must be at least 1, got {args.steps}")
     out = args.out or Path("runs/train") / args.role
     task = default_task(args.role)
     if args.role == "leader":
@@ -84,15 +103,13 @@ def _train(args: argparse.Namespace) -> int:
     if args.init is not None:
         task.init_policy = None if args.init == "none" else args.init
     if args.obstacle_probability is not None:
-        if not 0.0 <= args.obstacle_probability <= 1.0:
-            raise ValueError(f"--obstacle-probability must be in [0, 1], got {args.obstacle_probability}")
         task.obstacle_probability = args.obstacle_probability
         task.avoidance = task.avoidance or args.obstacle_probability > 0
     if args.distance_weight is not None:
-        if not (args.distance_weight >= 0 and math.isfinite(args.distance_weight)):
-            raise ValueError(f"--distance-weight must be >= 0, got {args.distance_weight}")
         task.distance_weight = args.distance_weight
     ddpg = default_ddpg(args.role)
+    task_settings = apply_overrides(task, args.task, "task")
+    ddpg_settings = apply_overrides(ddpg, args.ddpg, "ddpg")
     words = ["khepera-lab", "train", args.role, "--seed", str(args.seed)]
     if args.steps is not None:
         words += ["--steps", str(args.steps)]
@@ -105,6 +122,10 @@ def _train(args: argparse.Namespace) -> int:
         words += ["--obstacle-probability", f"{args.obstacle_probability:g}"]
     if args.distance_weight is not None:
         words += ["--distance-weight", f"{args.distance_weight:g}"]
+    for setting in task_settings:
+        words += ["--task", setting]
+    for setting in ddpg_settings:
+        words += ["--ddpg", setting]
     summary = run_training(
         args.role,
         out,

@@ -11,7 +11,10 @@ from khepera_lab.controllers import Observation
 from khepera_lab.scenario import CylinderObstacle
 
 IR_EXTRA = "ir"
-"""Name of the optional extra observation: the 8 IR distances, divided by the sensing range."""
+"""Name of the optional extra observation: the 8 IR distances (m)."""
+IR_FEATURES = tuple(f"ir_{k}" for k in range(8))
+FEATURES = ("e", "d", "d_fine", "d_s", *IR_FEATURES)
+"""Observation entries by name; the same names a policy checkpoint lists as its inputs."""
 
 
 class ActionController:
@@ -35,6 +38,56 @@ def check_extras(extras: Sequence[str]) -> tuple[str, ...]:
     if unknown:
         raise ValueError(f"unknown observation extras {unknown} (known: '{IR_EXTRA}')")
     return tuple(extras)
+
+
+def check_features(features: Sequence[str], extras: Sequence[str], *, cooperative: bool) -> tuple[str, ...]:
+    """The observation's entries: ``features`` (starting with e, d), plus the IR ones if ``extras``
+    asks for them; d_s only for a cooperative leader."""
+    names = list(features)
+    if IR_EXTRA in check_extras(extras):
+        names += [name for name in IR_FEATURES if name not in names]
+    unknown = [name for name in names if name not in FEATURES]
+    if unknown or names[:2] != ["e", "d"] or len(set(names)) != len(names):
+        raise ValueError(
+            f"features must start with e, d and name each of {FEATURES} at most once, got {names}"
+        )
+    if "d_s" in names and not cooperative:
+        raise ValueError("only a cooperative leader observes d_s")
+    return tuple(names)
+
+
+def feature_bounds(names: Sequence[str], diagonal: float, ir_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) of each named entry, as float32 arrays for a Box space."""
+    low, high = [], []
+    for name in names:
+        if name == "e":
+            low.append(-math.pi)
+            high.append(math.pi)
+        elif name == "d_s":
+            low.append(0.0)
+            high.append(8 * diagonal)
+        elif name.startswith("ir_"):
+            low.append(0.0)
+            high.append(ir_range)
+        else:
+            low.append(0.0)
+            high.append(diagonal)
+    return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)
+
+
+def feature_values(names: Sequence[str], e: float, d: float, d_s: float, ir: Sequence[float]) -> list[float]:
+    """The named entries' values (the same order :func:`khepera_lab.controllers.ddpg.input_values` uses)."""
+    values = []
+    for name in names:
+        if name == "e":
+            values.append(e)
+        elif name in ("d", "d_fine"):
+            values.append(d)
+        elif name == "d_s":
+            values.append(d_s)
+        else:
+            values.append(float(ir[int(name[3:])]))
+    return values
 
 
 def wheel_action(action: Sequence[float], limit: float) -> tuple[float, float]:
@@ -69,8 +122,3 @@ def obstacle_on_the_way(
         if all(math.dist((x, y), p) >= radius + clearance for p in keep_clear):
             return CylinderObstacle(name="obstacle", x=float(x), y=float(y), radius=float(radius))
     return None
-
-
-def ir_observation(ir_distance: np.ndarray, index: int, sensing_range: float) -> np.ndarray:
-    """Robot ``index``'s 8 IR distances divided by the sensing range, capped at 1."""
-    return np.minimum(ir_distance[index] / sensing_range, 1.0)

@@ -18,8 +18,15 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from khepera_lab.formation import shape_slots, slot_position
+from khepera_lab.layouts import place_obstacles
 from khepera_lab.rewards import step_rewards
-from khepera_lab.rl.common import ActionController, check_extras, ir_observation, wheel_action
+from khepera_lab.rl.common import (
+    ActionController,
+    check_features,
+    feature_bounds,
+    feature_values,
+    wheel_action,
+)
 from khepera_lab.robot import KheperaIV
 from khepera_lab.scenario import (
     Arena,
@@ -40,31 +47,36 @@ class FormationEnv(ParallelEnv):
     A leader drives to a target point while ``followers`` robots keep their slots of a formation shape
     (default: the paper's wedge, 0.5 m) relative to the leader's pose. Agents: ``leader``,
     ``follower_1`` .. ``follower_N``; all act at once every control period Ts. With ``cooperative=True``
-    the leader also observes d_s = Σ d_fi (paper eq. 7) and its reward penalises it.
+    the leader also observes the d_s it is told (paper eq. 7, with the guards of
+    :mod:`khepera_lab.cooperation`) and its reward penalises the formation error. Up to
+    ``max_obstacles`` obstacles stand across the followers' lanes in a share ``obstacle_probability``
+    of the episodes; ``avoidance=True`` runs the Braitenberg layer after every agent, as in the lab.
 
     ## Action Spaces
     Each agent: ``Box(-limit, limit, (2,), float32)`` = (v_L, v_R) in m/s, ``limit = robot.max_wheel_speed``.
     Actions outside the box are clipped; a non-finite action raises ``ValueError``.
 
     ## Observation Spaces
-    | Agent       | Observation                       | Min      | Max                |
-    |-------------|-----------------------------------|----------|--------------------|
-    | leader      | (e_l, d_l), plus d_s if coop.     | (-pi, 0) | (pi, diagonal, ..) |
-    | follower_i  | (e_fi, d_fi) to its slot          | (-pi, 0) | (pi, diagonal)     |
-
-    angles in rad, distances in m, ``float32``; with ``extras=("ir",)`` each agent also gets its 8 IR
-    distances divided by the sensing range, in [0, 1]. d_s is bounded by N times the arena diagonal.
+    Named entries (see :class:`~khepera_lab.rl.go_to_target.GoToTargetEnv`): the followers'
+    ``features`` (default ``("e", "d")``, each to its slot), the leader's the same plus ``d_s`` when
+    cooperative; ``extras=("ir",)`` adds the eight IR distances to everyone's. Angles in rad, distances
+    in m, ``float32``.
 
     ## Rewards (SPEC §5, computed after the actions are applied)
-    * leader: ``R_l = -w_e·e_l² - w_vd·v_dl`` ``- w_ds·d_s²`` (the last term only when cooperative);
+    * leader: ``R_l = -w_e·e_l² - w_vd·v_dl - w_ds·d_s²`` (the last term only when cooperative), minus
+      ``d_s_weight·d_s`` when cooperative;
     * follower_i: ``R_f = -w_e·e_fi² - w_vd·v_dfi``; paper weights 10, 12, 10 and 10, 36;
-    * each minus ``distance_weight·d`` of its own distance (0 by default: the paper's rewards).
+    * each minus ``distance_weight·d`` of its own distance and ``conflict_weight`` times the wheel-speed
+      change its avoidance layer made, plus ``arrival_bonus`` within ``arrival_radius`` of its target;
+      with ``heading_fade`` > 0 the heading term fades within that distance of the target. All added
+      terms are 0 by default: the paper's rewards.
 
     ## Starting State
     Leader uniform in the arena shrunk by ``margin``, heading uniform; target at a distance uniform in
     ``target_distance`` inside the margin; each follower at its slot plus a random offset of length up
     to ``follower_offset`` and a uniform heading, resampled until no two robots are closer than
-    ``min_separation`` and everyone is inside the margin.
+    ``min_separation`` and everyone is inside the margin; obstacles by
+    :func:`khepera_lab.layouts.place_obstacles`, clear of every start, the target and the final slots.
 
     ## Episode End
     No termination; every agent is truncated after ``max_episode_steps`` (default 600, 30 s).
@@ -88,13 +100,24 @@ class FormationEnv(ParallelEnv):
         follower_offset: float = 0.6,
         min_separation: float = 0.2,
         margin: float = 0.3,
+        features: Sequence[str] = ("e", "d"),
         extras: Sequence[str] = (),
         avoidance: bool = False,
         distance_weight: float = 0.0,
+        d_s_weight: float = 0.0,
+        conflict_weight: float = 0.0,
+        heading_fade: float = 0.0,
+        arrival_bonus: float = 0.0,
+        arrival_radius: float = 0.02,
+        obstacle_probability: float = 0.0,
+        max_obstacles: int = 2,
     ) -> None:
         if followers < 1:
             raise ValueError("a formation needs at least one follower")
-        extras = check_extras(extras)
+        self.features = check_features(features, extras, cooperative=False)
+        self.leader_features = self.features
+        if cooperative:
+            self.leader_features = (*self.features[:2], "d_s", *self.features[2:])
         self.followers = followers
         self.cooperative = cooperative
         self.robot = robot or KheperaIV()
@@ -108,9 +131,15 @@ class FormationEnv(ParallelEnv):
         self.follower_offset = follower_offset
         self.min_separation = min_separation
         self.margin = margin
-        self.extras = tuple(extras)
         self.avoidance = avoidance
         self.distance_weight = distance_weight
+        self.d_s_weight = d_s_weight
+        self.conflict_weight = conflict_weight
+        self.heading_fade = heading_fade
+        self.arrival_bonus = arrival_bonus
+        self.arrival_radius = arrival_radius
+        self.obstacle_probability = obstacle_probability
+        self.max_obstacles = max_obstacles
         self.wheel_limit = self.robot.max_wheel_speed
         self.possible_agents = ["leader"] + [f"follower_{i}" for i in range(1, followers + 1)]
         self.agents: list[str] = []
@@ -118,7 +147,6 @@ class FormationEnv(ParallelEnv):
         self._controllers = [ActionController() for _ in self.possible_agents]
         self._d = np.zeros(len(self.possible_agents))
         self._steps = 0
-        self._sensing_range = BraitenbergConfig().sensing_range
         self._rng = np.random.default_rng()
         if self.formation.slots is not None:
             self._slots = list(self.formation.slots)
@@ -126,17 +154,15 @@ class FormationEnv(ParallelEnv):
             assert self.formation.shape is not None
             self._slots = shape_slots(self.formation.shape, self.formation.spacing, followers)
 
+    def features_of(self, agent: str) -> tuple[str, ...]:
+        """The named entries of ``agent``'s observation."""
+        return self.leader_features if agent == "leader" else self.features
+
     @functools.cache  # noqa: B019  (PettingZoo's idiom: one space object per agent)
     def observation_space(self, agent: str) -> spaces.Box:
         diagonal = math.hypot(self.arena.width, self.arena.height)
-        low, high = [-math.pi, 0.0], [math.pi, diagonal]
-        if agent == "leader" and self.cooperative:
-            low.append(0.0)
-            high.append(self.followers * diagonal)
-        if self.extras:
-            low += [0.0] * 8
-            high += [1.0] * 8
-        return spaces.Box(np.array(low, dtype=np.float32), np.array(high, dtype=np.float32), dtype=np.float32)
+        low, high = feature_bounds(self.features_of(agent), diagonal, self.robot.ir_range)
+        return spaces.Box(low, high, dtype=np.float32)
 
     @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Box:
@@ -181,32 +207,44 @@ class FormationEnv(ParallelEnv):
                     float(target[1]),
                 )
 
-    def _errors(self) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, float]:
-        """(IR distances or None, d, e, d_s) after the last step, as the next Frame computes them."""
+    def _obstacles(self, poses: list[tuple[float, float, float]], target: tuple[float, float]) -> list[dict]:
+        if self.obstacle_probability <= 0 or self._rng.uniform() >= self.obstacle_probability:
+            return []
+        heading = math.atan2(target[1] - poses[0][1], target[0] - poses[0][0])
+        finals = [slot_position(target[0], target[1], heading, slot) for slot in self._slots]
+        half_w, half_h = self.arena.width / 2, self.arena.height / 2
+        for _ in range(20):
+            count = int(self._rng.integers(1, self.max_obstacles + 1))
+            placed = place_obstacles(self._rng, count, poses, target, finals, half_w, half_h)
+            if placed is not None:
+                return placed
+        return []
+
+    def _errors(self) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, float, float]:
+        """(IR distances or None, d, e, d_s, d_s seen by the leader) after the last step."""
         assert self.simulation is not None
-        view = self.simulation.observe(ir=bool(self.extras))
+        wants_ir = any(name.startswith("ir_") for name in self.leader_features)
+        view = self.simulation.observe(ir=wants_ir)
         errors = view.errors
-        return view.ir_distance, np.array(errors.d), np.array(errors.e), errors.d_s
+        return view.ir_distance, np.array(errors.d), np.array(errors.e), errors.d_s, view.d_s_seen
 
     def _observations(
-        self, ir_distance: np.ndarray | None, d: np.ndarray, e: np.ndarray, d_s: float
+        self, ir_distance: np.ndarray | None, d: np.ndarray, e: np.ndarray, d_s_seen: float
     ) -> dict[str, np.ndarray]:
-        assert self.simulation is not None
-        sensing_range = self._sensing_range
         observations = {}
         for i, agent in enumerate(self.possible_agents):
-            values = [e[i], d[i]]
-            if agent == "leader" and self.cooperative:
-                values.append(d_s)
-            if ir_distance is not None:
-                values.extend(ir_observation(ir_distance, i, sensing_range))
+            ir = ir_distance[i] if ir_distance is not None else ()
+            values = feature_values(self.features_of(agent), float(e[i]), float(d[i]), d_s_seen, ir)
             space = self.observation_space(agent)
             observations[agent] = np.clip(np.asarray(values, dtype=np.float32), space.low, space.high)
         return observations
 
-    def _infos(self, d: np.ndarray, e: np.ndarray, d_s: float) -> dict[str, dict[str, Any]]:
+    def _infos(
+        self, d: np.ndarray, e: np.ndarray, d_s: float, conflict: np.ndarray
+    ) -> dict[str, dict[str, Any]]:
         return {
-            agent: {"d": float(d[i]), "e": float(e[i]), "d_s": d_s} for i, agent in enumerate(self.agents)
+            agent: {"d": float(d[i]), "e": float(e[i]), "d_s": d_s, "conflict": float(conflict[i])}
+            for i, agent in enumerate(self.agents)
         }
 
     def reset(
@@ -227,6 +265,7 @@ class FormationEnv(ParallelEnv):
             robots=robots,
             formation=self.formation.model_copy(update={"cooperative": self.cooperative}),
             target=Target(x=target[0], y=target[1]),
+            obstacles=self._obstacles(poses, target),
             avoidance=BraitenbergConfig(enabled=self.avoidance),
             rewards=self.reward_weights,
             control_period=self.control_period,
@@ -235,14 +274,14 @@ class FormationEnv(ParallelEnv):
             seed=int(self._rng.integers(2**31)),
         )
         self.simulation = Simulation(scenario)
-        self._sensing_range = scenario.avoidance.sensing_range
         for index, controller in enumerate(self._controllers):
             controller.reset()
             self.simulation.install_controller(index, controller)
         self.agents = list(self.possible_agents)
         self._steps = 0
-        ir_distance, self._d, e, d_s = self._errors()
-        return self._observations(ir_distance, self._d, e, d_s), self._infos(self._d, e, d_s)
+        ir_distance, self._d, e, d_s, d_s_seen = self._errors()
+        zero = np.zeros(len(self.possible_agents))
+        return self._observations(ir_distance, self._d, e, d_s_seen), self._infos(self._d, e, d_s, zero)
 
     def step(
         self, actions: dict[str, np.ndarray]
@@ -254,22 +293,31 @@ class FormationEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"no action for agents {missing}")
-        for index, agent in enumerate(self.possible_agents):
-            self._controllers[index].action = wheel_action(actions[agent], self.wheel_limit)
-        self.simulation.step()
+        wheels = np.array([wheel_action(actions[agent], self.wheel_limit) for agent in self.possible_agents])
+        for index, controller in enumerate(self._controllers):
+            controller.action = (float(wheels[index, 0]), float(wheels[index, 1]))
+        frame = self.simulation.step()
+        conflict = np.abs(frame.wheel_speeds - wheels).sum(axis=1)
         self._steps += 1
         previous = self._d
-        ir_distance, self._d, e, d_s = self._errors()
+        ir_distance, self._d, e, d_s, d_s_seen = self._errors()
         paper = step_rewards(
             e, self._d, previous, d_s, self.cooperative, self.reward_weights, self.control_period
         )
-        extra = self.distance_weight * self._d
+        extra = self.distance_weight * self._d + self.conflict_weight * conflict
+        extra -= self.arrival_bonus * (self._d < self.arrival_radius)
+        if self.heading_fade > 0:  # give back the heading term's share that fades near the target
+            weights = self.reward_weights
+            heading = np.array([weights.leader_e] + [weights.follower_e] * self.followers)
+            extra -= heading * (1.0 - np.minimum(1.0, self._d / self.heading_fade)) * e * e
+        if self.cooperative:
+            extra[0] += self.d_s_weight * d_s
         rewards = {agent: float(paper[i] - extra[i]) for i, agent in enumerate(self.possible_agents)}
-        observations = self._observations(ir_distance, self._d, e, d_s)
+        observations = self._observations(ir_distance, self._d, e, d_s_seen)
         truncated = self._steps >= self.max_episode_steps
         terminations = {agent: False for agent in self.agents}
         truncations = {agent: truncated for agent in self.agents}
-        infos = self._infos(self._d, e, d_s)
+        infos = self._infos(self._d, e, d_s, conflict)
         if truncated:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
@@ -279,28 +327,31 @@ Policy = Callable[[np.ndarray], np.ndarray]
 """A function from one agent's observation to its action (v_L, v_R)."""
 
 
-def _shipped_follower() -> Policy:
-    """The shipped follower policy, evaluated in numpy, as a function of one observation."""
-    from khepera_lab.controllers.ddpg import POSITION_INPUTS, load_policy
+def _shipped_follower() -> tuple[Policy, tuple[str, ...]]:
+    """The shipped follower policy, evaluated in numpy, and the inputs it takes."""
+    from khepera_lab.controllers.ddpg import load_policy
 
-    actor = load_policy("follower", POSITION_INPUTS)
-    return lambda observation: actor(observation).astype(np.float32)
+    actor = load_policy("follower")
+    return (lambda observation: actor(observation).astype(np.float32)), actor.observation_names
 
 
 class CooperativeLeaderEnv(gym.Env):
     """The cooperative leader's task: :class:`FormationEnv` seen by the leader alone.
 
     The followers act with a fixed ``follower_policy`` (by default the shipped follower, evaluated in
-    numpy), so the leader learns to go to its target while keeping d_s small (paper §3.2).
+    numpy, observing what it was trained on), so the leader learns to go to its target while keeping
+    d_s small (paper §3.2).
 
     ## Action Space
     ``Box(-limit, limit, (2,), float32)``: the leader's (v_L, v_R) in m/s.
 
     ## Observation Space
-    ``Box(float32)``: (e_l [rad, -pi..pi], d_l [m, 0..diagonal], d_s [m, 0..N·diagonal]).
+    ``Box(float32)``: the leader's entries of :class:`FormationEnv` (e_l [rad], d_l [m], d_s [m], and
+    whatever else the followers' features name).
 
     ## Rewards
-    ``R_l = -w_e·e_l² - w_vd·v_dl - w_ds·d_s²`` (SPEC §5; paper weights 10, 12, 10).
+    ``R_l = -w_e·e_l² - w_vd·v_dl - w_ds·d_s²`` (SPEC §5; paper weights 10, 12, 10) and the added terms
+    of :class:`FormationEnv`.
 
     ## Starting State, Episode End
     Those of :class:`FormationEnv` (cooperative); truncation after ``max_episode_steps``.
@@ -310,17 +361,24 @@ class CooperativeLeaderEnv(gym.Env):
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
 
     def __init__(
-        self, follower_policy: Policy | None = None, *, arrival_tolerance: float = 0.05, **formation: Any
+        self,
+        follower_policy: Policy | None = None,
+        *,
+        arrival_tolerance: float = 0.05,
+        follower_features: Sequence[str] | None = None,
+        **formation: Any,
     ) -> None:
         formation["cooperative"] = True
-        self.formation = FormationEnv(**formation)
         if follower_policy is None:
-            follower_policy = _shipped_follower()
+            follower_policy, follower_features = _shipped_follower()
+        if follower_features is not None:
+            formation["features"] = tuple(follower_features)
+        self.formation = FormationEnv(**formation)
         self.follower_policy = follower_policy
         self.arrival_tolerance = arrival_tolerance
         self.observation_space = self.formation.observation_space("leader")
         self.action_space = self.formation.action_space("leader")
-        self.observation_names = ("e", "d", "d_s")
+        self.observation_names = self.formation.leader_features
         self.wheel_limit = self.formation.wheel_limit
         self.control_period = self.formation.control_period
         self.max_episode_steps = self.formation.max_episode_steps

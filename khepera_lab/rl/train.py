@@ -1,14 +1,16 @@
 """Training the two policies of paper §3 and writing what a run produced.
 
-* ``follower``: :class:`~khepera_lab.rl.envs.GoToTargetEnv` (inputs e, d; reward R_f), with targets that
-  sometimes move, since a follower's slot moves with its leader. This policy also drives a
-  non-cooperative leader.
-* ``leader``: :class:`~khepera_lab.rl.envs.CooperativeLeaderEnv` (inputs e_l, d_l, d_s; reward R_l with
-  the d_s term), the followers driven by a trained follower policy.
+* ``follower``: the position policy, on :class:`~khepera_lab.rl.envs.GoToTargetEnv` with IR inputs, the
+  Braitenberg layer in the loop, obstacles and robot-sized bystanders, targets that sometimes move (a
+  follower's slot moves with its leader). It also drives a non-cooperative leader.
+* ``leader``: the cooperative leader, on :class:`~khepera_lab.rl.envs.CooperativeLeaderEnv` (inputs
+  the follower's plus d_s; reward R_l with its d_s term), the followers driven by a trained follower.
 
-A run writes to its folder: ``policy.safetensors`` (the actor, loadable by the lab's ``ddpg``
-controller), ``config.json`` (task, DDPG config, reward weights, environment settings, command line,
-timings), ``learning_curve.csv`` and ``learning_curve.png``, and ``command.txt``.
+The greedy policy is validated every ``validate_every`` steps on fixed seeded episodes and the best one
+is kept (DDPG's last iterate is not always its best). A run writes to its folder: ``policy.safetensors``
+(the actor, loadable by the lab's ``ddpg`` controller), ``config.json`` (task, DDPG config, command
+line, timings, validations, a final evaluation), ``learning_curve.csv`` and ``learning_curve.png``, and
+``command.txt``.
 """
 
 from __future__ import annotations
@@ -23,14 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from khepera_lab.controllers.ddpg import (
-    COOPERATIVE_INPUTS,
-    POSITION_INPUTS,
-    ActorSpec,
-    NumpyActor,
-    load_policy,
-    save_actor_checkpoint,
-)
+from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor, check_role, load_policy, save_actor_checkpoint
 from khepera_lab.rl.config import DDPGConfig, Role, TaskConfig, default_ddpg, default_task
 from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
 from khepera_lab.robot import KheperaIV
@@ -38,75 +33,172 @@ from khepera_lab.scenario import Arena, RewardWeights
 
 __all__ = ["TaskConfig", "actor_spec", "default_ddpg", "default_task", "evaluate", "make_env", "run_training"]
 
+TrainingEnv = GoToTargetEnv | CooperativeLeaderEnv
+
+
+def policy_inputs(task: TaskConfig) -> tuple[str, ...]:
+    """The names of the inputs of the policy a task trains (a leader's have d_s after e, d)."""
+    names = tuple(task.features)
+    return (*names[:2], "d_s", *names[2:]) if task.role == "leader" else names
+
+
 def actor_spec(task: TaskConfig, hidden: tuple[int, ...]) -> ActorSpec:
     """Input names, clipping and scaling, layer sizes and wheel limit of the policy a task trains."""
-    if task.role != "leader":
-        names, high = POSITION_INPUTS, (math.pi, task.d_clip)
-    else:
-        names, high = COOPERATIVE_INPUTS, (math.pi, task.d_clip, task.d_clip)
+    names = policy_inputs(task)
+    high = []
+    for name in names:
+        if name == "e":
+            high.append(math.pi)
+        elif name == "d":
+            high.append(task.d_clip)
+        elif name == "d_fine":
+            high.append(task.d_fine_clip)
+        elif name == "d_s":
+            high.append(task.d_s_clip)
+        else:
+            high.append(task.ir_clip)
     return ActorSpec(
         observation_names=names,
-        observation_low=(-math.pi,) + (0.0,) * (len(names) - 1),
-        observation_high=high,
-        observation_scale=high,
+        observation_low=tuple(-math.pi if name == "e" else 0.0 for name in names),
+        observation_high=tuple(high),
+        observation_scale=tuple(high),
         hidden_sizes=tuple(hidden),
         wheel_limit=task.wheel_limit,
         extra={"role": task.role},
     )
 
 
-def make_env(task: TaskConfig) -> GoToTargetEnv | CooperativeLeaderEnv:
+def make_env(task: TaskConfig) -> TrainingEnv:
     """The Gymnasium environment a task trains on."""
     robot = KheperaIV(max_wheel_speed=task.wheel_limit)
     weights = RewardWeights(**task.rewards)
+    shared = {
+        "robot": robot,
+        "rewards": weights,
+        "max_episode_steps": task.episode_steps,
+        "target_distance": task.target_distance,
+        "avoidance": task.avoidance,
+        "distance_weight": task.distance_weight,
+        "heading_fade": task.heading_fade,
+        "arrival_bonus": task.arrival_bonus,
+        "arrival_radius": task.arrival_radius,
+        "conflict_weight": task.conflict_weight,
+        "obstacle_probability": task.obstacle_probability,
+        "max_obstacles": task.max_obstacles,
+        "margin": task.margin,
+    }
     if task.role != "leader":
         return GoToTargetEnv(
             arena=Arena(width=task.arena[0], height=task.arena[1]),
-            margin=task.margin,
             target_speed=task.target_speed,
             moving_probability=task.moving_target_fraction,
-            robot=robot,
-            rewards=weights,
-            max_episode_steps=task.episode_steps,
-            target_distance=task.target_distance,
-            distance_weight=task.distance_weight,
-            obstacle_probability=task.obstacle_probability,
-            avoidance=task.avoidance,
+            features=task.features,
+            **shared,
         )
-    follower = load_policy(task.follower_policy, POSITION_INPUTS)
+    follower = check_role(load_policy(task.follower_policy), cooperative=False)
     return CooperativeLeaderEnv(
         lambda observation: follower(observation).astype(np.float32),
-        robot=robot,
-        rewards=weights,
-        max_episode_steps=task.episode_steps,
-        target_distance=task.target_distance,
-        distance_weight=task.distance_weight,
+        follower_features=follower.observation_names,
         follower_offset=task.follower_offset,
-        avoidance=task.avoidance,
+        d_s_weight=task.d_s_weight,
+        **shared,
     )
 
 
-def evaluate(
-    env: GoToTargetEnv | CooperativeLeaderEnv, actor: NumpyActor, episodes: int, seed: int
-) -> dict[str, float]:
-    """Run the deterministic actor for ``episodes`` seeded episodes: success rate, mean return, mean IAE."""
-    arrived, returns, iae = [], [], []
+def evaluate(env: TrainingEnv, actor: NumpyActor, episodes: int, seed: int) -> dict[str, float]:
+    """Run the deterministic actor for ``episodes`` seeded episodes: the share that arrives, the share
+    within 2 cm at the end, mean return, mean IAE and mean avoidance conflict."""
+    arrived, precise, returns, iae, conflict = [], [], [], [], []
     for k in range(episodes):
         observation, info = env.reset(seed=seed + k)
-        total, errors, reached, done = 0.0, 0.0, False, False
+        total, errors, fought, reached, done = 0.0, 0.0, 0.0, False, False
         while not done:
             observation, reward, terminated, truncated, info = env.step(actor(observation).astype(np.float32))
             total += reward
             errors += info["d"] * env.control_period
+            fought += info.get("conflict", 0.0)
             reached = reached or info["arrived"]
             done = terminated or truncated
         arrived.append(reached)
+        precise.append(info["d"] < 0.02)
         returns.append(total)
         iae.append(errors)
+        conflict.append(fought)
     return {
         "success_rate": float(np.mean(arrived)),
+        "final_within_2cm": float(np.mean(precise)),
         "mean_return": float(np.mean(returns)),
         "mean_iae": float(np.mean(iae)),
+        "mean_conflict": float(np.mean(conflict)),
+    }
+
+
+VALIDATION_SEED = 50_000
+"""Seeds of the validation episodes (the final evaluation uses 10_000 and up: other episodes)."""
+VALIDATION_LAYOUT_SEED = 777
+"""Seed of the formation layouts a policy is validated on (the evaluation suite's is 2025)."""
+VALIDATION_SECONDS = 90.0
+
+
+class _Drive:
+    """A controller object that runs a numpy actor on its named inputs (for validation runs)."""
+
+    name = "candidate"
+
+    def __init__(self, actor: NumpyActor, cooperative: NumpyActor | None = None) -> None:
+        self.actor, self.cooperative_actor = actor, cooperative
+
+    def wheel_speeds(self, observation: Any) -> tuple[float, float]:
+        from khepera_lab.controllers.ddpg import input_values
+
+        actor = self.actor
+        if observation.cooperative and self.cooperative_actor is not None:
+            actor = self.cooperative_actor
+        action = actor(input_values(actor.observation_names, observation))
+        return float(action[0]), float(action[1])
+
+    def reset(self) -> None:
+        pass
+
+
+def validate_in_formations(
+    actor: NumpyActor, task: TaskConfig, layouts: int, follower: NumpyActor | None = None
+) -> dict[str, float]:
+    """The greedy policy on ``layouts`` formation layouts of the validation seed, as it is used: every
+    robot driven by it (a follower policy, non-cooperative), or the leader by it and the followers by
+    ``follower`` (a cooperative policy). Reports the mean total IAE, arrivals, stalls and a score."""
+    from khepera_lab.evaluation import count_stalls
+    from khepera_lab.experiment import with_overrides
+    from khepera_lab.layouts import generate_layout
+    from khepera_lab.metrics import compute_metrics
+    from khepera_lab.simulation import Simulation
+
+    cooperative = task.role == "leader"
+    iae, arrived, stalls, d_s = [], [], [], []
+    for index in range(layouts):
+        layout = generate_layout(VALIDATION_LAYOUT_SEED, index)
+        scenario = with_overrides(
+            layout, cooperative=cooperative, duration=min(layout.duration, VALIDATION_SECONDS)
+        )
+        simulation = Simulation(scenario)
+        for robot in range(len(scenario.robots)):
+            driver = _Drive(actor) if not cooperative or robot == 0 else _Drive(follower or actor)
+            if cooperative and robot == 0:
+                driver = _Drive(follower or actor, actor)
+            simulation.install_controller(robot, driver)
+        frames = simulation.run()
+        metrics = compute_metrics(frames)
+        iae.append(metrics.iae_total)
+        arrived.append(metrics.leader_arrival_time is not None)
+        stalls.append(len(count_stalls(frames)[0]))
+        d_s.append(metrics.d_s_max)
+    mean_iae, arrivals, stalled = float(np.mean(iae)), float(np.mean(arrived)), float(np.mean(stalls))
+    return {
+        "formation_total_iae": round(mean_iae, 3),
+        "formation_arrivals": round(arrivals, 3),
+        "formation_stalls": round(stalled, 3),
+        "formation_d_s_max": round(float(np.mean(d_s)), 3),
+        "score": round(-mean_iae - 50.0 * (1.0 - arrivals) - 20.0 * stalled, 3),
     }
 
 
@@ -175,12 +267,33 @@ def run_training(
     if steps is not None:
         config.total_steps = steps
         config.learning_starts = min(config.learning_starts, max(steps // 4, 1))
+        config.critic_warmup_updates = min(config.critic_warmup_updates, steps // 4)
     env = make_env(task)
     spec = actor_spec(task, config.actor_hidden)
-    initial = load_policy(task.init_policy, POSITION_INPUTS) if task.init_policy else None
-    result = train(env, spec, config, progress=progress, initial_actor=initial)
+    initial = check_role(load_policy(task.init_policy), cooperative=False) if task.init_policy else None
+    validations: list[dict[str, Any]] = []
+    best: dict[str, Any] = {}
+    validating = task.validate_every > 0 and task.validation_layouts > 0
+    follower = (
+        check_role(load_policy(task.follower_policy), cooperative=False) if task.role == "leader" else None
+    )
+
+    def consider(step: int, actor: NumpyActor) -> None:
+        result = validate_in_formations(actor, task, task.validation_layouts, follower)
+        validations.append({"step": step, **result})
+        if not best or result["score"] >= best["score"]:
+            best.update(score=result["score"], step=step, layers=actor.layers)
+
+    def validate(row: Any, agent: Any) -> None:
+        if validating and row.step >= (len(validations) + 1) * task.validate_every:
+            consider(row.step, agent.numpy_actor())
+
+    result = train(env, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
     out.mkdir(parents=True, exist_ok=True)
     actor = result.agent.numpy_actor()
+    if validating:
+        consider(config.total_steps, actor)
+        actor = NumpyActor(spec, best["layers"], "best validated actor")
     evaluation = evaluate(make_env(task), actor, eval_episodes, seed=10_000) if eval_episodes > 0 else {}
     summary = {
         "role": role,
@@ -192,6 +305,8 @@ def run_training(
         "episodes": len(result.curve),
         "env_steps_per_s_env_only": round(result.env_steps_per_second, 1),
         "updates_per_s": round(result.updates_per_second, 1),
+        "kept_step": best.get("step", config.total_steps),
+        "validations": validations,
         "evaluation": evaluation,
         "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
     }
