@@ -1,8 +1,9 @@
-"""The seam between the panels and the lab: what a control can ask for, and what the viewer wants shown.
+"""The seam between a panel and the lab: what a control can ask for, and what the viewer wants shown.
 
-:class:`Panels` builds the GUI and calls a :class:`LabControls` (the :class:`~app.server.Lab` implements
-it); it never reaches into the lab, the server or the simulation. :class:`ViewState` holds the viewer's
-display choices, written by GUI callbacks and read by the render step.
+:class:`~app.panels.Panels` builds one browser's GUI and calls a :class:`LabControls` (the browser's
+:class:`~app.session.Session` implements it); it never reaches into the lab, the server or the
+simulation. :class:`ViewState` holds a world's display choices, written by GUI callbacks and read by the
+drawing step.
 """
 
 from __future__ import annotations
@@ -17,7 +18,21 @@ Client = viser.ClientHandle | None
 
 
 class LabControls(Protocol):
-    """Everything the panels can ask of a running lab; each call only queues a command or sets a flag."""
+    """Everything a panel can ask for; each call only queues a command, sets a flag or posts work."""
+
+    def view(self) -> ViewState: ...
+
+    def toggle_sandbox(self, client: Client = None) -> None: ...
+
+    def teacher_action(self, action: str, client: Client = None) -> None: ...
+
+    def show_chart(self, chart: str) -> None: ...
+
+    def turn_obstacle(self, name: str, degrees: float, client: Client = None) -> None: ...
+
+    def download(self, what: str, client: Client = None) -> None: ...
+
+    def upload_scenario(self, name: str, content: bytes, client: Client = None) -> None: ...
 
     def play(self) -> None: ...
 

@@ -23,6 +23,8 @@ FOLLOWER_COLOURS = (
     (120, 120, 30),
 )
 FAULT_COLOUR = (120, 120, 120)
+MARK_COLOUR = (25, 25, 25)
+"""Wheels and heading arrows."""
 TARGET_COLOUR = (220, 30, 30)
 OBSTACLE_COLOUR = (140, 100, 70)
 OBSTACLE_HEIGHT = 0.1
@@ -61,6 +63,11 @@ class RobotMeshes:
     wheels: trimesh.Trimesh
     heading: trimesh.Trimesh
 
+    @property
+    def marks(self) -> trimesh.Trimesh:
+        """Wheels and heading arrow as one mesh (one colour, one batched node, half the messages)."""
+        return trimesh.util.concatenate([self.wheels, self.heading])
+
 
 def khepera_meshes(robot: KheperaIV) -> RobotMeshes:
     """Build the robot from primitives: a round body over two wheels, with a heading arrow on top.
@@ -81,7 +88,9 @@ def khepera_meshes(robot: KheperaIV) -> RobotMeshes:
         wheel.apply_translation((0.0, offset, robot.wheel_radius))
         wheels.append(wheel)
     r = robot.body_radius
-    arrow_2d = np.array([[0.85 * r, 0.0], [-0.35 * r, 0.5 * r], [-0.35 * r, -0.5 * r]])
+    # A wide arrow from the centre to the rim, dark on the coloured body: the heading reads from above.
+    arrow_2d = np.array([[0.98 * r, 0.0], [-0.45 * r, 0.62 * r], [-0.2 * r, 0.0], [-0.45 * r, -0.62 * r]])
+    arrow_2d = arrow_2d[[0, 1, 3]]  # convex outline for the prism; the notch is drawn by a second one
     heading = convex_prism(arrow_2d, robot.body_height, robot.body_height + 0.004)
     return RobotMeshes(body=body, wheels=trimesh.util.concatenate(wheels), heading=heading)
 

@@ -1,14 +1,18 @@
-"""The GUI panels: scenario, run controls, formation control, obstacles, view, plots, metrics, surface.
+"""The GUI panel of one browser: its world's controls, its plots and metrics, and the classroom tools.
 
-Every control is created on the GUI it is given (the server's, so its state is shared by every connected
-browser: the projector and the students' laptops see the same switches). Callbacks run in viser's
-thread pool: they only call a :class:`~app.controls.LabControls` (which enqueues commands or sets plain
-flags) or write the :class:`~app.controls.ViewState`. When the simulation changes a state itself (a
-reset, a rejected controller), ``sync_state`` writes it back to the controls; callbacks ignore those
-server-side writes (``event.client`` is None), so a sync never turns into a command.
+Every control lives on that browser's own GUI (``client.gui``): each browser has a panel of its own,
+showing the world it looks at (the class's shared world, or the student's sandbox). Callbacks run in
+viser's thread pool: they only call the panel's :class:`~app.controls.LabControls` (which submits
+commands or sets plain flags, after checking that this browser may) or write a
+:class:`~app.controls.ViewState`. When the simulation changes a state itself (a reset, a rejected
+controller) ``sync_state`` writes it back; callbacks ignore those server-side writes (``event.client``
+is None), so a sync never turns into a command. A control this browser may not use is disabled (and
+viser's guard drops forged updates to it).
 """
 
 from __future__ import annotations
+
+import math
 
 import viser
 
@@ -21,34 +25,65 @@ from .controls import LabControls, ViewState
 CONTROLLER_LABELS = tuple(CONTROLLER_CHOICES)
 FORMATION_SHAPES: tuple[FormationShape, ...] = ("wedge", "line", "column", "diamond", "circle")
 SPACING_RANGE = (0.2, 1.5)
+SPEED_RANGE = (0.1, 10.0)
+NO_OBSTACLE = "(none)"
+CHARTS = ("Distance", "Wheels", "Rewards")
+# Notifications go to the lower left, where they hide neither the panel's first controls (viser shows
+# "Software WebGL rendering detected" top left on machines without a GPU) nor the arena.
+NOTIFICATION_STYLE = "<style>.mantine-Notifications-root{top:auto!important;bottom:1em!important}</style>"
 
 
 class Panels:
-    """Builds the control panel, turns its events into LabControls calls, and shows what frames say."""
+    """Builds one browser's panel, turns its events into LabControls calls, and shows what frames say."""
 
     def __init__(
         self,
         gui: viser.GuiApi,
         controls: LabControls,
-        view: ViewState,
         scenario_choices: list[str],
         initial_choice: str,
         *,
         speed: float = 1.0,
+        classroom: bool = False,
+        teacher: bool = False,
     ) -> None:
         self.controls = controls
-        self.view = view
+        self.classroom = classroom
+        self.teacher = teacher
+        self.editable = True
         gui.set_panel_label("khepera-lab · Khepera IV formation lab")
+        gui.add_html(NOTIFICATION_STYLE)
 
         with gui.add_folder("Simulation"):
+            self.where = gui.add_markdown("")
             self.scenario = gui.add_dropdown(
                 "Scenario", tuple(scenario_choices), initial_value=initial_choice
             )
-            self.run_buttons = gui.add_button_group("Run", ("Play", "Pause", "Step", "Reset"))
+            self.play_pause = gui.add_button(
+                "Pause", color="green", hint="the run is playing; click to pause"
+            )
+            self.step_reset = gui.add_button_group("Run", ("Step", "Reset"))
             self.speed = gui.add_slider(
-                "Speed ×", min=0.1, max=10.0, step=0.1, initial_value=float(speed)
+                "Speed ×", min=SPEED_RANGE[0], max=SPEED_RANGE[1], step=0.1, initial_value=float(speed)
             )
             self.status = gui.add_markdown("starting…")
+
+        self.gui = gui
+        self.sandbox_button: viser.GuiButtonHandle | None = None
+        self.teacher_buttons: viser.GuiButtonGroupHandle | None = None
+        self.class_folder: viser.GuiFolderHandle | None = None
+        if classroom:
+            self.class_folder = gui.add_folder("Classroom")
+            with self.class_folder:
+                if teacher:
+                    self._add_teacher_buttons()
+                else:
+                    self.sandbox_button = gui.add_button("My sandbox", color="blue")
+
+        self.plots_folder = gui.add_folder("Live plots")
+        with self.plots_folder:
+            gui.add_markdown("Paper Fig. 9-13, 16-17: the last 30 s of simulated time.")
+            self.chart_choice = gui.add_button_group("Chart", CHARTS)
 
         with gui.add_folder("Formation control"):
             self.cooperative = gui.add_checkbox(
@@ -66,141 +101,254 @@ class Panels:
                 "Spacing (m)", min=SPACING_RANGE[0], max=SPACING_RANGE[1], step=0.05, initial_value=0.5
             )
 
-        with gui.add_folder("Target & obstacles"):
+        with gui.add_folder("Target & obstacles", expand_by_default=False):
             self.click_places_target = gui.add_checkbox(
                 "Click floor sets target",
                 initial_value=True,
                 hint="click anywhere on the floor to move the goal",
             )
             self.add_obstacle = gui.add_button_group("Add obstacle", ("Box", "Cylinder"))
-            self.obstacle_choice = gui.add_dropdown("Obstacle", ("(none)",), initial_value="(none)")
-            self.remove_obstacle = gui.add_button("Remove obstacle", color="red")
-
-        with gui.add_folder("View"):
-            self.show_trails = gui.add_checkbox("Trails and time marks", initial_value=True)
-            self.clear_trails = gui.add_button("Clear trails")
-            self.show_slots = gui.add_checkbox("Formation slots", initial_value=True)
-            self.show_ir = gui.add_checkbox("IR rays", initial_value=False)
-
-        # LivePlots (re)builds its charts inside this folder after every reset.
-        self.plots_folder = gui.add_folder("Live plots")
-        with self.plots_folder:
-            gui.add_markdown("Paper Fig. 9-13, 16-17: the last 60 s of simulated time.")
+            self.obstacle_choice = gui.add_dropdown("Obstacle", (NO_OBSTACLE,), initial_value=NO_OBSTACLE)
+            self.obstacle_angle = gui.add_slider(
+                "Box angle (°)", min=-180, max=180, step=5, initial_value=0, disabled=True
+            )
+            self.remove_obstacle = gui.add_button("Remove obstacle", color="red", disabled=True)
 
         with gui.add_folder("Metrics"):
             self.metrics = gui.add_markdown("")
 
-        with gui.add_folder("Control surface", expand_by_default=True):
-            self.show_surface = gui.add_checkbox("Show beside arena", initial_value=True)
-            self.surface_robot = gui.add_dropdown("Robot", ("leader",), initial_value="leader")
+        with gui.add_folder("View", expand_by_default=False):
+            self.show_trails = gui.add_checkbox("Trails and time marks", initial_value=True)
+            self.clear_trails = gui.add_button("Clear trails")
+            self.show_slots = gui.add_checkbox("Formation slots", initial_value=True)
+            self.show_ir = gui.add_checkbox("IR rays", initial_value=False)
+            self.show_surface = gui.add_checkbox("Control surface beside arena", initial_value=True)
+            self.surface_robot = gui.add_dropdown("Surface of", ("leader",), initial_value="leader")
             self.surface_note = gui.add_markdown("")
+
+        with gui.add_folder("Save and load", expand_by_default=False):
+            self.downloads = gui.add_button_group("Download", ("Run (CSV + metrics)", "Layout (YAML)"))
+            self.upload = gui.add_upload_button("Load a scenario (YAML)", mime_type=".yaml,.yml,.json")
+            self.upload_note = gui.add_markdown("")
 
         self._wire()
         self._obstacle_names: tuple[str, ...] = ()
+        self._boxes: dict[str, float] = {}
         self._names: tuple[str, ...] = ()
+        self._playing: bool | None = None
 
     # ---------------------------------------------------------------------------- callbacks
     def _wire(self) -> None:
+        """Callbacks are coroutines so viser runs them on its loop right after it sets the value: a
+        thread-pool callback would read ``handle.value`` after a redraw may have written it back.
+        Only the download and upload, which build or parse files, run on viser's thread pool."""
         controls = self.controls
-        view = self.view
+
+        def from_browser(event: viser.GuiEvent) -> bool:
+            return event.client is not None
 
         @self.scenario.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if event.client is not None:
+        async def _(event: viser.GuiEvent) -> None:
+            if from_browser(event):
                 controls.load_scenario(self.scenario.value, event.client)
 
-        @self.run_buttons.on_click
-        def _(event: viser.GuiEvent) -> None:
-            choice = self.run_buttons.value
-            if choice == "Play":
-                controls.play()
-            elif choice == "Pause":
+        @self.play_pause.on_click
+        async def _(event: viser.GuiEvent) -> None:
+            if self._playing:
                 controls.pause()
-            elif choice == "Step":
+            else:
+                controls.play()
+
+        @self.step_reset.on_click
+        async def _(event: viser.GuiEvent) -> None:
+            if self.step_reset.value == "Step":
                 controls.request_step()
-            elif choice == "Reset":
+            else:
                 controls.reset()
 
         @self.speed.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if event.client is not None:
+        async def _(event: viser.GuiEvent) -> None:
+            if from_browser(event):
                 controls.set_speed(float(self.speed.value))
 
+        if self.sandbox_button is not None:
+            button = self.sandbox_button
+
+            @button.on_click
+            async def _(event: viser.GuiEvent) -> None:
+                controls.toggle_sandbox(event.client)
+
+        @self.chart_choice.on_click
+        async def _(event: viser.GuiEvent) -> None:
+            controls.show_chart(self.chart_choice.value)
+
         @self.cooperative.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if event.client is not None:
+        async def _(event: viser.GuiEvent) -> None:
+            if from_browser(event):
                 controls.set_cooperative(bool(self.cooperative.value), event.client)
 
         @self.leader_controller.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if event.client is not None:
+        async def _(event: viser.GuiEvent) -> None:
+            if from_browser(event):
                 controls.set_controller("leader", self.leader_controller.value, event.client)
 
         @self.follower_controller.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if event.client is not None:
+        async def _(event: viser.GuiEvent) -> None:
+            if from_browser(event):
                 controls.set_controller("followers", self.follower_controller.value, event.client)
 
         @self.avoidance.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if event.client is not None:
+        async def _(event: viser.GuiEvent) -> None:
+            if from_browser(event):
                 controls.set_avoidance(bool(self.avoidance.value), event.client)
 
         @self.formation_shape.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if event.client is not None:
-                controls.set_formation(
-                    self.formation_shape.value, float(self.formation_spacing.value), event.client
-                )
+        async def _(event: viser.GuiEvent) -> None:
+            if from_browser(event):
+                shape, spacing = self.formation_shape.value, float(self.formation_spacing.value)
+                controls.set_formation(shape, spacing, event.client)
 
         @self.formation_spacing.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if event.client is not None:
-                controls.set_formation(
-                    self.formation_shape.value, float(self.formation_spacing.value), event.client
-                )
-
-        @self.add_obstacle.on_click
-        def _(event: viser.GuiEvent) -> None:
-            controls.add_obstacle("box" if self.add_obstacle.value == "Box" else "cylinder", event.client)
-
-        @self.remove_obstacle.on_click
-        def _(event: viser.GuiEvent) -> None:
-            if self.obstacle_choice.value != "(none)":
-                controls.remove_obstacle(self.obstacle_choice.value, event.client)
+        async def _(event: viser.GuiEvent) -> None:
+            if from_browser(event):
+                shape, spacing = self.formation_shape.value, float(self.formation_spacing.value)
+                controls.set_formation(shape, spacing, event.client)
 
         @self.click_places_target.on_update
-        def _(event: viser.GuiEvent) -> None:
-            view.click_places_target = bool(self.click_places_target.value)
+        async def _(event: viser.GuiEvent) -> None:
+            controls.view().click_places_target = bool(self.click_places_target.value)
+
+        @self.add_obstacle.on_click
+        async def _(event: viser.GuiEvent) -> None:
+            controls.add_obstacle("box" if self.add_obstacle.value == "Box" else "cylinder", event.client)
+
+        @self.obstacle_choice.on_update
+        async def _(event: viser.GuiEvent) -> None:
+            self._show_obstacle_choice()
+
+        @self.obstacle_angle.on_update
+        async def _(event: viser.GuiEvent) -> None:
+            name = self.obstacle_choice.value
+            if from_browser(event) and name in self._boxes:
+                controls.turn_obstacle(name, float(self.obstacle_angle.value), event.client)
+
+        @self.remove_obstacle.on_click
+        async def _(event: viser.GuiEvent) -> None:
+            if self.obstacle_choice.value != NO_OBSTACLE:
+                controls.remove_obstacle(self.obstacle_choice.value, event.client)
 
         @self.show_trails.on_update
-        def _(event: viser.GuiEvent) -> None:
-            view.trails = bool(self.show_trails.value)
+        async def _(event: viser.GuiEvent) -> None:
+            controls.view().trails = bool(self.show_trails.value)
 
         @self.clear_trails.on_click
-        def _(event: viser.GuiEvent) -> None:
-            view.trail_clears += 1
+        async def _(event: viser.GuiEvent) -> None:
+            controls.view().trail_clears += 1
 
         @self.show_slots.on_update
-        def _(event: viser.GuiEvent) -> None:
-            view.slots = bool(self.show_slots.value)
+        async def _(event: viser.GuiEvent) -> None:
+            controls.view().slots = bool(self.show_slots.value)
 
         @self.show_ir.on_update
-        def _(event: viser.GuiEvent) -> None:
-            view.ir_rays = bool(self.show_ir.value)
+        async def _(event: viser.GuiEvent) -> None:
+            controls.view().ir_rays = bool(self.show_ir.value)
 
         @self.show_surface.on_update
-        def _(event: viser.GuiEvent) -> None:
-            view.surface = bool(self.show_surface.value)
+        async def _(event: viser.GuiEvent) -> None:
+            controls.view().surface = bool(self.show_surface.value)
 
         @self.surface_robot.on_update
+        async def _(event: viser.GuiEvent) -> None:
+            controls.view().surface_robot = self.surface_robot.value
+
+        @self.downloads.on_click
         def _(event: viser.GuiEvent) -> None:
-            view.surface_robot = self.surface_robot.value
+            controls.download("run" if self.downloads.value.startswith("Run") else "layout", event.client)
+
+        @self.upload.on_upload
+        def _(event: viser.GuiEvent) -> None:
+            file = self.upload.value
+            controls.upload_scenario(file.name, file.content, event.client)
+
+    def _add_teacher_buttons(self) -> None:
+        buttons = self.gui.add_button_group("All sandboxes", ("Push", "Reset all", "Pause all"))
+        self.teacher_buttons = buttons
+        controls = self.controls
+
+        @buttons.on_click
+        async def _(event: viser.GuiEvent) -> None:
+            controls.teacher_action(buttons.value, event.client)
+
+    def add_teacher_tools(self) -> None:
+        """Turn a student's panel into the teacher's (the token arrived after the panel was built)."""
+        self.teacher = True
+        if self.sandbox_button is not None:
+            self.sandbox_button.visible = False
+        if self.teacher_buttons is None and self.class_folder is not None:
+            with self.class_folder:
+                self._add_teacher_buttons()
+
+    # ---------------------------------------------------------------- permissions and place
+    def set_place(self, markdown: str, *, editable: bool, in_sandbox: bool) -> None:
+        """Say which world this panel shows; enable or disable what changes it."""
+        self.where.content = markdown
+        self.editable = editable
+        for handle in (
+            self.scenario,
+            self.play_pause,
+            self.step_reset,
+            self.speed,
+            self.cooperative,
+            self.leader_controller,
+            self.follower_controller,
+            self.avoidance,
+            self.formation_shape,
+            self.formation_spacing,
+            self.add_obstacle,
+            self.obstacle_choice,
+            # The view is the world's, drawn for everyone who looks at it: read-only too.
+            self.click_places_target,
+            self.show_trails,
+            self.clear_trails,
+            self.show_slots,
+            self.show_ir,
+            self.show_surface,
+            self.surface_robot,
+        ):
+            handle.disabled = not editable
+        self.upload.disabled = not editable
+        self._show_obstacle_choice()
+        if self.sandbox_button is not None:
+            self.sandbox_button.label = "Back to the class" if in_sandbox else "My sandbox"
+
+    def sync_view(self, view: ViewState) -> None:
+        """The View checkboxes as the world's view has them (someone else may have changed them)."""
+        for handle, value in (
+            (self.click_places_target, view.click_places_target),
+            (self.show_trails, view.trails),
+            (self.show_slots, view.slots),
+            (self.show_ir, view.ir_rays),
+            (self.show_surface, view.surface),
+        ):
+            if handle.value != value:
+                handle.value = value
+        if view.surface_robot in self.surface_robot.options and self.surface_robot.value != view.surface_robot:
+            self.surface_robot.value = view.surface_robot
+
+    def _show_obstacle_choice(self) -> None:
+        name = self.obstacle_choice.value
+        self.remove_obstacle.disabled = not self.editable or name == NO_OBSTACLE
+        box = name in self._boxes
+        self.obstacle_angle.disabled = not self.editable or not box
+        if box:
+            self.obstacle_angle.value = float(round(self._boxes[name]))
 
     # -------------------------------------------------------------------------------- sync
-    def on_new_scenario(self, frame: Frame) -> None:
-        """Bring every control to the state of a freshly (re)started simulation."""
-        self.sync_state(frame)
+    def on_new_run(self, frame: Frame, *, with_state: bool = True) -> None:
+        """Bring every control to the state of a freshly (re)started simulation (``with_state=False``
+        leaves cooperative, Braitenberg and the controllers alone: an edit is still on its way)."""
+        if with_state:
+            self.sync_state(frame)
         formation = frame.formation
         self.formation_shape.value = formation.shape or self.formation_shape.value
         low, high = SPACING_RANGE
@@ -211,7 +359,6 @@ class Panels:
             self._names = frame.names
             self.surface_robot.options = frame.names
             self.surface_robot.value = frame.names[0]
-        self.view.surface_robot = frame.names[0]
         self.sync_obstacles(frame)
 
     def sync_state(self, frame: Frame) -> None:
@@ -227,16 +374,25 @@ class Panels:
                 self.follower_controller.value = follower
 
     def sync_obstacles(self, frame: Frame) -> None:
+        self._boxes = {o.name: math.degrees(o.angle) for o in frame.obstacles if o.kind == "box"}
         names = tuple(o.name for o in frame.obstacles)
-        if names == self._obstacle_names:
-            return
-        self._obstacle_names = names
-        options = names or ("(none)",)
-        current = self.obstacle_choice.value
-        self.obstacle_choice.options = options
-        self.obstacle_choice.value = current if current in options else options[-1]
+        if names != self._obstacle_names:
+            self._obstacle_names = names
+            options = (NO_OBSTACLE, *names)
+            current = self.obstacle_choice.value
+            self.obstacle_choice.options = options
+            self.obstacle_choice.value = current if current in options else NO_OBSTACLE
+        self._show_obstacle_choice()
 
-    # ----------------------------------------------------------------------------- showing
+    def show_run_state(self, playing: bool) -> None:
+        """The Play/Pause button says what a click does; its colour what the run is doing."""
+        if playing == self._playing:
+            return
+        self._playing = playing
+        self.play_pause.label = "Pause" if playing else "Play"
+        self.play_pause.color = "green" if playing else "orange"
+        self.play_pause.hint = "the run is playing; click to pause" if playing else "paused; click to play"
+
     def show_status(self, markdown: str) -> None:
         self.status.content = markdown
 
@@ -250,9 +406,10 @@ class Panels:
 def status_text(frame: Frame, *, paused: bool, achieved_rtf: float, speed: float, behind: bool) -> str:
     """The panel's status line: time, achieved vs requested speed, arrival, stopped robots."""
     if paused:
-        pace = "**paused**"
+        pace = "**⏸ paused** (Play to run)"
     else:
-        pace = f"real time × {achieved_rtf:.2f} (asked × {speed:.1f})"
+        shown = max(0.0, achieved_rtf)
+        pace = f"**▶ playing**, real time × {shown:.2f} (asked × {speed:.1f})"
         if behind:
             pace += " — **falling behind**"
     arrived = "leader arrived" if frame.arrived else f"leader d = {frame.distance_error[0]:.3f} m"

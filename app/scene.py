@@ -3,8 +3,8 @@
 Everything here is drawn from :class:`khepera_lab.frame.Frame` objects and never touches the
 simulation. Costs were chosen from measurements (see ``benchmarks/lab_frame.py``):
 
-* Robots are three batched meshes (bodies, wheels, heading marks) whose instance poses are reassigned
-  per frame; one message per property whatever the number of robots.
+* Robots are two batched meshes (coloured bodies; dark wheels and heading arrows) whose instance poses
+  are reassigned per frame: two messages per property whatever the number of robots.
 * Trails are chunked (:mod:`app.trails`), time marks (paper Fig. 8, 14: robot positions every few
   seconds) are small point clouds, both bounded.
 """
@@ -12,6 +12,7 @@ simulation. Costs were chosen from measurements (see ``benchmarks/lab_frame.py``
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -24,36 +25,48 @@ from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
 
 from .look import (
     FAULT_COLOUR,
+    MARK_COLOUR,
     OBSTACLE_COLOUR,
     OBSTACLE_HEIGHT,
     TARGET_COLOUR,
     WALL_HEIGHT,
     khepera_meshes,
     robot_colour,
+    yaw_from_quaternion,
     yaw_quaternions,
 )
 from .trails import TimeMarks, TrailChunks
+
+DRAG_TIMEOUT = 3.0
+"""Seconds without a drag update after which a drag counts as over (the browser went away)."""
+RESYNC_DELAY = 0.25
+"""Seconds after a drag ends before the gizmos are put back on the simulation's poses."""
+DragHandler = Callable[[str, float, float, "float | None", "viser.ClientHandle | None"], None]
+"""(what: "target" or an obstacle's name, x, y, yaw for a turned box or None, the dragging browser)."""
 
 
 class LabScene:
     """All scene nodes of one lab, shared by every browser.
 
-    ``rebuild(frame)`` lays out arena and robots; ``update(frame)`` moves them. Dragging is wired by
-    :class:`app.server.Lab`, which owns the transform controls' callbacks; this class only creates the
-    gizmos and moves them when the simulation changed a pose itself (a reset, a click, another browser).
+    ``rebuild(frame)`` lays out arena and robots; ``update(frame)`` moves them. Every node lives under
+    ``root``. A drag of the target or an obstacle goes to :attr:`on_drag` (its owner decides whether
+    that browser may move it); gizmos are moved back to where the simulation has things whenever it
+    moved them itself (a reset, a click, another browser, a refused drag).
     """
 
     def __init__(
         self,
         scene: viser.SceneApi,
         *,
-        trail_period: float = 0.1,
+        root: str = "/world",
+        trail_period: float = 0.2,
         time_mark_period: float = 5.0,
         max_time_marks: int = 40,
-        chunk_points: int = 32,
+        chunk_points: int = 16,
         max_chunks: int = 120,
     ) -> None:
         self.scene = scene
+        self.root = root
         self.trail_period = trail_period
         self.time_mark_period = time_mark_period
         self.max_time_marks = max_time_marks
@@ -67,10 +80,9 @@ class LabScene:
         self.obstacle_gizmos: dict[str, viser.TransformControlsHandle] = {}
         self.obstacle_specs: dict[str, BoxObstacle | CylinderObstacle] = {}
         self.trails: TrailChunks | None = None
-        self.time_marks = TimeMarks(self.scene, max_marks=max_time_marks)
+        self.time_marks = TimeMarks(self.scene, max_marks=max_time_marks, prefix=f"{root}/marks")
         self._bodies: viser.BatchedMeshHandle | None = None
-        self._wheels: viser.BatchedMeshHandle | None = None
-        self._headings: viser.BatchedMeshHandle | None = None
+        self._marks: viser.BatchedMeshHandle | None = None
         self._slots: viser.BatchedMeshHandle | None = None
         self._ir: viser.LineSegmentsHandle | None = None
         self._colours = np.zeros((0, 3), dtype=np.uint8)
@@ -79,10 +91,9 @@ class LabScene:
         self._next_mark_time = 0.0
         self._last_target: tuple[float, float] | None = None
         self._robot: KheperaIV | None = None
-        self._resync_step: int | None = None
-        # Set by the Lab, to wire dragging: called with each new gizmo.
-        self.on_obstacle_gizmo_added: Callable[[str, viser.TransformControlsHandle], None] | None = None
-        self.on_target_gizmo_added: Callable[[viser.TransformControlsHandle], None] | None = None
+        self._resync_at: float | None = None
+        self.on_drag: DragHandler | None = None  # set by the owner, to hear drags
+        self._drags: dict[str, float] = {}
         self.scene.set_up_direction("+z")
 
     # ------------------------------------------------------------------------------ layout
@@ -99,7 +110,7 @@ class LabScene:
         meshes = khepera_meshes(robot)
         positions, wxyzs = self._instance_poses(frame)
         self._bodies = self.scene.add_batched_meshes_simple(
-            "/robots/bodies",
+            f"{self.root}/robots/bodies",
             meshes.body.vertices,
             meshes.body.faces,
             wxyzs,
@@ -107,23 +118,22 @@ class LabScene:
             batched_colors=self._body_colours(frame.controller_failures),
             lod="off",
         )
-        self._wheels, self._headings = (
-            self.scene.add_batched_meshes_simple(
-                f"/robots/{part}",
-                mesh.vertices,
-                mesh.faces,
-                wxyzs,
-                positions,
-                batched_colors=colour,
-                lod="off",
-            )
-            for part, mesh, colour in (
-                ("wheels", meshes.wheels, (35, 35, 35)),
-                ("headings", meshes.heading, (250, 250, 250)),
-            )
+        marks = meshes.marks
+        self._marks = self.scene.add_batched_meshes_simple(
+            f"{self.root}/robots/marks",
+            marks.vertices,
+            marks.faces,
+            wxyzs,
+            positions,
+            batched_colors=MARK_COLOUR,
+            lod="off",
         )
         self.trails = TrailChunks(
-            self.scene, self._colours, chunk_points=self.chunk_points, max_chunks=self.max_chunks
+            self.scene,
+            self._colours,
+            prefix=f"{self.root}/trails",
+            chunk_points=self.chunk_points,
+            max_chunks=self.max_chunks,
         )
         self.trails.set_visible(self.show_trails)
         self.time_marks.colours = self._colours
@@ -132,7 +142,7 @@ class LabScene:
             slot_positions = np.zeros((count - 1, 3))
             slot_positions[:, :2] = frame.target_points[1:]
             self._slots = self.scene.add_batched_meshes_simple(
-                "/slots",
+                f"{self.root}/slots",
                 ring.vertices,
                 ring.faces,
                 np.tile((1.0, 0.0, 0.0, 0.0), (count - 1, 1)),
@@ -153,10 +163,10 @@ class LabScene:
         if self.trails is not None:
             self.trails.clear()
         self.time_marks.clear()
-        for handle in (self._bodies, self._wheels, self._headings, self._slots, self._ir, self.target_gizmo):
+        for handle in (self._bodies, self._marks, self._slots, self._ir, self.target_gizmo):
             if handle is not None:
                 handle.remove()
-        self._bodies = self._wheels = self._headings = self._slots = self._ir = None
+        self._bodies = self._marks = self._slots = self._ir = None
         self.target_gizmo = None
         for gizmo in self.obstacle_gizmos.values():
             gizmo.remove()
@@ -173,10 +183,13 @@ class LabScene:
     def _draw_arena(self, arena: Arena) -> None:
         w, h, t = arena.width, arena.height, arena.wall_thickness
         self.scene.add_box(
-            "/arena/floor", color=(236, 236, 230), dimensions=(w, h, 0.002), position=(0.0, 0.0, -0.0011)
+            f"{self.root}/arena/floor",
+            color=(236, 236, 230),
+            dimensions=(w, h, 0.002),
+            position=(0.0, 0.0, -0.0011),
         )
         self.scene.add_grid(
-            "/arena/grid",
+            f"{self.root}/arena/grid",
             width=w,
             height=h,
             cell_size=0.25,
@@ -194,7 +207,7 @@ class LabScene:
         }
         for name, ((x, y), (sx, sy)) in walls.items():
             self.scene.add_box(
-                f"/arena/wall_{name}",
+                f"{self.root}/arena/wall_{name}",
                 color=(90, 90, 100),
                 dimensions=(sx, sy, WALL_HEIGHT),
                 position=(x, y, WALL_HEIGHT / 2),
@@ -204,7 +217,7 @@ class LabScene:
         assert self.arena is not None
         w, h = self.arena.width / 2, self.arena.height / 2
         self.target_gizmo = self.scene.add_transform_controls(
-            "/target",
+            f"{self.root}/target",
             scale=0.3,
             active_axes=(True, True, False),
             disable_rotations=True,
@@ -213,25 +226,34 @@ class LabScene:
             depth_test=False,
         )
         self.scene.add_cylinder(
-            "/target/pole", radius=0.006, height=0.18, color=TARGET_COLOUR, position=(0.0, 0.0, 0.09)
+            f"{self.root}/target/pole",
+            radius=0.006,
+            height=0.18,
+            color=TARGET_COLOUR,
+            position=(0.0, 0.0, 0.09),
         )
         flag = trimesh.creation.annulus(r_min=0.03, r_max=0.05, height=0.003, sections=32)
         self.scene.add_mesh_simple(
-            "/target/ring", flag.vertices, flag.faces, color=TARGET_COLOUR, position=(0.0, 0.0, 0.002)
+            f"{self.root}/target/ring",
+            flag.vertices,
+            flag.faces,
+            color=TARGET_COLOUR,
+            position=(0.0, 0.0, 0.002),
         )
         self._last_target = tuple(target)
-        if self.on_target_gizmo_added is not None:
-            self.on_target_gizmo_added(self.target_gizmo)
+        self._wire(self.target_gizmo, "target", turns=False)
 
     def _add_obstacle(self, obstacle: BoxObstacle | CylinderObstacle) -> None:
         assert self.arena is not None
         w, h = self.arena.width / 2, self.arena.height / 2
         angle = obstacle.angle if isinstance(obstacle, BoxObstacle) else 0.0
+        box = isinstance(obstacle, BoxObstacle)
         gizmo = self.scene.add_transform_controls(
-            f"/obstacles/{obstacle.name}",
+            f"{self.root}/obstacles/{obstacle.name}",
             scale=0.25,
-            active_axes=(True, True, False),
-            disable_rotations=True,
+            active_axes=(True, True, box),  # a box also shows the ring that turns it about z
+            disable_rotations=not box,
+            disable_sliders=True,
             translation_limits=((-w, w), (-h, h), (0.0, 0.0)),
             position=(obstacle.x, obstacle.y, 0.0),
             wxyz=yaw_quaternions(np.array([angle]))[0],
@@ -239,14 +261,14 @@ class LabScene:
         )
         if isinstance(obstacle, BoxObstacle):
             self.scene.add_box(
-                f"/obstacles/{obstacle.name}/shape",
+                f"{self.root}/obstacles/{obstacle.name}/shape",
                 color=OBSTACLE_COLOUR,
                 dimensions=(obstacle.width, obstacle.height, OBSTACLE_HEIGHT),
                 position=(0.0, 0.0, OBSTACLE_HEIGHT / 2),
             )
         else:
             self.scene.add_cylinder(
-                f"/obstacles/{obstacle.name}/shape",
+                f"{self.root}/obstacles/{obstacle.name}/shape",
                 radius=obstacle.radius,
                 height=OBSTACLE_HEIGHT,
                 color=OBSTACLE_COLOUR,
@@ -254,8 +276,31 @@ class LabScene:
             )
         self.obstacle_gizmos[obstacle.name] = gizmo
         self.obstacle_specs[obstacle.name] = obstacle
-        if self.on_obstacle_gizmo_added is not None:
-            self.on_obstacle_gizmo_added(obstacle.name, gizmo)
+        self._wire(gizmo, obstacle.name, turns=box)
+
+    # ---------------------------------------------------------------------------- dragging
+    def _wire(self, gizmo: viser.TransformControlsHandle, what: str, *, turns: bool) -> None:
+        @gizmo.on_update
+        def _(event: viser.TransformControlsEvent) -> None:
+            key = gizmo.name
+            if event.phase == "end":
+                self._drags.pop(key, None)
+                # Soon, put the gizmo where the simulation put the thing (it may have clamped it).
+                self._resync_at = time.monotonic() + RESYNC_DELAY
+            else:
+                self._drags[key] = time.monotonic()
+            x, y = (float(v) for v in event.target.position[:2])
+            yaw = yaw_from_quaternion(np.asarray(event.target.wxyz)) if turns else None
+            if self.on_drag is not None:
+                self.on_drag(what, x, y, yaw, event.client)
+
+    def active_drags(self) -> frozenset[str]:
+        """Gizmos someone is dragging now (a browser that vanished mid-drag times out)."""
+        now = time.monotonic()
+        for name, last in list(self._drags.items()):
+            if now - last > DRAG_TIMEOUT:
+                self._drags.pop(name, None)
+        return frozenset(self._drags)
 
     # ------------------------------------------------------------------------------ per frame
     def _instance_poses(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
@@ -283,21 +328,18 @@ class LabScene:
                 math.floor(frame.time / self.time_mark_period) + 1
             ) * self.time_mark_period
 
-    def resync(self, after_step: int) -> None:
-        """Put every gizmo back on the simulation's pose once frame ``after_step`` is drawn (after a drag,
-        the simulation may have clamped or refused where the user let go)."""
-        self._resync_step = after_step
 
-    def update(self, frame: Frame, *, dragging: set[str] | frozenset[str] = frozenset()) -> None:
+    def update(self, frame: Frame) -> None:
         """Move robots, slots and rays to ``frame``; move gizmos the simulation moved (not while dragged)."""
         if self._bodies is None:
             return
-        force = self._resync_step is not None and frame.step >= self._resync_step and not dragging
+        dragging = self.active_drags()
+        force = self._resync_at is not None and time.monotonic() >= self._resync_at and not dragging
         if force:
-            self._resync_step = None
+            self._resync_at = None
             self._last_target = None
         positions, wxyzs = self._instance_poses(frame)
-        for handle in (self._bodies, self._wheels, self._headings):
+        for handle in (self._bodies, self._marks):
             assert handle is not None
             handle.batched_positions = positions
             handle.batched_wxyzs = wxyzs
@@ -310,7 +352,8 @@ class LabScene:
             self._slots.batched_positions = slot_positions
         if self.show_ir:
             self._update_ir(frame)
-        if frame.goal != self._last_target and "/target" not in dragging and self.target_gizmo is not None:
+        target_name = f"{self.root}/target"
+        if frame.goal != self._last_target and target_name not in dragging and self.target_gizmo is not None:
             self.target_gizmo.position = (frame.goal[0], frame.goal[1], 0.0)
         self._last_target = frame.goal
         self._sync_obstacles(frame, dragging, force)
@@ -327,7 +370,7 @@ class LabScene:
                 self._add_obstacle(spec)
             elif known != spec or force:
                 self.obstacle_specs[name] = spec
-                if f"/obstacles/{name}" not in dragging:
+                if f"{self.root}/obstacles/{name}" not in dragging:
                     gizmo = self.obstacle_gizmos[name]
                     gizmo.position = (spec.x, spec.y, 0.0)
                     if isinstance(spec, BoxObstacle):
@@ -352,7 +395,7 @@ class LabScene:
         colours = np.where(seen[:, None, None], np.array([230, 40, 40]), np.array([60, 200, 90]))
         colours = np.broadcast_to(colours, segments.shape).astype(np.uint8)
         if self._ir is None:
-            self._ir = self.scene.add_line_segments("/ir", segments, colours, thickness=0.003)
+            self._ir = self.scene.add_line_segments(f"{self.root}/ir", segments, colours, thickness=0.003)
         else:
             self._ir.points = segments
             self._ir.colors = colours
@@ -373,3 +416,8 @@ class LabScene:
         if self.trails is not None:
             self.trails.set_visible(visible)
         self.time_marks.set_visible(visible)
+
+    def clear_all(self) -> None:
+        """Remove every node of this scene (a sandbox that closes)."""
+        self.clear_dynamic()
+        self.scene.remove_by_name(self.root)

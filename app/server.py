@@ -1,71 +1,80 @@
-"""The lab: one viser server showing one running world, and the callbacks that steer it.
+"""The lab: one viser server, the class's shared world, a session per browser, a sandbox per student.
 
-A :class:`Lab` composes the parts, each with one job:
+A :class:`Lab` composes the parts:
 
-* a :class:`~khepera_lab.runner.Runner` (in a :class:`~khepera_lab.runner.RunnerThread`) steps the
-  Simulation at real time × speed and hands the Lab every frame (``on_frame``) and, throttled, a frame
-  to draw (``on_render``); the runner's thread is the only one that steps the world;
-* the :class:`~app.scene.LabScene`, :class:`~app.plots.LivePlots` and :class:`~app.surface_view.SurfaceView`
-  draw frames; :class:`~app.panels.Panels` builds the GUI and calls the Lab through the
-  :class:`~app.controls.LabControls` interface; a :class:`~app.notices.Notifier` shows notifications.
+* the **class world** (:class:`~app.world.LabWorld`): a Simulation stepped by a Runner, drawn once into
+  the server's scene for every browser;
+* a **session** per browser (:class:`~app.session.Session`): its own panel on its own GUI, looking at
+  the class world or at the student's **sandbox**, a private world drawn only into that browser's scene
+  (the class's nodes are hidden for it meanwhile);
+* the **guard** (:mod:`app.guard`) in front of viser: every frame a browser sends is checked before viser
+  acts on it, including who may change the class world (:meth:`Lab._permission`);
+* everything that touches viser runs on viser's event loop (:mod:`app.loop`).
 
-viser's callback threads (GUI changes, gizmo drags, clicks) only call the Lab's small public methods,
-which submit commands (built by :mod:`khepera_lab.interaction`) or set plain flags. Everything drawn is
-read off Frames. The world is shared: every browser sees the same robots and the same controls.
+Without ``classroom`` every browser may change the class world (one user on this machine, or a shared
+demo). With ``classroom`` only a browser holding the teacher token may; students watch it read-only and
+can open a sandbox of their own (``max_sandboxes`` at most), take their run and layout home, and load a
+scenario file into it. The teacher can push the class world into every sandbox, reset or pause them all.
 """
 
 from __future__ import annotations
 
-import threading
+import math
+import secrets
 import time
-from collections import deque
 from pathlib import Path
 
-import numpy as np
 import viser
+from viser import _messages as messages
 
-from khepera_lab.commands import (
-    Command,
-    CommandError,
-    MoveObstacle,
-    RemoveObstacle,
-    SetAvoidance,
-    SetCooperative,
-    SetFormation,
-    SetTarget,
-)
+from khepera_lab.commands import Command, CommandError
 from khepera_lab.frame import Frame
-from khepera_lab.interaction import (
-    clamp_to_arena,
-    floor_point,
-    new_obstacle,
-    set_role_controller,
-)
-from khepera_lab.runner import Runner, RunnerThread
+from khepera_lab.interaction import floor_point, live_scenario
+from khepera_lab.runner import RunnerThread
 from khepera_lab.scenario import Scenario, ScenarioError, builtin_names, load_scenario
-from khepera_lab.simulation import Simulation
 
-from .controls import Client, ViewState
+from . import guard
+from .controls import Client
+from .loop import ViserLoop
 from .notices import Notifier
-from .panels import Panels, status_text
-from .plots import LivePlots, RunningMetrics
-from .scene import LabScene
-from .surface_view import SurfaceView
+from .session import Session
+from .world import LabWorld
 
-DRAG_TIMEOUT = 3.0  # seconds without a drag update after which a drag counts as over (browser gone)
+CLASS_ROOT = "/class"
+SANDBOX_ROOT = "/mine"
+TOKEN_FIELD = "__teacher_token"
+VISIBILITY_FIELD = "__visibility"
+REFUSAL_EVERY = 5.0
+"""Seconds between two 'not applied' notices to the same browser about dropped messages."""
+
+
+def _report_script(uuid: str, source: str) -> str:
+    """JavaScript that writes ``source`` (an expression) into the hidden text field ``uuid`` now, and
+    again whenever the tab is shown or hidden: how a browser tells its token and its visibility."""
+    return (
+        "(() => { const send = () => { const m = window.__viserMutable;"
+        " if (!m || !m.sendMessage) { setTimeout(send, 200); return; }"
+        f" m.sendMessage({{type: 'GuiUpdateMessage', uuid: {uuid!r}, updates: {{value: String({source})}}}}); }};"
+        " document.addEventListener('visibilitychange', send); send(); })();"
+    )
 
 
 class Lab:
-    """A running browser lab. ``start()`` it, open ``url``, ``stop()`` it.
+    """A running browser lab. ``start()`` it, open ``url`` (``teacher_url`` in a classroom), ``stop()`` it.
 
     Args:
         scenario: a built-in scenario name, a scenario file, or a Scenario.
         host: the interface to bind; 127.0.0.1 (this machine only) unless opened for a class.
         port: the port to try first; viser moves to the next free one, see ``port``.
         speed: simulated seconds per wall-clock second.
-        paused: start paused (the first frame is drawn, then the lab waits for Play or Step).
-        render_hz: the most scene updates pushed per wall-clock second.
-        plot_hz: the most plot, metrics and surface-path updates per second.
+        paused: keep the class world paused until someone presses Play.
+        wait_for_browser: hold the class world at t = 0 until the first browser connects, then play (so
+            that whoever opens the page first sees the run from its start).
+        classroom: teacher and students (see the module docstring).
+        teacher_token: the teacher's secret (a random one when not given).
+        max_sandboxes: the most sandboxes open at once.
+        scenario_files: scenario files the Scenario menu may load, besides the built-ins (and nothing else).
+        render_hz, plot_hz: the most scene drawings, and plot/metrics/status refreshes, per second.
     """
 
     def __init__(
@@ -76,51 +85,67 @@ class Lab:
         port: int = 8080,
         speed: float = 1.0,
         paused: bool = False,
+        wait_for_browser: bool = False,
+        classroom: bool = False,
+        teacher_token: str | None = None,
+        max_sandboxes: int = 40,
+        scenario_files: tuple[str | Path, ...] = (),
         render_hz: float = 30.0,
         plot_hz: float = 2.0,
         verbose: bool = False,
     ) -> None:
         if isinstance(scenario, Scenario):
-            initial, choice = scenario, scenario.name
+            initial = scenario
+            self._menu: dict[str, Scenario | str] = {name: name for name in builtin_names()}
+            self._menu[scenario.name] = scenario
         else:
-            initial, choice = load_scenario(scenario), str(scenario)
-        choices = builtin_names()
-        if choice not in choices:
-            choices = [*choices, choice]
-        self.scenario_files = {name: name for name in choices}
-        self._custom_scenario = initial if isinstance(scenario, Scenario) else None
-        self._initial_scenario = initial
-        self.view = ViewState()
-        self.resets = 0  # simulations (re)started, the first one included
-        self.metrics: RunningMetrics | None = None
-        self._ready = threading.Event()
-        self._drags: dict[str, float] = {}  # gizmo name -> last drag activity (monotonic seconds)
-        self._surface_path: deque[tuple[float, float]] = deque(maxlen=1200)
-        self._surface_robot = 0
-        self._surface_key: tuple[str, object] | None = None
-        self._shown = ViewState()  # what the scene shows now, to apply only the view changes
-        self._latest_seen: Frame | None = None
+            initial = load_scenario(scenario)
+            self._menu = {name: name for name in builtin_names()}
+            if str(scenario) not in self._menu:
+                self._menu[initial.name] = str(scenario)
+        for path in scenario_files:
+            extra = load_scenario(path)
+            self._menu[extra.name] = str(path)
+        self.scenario_choices = list(self._menu)
+        self.classroom = classroom
+        self.teacher_token = teacher_token or secrets.token_urlsafe(9)
+        self.max_sandboxes = max_sandboxes
+        self.render_hz, self.plot_hz = render_hz, plot_hz
+        self.sessions: dict[int, Session] = {}
+        self.sandboxes: dict[int, LabWorld] = {}
+        self._last_refusal: dict[int, float] = {}
+        self._wait_for_browser = wait_for_browser and not paused
 
         self.server = viser.ViserServer(host=host, port=port, label="khepera-lab", verbose=verbose)
+        self.policy = guard.install(self.server, extra=self._permission)
+        self.policy.notify = self._tell_dropped
+        self.loop = ViserLoop(self.server)
+        self.notices = Notifier(self.server, self.loop)
         self.server.gui.configure_theme(
             control_width="large", dark_mode=False, show_logo=False, show_share_button=False
         )
         # Shadows cost a lot of fill rate on weak (or software) WebGL and add little on a flat floor.
         self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
-        self.scene = LabScene(self.server.scene)
-        self.scene.on_target_gizmo_added = self._wire_target
-        self.scene.on_obstacle_gizmo_added = self._wire_obstacle
-        self.plots = LivePlots(self.server.gui)
-        self.surface = SurfaceView(self.server.scene)
-        self.notices = Notifier(self.server)
-        self.panels = Panels(self.server.gui, self, self.view, choices, choice, speed=speed)
-        self.server.scene.on_click()(self._on_floor_click)
-        self._set_camera(initial)
-        self.runner = Runner(
-            Simulation(initial), self, speed=speed, paused=paused, render_hz=render_hz, plot_hz=plot_hz
+        self.server.scene.set_up_direction("+z")
+        self.class_world = LabWorld(
+            "class",
+            initial,
+            self.server.scene,
+            self.loop,
+            root=CLASS_ROOT,
+            speed=speed,
+            paused=paused or self._wait_for_browser,
+            render_hz=render_hz,
+            plot_hz=plot_hz,
+            on_event=self._world_events,
         )
-        self._thread = RunnerThread("khepera-lab-simulation")
-        self._thread.add(self.runner)
+        self.class_world.scene.on_drag = lambda *drag: self._drag(self.class_world, *drag)
+        self._class_thread = RunnerThread("khepera-lab-class")
+        self._class_thread.add(self.class_world.runner)
+        self._sandbox_thread = RunnerThread("khepera-lab-sandboxes")
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+        self.server.scene.on_click()(self._click)
 
     # ------------------------------------------------------------------------------- lifecycle
     @property
@@ -134,50 +159,75 @@ class Lab:
 
     @property
     def url(self) -> str:
+        """The page (the students' page in a classroom)."""
         host = self.host
-        shown = "127.0.0.1" if host in ("0.0.0.0", "", "localhost") else host
+        shown = "127.0.0.1" if host in ("0.0.0.0", "", "localhost", "::") else host
         return f"http://{shown}:{self.port}/"
 
     @property
+    def teacher_url(self) -> str:
+        return f"{self.url}?teacher={self.teacher_token}"
+
+    @property
     def latest(self) -> Frame | None:
-        """The newest frame."""
-        return self.runner.latest
+        """The class world's newest frame."""
+        return self.class_world.runner.latest
 
     @property
     def scenario(self) -> Scenario:
-        """The scenario of the newest frame."""
-        frame = self.runner.latest
-        return frame.scenario if frame is not None else self._initial_scenario
+        frame = self.latest
+        return frame.scenario if frame is not None else self.class_world.runner.simulation.scenario
 
     @property
     def paused(self) -> bool:
-        return self.runner.paused
+        return self.class_world.runner.paused
+
+    @property
+    def settled(self) -> bool:
+        """Paused with no step in flight: the latest frame stays the latest."""
+        runner = self.class_world.runner
+        return runner.paused and runner.settled
 
     @property
     def speed(self) -> float:
-        return self.runner.speed
+        return self.class_world.runner.speed
+
+    @property
+    def achieved_rtf(self) -> float:
+        return self.class_world.runner.achieved_rtf
+
+    @property
+    def frames_rendered(self) -> int:
+        return self.class_world.runner.frames_rendered
+
+    @property
+    def resets(self) -> int:
+        return self.class_world.resets
 
     @property
     def error(self) -> BaseException | None:
-        """Why the simulation thread stopped, if it did."""
-        return self._thread.error
+        """Why a simulation thread stopped, if one did."""
+        return self._class_thread.error or self._sandbox_thread.error
 
     def start(self, timeout: float = 30.0) -> Lab:
-        """Start the simulation thread and wait until the first frame is on the scene."""
-        self._thread.start()
+        """Start the simulation threads and wait until the class world's first frame is drawn."""
+        self._class_thread.start()
+        self._sandbox_thread.start()
         deadline = time.monotonic() + timeout
-        while not self._ready.wait(0.05):
-            if self._thread.error is not None or time.monotonic() > deadline:
+        while not self.class_world.ready.wait(0.05):
+            if self.error is not None or time.monotonic() > deadline:
                 break
-        if self._thread.error is not None:
-            raise RuntimeError(f"the simulation thread failed: {self._thread.error}") from self._thread.error
-        if not self._ready.is_set():
+        if self.error is not None:
+            raise RuntimeError(f"the simulation thread failed: {self.error}") from self.error
+        if not self.class_world.ready.is_set():
             raise RuntimeError("the lab did not draw its first frame in time")
         return self
 
     def stop(self) -> None:
-        """Stop the simulation thread (joined) and the server."""
-        self._thread.stop()
+        """Stop the simulation threads (joined) and the server."""
+        self._class_thread.stop()
+        self._sandbox_thread.stop()
+        guard.uninstall(self.server)
         self.server.stop()
 
     def __enter__(self) -> Lab:
@@ -186,11 +236,11 @@ class Lab:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    # --------------------------------------------------------------------- steering (any thread)
+    # --------------------------------------------------------------------- the class world
     def submit(self, command: Command, client: Client = None) -> bool:
-        """Queue a command; a value the simulation refuses at once is reported to ``client``."""
+        """Queue a command for the class world; a value refused at once is reported to ``client``."""
         try:
-            self.runner.submit(command)
+            self.class_world.submit(command)
         except CommandError as error:
             self.notices.notify(
                 str(error), title="Not applied", clients=[client] if client is not None else None
@@ -199,241 +249,272 @@ class Lab:
         return True
 
     def play(self) -> None:
-        self.runner.play()
+        self.class_world.runner.play()
 
     def pause(self) -> None:
-        self.runner.pause()
+        self.class_world.runner.pause()
 
     def request_step(self) -> None:
-        """Advance one control period (pauses the lab if it was running)."""
-        self.runner.request_step()
+        self.class_world.runner.request_step()
 
     def reset(self, scenario: Scenario | None = None) -> None:
-        """Start the current (or the given) scenario over; also when paused, the reset state is shown."""
-        self.runner.reset(scenario)
+        self.class_world.runner.reset(scenario)
 
     def set_speed(self, speed: float) -> None:
-        self.runner.set_speed(speed)
+        self.class_world.runner.set_speed(speed)
 
-    def set_cooperative(self, cooperative: bool, client: Client = None) -> None:
-        self.submit(SetCooperative(cooperative), client)
-
-    def set_avoidance(self, enabled: bool, client: Client = None) -> None:
-        self.submit(SetAvoidance(enabled), client)
-
-    def set_formation(self, shape: str, spacing: float, client: Client = None) -> None:
-        self.submit(SetFormation(shape=shape, spacing=spacing), client)  # type: ignore[arg-type]
-
-    def set_controller(self, role: str, label: str, client: Client = None) -> None:
-        """Drive ``role`` ("leader" or "followers") with ``label`` ("Villela" or "DDPG")."""
-        frame = self.runner.latest
-        if frame is not None:
-            self.submit(set_role_controller(frame, role, label), client)
-
-    def set_target(self, x: float, y: float, client: Client = None) -> bool:
-        """Move the leader's goal, clamped into the arena."""
-        x, y = clamp_to_arena(self.scenario.arena, x, y)
-        return self.submit(SetTarget(x, y), client)
-
-    def move_obstacle(
-        self, name: str, x: float, y: float, angle: float | None = None, client: Client = None
-    ) -> bool:
-        x, y = clamp_to_arena(self.scenario.arena, x, y)
-        return self.submit(MoveObstacle(name, x, y, angle), client)
-
-    def add_obstacle(self, kind: str, client: Client = None) -> str | None:
-        """Drop a new box or cylinder halfway between the leader and its goal; returns its name."""
-        frame = self.runner.latest
-        if frame is None:
-            return None
-        command = new_obstacle(frame, kind)
-        self.submit(command, client)
-        return command.obstacle.name
-
-    def remove_obstacle(self, name: str, client: Client = None) -> None:
-        self.submit(RemoveObstacle(name), client)
-
-    def load_scenario(self, name: str, client: Client = None) -> None:
-        """Switch to a built-in scenario or the file given on the command line."""
-        try:
-            scenario = (
-                self._custom_scenario
-                if self._custom_scenario is not None and name == self._custom_scenario.name
-                else load_scenario(self.scenario_files.get(name, name))
+    def scenario_by_choice(self, name: str, client: viser.ClientHandle | None = None) -> Scenario | None:
+        """A scenario of the menu (built-ins and the files ``serve`` was given): nothing else is read."""
+        entry = self._menu.get(name)
+        if entry is None:
+            self.notices.notify(
+                "that is not one of the lab's scenarios",
+                title="Scenario not loaded",
+                clients=[client] if client else None,
             )
-        except ScenarioError as error:
-            self.notices.notify(str(error), title="Scenario not loaded", clients=[client] if client else None)
+            return None
+        if isinstance(entry, Scenario):
+            return entry
+        try:
+            return load_scenario(entry)
+        except ScenarioError:
+            self.notices.notify(
+                f"scenario '{name}' cannot be loaded any more",
+                title="Scenario not loaded",
+                clients=[client] if client else None,
+            )
+            return None
+
+    # ---------------------------------------------------------------------------- browsers
+    def session_of(self, client_id: int) -> Session | None:
+        return self.sessions.get(client_id)
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        self.loop.post(lambda: self._open_session(client))
+
+    def _open_session(self, client: viser.ClientHandle) -> None:
+        if client.client_id in self.sessions:
             return
-        self.reset(scenario)
+        session = Session(self, client, self.class_world, teacher=not self.classroom)
+        self.sessions[client.client_id] = session
+        session.show_world(self.class_world)
+        token = client.gui.add_text(TOKEN_FIELD, initial_value="", visible=False)
+        visibility = client.gui.add_text(VISIBILITY_FIELD, initial_value="visible", visible=False)
 
-    # ---------------------------------------------------------------------- dragging and clicks
-    def _drag_activity(self, name: str, phase: str) -> None:
-        if phase == "end":
-            self._drags.pop(name, None)
-            frame = self.runner.latest
-            self.scene.resync(after_step=(frame.step + 2) if frame is not None else 0)
+        @token.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if (
+                self.classroom
+                and not session.teacher
+                and secrets.compare_digest(token.value, self.teacher_token)
+            ):
+                self.loop.post(lambda: self._make_teacher(session))
+
+        @visibility.on_update
+        async def _(event: viser.GuiEvent) -> None:
+            self._visibility(session, visibility.value == "hidden")
+
+        reporting = _report_script(visibility._impl.uuid, "document.hidden ? 'hidden' : 'visible'")
+        if self.classroom:
+            reporting += _report_script(
+                token._impl.uuid, "new URLSearchParams(location.search).get('teacher') || ''"
+            )
+        client._websock_connection.queue_message(messages.RunJavascriptMessage(source=reporting))
+        self._fit_camera(client)
+
+        @client.camera.on_update
+        def _(camera: viser.CameraHandle) -> None:
+            size = (camera.image_width, camera.image_height)
+            if size != session.camera_size:
+                session.camera_size = size
+                self.loop.post(lambda: self._fit_camera(client))
+
+        if self._wait_for_browser:
+            self._wait_for_browser = False
+            self.class_world.runner.play()
+        self.class_world.runner.request_redraw()
+
+    def _make_teacher(self, session: Session) -> None:
+        session.become_teacher()
+        self.notices.notify("You drive the class's world.", title="Teacher", clients=[session.client])
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        self.loop.post(lambda: self._close_session(client.client_id))
+
+    def _close_session(self, client_id: int) -> None:
+        session = self.sessions.pop(client_id, None)
+        self._last_refusal.pop(client_id, None)
+        if session is None:
+            return
+        if session in session.world.viewers:
+            session.world.viewers.remove(session)
+        world = self.sandboxes.pop(client_id, None)
+        if world is not None:
+            self._sandbox_thread.remove(world.runner)
+            world.viewers.clear()
+        session.sandbox = None
+
+    def _visibility(self, session: Session, hidden: bool) -> None:
+        """A sandbox pauses while its tab is hidden and plays again when it shows (if it was playing)."""
+        session.hidden = hidden
+        world = session.sandbox
+        if world is None:
+            return
+        if hidden and not world.runner.paused:
+            session.paused_by_hiding = True
+            world.runner.pause()
+        elif not hidden and session.paused_by_hiding:
+            session.paused_by_hiding = False
+            world.runner.play()
+
+    def _fit_camera(self, client: viser.ClientHandle) -> None:
+        """Frame the whole arena and the control surfaces beside it in ``client``'s view, whatever its
+        window's shape (the panel covers the right of the page, so the view leans right)."""
+        arena = self.scenario.arena
+        camera = client.camera
+        width, height = max(1, camera.image_width), max(1, camera.image_height)
+        aspect = width / height
+        x_min, x_max = -arena.width / 2, arena.width / 2 + 1.6  # the surfaces stand on the +x side
+        y_half = arena.height / 2 + 0.2
+        x_half = (x_max - x_min) / 2 * 1.25  # room for the panel on the right
+        tilt = math.radians(35.0)
+        half_fov = camera.fov / 2 if camera.fov > 0 else math.radians(37.5)
+        distance = max(y_half / math.tan(half_fov), x_half / (aspect * math.tan(half_fov))) * 1.1
+        look_at = ((x_min + x_max) / 2 + 0.12 * (x_max - x_min), 0.0, 0.0)
+        camera.look_at = look_at
+        camera.position = (look_at[0], -distance * math.sin(tilt), distance * math.cos(tilt))
+        camera.up_direction = (0.0, 0.0, 1.0)
+
+    # ---------------------------------------------------------------------------- sandboxes
+    def open_sandbox(self, session: Session) -> None:
+        """Give ``session``'s student a world of their own, started from the class world as it is now."""
+        self.loop.post(lambda: self._open_sandbox(session))
+
+    def _open_sandbox(self, session: Session) -> None:
+        if session.sandbox is not None or session.client.client_id not in self.sessions:
+            return
+        if len(self.sandboxes) >= self.max_sandboxes:
+            self.notices.notify(
+                f"The class has {self.max_sandboxes} sandboxes open, the most this lab allows; "
+                "ask the teacher, or try again when one closes.",
+                title="No sandbox free",
+                clients=[session.client],
+            )
+            return
+        frame = self.latest
+        scenario = live_scenario(frame, robots_at="now") if frame is not None else self.scenario
+        client = session.client
+        world = LabWorld(
+            f"sandbox-{client.client_id}",
+            scenario,
+            client.scene,
+            self.loop,
+            root=SANDBOX_ROOT,
+            speed=self.class_world.runner.speed,
+            paused=session.hidden,
+            render_hz=self.render_hz,
+            plot_hz=self.plot_hz,
+            on_event=self._world_events,
+        )
+        world.scene.on_drag = lambda *drag: self._drag(world, *drag)
+        session.class_hidden = client.scene.add_frame(CLASS_ROOT, visible=False, show_axes=False)
+        session.sandbox = world
+        self.sandboxes[client.client_id] = world
+        session.show_world(world)
+        self._sandbox_thread.add(world.runner)
+
+    def close_sandbox(self, session: Session) -> None:
+        self.loop.post(lambda: self._close_sandbox(session))
+
+    def _close_sandbox(self, session: Session) -> None:
+        world = session.sandbox
+        if world is None:
+            return
+        self.sandboxes.pop(session.client.client_id, None)
+        self._sandbox_thread.remove(world.runner)
+        session.sandbox = None
+        session.show_world(self.class_world)
+        world.close()
+        if session.class_hidden is not None:
+            session.class_hidden.visible = True
+        self.class_world.runner.request_redraw()
+
+    def teacher_action(self, action: str, session: Session) -> None:
+        """Push the class world into every sandbox, reset them all, or pause them all."""
+        frame = self.latest
+        worlds = list(self.sandboxes.items())
+        if action == "Push" and frame is not None:
+            scenario = live_scenario(frame, robots_at="now")
+            for _, world in worlds:
+                world.runner.reset(scenario)
+            note = "The teacher pushed the class's world into your sandbox."
+        elif action == "Reset all":
+            for _, world in worlds:
+                world.runner.reset()
+            note = "The teacher reset every sandbox."
+        elif action == "Pause all":
+            for _, world in worlds:
+                world.runner.pause()
+            note = "The teacher paused every sandbox."
         else:
-            self._drags[name] = time.monotonic()
+            return
+        students = [self.sessions[cid].client for cid, _ in worlds if cid in self.sessions]
+        if students:
+            self.notices.notify(note, title="From the teacher", clients=students)
+        self.notices.notify(
+            f"{action}: {len(worlds)} sandbox(es).", title="Classroom", clients=[session.client]
+        )
 
-    def active_drags(self) -> frozenset[str]:
-        """Gizmos someone is dragging now (a browser that vanished mid-drag times out)."""
-        now = time.monotonic()
-        for name, last in list(self._drags.items()):
-            if now - last > DRAG_TIMEOUT:
-                self._drags.pop(name, None)
-        return frozenset(self._drags)
+    # --------------------------------------------------------------------- scene gestures
+    def _drag(
+        self, world: LabWorld, what: str, x: float, y: float, yaw: float | None, client: Client
+    ) -> None:
+        session = self.sessions.get(client.client_id) if client is not None else None
+        if session is None or session.world is not world or not session.may_edit(world):
+            return
+        if what == "target":
+            session.move_target(x, y)
+        else:
+            session.move_obstacle(what, x, y, yaw)
 
-    def _wire_target(self, gizmo: viser.TransformControlsHandle) -> None:
-        @gizmo.on_update
-        def _(event: viser.TransformControlsEvent) -> None:
-            self._drag_activity("/target", event.phase)
-            x, y = (float(v) for v in event.target.position[:2])
-            self.set_target(x, y, event.client)
-
-    def _wire_obstacle(self, name: str, gizmo: viser.TransformControlsHandle) -> None:
-        @gizmo.on_update
-        def _(event: viser.TransformControlsEvent) -> None:
-            self._drag_activity(f"/obstacles/{name}", event.phase)
-            x, y = (float(v) for v in event.target.position[:2])
-            self.move_obstacle(name, x, y, None, event.client)
-
-    def _on_floor_click(self, event: viser.SceneClickEvent) -> None:
-        if not self.view.click_places_target:
+    def _click(self, event: viser.SceneClickEvent) -> None:
+        session = self.sessions.get(event.client.client_id) if event.client is not None else None
+        if session is None or not session.may_edit() or not session.world.view.click_places_target:
             return
         point = floor_point(tuple(event.ray_origin), tuple(event.ray_direction))
-        if point is not None and self.scenario.arena.contains(*point):
-            self.set_target(float(point[0]), float(point[1]), event.client)
+        if point is not None and session.world.runner.simulation.scenario.arena.contains(*point):
+            session.move_target(float(point[0]), float(point[1]))
 
-    # ------------------------------------------------------------- frames (the runner's thread)
-    def on_frame(self, frame: Frame) -> None:
-        """Bookkeeping for every frame (trails, histories, metrics, notifications)."""
-        previous = self._latest_seen
-        self._latest_seen = frame
-        if previous is None or any(e.kind == "reset" for e in frame.events):
-            self._on_new_scenario(frame)
-        else:
-            self.scene.add_trail_point(frame)
-            self.plots.add(frame)
-            if self.metrics is not None:
-                self.metrics.add(frame)
-            if self._surface_robot < frame.robot_count:
-                i = self._surface_robot
-                self._surface_path.append((float(frame.heading_error[i]), float(frame.distance_error[i])))
-            changed = (frame.cooperative, frame.avoidance_enabled, frame.controllers) != (
-                previous.cooperative,
-                previous.avoidance_enabled,
-                previous.controllers,
-            )
-            if changed:
-                self.panels.sync_state(frame)
-            if frame.obstacles != previous.obstacles:
-                self.panels.sync_obstacles(frame)
-        for event in frame.events:
-            if event.kind == "rejected" and event.command == "SetController":
-                self.panels.sync_state(frame)
-            self.notices.event(event)
+    # ---------------------------------------------------------------------------- guarding
+    def _permission(self, client_id: str | int, message: messages.Message) -> str | None:
+        """The lab's part of the guard: only who may change the class world drags its gizmos."""
+        if isinstance(
+            message,
+            messages.TransformControlsUpdateMessage
+            | messages.TransformControlsDragStartMessage
+            | messages.TransformControlsDragEndMessage,
+        ):
+            name = message.name
+            if isinstance(name, str) and name.startswith(CLASS_ROOT + "/"):
+                session = self.sessions.get(client_id)  # type: ignore[arg-type]
+                if session is None or not session.may_edit(self.class_world):
+                    return "only the teacher moves things in the class's world"
+        return None
 
-    def _on_new_scenario(self, frame: Frame) -> None:
-        self.resets += 1
-        with self.server.atomic():
-            self.scene.rebuild(frame)
-            self.scene.add_trail_point(frame)
-            with self.panels.plots_folder:
-                self.plots.rebuild(frame)
-            self.metrics = RunningMetrics.start(frame)
-            self.metrics.add(frame)
-            self.plots.add(frame)
-            self.panels.on_new_scenario(frame)
-            self._surface_robot = 0
-            self._surface_path.clear()
-            self._surface_key = None
-            self._set_camera(frame.scenario)
-
-    def on_render(self, frame: Frame, *, slow_parts: bool) -> None:
-        """Push the frame to every browser: the scene always, plots/metrics/status when ``slow_parts``."""
-        with self.server.atomic():
-            self._apply_view(frame)
-            self.scene.update(frame, dragging=self.active_drags())
-            if slow_parts:
-                self.plots.push()
-                if self.metrics is not None:
-                    self.panels.show_metrics(self.metrics.markdown(frame))
-                runner = self.runner
-                self.panels.show_status(
-                    status_text(
-                        frame,
-                        paused=runner.paused,
-                        achieved_rtf=runner.achieved_rtf,
-                        speed=runner.speed,
-                        behind=runner.falling_behind,
-                    )
-                )
-                if self.surface.visible:
-                    self._update_surface(frame)
-        self._ready.set()
-
-    @property
-    def achieved_rtf(self) -> float:
-        return self.runner.achieved_rtf
-
-    @property
-    def frames_rendered(self) -> int:
-        return self.runner.frames_rendered
-
-    def _set_camera(self, scenario: Scenario) -> None:
-        span = max(scenario.arena.width, scenario.arena.height)
-        camera = self.server.initial_camera
-        # Aim right of the arena's centre: the control surfaces stand on its +x side and the panel
-        # covers the right of the page.
-        camera.look_at = (0.45 * span, 0.0, 0.0)
-        camera.position = (0.45 * span, -0.6 * span, 0.75 * span)
-        camera.up = (0.0, 0.0, 1.0)
-
-    def _apply_view(self, frame: Frame) -> None:
-        """Bring the scene to what the viewer asked for since the last render."""
-        view, shown = self.view, self._shown
-        if view.trails != shown.trails:
-            shown.trails = view.trails
-            self.scene.set_trails_visible(view.trails)
-        if view.trail_clears != shown.trail_clears:
-            shown.trail_clears = view.trail_clears
-            self.scene.clear_trails()
-        if view.slots != shown.slots:
-            shown.slots = view.slots
-            self.scene.set_slots_visible(view.slots)
-        if view.ir_rays != shown.ir_rays:
-            shown.ir_rays = view.ir_rays
-            self.scene.set_ir_visible(view.ir_rays)
-        if view.surface != shown.surface:
-            shown.surface = view.surface
-            self.surface.set_visible(view.surface)
-        chosen = view.surface_robot
-        if chosen is not None and chosen in frame.names:
-            index = frame.names.index(chosen)
-            if index != self._surface_robot:
-                self._surface_robot = index
-                self._surface_path.clear()
-                self._surface_key = None
-
-    def _update_surface(self, frame: Frame) -> None:
-        """Resample the surface when the chosen robot's controller changed, then redraw the path."""
-        index = self._surface_robot
-        if index >= frame.robot_count:
+    def _tell_dropped(self, client_id: str | int, why: str) -> None:
+        """Tell the browser whose message was dropped (at most every few seconds)."""
+        now = time.monotonic()
+        if now - self._last_refusal.get(client_id, -math.inf) < REFUSAL_EVERY:  # type: ignore[arg-type]
             return
-        config = frame.controller_configs[index]
-        key = (frame.names[index], config)
-        if self._surface_key != key:
-            self._surface_key = key
-            label = f"· {frame.names[index]} · {frame.controllers[index]}"
-            if config is None:
-                note = f"{frame.names[index]}: {frame.controllers[index]} has no config to sample."
-            else:
-                try:
-                    self.surface.show(config, frame.scenario.robot, frame.scenario.arena, label)
-                    note = f"{frame.names[index]}: {frame.controllers[index]}, sampled with d_s = 0."
-                except Exception as error:  # a controller that cannot be sampled must not stop the lab
-                    note = f"cannot sample {frame.controllers[index]}: {error}"
-            self.panels.show_surface_note(note)
-        if self._surface_path:
-            path = np.array(self._surface_path)
-            self.surface.update_path(path[:, 0], path[:, 1])
+        self._last_refusal[client_id] = now  # type: ignore[index]
+        client = self.server.get_clients().get(client_id)  # type: ignore[arg-type]
+        if client is not None:
+            self.notices.notify(f"Not applied: {why}.", title="Not applied", clients=[client])
+
+    def _world_events(self, world: LabWorld, frame: Frame) -> None:
+        """A world's events as notifications to the browsers that look at it (on viser's loop)."""
+        viewers = [session.client for session in world.viewers]
+        if not viewers:
+            return
+        for event in frame.events:
+            self.notices.event(event, clients=viewers)

@@ -52,9 +52,16 @@ class SurfaceView:
     """Both wheel surfaces of one controller, and one robot's (e, d) path on them."""
 
     def __init__(
-        self, scene: viser.SceneApi, *, d_max: float = 1.0, resolution: tuple[int, int] = (49, 33)
+        self,
+        scene: viser.SceneApi,
+        *,
+        root: str = "/surface",
+        d_max: float = 1.0,
+        resolution: tuple[int, int] = (49, 33),
     ) -> None:
         self.scene = scene
+        self.root = root
+        self.note = ""
         self.d_max = d_max
         self.resolution = resolution
         self.surface: ControlSurface | None = None
@@ -88,6 +95,11 @@ class SurfaceView:
         self.title = label
         self._draw()
 
+    def clear(self) -> None:
+        """Remove both surfaces, their axes and paths."""
+        self._clear()
+        self.surface = None
+
     def _clear(self) -> None:
         for node in self._nodes:
             node.remove()
@@ -116,7 +128,7 @@ class SurfaceView:
             both_sides.visual.vertex_colors = np.vstack([mesh.visual.vertex_colors] * 2)
             self._nodes.append(
                 self.scene.add_mesh_trimesh(
-                    f"/surface/{wheel}", both_sides, visible=self.visible, cast_shadow=False
+                    f"{self.root}/{wheel}", both_sides, visible=self.visible, cast_shadow=False
                 )
             )
             corner = self._to_scene(
@@ -124,7 +136,7 @@ class SurfaceView:
             )
             self._nodes.append(
                 self.scene.add_label(
-                    f"/surface/{wheel}_label",
+                    f"{self.root}/{wheel}_label",
                     f"{wheel}(e, d) {self.title}",
                     position=tuple(float(v) for v in corner),
                     visible=self.visible,
@@ -146,13 +158,36 @@ class SurfaceView:
             [[lo, self._to_scene(np.array(-math.pi), np.array(0.0), np.array(self._wheel_limit), offset)]],
             dtype=np.float32,
         )
+        self._ticks(wheel, offset)
         return self.scene.add_line_segments(
-            f"/surface/{wheel}_axes",
+            f"{self.root}/{wheel}_axes",
             np.concatenate([segments, vertical]),
             (60, 60, 60),
             thickness=0.004,
             visible=self.visible,
         )
+
+    def _ticks(self, wheel: str, offset: float) -> None:
+        """Tick labels with units on the three axes: e (rad), d (m), the wheel speed (m/s)."""
+        limit = self._wheel_limit
+        ticks = [
+            (f"e {value:+.2f} rad" if value else "e 0", (value, 0.0, 0.0))
+            for value in (-math.pi, 0.0, math.pi)
+        ]
+        ticks += [(f"d {value:g} m", (-math.pi, value, 0.0)) for value in (0.5 * self.d_max, self.d_max)]
+        ticks += [(f"{value:+.2f} m/s", (-math.pi, 0.0, value)) for value in (-limit, limit)]
+        for k, (text, (e, d, v)) in enumerate(ticks):
+            position = self._to_scene(np.array(e), np.array(d), np.array(v), offset)
+            self._nodes.append(
+                self.scene.add_label(
+                    f"{self.root}/{wheel}_tick_{k}",
+                    text,
+                    position=tuple(float(p) for p in position),
+                    font_size_mode="scene",
+                    font_scene_height=0.04,
+                    visible=self.visible,
+                )
+            )
 
     def update_path(self, e: np.ndarray, d: np.ndarray) -> None:
         """Draw the (e, d) path on both surfaces (points in time order)."""
@@ -171,7 +206,7 @@ class SurfaceView:
             handle = self._paths.get(wheel)
             if handle is None:
                 self._paths[wheel] = self.scene.add_line_segments(
-                    f"/surface/{wheel}_path", segments, (20, 20, 20), thickness=0.012
+                    f"{self.root}/{wheel}_path", segments, (20, 20, 20), thickness=0.012
                 )
             else:
                 handle.points = segments

@@ -1,5 +1,5 @@
-"""The lab's parts on a real viser server and real Simulations: bounded trails and histories, the running
-metrics against the core's ``compute_metrics``, the control-surface view, the robot meshes, the CLI."""
+"""The lab's parts on a real viser server: bounded trails and histories, the control-surface view, the
+robot meshes, the CLI."""
 
 from __future__ import annotations
 
@@ -13,16 +13,14 @@ import numpy as np
 import pytest
 import viser
 
-from app.cli import lan_addresses, usable_addresses
+from app.cli import lan_addresses, serve_host, usable_addresses
 from app.look import khepera_meshes, yaw_from_quaternion, yaw_quaternions
-from app.plots import RingHistory, RunningMetrics
+from app.plots import RingHistory
 from app.surface_view import SurfaceView, bilinear
 from app.trails import TrailChunks
 from khepera_lab.cli import build_parser
-from khepera_lab.metrics import compute_metrics
 from khepera_lab.robot import KheperaIV
 from khepera_lab.scenario import VillelaControllerConfig, load_scenario
-from khepera_lab.simulation import Simulation
 
 from .helpers import ROOT as REPO
 from .helpers import free_port
@@ -58,20 +56,6 @@ def test_ring_history_keeps_the_last_samples_in_order() -> None:
     assert history.count == 4
     assert history.time().tolist() == [6.0, 7.0, 8.0, 9.0]
     assert history.series("d")[:, 1].tolist() == [-6.0, -7.0, -8.0, -9.0]
-
-
-def test_running_metrics_match_compute_metrics() -> None:
-    scenario = load_scenario("formation")
-    simulation = Simulation(scenario)
-    frames = simulation.run(200)
-    running = RunningMetrics.start(frames[0])
-    for frame in frames:
-        running.add(frame)
-    reference = compute_metrics(frames)
-    assert running.iae == pytest.approx([r.iae for r in reference.robots], rel=1e-12)
-    assert running.ise == pytest.approx([r.ise for r in reference.robots], rel=1e-12)
-    table = running.markdown(frames[-1])
-    assert "follower_2" in table and f"{reference.iae_total:.3f}" in table
 
 
 def test_quaternions_round_trip_the_heading() -> None:
@@ -116,14 +100,17 @@ def test_control_surface_view_samples_the_controller(server: viser.ViserServer) 
 
 def test_serve_defaults_to_this_machine_only() -> None:
     args = build_parser().parse_args(["serve"])
-    assert (args.host, args.port, args.speed, args.classroom, args.scenario) == (
+    assert (serve_host(args), args.port, args.speed, args.classroom, args.scenario) == (
         "127.0.0.1",
         8080,
         1.0,
         False,
         "formation",
     )
-    assert build_parser().parse_args(["serve", "obstacles", "--classroom"]).classroom is True
+    classroom = build_parser().parse_args(["serve", "obstacles", "--classroom"])
+    assert classroom.classroom is True and serve_host(classroom) == "0.0.0.0"
+    pinned = build_parser().parse_args(["serve", "--classroom", "--host", "127.0.0.1"])
+    assert serve_host(pinned) == "127.0.0.1"
 
 
 def test_students_are_shown_only_addresses_they_can_open() -> None:

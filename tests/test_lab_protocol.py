@@ -1,9 +1,10 @@
-"""Protocol-level tests of the lab: a real Lab (viser server + Simulation thread) and a Python websocket
+"""Protocol-level tests of the lab: a real Lab (viser server + Simulation threads) and a Python websocket
 client that speaks viser's wire format, as a browser would, without a browser.
 
 They cover the drag paths (target and obstacle gizmos, out-of-arena drags, a client that vanishes
-mid-drag), the GUI command paths (cooperative, controller, play/pause/step/reset), notifications for
-rejected commands and faulted controllers, and that a second client sees a first client's change.
+mid-drag), the GUI command paths (cooperative, controller, play/pause/step/reset), edits while paused,
+notifications for rejected commands and faulted controllers, and that a second client sees a first
+client's change.
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ from app.server import Lab
 from khepera_lab.commands import SetController
 
 from .helpers import free_port, wait_for
-from .wire import WireClient, drag, gui_set
+from .wire import WireClient, connect, drag, gui_set
+
+TARGET = "/class/target"
 
 
 @pytest.fixture
@@ -30,31 +33,29 @@ def lab() -> Iterator[Lab]:
 
 @pytest.fixture
 def client(lab: Lab) -> Iterator[WireClient]:
-    wire = WireClient(lab.port)
-    wait_for(lambda: len(lab.server.get_clients()) == 1, what="the client to connect")
+    wire = connect(lab)
     yield wire
     wire.close()
 
 
 def test_dragging_the_target_moves_the_leaders_goal(lab: Lab, client: WireClient) -> None:
-    drag(client, "/target", [(0.2, 0.3), (0.6, 0.7), (1.0, 0.8)])
+    drag(client, TARGET, [(0.2, 0.3), (0.6, 0.7), (1.0, 0.8)])
     wait_for(lambda: lab.latest.goal == (1.0, 0.8), what="the new target in a frame")
-    # The leader's own goal (row 0 of targets) is the target; the followers' slots follow the leader.
+    # The leader's own target point (row 0) is the goal; the followers' slots follow the leader.
     assert tuple(lab.latest.target_points[0]) == (1.0, 0.8)
-    assert lab.active_drags() == frozenset()
+    assert lab.class_world.scene.active_drags() == frozenset()
 
 
 def test_a_drag_beyond_the_walls_is_clamped_into_the_arena(lab: Lab, client: WireClient) -> None:
-    drag(client, "/target", [(7.5, -9.0)])
+    drag(client, TARGET, [(7.5, -9.0)])
     half_w, half_h = lab.scenario.arena.width / 2, lab.scenario.arena.height / 2
     wait_for(lambda: lab.latest.goal == (half_w, -half_h), what="the clamped target")
-    # The lab keeps stepping.
     t = lab.latest.time
     wait_for(lambda: lab.latest.time > t + 0.2, what="time to advance")
 
 
 def test_dragging_an_obstacle_moves_it_in_the_world(lab: Lab, client: WireClient) -> None:
-    drag(client, "/obstacles/obstacle_1", [(0.3, 0.9), (0.5, 1.0)])
+    drag(client, "/class/obstacles/obstacle_1", [(0.3, 0.9), (0.5, 1.0)])
 
     def moved() -> bool:
         spec = next(o for o in lab.latest.obstacles if o.name == "obstacle_1")
@@ -67,15 +68,14 @@ def test_dragging_an_obstacle_moves_it_in_the_world(lab: Lab, client: WireClient
 
 
 def test_a_browser_closing_mid_drag_breaks_nothing(lab: Lab) -> None:
-    first = WireClient(lab.port)
-    wait_for(lambda: len(lab.server.get_clients()) == 1, what="the client to connect")
-    drag(first, "/target", [(0.5, -0.5), (0.6, -0.6)], end=False)
-    wait_for(lambda: "/target" in lab.active_drags(), what="the drag to start")
+    first = connect(lab)
+    drag(first, TARGET, [(0.5, -0.5), (0.6, -0.6)], end=False)
+    wait_for(lambda: TARGET in lab.class_world.scene.active_drags(), what="the drag to start")
     first.close()
-    wait_for(lambda: "/target" not in lab.active_drags(), what="the drag to end with the client")
-    second = WireClient(lab.port)
+    wait_for(lambda: TARGET not in lab.class_world.scene.active_drags(), what="the drag to end with the client")
+    second = connect(lab)
     try:
-        drag(second, "/target", [(-0.4, 0.4)])
+        drag(second, TARGET, [(-0.4, 0.4)])
         wait_for(lambda: lab.latest.goal == (-0.4, 0.4), what="a new drag from another browser")
         assert lab.error is None
     finally:
@@ -83,7 +83,7 @@ def test_a_browser_closing_mid_drag_breaks_nothing(lab: Lab) -> None:
 
 
 def test_gui_toggles_and_run_controls_take_effect(lab: Lab, client: WireClient) -> None:
-    panels = lab.panels
+    panels = client.session.panels
     gui_set(client, panels.cooperative, False)
     wait_for(lambda: lab.latest.cooperative is False, what="cooperative off")
     gui_set(client, panels.cooperative, True)
@@ -91,31 +91,52 @@ def test_gui_toggles_and_run_controls_take_effect(lab: Lab, client: WireClient) 
     gui_set(client, panels.avoidance, False)
     wait_for(lambda: lab.latest.avoidance_enabled is False, what="Braitenberg off")
 
-    gui_set(client, panels.run_buttons, "Pause")
-    wait_for(lambda: lab.paused, what="pause")
+    gui_set(client, panels.play_pause, True)  # the button says "Pause" while playing
+    wait_for(lambda: lab.settled, what="pause")
+    wait_for(lambda: panels.play_pause.label == "Play", what="the button to offer Play")
     paused_at = lab.latest.time
     # The paused lab keeps redrawing (2 Hz) without stepping: two redraws later time has not moved.
     rendered = lab.frames_rendered
     wait_for(lambda: lab.frames_rendered >= rendered + 2, what="two paused redraws")
     assert lab.latest.time == paused_at
-    gui_set(client, panels.run_buttons, "Step")
+    gui_set(client, panels.step_reset, "Step")
     wait_for(lambda: lab.latest.time == pytest.approx(paused_at + 0.05), what="one step")
-    gui_set(client, panels.run_buttons, "Reset")
+    gui_set(client, panels.step_reset, "Reset")
     wait_for(lambda: lab.latest.time == 0.0, what="the reset frame, shown while paused")
-    assert lab.latest.cooperative is True  # the obstacles scenario's own mode
-    gui_set(client, panels.run_buttons, "Play")
+    # Reset keeps what was changed live: cooperation stays on, Braitenberg stays off.
+    assert lab.latest.cooperative is True and lab.latest.avoidance_enabled is False
+    gui_set(client, panels.play_pause, True)
     wait_for(lambda: lab.latest.time > 0.3, what="play")
+
+
+def test_edits_made_while_paused_show_at_once(lab: Lab, client: WireClient) -> None:
+    lab.pause()
+    wait_for(lambda: lab.settled and not lab.latest.preview, what="pause")
+    paused_at = lab.latest.time
+    drag(client, TARGET, [(1.5, -1.0)])
+    wait_for(lambda: lab.latest.goal == (1.5, -1.0), what="the moved target, without a step")
+    # A preview shows the world as it is now: after the last stepped frame's period, and no further.
+    assert lab.latest.preview and lab.latest.time == pytest.approx(paused_at + 0.05)
+    drag(client, "/class/obstacles/obstacle_2", [(0.2, -0.9)])
+    wait_for(lambda: any((o.x, o.y) == (0.2, -0.9) for o in lab.latest.obstacles), what="the moved obstacle")
+    assert lab.latest.time == pytest.approx(paused_at + 0.05) and lab.paused
 
 
 def test_switching_the_follower_controller(lab: Lab, client: WireClient) -> None:
     """The shipped DDPG policy takes over both followers, and Villela (the scenario's tuning) comes back."""
-    gui_set(client, lab.panels.follower_controller, "DDPG")
+    panels = client.session.panels
+    gui_set(client, panels.follower_controller, "DDPG")
     wait_for(lambda: lab.latest.controllers[1:] == ("ddpg", "ddpg"), what="DDPG on both followers")
     assert lab.latest.controllers[0] == "villela"
     assert not any("Controller not changed" in n for n in client.notifications())
-    gui_set(client, lab.panels.follower_controller, "Villela")
+    gui_set(client, panels.follower_controller, "Villela")
     wait_for(lambda: lab.latest.controllers[1:] == ("villela", "villela"), what="Villela back")
     assert lab.latest.controller_configs[1] == lab.scenario.controllers.follower
+
+
+class _Config:
+    def __init__(self, type_name: str) -> None:
+        self.type = type_name
 
 
 def test_a_controller_that_cannot_load_is_refused_and_the_dropdown_reverts(
@@ -125,14 +146,17 @@ def test_a_controller_that_cannot_load_is_refused_and_the_dropdown_reverts(
         raise ValueError("no policy for this test")
 
     registered_controller("unloadable_test", refuse)
-    lab.panels.follower_controller.value = "DDPG"  # as a browser's pick would leave it
+    panels = client.session.panels
+    wait_for(lambda: client.session.drawn, what="the panel to show the run")
+    lab.loop.post(lambda: setattr(panels.follower_controller, "value", "DDPG"))  # as a browser's pick leaves it
+    wait_for(lambda: panels.follower_controller.value == "DDPG", what="the pick")
     lab.submit(SetController("followers", _Config("unloadable_test")))  # type: ignore[arg-type]
     wait_for(
         lambda: any("Controller not changed: no policy for this test" in n for n in client.notifications()),
         what="the refusal in the browser",
     )
     assert lab.latest.controllers[1:] == ("villela", "villela")
-    assert lab.panels.follower_controller.value == "Villela"
+    wait_for(lambda: panels.follower_controller.value == "Villela", what="the dropdown to revert")
 
 
 class _Exploding:
@@ -163,11 +187,6 @@ class _NaN:
         pass
 
 
-class _Config:
-    def __init__(self, type_name: str) -> None:
-        self.type = type_name
-
-
 def test_a_controller_error_or_nan_stops_only_that_robot_and_notifies(
     lab: Lab, client: WireClient, registered_controller
 ) -> None:
@@ -190,21 +209,20 @@ def test_a_controller_error_or_nan_stops_only_that_robot_and_notifies(
 
 
 def test_a_second_browser_sees_the_first_ones_change(lab: Lab, client: WireClient) -> None:
-    other = WireClient(lab.port)
+    other = connect(lab)
     try:
-        wait_for(lambda: len(lab.server.get_clients()) == 2, what="two clients")
-        uuid = lab.panels.cooperative._impl.uuid
-        gui_set(client, lab.panels.cooperative, False)
+        uuid = other.session.panels.cooperative._impl.uuid
+        gui_set(client, client.session.panels.cooperative, False)
 
         def seen_by_other() -> bool:
             updates = [m for m in other.messages("GuiUpdateMessage") if m["uuid"] == uuid]
             return bool(updates) and updates[-1]["updates"].get("value") is False
 
         wait_for(seen_by_other, what="the change in the other browser")
-        drag(client, "/target", [(0.9, -0.9)])
+        drag(client, TARGET, [(0.9, -0.9)])
 
         def gizmo_moved_for_other() -> bool:
-            moves = [m for m in other.messages("SetPositionMessage") if m["name"] == "/target"]
+            moves = [m for m in other.messages("SetPositionMessage") if m["name"] == TARGET]
             return bool(moves) and tuple(moves[-1]["position"][:2]) == (0.9, -0.9)
 
         wait_for(gizmo_moved_for_other, what="the target gizmo to move in the other browser")
@@ -226,12 +244,20 @@ def test_scene_click_on_the_floor_places_the_target(lab: Lab, client: WireClient
     wait_for(lambda: lab.latest.goal == pytest.approx((0.7, -0.2)), what="the clicked target")
 
 
-def test_add_and_remove_obstacles_from_the_panel(lab: Lab, client: WireClient) -> None:
-    gui_set(client, lab.panels.add_obstacle, "Box")
+def test_add_turn_and_remove_obstacles_from_the_panel(lab: Lab, client: WireClient) -> None:
+    panels = client.session.panels
+    assert panels.remove_obstacle.disabled  # nothing chosen yet
+    gui_set(client, panels.add_obstacle, "Box")
     wait_for(lambda: any(o.name == "box_1" for o in lab.latest.obstacles), what="a new box")
-    wait_for(lambda: "box_1" in lab.scene.obstacle_gizmos, what="its gizmo")
-    wait_for(lambda: "box_1" in lab.panels.obstacle_choice.options, what="its name in the panel")
-    gui_set(client, lab.panels.obstacle_choice, "obstacle_1")
-    gui_set(client, lab.panels.remove_obstacle, True)
+    wait_for(lambda: "box_1" in lab.class_world.scene.obstacle_gizmos, what="its gizmo")
+    wait_for(lambda: "box_1" in panels.obstacle_choice.options, what="its name in the panel")
+    gui_set(client, panels.obstacle_choice, "box_1")
+    wait_for(lambda: not panels.obstacle_angle.disabled, what="the angle slider for a box")
+    gui_set(client, panels.obstacle_angle, 45)
+    box = lambda: next(o for o in lab.latest.obstacles if o.name == "box_1")  # noqa: E731
+    wait_for(lambda: box().angle == pytest.approx(math.radians(45)), what="the box to turn")
+    gui_set(client, panels.obstacle_choice, "obstacle_1")
+    wait_for(lambda: not panels.remove_obstacle.disabled, what="Remove to be enabled")
+    gui_set(client, panels.remove_obstacle, True)
     wait_for(lambda: all(o.name != "obstacle_1" for o in lab.latest.obstacles), what="the removal")
-    wait_for(lambda: "obstacle_1" not in lab.scene.obstacle_gizmos, what="its gizmo gone")
+    wait_for(lambda: "obstacle_1" not in lab.class_world.scene.obstacle_gizmos, what="its gizmo gone")

@@ -12,14 +12,14 @@ import msgspec
 import viser
 import zstandard
 from viser import _messages
-from websockets.sync.client import connect
+from websockets.sync.client import connect as websocket_connect
 
 
 class WireClient:
     """A minimal viser client: sends client→server messages, decodes and keeps server→client ones."""
 
     def __init__(self, port: int) -> None:
-        self.socket = connect(
+        self.socket = websocket_connect(
             f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
         )
         self.received: list[dict] = []
@@ -86,3 +86,18 @@ def drag(client: WireClient, name: str, positions: list[tuple[float, float]], en
 
 def gui_set(client: WireClient, handle: viser.GuiInputHandle, value: object) -> None:
     client.send(_messages.GuiUpdateMessage(uuid=handle._impl.uuid, updates={"value": value}))
+
+
+def connect(lab, timeout: float = 15.0) -> WireClient:
+    """A WireClient connected to ``lab``, once its session (and panel) exists; ``.session`` is it."""
+    from .helpers import wait_for
+
+    known = set(lab.sessions)
+    wire = WireClient(lab.port)
+    wire.session = wait_for(
+        lambda: next((s for cid, s in list(lab.sessions.items()) if cid not in known), None),
+        timeout,
+        "the client's session",
+    )
+    wire.client_id = wire.session.client.client_id
+    return wire

@@ -46,7 +46,7 @@ def lab() -> Iterator[Lab]:
     with Lab("formation", port=free_port(), speed=2.0) as running:
         # Software WebGL draws the big control surfaces at a few frames per second, which makes every
         # Playwright action wait; the surface has its own test, the browser tests hide it.
-        running.panels.show_surface.value = False
+        running.class_world.view.surface = False
         yield running
 
 

@@ -25,10 +25,12 @@ def orange_pixels(path: Path) -> int:
 
 def test_page_loads_with_scene_and_panels(lab_page: LabPage, tmp_path: Path) -> None:
     page = lab_page.page
-    for text in ("Scenario", "Cooperative", "Braitenberg", "Leader", "Followers", "Spacing (m)", "IR rays"):
+    for text in ("Scenario", "Cooperative", "Braitenberg", "Leader", "Followers", "Spacing (m)"):
         assert page.get_by_text(text, exact=True).first.is_visible(), text
-    for button in ("Play", "Pause", "Step", "Reset"):
-        assert page.get_by_role("button", name=button).is_visible()
+    # One Play/Pause button saying what a click does (the run plays), and Step / Reset.
+    for button in ("Pause", "Step", "Reset"):
+        assert page.get_by_role("button", name=button, exact=True).is_visible(), button
+    assert page.get_by_role("button", name="Play", exact=True).count() == 0
     page.get_by_text("Distance", exact=True).first.wait_for()
     page.get_by_text("total", exact=False).first.wait_for()  # the metrics table
     assert page.locator("canvas").first.is_visible()
@@ -66,20 +68,22 @@ def test_switching_a_controller_takes_effect(lab_page: LabPage, lab: Lab) -> Non
 
 def test_play_pause_step_and_reset(lab_page: LabPage, lab: Lab) -> None:
     page = lab_page.page
-    page.get_by_role("button", name="Pause").click()
-    wait_for(lambda: lab.paused, what="pause")
+    page.get_by_role("button", name="Pause", exact=True).click()
+    wait_for(lambda: lab.settled, what="pause")
+    page.get_by_role("button", name="Play", exact=True).wait_for()
     paused_at = lab.latest.time
     rendered = lab.frames_rendered
     wait_for(lambda: lab.frames_rendered >= rendered + 2, what="two paused redraws")
     assert lab.latest.time == paused_at
     page.get_by_text("paused").first.wait_for()
-    page.get_by_role("button", name="Step").click()
+    page.get_by_role("button", name="Step", exact=True).click()
     wait_for(lambda: lab.latest.time == pytest.approx(paused_at + 0.05), what="one step")
-    page.get_by_role("button", name="Reset").click()
+    page.get_by_role("button", name="Reset", exact=True).click()
     wait_for(lambda: lab.latest.time == 0.0, what="the reset")
     assert np.allclose(lab.latest.poses[0, :2], (-0.8, 0.0))
-    page.get_by_role("button", name="Play").click()
+    page.get_by_role("button", name="Play", exact=True).click()
     wait_for(lambda: lab.latest.time > 0.5, what="play")
+    page.get_by_role("button", name="Pause", exact=True).wait_for()
     assert lab_page.errors == []
 
 
@@ -87,7 +91,7 @@ def test_dragging_the_target_turns_the_leader(lab_page: LabPage, lab: Lab) -> No
     """Grab the target gizmo's y arrow with the mouse and pull it to the leader's left."""
     page = lab_page.page
     resets = lab.resets
-    page.get_by_role("button", name="Reset").click()
+    page.get_by_role("button", name="Reset", exact=True).click()
     wait_for(lambda: lab.resets > resets, what="a fresh run")
     rendered = lab.frames_rendered
     wait_for(lambda: lab.frames_rendered > rendered + 5, what="the fresh run to be drawn")
@@ -149,8 +153,9 @@ def test_two_browsers_see_the_same_change(lab_page: LabPage, second_page: LabPag
     wait_for(lambda: lab.latest.cooperative is (not before), what="the simulation to change")
     wait_for(lambda: second.is_checked() == (not before), what="the second browser to show it")
     # And the other way round, for the run controls' status line.
-    second_page.page.get_by_role("button", name="Pause").click()
+    second_page.page.get_by_role("button", name="Pause", exact=True).click()
     lab_page.page.get_by_text("paused").first.wait_for(timeout=10_000)
-    second_page.page.get_by_role("button", name="Play").click()
+    lab_page.page.get_by_role("button", name="Play", exact=True).wait_for()
+    second_page.page.get_by_role("button", name="Play", exact=True).click()
     wait_for(lambda: not lab.paused, what="play")
     assert lab_page.errors == [] and second_page.errors == []

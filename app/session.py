@@ -1,0 +1,332 @@
+"""One browser in the lab: its panel, its charts, the world it looks at, and what it may change.
+
+A Session implements :class:`~app.controls.LabControls` for its panel. Every request checks that this
+browser may change the world it looks at (the teacher, or everyone outside a classroom, for the shared
+world; its owner for a sandbox), then submits a command to that world or asks the :class:`~app.server.Lab`
+(sandboxes, teacher tools). Drawing (:meth:`book`, :meth:`draw`) runs on viser's event loop.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import zipfile
+from typing import TYPE_CHECKING
+
+import viser
+import yaml
+
+from khepera_lab.commands import (
+    CommandError,
+    MoveObstacle,
+    RemoveObstacle,
+    SetAvoidance,
+    SetCooperative,
+    SetFormation,
+    SetTarget,
+)
+from khepera_lab.frame import Frame
+from khepera_lab.interaction import clamp_to_arena, live_scenario, new_obstacle, set_role_controller
+from khepera_lab.recorder import COLUMNS
+from khepera_lab.scenario import ScenarioError, parse_document, scenario_from_dict
+from khepera_lab.validation import MAX_FILE_BYTES, one_line
+
+from .controls import Client, ViewState
+from .panels import Panels, status_text
+from .plots import PlotView
+
+if TYPE_CHECKING:
+    from .server import Lab
+    from .world import LabWorld
+
+
+class Session:
+    """One connected browser."""
+
+    def __init__(self, lab: Lab, client: viser.ClientHandle, world: LabWorld, *, teacher: bool) -> None:
+        self.lab = lab
+        self.client = client
+        self.teacher = teacher
+        self.world = world
+        self.sandbox: LabWorld | None = None
+        self.hidden = False
+        self.paused_by_hiding = False
+        self.camera_size: tuple[int, int] | None = None
+        self.class_hidden: viser.FrameHandle | None = None
+        self.panels = Panels(
+            client.gui,
+            self,
+            lab.scenario_choices,
+            world.runner.simulation.scenario.name,
+            speed=world.runner.speed,
+            classroom=lab.classroom,
+            teacher=teacher,
+        )
+        with self.panels.plots_folder:
+            self.plots = PlotView(client.gui)
+        if world.latest is not None:  # a browser's first click must change what it sees, not a default
+            self.panels.sync_state(world.latest)
+            self.panels.sync_obstacles(world.latest)
+        self._shown_state: tuple | None = None
+        self._needs_run = True
+
+    # ------------------------------------------------------------------------------ permissions
+    def may_edit(self, world: LabWorld | None = None) -> bool:
+        world = world or self.world
+        if world is self.sandbox:
+            return True
+        return world is self.lab.class_world and (self.teacher or not self.lab.classroom)
+
+    def _refuse(self, client: Client) -> bool:
+        """True (and a note to the browser) when this browser may not change its world."""
+        if self.may_edit():
+            return False
+        self.lab.notices.notify(
+            "Only the teacher changes the class's world; press 'My sandbox' to try things yourself.",
+            title="Read-only",
+            clients=[self.client],
+        )
+        return True
+
+    def _submit(self, command: object, client: Client) -> bool:
+        if self._refuse(client):
+            return False
+        try:
+            self.world.submit(command)  # type: ignore[arg-type]
+        except CommandError as error:
+            self.lab.notices.notify(str(error), title="Not applied", clients=[self.client])
+            return False
+        return True
+
+    # ------------------------------------------------------------------------- LabControls
+    def view(self) -> ViewState:
+        return self.world.view
+
+    def play(self) -> None:
+        if not self._refuse(None):
+            self.world.runner.play()
+
+    def pause(self) -> None:
+        if not self._refuse(None):
+            self.world.runner.pause()
+
+    def request_step(self) -> None:
+        if not self._refuse(None):
+            self.world.runner.request_step()
+
+    def reset(self) -> None:
+        """Start over from the start poses, keeping what was changed live (cooperation, controllers,
+        formation, goal, obstacles)."""
+        if self._refuse(None):
+            return
+        frame = self.world.latest
+        self.world.runner.reset(live_scenario(frame) if frame is not None else None)
+
+    def set_speed(self, speed: float) -> None:
+        if not self._refuse(None):
+            self.world.runner.set_speed(speed)
+
+    def load_scenario(self, name: str, client: Client = None) -> None:
+        if self._refuse(client):
+            return
+        scenario = self.lab.scenario_by_choice(name, self.client)
+        if scenario is not None:
+            self.world.runner.reset(scenario)
+
+    def set_cooperative(self, cooperative: bool, client: Client = None) -> None:
+        self._submit(SetCooperative(cooperative), client)
+
+    def set_avoidance(self, enabled: bool, client: Client = None) -> None:
+        self._submit(SetAvoidance(enabled), client)
+
+    def set_formation(self, shape: str, spacing: float, client: Client = None) -> None:
+        self._submit(SetFormation(shape=shape, spacing=spacing), client)  # type: ignore[arg-type]
+
+    def set_controller(self, role: str, label: str, client: Client = None) -> None:
+        frame = self.world.latest
+        if frame is not None:
+            self._submit(set_role_controller(frame, role, label), client)
+
+    def add_obstacle(self, kind: str, client: Client = None) -> None:
+        frame = self.world.latest
+        if frame is not None:
+            self._submit(new_obstacle(frame, kind), client)
+
+    def remove_obstacle(self, name: str, client: Client = None) -> None:
+        self._submit(RemoveObstacle(name), client)
+
+    def turn_obstacle(self, name: str, degrees: float, client: Client = None) -> None:
+        frame = self.world.latest
+        spec = next((o for o in frame.obstacles if o.name == name), None) if frame is not None else None
+        if spec is not None:
+            self._submit(MoveObstacle(name, spec.x, spec.y, math.radians(degrees)), client)
+
+    def move_target(self, x: float, y: float) -> None:
+        """A drag of the target gizmo or a click on the floor (already checked: this browser may)."""
+        x, y = clamp_to_arena(self.world.runner.simulation.scenario.arena, x, y)
+        self._submit(SetTarget(x, y), None)
+
+    def move_obstacle(self, name: str, x: float, y: float, angle: float | None) -> None:
+        x, y = clamp_to_arena(self.world.runner.simulation.scenario.arena, x, y)
+        self._submit(MoveObstacle(name, x, y, angle), None)
+
+    def show_chart(self, chart: str) -> None:
+        self.lab.loop.post(lambda: self.plots.show(chart))
+
+    def toggle_sandbox(self, client: Client = None) -> None:
+        if self.sandbox is None:
+            self.lab.open_sandbox(self)
+        else:
+            self.lab.close_sandbox(self)
+
+    def teacher_action(self, action: str, client: Client = None) -> None:
+        if self.teacher:
+            self.lab.teacher_action(action, self)
+
+    def download(self, what: str, client: Client = None) -> None:
+        frame = self.world.latest
+        if frame is None:
+            return
+        if what == "layout":
+            data = live_scenario(frame, robots_at="now").model_dump(mode="json")
+            content = yaml.safe_dump(data, sort_keys=False).encode()
+            name = f"{frame.scenario.name}_layout.yaml"
+        else:
+            content, name = self._run_archive(frame)
+        self.lab.loop.post(lambda: self.client.send_file_download(name, content))
+
+    def _run_archive(self, frame: Frame) -> tuple[bytes, str]:
+        """The run so far as a zip: trajectory.csv (the recorder's columns) and metrics.json."""
+        world = self.world
+        recorder = world.recorder
+        text = io.StringIO()
+        writer = csv.writer(text)
+        writer.writerow(COLUMNS)
+        writer.writerows(recorder.rows())
+        metrics = (
+            world.metrics.result().to_dict() if world.metrics is not None and world.metrics.frames else {}
+        )
+        buffer = io.BytesIO()
+        with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+            archive.writestr("trajectory.csv", text.getvalue())
+            archive.writestr("metrics.json", json.dumps(metrics, indent=2) + "\n")
+        return buffer.getvalue(), f"{frame.scenario.name}_run.zip"
+
+    def upload_scenario(self, name: str, content: bytes, client: Client = None) -> None:
+        """A scenario file from the browser: it replaces this browser's sandbox (or, for the teacher, the
+        class world); a bad file is refused in one line naming the field."""
+        if self._refuse(client):
+            return
+        source = one_line(name, 60) or "upload"
+        try:
+            if len(content) > MAX_FILE_BYTES:
+                raise ScenarioError(f"{source}: more than {MAX_FILE_BYTES} bytes")
+            text = content.decode("utf-8")
+            data = parse_document(text, source, json_syntax=source.lower().endswith(".json"))
+            scenario = scenario_from_dict(data, source)
+        except (ScenarioError, UnicodeDecodeError) as error:
+            message = str(error) if isinstance(error, ScenarioError) else f"{source}: not UTF-8 text"
+            self.lab.notices.notify(message, title="Scenario not loaded", clients=[self.client])
+            self.lab.loop.post(
+                lambda: setattr(self.panels.upload_note, "content", f"**not loaded:** {message}")
+            )
+            return
+        self.world.runner.reset(scenario)
+        self.lab.loop.post(lambda: setattr(self.panels.upload_note, "content", f"loaded **{scenario.name}**"))
+
+    # --------------------------------------------------------------------- on viser's loop
+    def become_teacher(self) -> None:
+        """This browser holds the teacher token: it drives the class world and the sandboxes."""
+        self.teacher = True
+        self.panels.add_teacher_tools()
+        self._needs_run = True
+        self.world.runner.request_redraw()
+
+    def show_world(self, world: LabWorld) -> None:
+        """Look at ``world`` from now on (its panel state is refreshed at its next drawing)."""
+        if self in self.world.viewers:
+            self.world.viewers.remove(self)
+        self.world = world
+        world.viewers.append(self)
+        self._needs_run = True
+
+    @property
+    def drawn(self) -> bool:
+        """Whether the panel has been brought to its world's state since it started looking at it."""
+        return not self._needs_run
+
+    def book(self, frame: Frame, previous: Frame | None, *, new_run: bool) -> None:
+        """Keep the panel in step with one frame of the world it looks at.
+
+        Controls are set from a frame only once it has taken every command submitted so far: a frame
+        that predates a click would put the old value back on the server's copy of the control, and
+        viser then swallows the browser's next click as "no change"."""
+        panels = self.panels
+        state = (frame.cooperative, frame.avoidance_enabled, frame.controllers)
+        current = frame.commands_applied >= self.world.runner.simulation.commands_submitted
+        if new_run or self._needs_run:
+            self._needs_run = False
+            panels.on_new_run(frame, with_state=current)
+            panels.sync_view(self.world.view)
+            self._shown_state = state if current else None
+            self.plots.restart(frame)
+            self._place()
+            return
+        assert previous is not None
+        if any(e.kind == "rejected" and e.command == "SetController" for e in frame.events):
+            self._shown_state = None  # the dropdown shows a refused pick: put the running one back
+        if current and state != self._shown_state:
+            panels.sync_state(frame)
+            self._shown_state = state
+        if frame.obstacles != previous.obstacles:
+            panels.sync_obstacles(frame)
+        panels.sync_view(self.world.view)
+
+    def _place(self) -> None:
+        in_sandbox = self.world is self.sandbox
+        if in_sandbox:
+            text = (
+                "**Your sandbox**: nobody else sees it; 'Back to the class' returns to the teacher's world."
+            )
+        elif self.lab.classroom and not self.teacher:
+            text = "**The class's world** (read-only): the teacher drives it."
+        elif self.lab.classroom:
+            text = f"**The class's world** — you are the teacher · {len(self.lab.sandboxes)} sandboxes open"
+        else:
+            text = ""
+        self.panels.set_place(text, editable=self.may_edit(), in_sandbox=in_sandbox)
+
+    def draw(self, frame: Frame, *, slow: bool) -> None:
+        """The panel's share of a drawing: run state always, status, metrics and charts when ``slow``."""
+        world = self.world
+        self.panels.show_run_state(not world.runner.paused)
+        if not slow:
+            return
+        self.panels.show_status(status_text(frame, **world.status()))  # type: ignore[arg-type]
+        if world.metrics is not None and world.metrics.frames:
+            self.panels.show_metrics(metrics_markdown(world, frame))
+        self.plots.push(world.history)
+        if world.surface.note:
+            self.panels.show_surface_note(world.surface.note)
+        if self.lab.classroom and self.teacher:
+            self._place()
+
+
+def metrics_markdown(world: LabWorld, frame: Frame, max_rows: int = 12) -> str:
+    """The running IAE/ISE table of a world (what ``compute_metrics`` gives for the same frames)."""
+    from khepera_lab.tables import markdown_table
+
+    metrics = world.metrics
+    assert metrics is not None
+    iae, ise = metrics.iae, metrics.ise
+    rows: list[list] = []
+    for i, name in enumerate(frame.names[:max_rows]):
+        rows.append([name, frame.controllers[i], float(iae[i]), float(ise[i])])
+    if frame.robot_count > max_rows:
+        rows.append([f"… {frame.robot_count - max_rows} more", "", None, None])
+    rows.append(["**total**", "", f"**{iae.sum():.3f}**", f"**{ise.sum():.3f}**"])
+    table = markdown_table(("robot", "controller", "IAE", "ISE"), rows, right_aligned=(2, 3))
+    seconds = metrics.frames * frame.control_period
+    return table + f"\n\nover {seconds:.1f} s simulated since the last reset"
