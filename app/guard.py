@@ -17,10 +17,14 @@ connected; and whatever the lab adds (:attr:`Policy.extra`: who may change the s
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
 import math
 import threading
 import time
+import types
+import typing
 import warnings
 from collections.abc import Callable
 from typing import Any
@@ -53,6 +57,66 @@ def _vector(value: object, size: int) -> bool:
     return isinstance(value, list | tuple) and len(value) == size and all(_finite(v) for v in value)
 
 
+MAX_ITEMS = 1_000
+"""The most items a variable-length field of a client message may hold."""
+
+
+def _fits(value: object, kind: Any) -> bool:
+    """Whether ``value`` (as msgpack decoded it) has the shape of viser's annotation ``kind``: the
+    right types, finite numbers, strings and lists of bounded length. ``Any`` accepts anything here
+    (the value-specific checks below look at GUI values)."""
+    origin = typing.get_origin(kind)
+    if kind is typing.Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, option) for option in typing.get_args(kind))
+    if kind is type(None):
+        return value is None
+    if origin is typing.Literal:
+        return any(value == option and type(value) is type(option) for option in typing.get_args(kind))
+    if kind is bool:
+        return isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool) and abs(value) < 2**53
+    if kind is float:
+        return _finite(value)
+    if kind is str:
+        return isinstance(value, str) and len(value) <= MAX_TEXT
+    if kind is bytes:
+        return isinstance(value, bytes)
+    if origin is tuple:
+        args = typing.get_args(kind)
+        if not isinstance(value, list | tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return len(value) <= MAX_ITEMS and all(_fits(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_fits(v, a) for v, a in zip(value, args, strict=True))
+    if origin is dict:
+        key_kind, value_kind = typing.get_args(kind)
+        return (
+            isinstance(value, dict)
+            and len(value) <= MAX_ITEMS
+            and all(_fits(k, key_kind) and _fits(v, value_kind) for k, v in value.items())
+        )
+    return False  # a field type this guard does not know: refuse rather than guess
+
+
+@functools.cache
+def _field_kinds(message_class: type) -> tuple[tuple[str, Any], ...]:
+    hints = typing.get_type_hints(message_class)
+    return tuple((field.name, hints[field.name]) for field in dataclasses.fields(message_class))
+
+
+def _wrong_field(message: messages.Message) -> str | None:
+    """The first field of ``message`` whose value does not have its declared type, or None."""
+    for name, kind in _field_kinds(type(message)):
+        if name == "excluded_self_client":
+            continue
+        if not _fits(getattr(message, name, None), kind):
+            return name
+    return None
+
+
 class Policy:
     """What one server accepts from its browsers; counts what it dropped."""
 
@@ -70,6 +134,9 @@ class Policy:
     def refuse(self, client_id: str | int, message: messages.Message) -> str | None:
         """Why ``message`` from ``client_id`` must not reach viser, or None if it may."""
         connected = client_id in self.server._connected_clients
+        wrong = _wrong_field(message)
+        if wrong is not None:
+            return f"a {type(message).__name__} with a malformed '{wrong}'"
         if isinstance(message, messages.ViewerCameraMessage):
             fields_ok = (
                 _vector(message.wxyz, 4)

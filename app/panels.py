@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 
 import viser
+from viser._messages import GuiUpdateMessage
 
 from khepera_lab.frame import Frame
 from khepera_lab.interaction import CONTROLLER_CHOICES, controller_label
@@ -362,16 +363,17 @@ class Panels:
         self.sync_obstacles(frame)
 
     def sync_state(self, frame: Frame) -> None:
-        """Cooperative, Braitenberg and controller choices as the simulation has them."""
-        self.cooperative.value = frame.cooperative
-        self.avoidance.value = frame.avoidance_enabled
+        """Cooperative, Braitenberg and controller choices as the simulation has them, sent to the
+        browser even where the server's copy already holds them (the browser may show its own click)."""
+        show_value(self.cooperative, frame.cooperative)
+        show_value(self.avoidance, frame.avoidance_enabled)
         leader = controller_label(frame.controllers[0])
         if leader is not None:
-            self.leader_controller.value = leader
+            show_value(self.leader_controller, leader)
         if frame.robot_count > 1:
             follower = controller_label(frame.controllers[1])
             if follower is not None:
-                self.follower_controller.value = follower
+                show_value(self.follower_controller, follower)
 
     def sync_obstacles(self, frame: Frame) -> None:
         self._boxes = {o.name: math.degrees(o.angle) for o in frame.obstacles if o.kind == "box"}
@@ -401,6 +403,18 @@ class Panels:
 
     def show_surface_note(self, text: str) -> None:
         self.surface_note.content = text
+
+
+def show_value(handle: viser.GuiInputHandle, value: object) -> None:
+    """Set a control's value and make sure its browser is told, changed or not: viser's setter sends
+    nothing when the server's copy already equals ``value``, but the browser may show something else
+    (its own click, still on its way or refused)."""
+    if handle.value != value:
+        handle.value = value
+    else:
+        handle._impl.gui_api._websock_interface.queue_message(
+            GuiUpdateMessage(handle._impl.uuid, {"value": value})
+        )
 
 
 def status_text(frame: Frame, *, paused: bool, achieved_rtf: float, speed: float, behind: bool) -> str:

@@ -91,6 +91,9 @@ class Session:
         return True
 
     def _submit(self, command: object, client: Client) -> bool:
+        # This browser now shows its own pick; the next current frame puts the world's state back on
+        # its controls, whatever else happened meanwhile (another browser's pick, a refusal).
+        self._shown_state = None
         if self._refuse(client):
             return False
         try:

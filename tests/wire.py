@@ -23,6 +23,8 @@ class WireClient:
             f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
         )
         self.received: list[dict] = []
+        self.shown: dict[str, object] = {}
+        """What this client would display per GUI element: the last value it set or was sent."""
         self._lock = threading.Lock()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -52,10 +54,24 @@ class WireClient:
                 batch = msgspec.msgpack.decode(payload)
                 with self._lock:
                     self.received.extend(batch["messages"])
+                    for message in batch["messages"]:
+                        self._note_shown(message)
         except Exception:
             return  # closed
 
+    def _note_shown(self, message: dict) -> None:
+        uuid = message.get("uuid")
+        if not isinstance(uuid, str):
+            return
+        if message.get("type") == "GuiUpdateMessage" and "value" in message.get("updates", {}):
+            self.shown[uuid] = message["updates"]["value"]
+        elif isinstance(message.get("props"), dict) and "value" in message["props"]:
+            self.shown[uuid] = message["props"]["value"]
+
     def send(self, message: _messages.Message) -> None:
+        if isinstance(message, _messages.GuiUpdateMessage):
+            with self._lock:
+                self._note_shown({"type": "GuiUpdateMessage", "uuid": message.uuid, "updates": message.updates})
         self.socket.send(msgspec.msgpack.encode(message.as_serializable_dict()))
 
     def messages(self, type_name: str) -> list[dict]:

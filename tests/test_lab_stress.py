@@ -1,0 +1,128 @@
+"""A storm on one lab: many clients, a tiny thread switch interval, valid and invalid frames at once.
+
+The race this hunts ended the lab in viser's message buffer ("deque mutated during iteration") when the
+simulation thread drew into viser while its event loop flushed. After the storm the server must be
+alive, the world still stepping, and every client consistent: each one's controls show the world's
+state, as the server's copy of them does. ``KHEPERA_STRESS_SECONDS`` sets the length (default 60 s).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import sys
+import threading
+from collections.abc import Iterator
+
+import msgspec
+import pytest
+
+from app.server import Lab
+
+from .helpers import free_port, wait_for
+from .wire import WireClient, connect, drag, gui_set
+
+pytestmark = pytest.mark.slow
+
+CLIENTS = 20
+SECONDS = float(os.environ.get("KHEPERA_STRESS_SECONDS", "60"))
+
+
+@pytest.fixture
+def tiny_switch_interval() -> Iterator[None]:
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    yield
+    sys.setswitchinterval(previous)
+
+
+def _storm(lab: Lab, client: WireClient, seed: int, stop: threading.Event, counts: dict[str, int]) -> None:
+    rng = random.Random(seed)
+    panels = client.session.panels
+    while not stop.wait(rng.uniform(0.0, 0.01)):  # about 200 frames/s per client, 4000/s in all
+        choice = rng.random()
+        try:
+            if choice < 0.3:
+                gui_set(client, panels.cooperative, rng.random() < 0.5)
+            elif choice < 0.45:
+                gui_set(client, panels.avoidance, rng.random() < 0.5)
+            elif choice < 0.6:
+                drag(client, "/class/target", [(rng.uniform(-1.5, 1.5), rng.uniform(-1.0, 1.0))])
+            elif choice < 0.7:
+                gui_set(client, panels.speed, rng.choice([1.0, 2.0, 5.0]))
+            elif choice < 0.85:  # forged: out of range, wrong type, a malformed drag, garbage
+                client.socket.send(
+                    msgspec.msgpack.encode(
+                        rng.choice(
+                            [
+                                {"type": "GuiUpdateMessage", "uuid": panels.speed._impl.uuid,
+                                 "updates": {"value": 1e308}},
+                                {"type": "GuiUpdateMessage", "uuid": panels.follower_controller._impl.uuid,
+                                 "updates": {"value": "/etc/passwd"}},
+                                {"type": "TransformControlsUpdateMessage", "name": "/class/target",
+                                 "wxyz": [1, 0, 0, 0], "position": [0.5], "owner": ""},
+                                {"type": "ShareUrlRequest"},
+                            ]
+                        )
+                    )
+                )
+                counts["invalid"] += 1
+                continue
+            else:
+                client.socket.send(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40))))
+                counts["invalid"] += 1
+                continue
+            counts["valid"] += 1
+        except Exception:  # the socket closed under us: the assertions below say whether that was the server
+            counts["errors"] += 1
+            return
+
+
+def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switch_interval: None) -> None:
+    with Lab("obstacles", port=free_port(), speed=5.0) as lab:
+        clients = [connect(lab) for _ in range(CLIENTS)]
+        for client in clients:
+            wait_for(lambda c=client: c.session.drawn, what="every panel")
+        stop = threading.Event()
+        counts = {"valid": 0, "invalid": 0, "errors": 0}
+        threads = [
+            threading.Thread(target=_storm, args=(lab, client, seed, stop, counts), daemon=True)
+            for seed, client in enumerate(clients)
+        ]
+        for thread in threads:
+            thread.start()
+        stop.wait(SECONDS)
+        stop.set()
+        for thread in threads:
+            thread.join(timeout=30)
+        sys.setswitchinterval(0.005)
+        print(f"storm: {counts['valid']} valid and {counts['invalid']} invalid frames from {CLIENTS} clients")
+        assert counts["errors"] == 0 and counts["valid"] > 100 and counts["invalid"] > 100
+        assert lab.error is None and lab.class_world.runner.listener_errors == 0 and lab.loop.failures == 0
+        lab.play()
+        t = lab.latest.time
+        wait_for(lambda: lab.latest.time > t + 0.2, what="the world to step after the storm")
+        state = lab.latest
+
+        def consistent() -> bool:
+            latest = lab.latest
+            for client in clients:
+                panels = client.session.panels
+                for handle, value in ((panels.cooperative, latest.cooperative),
+                                      (panels.avoidance, latest.avoidance_enabled)):
+                    if handle.value != value or client.shown.get(handle._impl.uuid) != value:
+                        return False
+            return True
+
+        try:
+            wait_for(consistent, timeout=30, what="every client to show the world's state")
+        except AssertionError:
+            latest = lab.latest
+            for index, client in enumerate(clients):
+                panels = client.session.panels
+                print(index, latest.cooperative, panels.cooperative.value, client.shown.get(panels.cooperative._impl.uuid),
+                      latest.avoidance_enabled, panels.avoidance.value, client.shown.get(panels.avoidance._impl.uuid))
+            raise
+        assert lab.speed in (1.0, 2.0, 5.0) and state.goal is not None
+        for client in clients:
+            client.close()
