@@ -8,6 +8,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from khepera_lab.frame import PhysicsError
 from khepera_lab.robot import HARDWARE_MAX_WHEEL_SPEED
 from khepera_lab.scenario import ScenarioError, builtin_names, load_scenario, save_scenario
 from khepera_lab.validation import InputError, cli_float, cli_int, cli_path, one_line
@@ -419,6 +420,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ScenarioError, CliError, InputError, ValueError, OSError) as error:
         print(f"khepera-lab {args.command}: error: {one_line(str(error))}", file=sys.stderr)
         return 2
+    except PhysicsError as error:
+        print(f"khepera-lab {args.command}: stopped: {one_line(str(error))}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
     except Exception as error:  # a bug of ours: still one line, and a different status

@@ -79,7 +79,7 @@ def run_scenario(scenario: Scenario, on_step: Callable[[Frame], None] | None = N
 
 def stream_scenario(scenario: Scenario, on_frame: Callable[[Frame], None]) -> RunMetrics:
     """Run the whole duration handing each frame to ``on_frame`` and keeping none (flat memory)."""
-    simulation = Simulation(scenario)
+    simulation = Simulation(scenario, strict_physics=True)
     metrics = MetricsAccumulator()
     for _ in range(scenario.steps):
         frame = simulation.step()

@@ -114,3 +114,7 @@ class Frame:
     @property
     def control_period(self) -> float:
         return self.scenario.control_period
+
+
+class PhysicsError(RuntimeError):
+    """The physics guard caught a robot outside the arena or with a non-finite pose (strict runs stop)."""

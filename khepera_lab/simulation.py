@@ -33,7 +33,7 @@ from khepera_lab.commands import (
 from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
 from khepera_lab.cooperation import WaitGuard
 from khepera_lab.formation import FormationErrors, formation_errors, formation_slots, shape_slots
-from khepera_lab.frame import Event, FormationState, Frame, frozen
+from khepera_lab.frame import Event, FormationState, Frame, PhysicsError, frozen
 from khepera_lab.rewards import step_rewards
 from khepera_lab.robot import saturate_wheels, wrap_angle
 from khepera_lab.scenario import ControllerConfig, Scenario, Slot
@@ -86,7 +86,10 @@ class _Stopped:
 class Simulation:
     """A running scenario. ``submit()`` is thread-safe; ``step()`` and ``observe()`` belong to one thread."""
 
-    def __init__(self, scenario: Scenario, *, profile: bool = False) -> None:
+    def __init__(self, scenario: Scenario, *, profile: bool = False, strict_physics: bool = False) -> None:
+        """``strict_physics``: a robot the physics guard had to put back raises :class:`PhysicsError`
+        (batch runs stop); otherwise that robot is stopped with an event and the others run on (the lab)."""
+        self.strict_physics = strict_physics
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self._submit_lock = threading.Lock()
         self.commands_submitted = 0
@@ -349,7 +352,8 @@ class Simulation:
         if clock:
             control_done = clock()
 
-        self.world.step(wheels)
+        for index in self.world.step(wheels):
+            self._physics_fault(index)
         if clock:
             physics_done = clock()
 
@@ -428,6 +432,16 @@ class Simulation:
         self.controllers[index] = _Stopped()
         self._events.append(Event("robot_stopped", message, robot=name))
         return 0.0, 0.0
+
+    def _physics_fault(self, index: int) -> None:
+        name = self.names[index]
+        why = f"robot '{name}' left the arena or got a non-finite pose at t = {self.time:.2f} s"
+        if self.strict_physics:
+            raise PhysicsError(f"{why}; the run is stopped (scenario '{self.scenario.name}')")
+        message = f"{why}: put back and stopped"
+        self._controller_failures[index] = message
+        self.controllers[index] = _Stopped()
+        self._events.append(Event("robot_stopped", message, robot=name))
 
     def run(self, steps: int | None = None) -> list[Frame]:
         """Step ``steps`` times (the scenario's whole duration by default); returns those frames."""

@@ -272,10 +272,15 @@ class World:
         return bool(self._contacts[index])
 
     # ----------------------------------------------------------------- stepping
-    def step(self, wheel_speeds: Sequence[tuple[float, float]]) -> None:
-        """Advance one control period with each robot's (v_left, v_right), already saturated."""
+    def step(self, wheel_speeds: Sequence[tuple[float, float]]) -> list[int]:
+        """Advance one control period with each robot's (v_left, v_right), already saturated.
+
+        Returns the robots the physics guard had to put back (a non-finite pose or one outside the
+        arena after the step): each is returned to its pose before the step, at rest. The caller decides
+        what that means (the lab stops the robot, ``run`` stops the run); nothing non-finite is kept."""
         if len(wheel_speeds) != len(self._robots):
             raise WorldError(f"got {len(wheel_speeds)} wheel commands for {len(self._robots)} robots")
+        before = [_chipmunk.body_pose(robot.body) for robot in self._robots]
         axle = self.robot.axle_length
         period = self.control_period
         for index, (v_left, v_right) in enumerate(wheel_speeds):
@@ -295,6 +300,26 @@ class World:
             self.space.step(dt)
             self.time += dt
         self._keep_inside()
+        return self._guard(before)
+
+    def _guard(self, before: list[tuple[float, float, float]]) -> list[int]:
+        half_w, half_h = self.arena.width / 2, self.arena.height / 2
+        faulty = []
+        for index, robot in enumerate(self._robots):
+            x, y, theta = _chipmunk.body_pose(robot.body)
+            vx, vy = robot.body.velocity
+            sane = all(math.isfinite(v) for v in (x, y, theta, vx, vy)) and abs(x) <= half_w and abs(y) <= half_h
+            if sane:
+                continue
+            faulty.append(index)
+            x, y, theta = before[index]
+            robot.body.position = (x, y)
+            robot.body.angle = theta
+            robot.body.velocity = (0.0, 0.0)
+            robot.body.angular_velocity = 0.0
+            robot.v = robot.omega = robot.slide = 0.0
+            self.space.reindex_shapes_for_body(robot.body)
+        return faulty
 
     def _keep_inside(self) -> None:
         """Put back any robot pressed more than WALL_OVERLAP into a wall (and stop it moving outwards)."""
@@ -302,8 +327,8 @@ class World:
         limit_y = self.arena.height / 2 - self.robot.body_radius + WALL_OVERLAP
         for robot in self._robots:
             x, y, _ = _chipmunk.body_pose(robot.body)
-            if abs(x) <= limit_x and abs(y) <= limit_y:
-                continue
+            if (abs(x) <= limit_x and abs(y) <= limit_y) or not (math.isfinite(x) and math.isfinite(y)):
+                continue  # inside, or a blow-up that the guard after the step deals with
             vx, vy = robot.body.velocity
             if abs(x) > limit_x:
                 x, vx = math.copysign(limit_x, x), 0.0

@@ -232,3 +232,40 @@ def test_controllers_see_their_errors_and_ir_distances() -> None:
     assert observation.role == "follower" and observation.d_s == 0.0
     assert observation.d == frame.distance_error[1] and observation.e == frame.heading_error[1]
     assert observation.ir_distance == tuple(frame.ir_distance[1])
+
+
+def _break_physics_once(simulation: Simulation, robot: int, position: tuple[float, float]) -> None:
+    """After the next physics substep, robot ``robot`` is at ``position`` (as a physics blow-up would)."""
+    body = simulation.world._robots[robot].body
+    space_step = simulation.world.space.step
+
+    def broken(dt: float) -> None:
+        space_step(dt)
+        body.position = position
+        simulation.world.space.step = space_step
+
+    simulation.world.space.step = broken
+
+
+@pytest.mark.parametrize("position", [(math.nan, 0.0), (0.0, math.inf)])
+def test_the_physics_guard_stops_a_robot_that_blew_up_and_keeps_every_frame_finite(position) -> None:
+    simulation = Simulation(load_scenario("formation"))
+    simulation.step()
+    _break_physics_once(simulation, 1, position)
+    frames = simulation.run(20)
+    failure = frames[-1].controller_failures[1]
+    assert failure is not None and "non-finite pose" in failure
+    assert frames[-1].controller_failures[0] is None and frames[-1].controller_failures[2] is None
+    assert all(np.isfinite(f.poses).all() and np.isfinite(f.distance_error).all() for f in frames)
+    assert any(e.kind == "robot_stopped" and e.robot == "follower_1" for f in frames for e in f.events)
+    assert frames[-1].poses[0, 0] > frames[0].poses[0, 0]  # the leader drives on
+
+
+def test_a_strict_run_stops_at_the_physics_fault() -> None:
+    from khepera_lab.frame import PhysicsError
+
+    simulation = Simulation(load_scenario("formation"), strict_physics=True)
+    simulation.step()
+    _break_physics_once(simulation, 2, (math.nan, math.nan))
+    with pytest.raises(PhysicsError, match="follower_2"):
+        simulation.step()
