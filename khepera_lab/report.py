@@ -38,6 +38,7 @@ from khepera_lab.plotting import (
 from khepera_lab.scenario import DDPGControllerConfig, Scenario
 from khepera_lab.surface import control_surface
 from khepera_lab.tables import markdown_table
+from khepera_lab.validation import confined_path
 
 PAPER_TABLE1 = {"villela": {"iae": 32.27, "ise": 28.63}, "ddpg": {"iae": 13.93, "ise": 8.91}}
 """Paper Table 1 (cooperative obstacle scenario, CoppeliaSim): its DRL column is our ``ddpg`` set."""
@@ -362,10 +363,11 @@ def write_report(
     names = [s.name for s in scenarios]
     if len(set(names)) != len(names):
         raise ValueError(f"scenario names must be unique in one report, got {names}")
+    folders = {name: confined_path(out, name) for name in names}  # before any run: a name is a folder
     runs = run_report_experiments(scenarios, duration, on_progress, controller_sets)
     figures: list[FigureEntry] = []
     for scenario in scenarios:
-        folder = out / scenario.name
+        folder = folders[scenario.name]
         folder.mkdir(exist_ok=True)
         own = [r for r in runs if r.scenario == scenario.name]
         for run in own:

@@ -12,8 +12,9 @@ import pytest
 
 from khepera_lab.cli import main
 from khepera_lab.experiment import compare
-from khepera_lab.report import run_report_experiments
+from khepera_lab.report import run_report_experiments, write_report
 from khepera_lab.scenario import load_scenario, save_scenario
+from khepera_lab.validation import InputError
 
 DURATION = 8.0
 pytestmark = pytest.mark.slow  # the whole report, with figures: about 20 s
@@ -102,3 +103,21 @@ def test_a_bad_format_or_scenario_is_a_clear_error(tmp_path: Path, capsys: pytes
     assert "unknown figure format" in capsys.readouterr().err
     assert main(["report", "--out", str(tmp_path), "--scenarios", "nowhere.yaml"]) == 2
     assert "no such scenario file" in capsys.readouterr().err
+
+
+def test_a_scenario_name_cannot_lead_the_report_outside_its_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A name is a folder of the report: '../x' or an absolute path must not write outside --out."""
+    out = tmp_path / "report"
+    for bad in ("../escaped", "/tmp/escaped", "a/../../escaped"):
+        source = tmp_path / "bad.yaml"
+        source.write_text(f"name: '{bad}'\nrobots: [{{name: r, role: leader, x: 0, y: 0}}]\n")
+        assert main(["report", "--out", str(out), "--scenarios", str(source), "--duration", "1"]) == 2
+        error = capsys.readouterr().err.strip()
+        assert error.count("\n") == 0 and "name" in error, error
+    # A Scenario object built in code skips the file's checks: the report refuses it before any run.
+    forced = load_scenario("single").model_copy(update={"name": "../escaped"})
+    with pytest.raises(InputError, match="would write outside"):
+        write_report([forced], out, duration=1.0)
+    assert not (tmp_path / "escaped").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["bad.yaml", "report"]
