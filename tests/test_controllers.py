@@ -136,15 +136,25 @@ def test_slot_and_errors_follow_the_leaders_frame() -> None:
     assert e == pytest.approx(-math.pi / 2)
 
 
-def test_override_mode_drives_alone_while_it_sees_and_holds_straight_after() -> None:
+def test_override_mode_drives_alone_while_it_sees_ahead_and_holds_straight_after() -> None:
     layer = BraitenbergLayer(BraitenbergConfig(mode="override", hold_time=1.0), speed_scale=0.05)
     seen = list(NOTHING)
-    seen[1] = 0.1  # left sensor, closeness 0.5: turn 6·0.05·0.5 = 0.15
+    seen[2] = 0.1  # front-left sensor, closeness 0.5: turn 4·0.05·0.5 = 0.1
     # the position controller's (-0.1, 0.1) is ignored: base speed 0.05 on both wheels plus the turn
-    assert layer.apply(-0.1, 0.1, seen, robot=2, time=3.0) == pytest.approx((0.2, -0.1))
+    assert layer.apply(-0.1, 0.1, seen, robot=2, time=3.0) == pytest.approx((0.15, -0.05))
     assert layer.apply(-0.1, 0.1, NOTHING, robot=2, time=3.5) == (0.05, 0.05)  # holding straight
     assert layer.apply(-0.1, 0.1, NOTHING, robot=1, time=3.5) == (-0.1, 0.1)  # another robot: untouched
     assert layer.apply(-0.1, 0.1, NOTHING, robot=2, time=4.0) == (-0.1, 0.1)  # the hold is over
+
+
+def test_override_mode_only_adds_a_turn_for_a_neighbour_alongside_and_starts_no_hold() -> None:
+    """A robot driving beside another must not keep re-triggering its hold (issue 10)."""
+    layer = BraitenbergLayer(BraitenbergConfig(mode="override", hold_time=1.0), speed_scale=0.05)
+    beside = list(NOTHING)
+    beside[1] = 0.1  # left sensor only, closeness 0.5: turn 6·0.05·0.5 = 0.15 added to the controller's
+    for k in range(40):  # two seconds alongside
+        assert layer.apply(0.02, 0.08, beside, robot=0, time=k * 0.05) == pytest.approx((0.17, -0.07))
+    assert layer.apply(0.02, 0.08, NOTHING, robot=0, time=2.0) == (0.02, 0.08)  # no hold to sit out
 
 
 def test_add_mode_without_hold_passes_through_as_soon_as_nothing_is_seen() -> None:

@@ -7,10 +7,11 @@ the side sensor and 4 for the diagonal one, each only where that sensor's distan
 ``min_side_distance`` (the authors' code, as data). With nothing in range the output equals the input.
 
 Two modes (``BraitenbergConfig.mode``): ``add`` adds the turns to the position controller's speeds;
-``override`` replaces them, while something is seen, by ``speed_scale`` on both wheels plus the turns.
-With ``hold_time`` > 0 the robot keeps driving straight at ``speed_scale`` that long after its last
-detection. A sharp controller (the DDPG policy turns in place) and the ``add`` layer can cancel each
-other in front of an obstacle; ``override`` with a hold lets any position controller get round it.
+``override`` replaces them, while something is seen *ahead* (front-left, front or front-right sensor),
+by ``speed_scale`` on both wheels plus the turns; with ``hold_time`` > 0 the robot keeps driving
+straight at ``speed_scale`` that long after its last detection ahead. Something seen only beside the
+robot (a neighbour driving alongside) gets the additive turn and starts no hold: it does not block the
+way, and letting it re-trigger the hold kept a leader driving past its target for tens of seconds.
 """
 
 from __future__ import annotations
@@ -41,6 +42,10 @@ class BraitenbergLayer:
         limit = self.sensing_range
         return any(distances[k] < limit for k in (LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT, RIGHT))
 
+    def sees_ahead(self, distances) -> bool:
+        limit = self.sensing_range
+        return any(distances[k] < limit for k in (FRONT_LEFT, FRONT, FRONT_RIGHT))
+
     def apply(
         self, v_left: float, v_right: float, distances, robot: int = 0, time: float = 0.0
     ) -> tuple[float, float]:
@@ -51,9 +56,11 @@ class BraitenbergLayer:
             if cfg.hold_time > 0 and last is not None and time - last < cfg.hold_time - 1e-9:
                 return self.speed_scale, self.speed_scale
             return v_left, v_right
-        self._last_seen[robot] = time
-        if cfg.mode == "override":
+        if cfg.mode == "override" and self.sees_ahead(distances):
+            self._last_seen[robot] = time
             v_left = v_right = self.speed_scale
+        elif cfg.mode == "add":
+            self._last_seen[robot] = time
         return self._turn_away(v_left, v_right, distances)
 
     def _turn_away(self, v_left: float, v_right: float, distances) -> tuple[float, float]:
