@@ -6,8 +6,23 @@ from khepera_lab.experiment import compare
 from khepera_lab.scenario import load_scenario
 
 
+def test_the_cooperative_ddpg_leader_waits_for_its_followers() -> None:
+    """Paper Fig. 11-13: with cooperation on, the leader slows down so the followers keep their slots."""
+    alone, waiting = (
+        row.metrics for row in compare(load_scenario("formation"), ["ddpg"], cooperative_modes=[False, True])
+    )
+    assert not alone.cooperative and waiting.cooperative
+    assert alone.leader_arrival_time is not None and waiting.leader_arrival_time is not None
+    assert waiting.leader_arrival_time >= 1.5 * alone.leader_arrival_time
+    assert waiting.d_s_max <= 0.7 * alone.d_s_max
+    assert waiting.collisions == 0 and waiting.settle_time is not None
+
+
 def test_ddpg_beats_villela_on_the_cooperative_obstacle_run() -> None:
-    villela, ddpg = (row.metrics for row in compare(load_scenario("obstacles"), ["villela", "ddpg"]))
+    """With the authors' additive avoidance layer (the scenario's default): no override needed."""
+    scenario = load_scenario("obstacles")
+    assert scenario.avoidance.mode == "add"
+    villela, ddpg = (row.metrics for row in compare(scenario, ["villela", "ddpg"]))
     assert ddpg.cooperative and villela.cooperative
     assert ddpg.leader.iae < villela.leader.iae and ddpg.leader.ise < villela.leader.ise
     assert ddpg.iae_total < villela.iae_total and ddpg.ise_total < villela.ise_total

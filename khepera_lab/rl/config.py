@@ -144,8 +144,8 @@ def default_ddpg(role: Role) -> DDPGConfig:
     return DDPGConfig(
         total_steps=30_000,
         learning_starts=2_000,
-        critic_warmup_updates=8_000,
-        actor_lr=3e-4,
+        critic_warmup_updates=4_000,
+        actor_lr=1e-4,
         noise="ou",
         noise_sigma=0.2,
     )
@@ -168,8 +168,8 @@ def default_task(role: Role) -> TaskConfig:
         moving_target_fraction=0.0,
         obstacle_probability=0.6,
         max_obstacles=2,
-        distance_weight=5.0,
-        d_s_weight=5.0,
+        distance_weight=10.0,
+        d_s_weight=0.0,
         init_policy="follower",
     )
 

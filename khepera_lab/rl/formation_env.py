@@ -64,7 +64,9 @@ class FormationEnv(ParallelEnv):
 
     ## Rewards (SPEC §5, computed after the actions are applied)
     * leader: ``R_l = -w_e·e_l² - w_vd·v_dl - w_ds·d_s²`` (the last term only when cooperative), minus
-      ``d_s_weight·d_s`` when cooperative;
+      ``d_s_weight·d_s`` when cooperative; d_s here is what the leader is shown (``d_s_seen``: followers
+      that made no progress for ``wait_timeout`` drop out, see :mod:`khepera_lab.cooperation`), so a
+      stuck follower does not teach the leader to wait forever; ``infos`` report both;
     * follower_i: ``R_f = -w_e·e_fi² - w_vd·v_dfi``; paper weights 10, 12, 10 and 10, 36;
     * each minus ``distance_weight·d`` of its own distance and ``conflict_weight`` times the wheel-speed
       change its avoidance layer made, plus ``arrival_bonus`` within ``arrival_radius`` of its target;
@@ -301,8 +303,10 @@ class FormationEnv(ParallelEnv):
         self._steps += 1
         previous = self._d
         ir_distance, self._d, e, d_s, d_s_seen = self._errors()
+        # The leader is rewarded on the d_s it is shown (followers that make no progress drop out of it,
+        # see cooperation.WaitGuard): a stuck follower's error is nothing the leader can wait away.
         paper = step_rewards(
-            e, self._d, previous, d_s, self.cooperative, self.reward_weights, self.control_period
+            e, self._d, previous, d_s_seen, self.cooperative, self.reward_weights, self.control_period
         )
         extra = self.distance_weight * self._d + self.conflict_weight * conflict
         extra -= self.arrival_bonus * (self._d < self.arrival_radius)
@@ -311,7 +315,7 @@ class FormationEnv(ParallelEnv):
             heading = np.array([weights.leader_e] + [weights.follower_e] * self.followers)
             extra -= heading * (1.0 - np.minimum(1.0, self._d / self.heading_fade)) * e * e
         if self.cooperative:
-            extra[0] += self.d_s_weight * d_s
+            extra[0] += self.d_s_weight * d_s_seen
         rewards = {agent: float(paper[i] - extra[i]) for i, agent in enumerate(self.possible_agents)}
         observations = self._observations(ir_distance, self._d, e, d_s_seen)
         truncated = self._steps >= self.max_episode_steps

@@ -16,11 +16,8 @@ controllers:
   # wherever K_p·d_l < K_f·d_s, so the followers' stop radii (summed, times K_f) must stay below K_p
   # times the leader's arrival tolerance, or the leader never arrives.
   follower: {type: villela, stop_radius: 0.005}
-# The avoidance layer drives alone while it sees an obstacle and 1 s after (see BraitenbergConfig).
-# With the authors' additive layer the DDPG followers stall in front of their obstacles: the policy turns
-# in place toward its slot as hard as the layer turns it away (DDPG total IAE 2.1x Villela's). With this
-# layer Villela's run changes by about 1 % and every controller gets round.
-avoidance: {mode: override, hold_time: 1.0}
+# The authors' additive avoidance layer (the default): the shipped DDPG follower was trained with it in
+# the loop, so it no longer deadlocks against it (see assets/policies/README.md).
 target: {x: 1.2, y: 0.0}
 obstacles:
   - {kind: cylinder, name: obstacle_1, x: -0.3, y: 0.40, radius: 0.07}
