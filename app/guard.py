@@ -208,6 +208,8 @@ class Policy:
         label = getattr(handle, "label", "a control")
         if getattr(handle._impl.props, "disabled", False):
             return f"'{label}' cannot be changed here"
+        if isinstance(handle, gui.GuiButtonHandle | gui.GuiButtonGroupHandle) and not handle.visible:
+            return f"'{label}' is not shown here"  # viser cannot disable button groups: they are hidden
         if isinstance(handle, gui.GuiDropdownHandle | gui.GuiButtonGroupHandle):
             ok = isinstance(value, str) and value in handle.options
         elif isinstance(handle, gui.GuiSliderHandle):

@@ -297,7 +297,6 @@ class Panels:
         for handle in (
             self.scenario,
             self.play_pause,
-            self.step_reset,
             self.speed,
             self.cooperative,
             self.leader_controller,
@@ -305,7 +304,6 @@ class Panels:
             self.avoidance,
             self.formation_shape,
             self.formation_spacing,
-            self.add_obstacle,
             self.obstacle_choice,
             # The view is the world's, drawn for everyone who looks at it: read-only too.
             self.click_places_target,
@@ -317,6 +315,9 @@ class Panels:
             self.surface_robot,
         ):
             handle.disabled = not editable
+        # viser cannot disable a button group: a read-only panel hides them (the guard refuses them too).
+        for group in (self.step_reset, self.add_obstacle):
+            group.visible = editable
         self.upload.disabled = not editable
         self._show_obstacle_choice()
         if self.sandbox_button is not None:

@@ -351,7 +351,7 @@ class Lab:
         world = self.sandboxes.pop(client_id, None)
         if world is not None:
             self._sandbox_thread.remove(world.runner)
-            world.viewers.clear()
+            world.detach()
         session.sandbox = None
 
     def _visibility(self, session: Session, hidden: bool) -> None:
@@ -376,13 +376,14 @@ class Lab:
         aspect = width / height
         x_min, x_max = -arena.width / 2, arena.width / 2 + 1.6  # the surfaces stand on the +x side
         y_half = arena.height / 2 + 0.2
-        x_half = (x_max - x_min) / 2 * 1.25  # room for the panel on the right
+        x_half = (x_max - x_min) / 2 * 1.45  # room for the panel on the right, and the near corners
         tilt = math.radians(35.0)
-        half_fov = camera.fov / 2 if camera.fov > 0 else math.radians(37.5)
+        half_fov = camera.fov / 2 if 0.05 < camera.fov < 3.0 else math.radians(37.5)
         distance = max(y_half / math.tan(half_fov), x_half / (aspect * math.tan(half_fov))) * 1.1
-        look_at = ((x_min + x_max) / 2 + 0.12 * (x_max - x_min), 0.0, 0.0)
-        camera.look_at = look_at
+        look_at = ((x_min + x_max) / 2 + 0.1 * (x_max - x_min), 0.0, 0.0)
+        # Position first: viser moves look_at along with a new position; look_at set after it stays put.
         camera.position = (look_at[0], -distance * math.sin(tilt), distance * math.cos(tilt))
+        camera.look_at = look_at
         camera.up_direction = (0.0, 0.0, 1.0)
 
     # ---------------------------------------------------------------------------- sandboxes
@@ -518,3 +519,4 @@ class Lab:
             return
         for event in frame.events:
             self.notices.event(event, clients=viewers)
+

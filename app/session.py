@@ -198,7 +198,7 @@ class Session:
             name = f"{frame.scenario.name}_layout.yaml"
         else:
             content, name = self._run_archive(frame)
-        self.lab.loop.post(lambda: self.client.send_file_download(name, content))
+        self.lab.loop.post(lambda: self.client.send_file_download(name, content, save_immediately=True))
 
     def _run_archive(self, frame: Frame) -> tuple[bytes, str]:
         """The run so far as a zip: trajectory.csv (the recorder's columns) and metrics.json."""

@@ -62,6 +62,7 @@ class LabWorld:
     ) -> None:
         self.name = name
         self.loop = loop
+        self.detached = False
         self.view = ViewState()
         self.scene = LabScene(scene, root=root)
         self.surface = SurfaceView(scene, root=f"{root}/surface")
@@ -114,6 +115,9 @@ class LabWorld:
         with self._lock:
             self._draw_posted = False
             slow, self._slow_wanted = self._slow_wanted, False
+        if self.detached:
+            self._queue.clear()
+            return
         frames = []
         while self._queue:
             frames.append(self._queue.popleft())
@@ -220,8 +224,13 @@ class LabWorld:
             "behind": runner.falling_behind,
         }
 
+    def detach(self) -> None:
+        """Draw nothing more (its browser has gone: its scene went with it)."""
+        self.detached = True
+        self.viewers.clear()
+
     def close(self) -> None:
         """Remove everything this world drew (on viser's loop)."""
         self.viewers.clear()
+        self.loop.post(self.surface.clear)  # its nodes first: removing the root removes them too
         self.loop.post(self.scene.clear_all)
-        self.loop.post(self.surface.clear)

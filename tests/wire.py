@@ -87,17 +87,21 @@ class WireClient:
         self.socket.close()
 
 
-def drag(client: WireClient, name: str, positions: list[tuple[float, float]], end: bool = True) -> None:
-    """A gizmo drag as the browser sends it: start, one update per position, end."""
-    client.send(_messages.TransformControlsDragStartMessage(name=name))
+def drag(
+    client: WireClient, name: str, positions: list[tuple[float, float]], end: bool = True, *, mine: bool = False
+) -> None:
+    """A gizmo drag as the browser sends it: start, one update per position, end. ``mine``: the gizmo
+    is in this client's own scene (a sandbox), which viser's messages name by the client's id."""
+    owner = str(client.client_id) if mine else ""
+    client.send(_messages.TransformControlsDragStartMessage(name=name, owner=owner))
     for x, y in positions:
         client.send(
             _messages.TransformControlsUpdateMessage(
-                name=name, wxyz=(1.0, 0.0, 0.0, 0.0), position=(x, y, 0.0)
+                name=name, wxyz=(1.0, 0.0, 0.0, 0.0), position=(x, y, 0.0), owner=owner
             )
         )
     if end:
-        client.send(_messages.TransformControlsDragEndMessage(name=name))
+        client.send(_messages.TransformControlsDragEndMessage(name=name, owner=owner))
 
 
 def gui_set(client: WireClient, handle: viser.GuiInputHandle, value: object) -> None:

@@ -53,14 +53,14 @@ def lab() -> Iterator[Lab]:
 class LabPage:
     """One browser tab on the lab, with its console errors and the camera it reports to the server."""
 
-    def __init__(self, lab: Lab, page: Page) -> None:
+    def __init__(self, lab: Lab, page: Page, query: str = "") -> None:
         self.lab = lab
         self.page = page
         self.errors: list[str] = []
         page.on("console", self._console)
         page.on("pageerror", lambda error: self.errors.append(f"pageerror: {error}"))
         known = set(lab.server.get_clients())
-        page.goto(lab.url)
+        page.goto(lab.url.rstrip("/") + "/" + query)
         page.get_by_text("Cooperative").first.wait_for(timeout=30_000)
         new = wait_for(lambda: set(lab.server.get_clients()) - known, what="the page to connect")
         self.client_id = min(new)  # type: ignore[type-var]

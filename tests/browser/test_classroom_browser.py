@@ -1,0 +1,168 @@
+"""The classroom in real browsers: a teacher's page (with the token in its URL) and a student's page.
+
+Checks what a raw websocket client cannot: the student's controls are disabled on screen, the sandbox
+and the class world are drawn only where they belong (pixels of the leader's orange where each one's
+leader is, none where the other's is), the teacher's buttons reach the student's sandbox, a run
+downloads as a zip whose CSV rows are the run's, and a good and a bad scenario file upload as specified.
+Screenshots of both pages go to ``KHEPERA_SCREENSHOTS`` (default: the test's temporary folder).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from playwright.sync_api import Browser
+
+from app.server import Lab
+from khepera_lab.recorder import COLUMNS
+from tests.browser.conftest import VIEWPORT, LabPage
+from tests.browser.test_lab_browser import orange_pixels_near
+from tests.helpers import free_port, wait_for
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+TOKEN = "browser-test-token"
+CORNER = (1.3, 0.95)
+"""Where the sandbox's own scenario puts its only robot, far from the class's formation."""
+
+
+@pytest.fixture(scope="module")
+def classroom() -> Iterator[Lab]:
+    with Lab("formation", port=free_port(), speed=2.0, classroom=True, teacher_token=TOKEN) as running:
+        running.class_world.view.surface = False  # software WebGL and the big surfaces: see conftest
+        yield running
+
+
+@pytest.fixture(scope="module")
+def pages(browser: Browser, classroom: Lab) -> Iterator[tuple[LabPage, LabPage]]:
+    teacher_context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
+    student_context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
+    teacher = LabPage(classroom, teacher_context.new_page(), query=f"?teacher={TOKEN}")
+    wait_for(lambda: classroom.session_of(teacher.client_id).teacher, what="the teacher's token to count")
+    student = LabPage(classroom, student_context.new_page())
+    yield teacher, student
+    teacher_context.close()
+    student_context.close()
+
+
+@pytest.fixture(scope="module")
+def screenshots(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = Path(os.environ.get("KHEPERA_SCREENSHOTS") or tmp_path_factory.mktemp("screens"))
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def open_folder(page, title: str) -> None:
+    """Expand a collapsed panel folder (its controls are not in the page until then)."""
+    page.get_by_text(title, exact=True).first.click()
+
+
+def test_the_student_watches_and_the_teacher_drives(pages: tuple[LabPage, LabPage], classroom: Lab) -> None:
+    teacher, student = pages
+    student.page.get_by_role("button", name="My sandbox").wait_for()
+    assert student.page.get_by_label("Cooperative").is_disabled()
+    assert student.page.get_by_role("button", name="Reset", exact=True).count() == 0
+    teacher.page.get_by_role("button", name="Push").wait_for()
+    before = classroom.latest.cooperative
+    teacher.page.get_by_label("Cooperative").click()
+    wait_for(lambda: classroom.latest.cooperative is (not before), what="the teacher's click")
+    wait_for(lambda: student.page.get_by_label("Cooperative").is_checked() == (not before), what="the student to see it")
+    teacher.page.get_by_label("Cooperative").click()
+    wait_for(lambda: classroom.latest.cooperative is before, what="back")
+    assert teacher.errors == [] and student.errors == []
+
+
+def test_a_sandbox_is_drawn_only_for_its_student(
+    pages: tuple[LabPage, LabPage], classroom: Lab, tmp_path: Path, screenshots: Path
+) -> None:
+    teacher, student = pages
+    teacher.page.get_by_role("button", name="Pause", exact=True).click()
+    wait_for(lambda: classroom.settled, what="the class world to pause")
+    class_leader = tuple(classroom.latest.poses[0, :2])
+    student.page.get_by_role("button", name="My sandbox").click()
+    sandbox = wait_for(lambda: classroom.sandboxes.get(student.client_id), what="the sandbox")
+    sandbox.view.surface = False
+    student.page.get_by_role("button", name="Back to the class").wait_for()
+    # The student loads a one-robot scenario whose robot waits in a corner, far from the class's robots.
+    source = tmp_path / "corner.yaml"
+    source.write_text(
+        "name: corner\nrobots: [{name: leader, role: leader, x: %.2f, y: %.2f, theta: 0.0}]\n"
+        "target: {x: %.2f, y: %.2f}\n" % (*CORNER, *CORNER)
+    )
+    open_folder(student.page, "Save and load")
+    with student.page.expect_file_chooser() as chooser:
+        student.page.get_by_text("Load a scenario (YAML)").click()
+    chooser.value.set_files(str(source))
+    wait_for(lambda: sandbox.latest is not None and sandbox.latest.scenario.name == "corner", what="the upload")
+    student.page.get_by_text("loaded").first.wait_for()
+    corner = (*CORNER, 0.0)
+    leader = (*class_leader, 0.0)
+
+    def student_sees_only_the_sandbox() -> bool:
+        shot = student.screenshot(screenshots / "student_sandbox.png")
+        return orange_pixels_near(shot, student.project(corner)) > 20 and orange_pixels_near(shot, student.project(leader)) == 0
+
+    def teacher_sees_only_the_class() -> bool:
+        shot = teacher.screenshot(screenshots / "teacher.png")
+        return orange_pixels_near(shot, teacher.project(leader)) > 20 and orange_pixels_near(shot, teacher.project(corner)) == 0
+
+    wait_for(student_sees_only_the_sandbox, timeout=30, what="the student's page to show the sandbox alone")
+    wait_for(teacher_sees_only_the_class, timeout=30, what="the projector to show the class alone")
+    assert student.errors == [] and teacher.errors == []
+
+
+def test_a_bad_scenario_file_is_refused_in_one_line_naming_the_field(
+    pages: tuple[LabPage, LabPage], classroom: Lab, tmp_path: Path
+) -> None:
+    _, student = pages
+    sandbox = classroom.sandboxes[student.client_id]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: broken\nrobots: [{name: leader, role: leader, x: 0, y: 0}]\nduration: -5\n")
+    with student.page.expect_file_chooser() as chooser:
+        student.page.get_by_text("Load a scenario (YAML)").click()
+    chooser.value.set_files(str(bad))
+    student.page.get_by_text("not loaded").first.wait_for()
+    note = student.page.get_by_text("duration").first.inner_text()
+    assert "duration" in note and "\n" not in note.strip()
+    assert sandbox.latest.scenario.name == "corner"
+
+
+def test_the_run_downloads_as_csv_rows_of_the_run_and_its_metrics(
+    pages: tuple[LabPage, LabPage], classroom: Lab
+) -> None:
+    _, student = pages
+    sandbox = classroom.sandboxes[student.client_id]
+    student.page.get_by_role("button", name="Pause", exact=True).click()
+    wait_for(lambda: sandbox.runner.paused and sandbox.runner.settled, what="the sandbox to pause")
+    with student.page.expect_download() as download:
+        student.page.get_by_role("button", name="Run (CSV + metrics)").click()
+    archive = zipfile.ZipFile(io.BytesIO(Path(download.value.path()).read_bytes()))
+    rows = list(csv.reader(io.StringIO(archive.read("trajectory.csv").decode())))
+    expected = io.StringIO()
+    csv.writer(expected).writerows([COLUMNS, *sandbox.recorder.rows()])
+    assert rows == list(csv.reader(io.StringIO(expected.getvalue())))
+    assert len(rows) > 10 and rows[0] == COLUMNS
+    metrics = json.loads(archive.read("metrics.json"))
+    assert metrics["robots"][0]["name"] == "leader"
+    assert metrics == json.loads(json.dumps(sandbox.metrics.result().to_dict()))
+
+
+def test_the_teachers_buttons_reach_the_sandbox(pages: tuple[LabPage, LabPage], classroom: Lab) -> None:
+    teacher, student = pages
+    sandbox = classroom.sandboxes[student.client_id]
+    student.page.get_by_role("button", name="Play", exact=True).click()
+    wait_for(lambda: not sandbox.runner.paused, what="the sandbox to play")
+    teacher.page.get_by_role("button", name="Pause all").click()
+    wait_for(lambda: sandbox.runner.paused, what="pause all")
+    student.page.get_by_text("The teacher paused every sandbox").first.wait_for()
+    teacher.page.get_by_role("button", name="Push").click()
+    wait_for(lambda: sandbox.latest.scenario.name == classroom.scenario.name, what="the push")
+    student.page.get_by_text("pushed").first.wait_for()
+    assert teacher.errors == [] and student.errors == []

@@ -1,0 +1,160 @@
+"""The classroom over the wire: a teacher's token, read-only students (forged messages included), private
+sandboxes, the teacher's push / reset all / pause all, hidden tabs and disconnects, the sandbox limit.
+
+Each browser is a WireClient speaking viser's wire format; the teacher proves the token the way the
+page does (its hidden token field, which the page fills from ``?teacher=``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+
+from app.server import SANDBOX_ROOT, TOKEN_FIELD, VISIBILITY_FIELD, Lab
+
+from .helpers import free_port, wait_for
+from .wire import WireClient, connect, drag, gui_set
+
+TOKEN = "classroom-test-token"
+
+
+@pytest.fixture
+def lab() -> Iterator[Lab]:
+    with Lab("formation", port=free_port(), speed=4.0, classroom=True, teacher_token=TOKEN, max_sandboxes=2) as running:
+        yield running
+
+
+def hidden_field(client: WireClient, label: str):
+    gui = client.session.client.gui
+    return next(h for h in gui._gui_input_handle_from_uuid.values() if getattr(h, "label", None) == label)
+
+
+def as_teacher(lab: Lab, token: str = TOKEN) -> WireClient:
+    wire = connect(lab)
+    gui_set(wire, hidden_field(wire, TOKEN_FIELD), token)
+    if token == TOKEN:
+        wait_for(lambda: wire.session.teacher, what="the teacher's session")
+    return wire
+
+
+def as_student(lab: Lab) -> WireClient:
+    wire = connect(lab)
+    wait_for(lambda: wire.session.drawn, what="the student's panel")
+    return wire
+
+
+def open_sandbox(lab: Lab, student: WireClient):
+    gui_set(student, student.session.panels.sandbox_button, True)
+    return wait_for(lambda: lab.sandboxes.get(student.client_id), what="the sandbox")
+
+
+def test_only_the_token_holder_changes_the_class_world(lab: Lab) -> None:
+    student, impostor, teacher = as_student(lab), as_teacher(lab, "wrong-token"), as_teacher(lab)
+    try:
+        assert not impostor.session.teacher and not student.session.teacher
+        panels = student.session.panels
+        assert panels.cooperative.disabled and panels.scenario.disabled and panels.play_pause.disabled
+        goal, cooperative, dropped, resets = lab.latest.goal, lab.latest.cooperative, lab.policy.dropped, lab.resets
+        # Forged: the student's own (disabled) controls, the play button, a gizmo drag, a floor click.
+        gui_set(student, panels.cooperative, not cooperative)
+        gui_set(student, panels.play_pause, True)
+        gui_set(student, panels.step_reset, "Reset")
+        drag(student, "/class/target", [(1.0, 1.0)])
+        wait_for(lambda: lab.policy.dropped >= dropped + 6, what="the student's frames dropped")
+        t = lab.latest.time
+        wait_for(lambda: lab.latest.time > t + 0.2, what="the class world to run on")
+        assert (lab.latest.goal, lab.latest.cooperative, lab.paused) == (goal, cooperative, False)
+        assert lab.resets == resets
+        assert any("Read-only" in n or "cannot be changed" in n for n in student.notifications())
+        # The teacher's own controls do work.
+        gui_set(teacher, teacher.session.panels.cooperative, not cooperative)
+        wait_for(lambda: lab.latest.cooperative is (not cooperative), what="the teacher's change")
+        drag(teacher, "/class/target", [(0.5, -0.5)])
+        wait_for(lambda: lab.latest.goal == (0.5, -0.5), what="the teacher's drag")
+    finally:
+        for wire in (student, impostor, teacher):
+            wire.close()
+
+
+def test_a_sandbox_is_private_and_starts_from_the_class_state(lab: Lab) -> None:
+    teacher, student, projector = as_teacher(lab), as_student(lab), as_student(lab)
+    try:
+        drag(teacher, "/class/target", [(1.2, 0.6)])
+        wait_for(lambda: lab.latest.goal == (1.2, 0.6), what="the teacher's target")
+        sandbox = open_sandbox(lab, student)
+        wait_for(lambda: sandbox.latest is not None, what="the sandbox to run")
+        assert sandbox.latest.goal == (1.2, 0.6)  # started from the class's current state
+        panels = student.session.panels
+        wait_for(lambda: not panels.cooperative.disabled, what="the sandbox's controls to be the student's")
+        drag(student, f"{SANDBOX_ROOT}/target", [(-1.0, -0.8)], mine=True)
+        wait_for(lambda: sandbox.latest.goal == (-1.0, -0.8), what="the student's drag in the sandbox")
+        gui_set(student, student.session.panels.cooperative, True)
+        wait_for(lambda: sandbox.latest.cooperative is True, what="cooperation in the sandbox")
+        assert lab.latest.goal == (1.2, 0.6) and lab.latest.cooperative is False
+        # Nobody else was sent anything of the sandbox: not the teacher, not the projector.
+        for other in (teacher, projector):
+            names = {m.get("name", "") for m in other.received}
+            assert not any(str(name).startswith(SANDBOX_ROOT) for name in names)
+        # Back to the class: the sandbox is freed.
+        gui_set(student, student.session.panels.sandbox_button, True)
+        wait_for(lambda: student.client_id not in lab.sandboxes, what="the sandbox to close")
+        assert student.session.world is lab.class_world
+    finally:
+        for wire in (teacher, student, projector):
+            wire.close()
+
+
+def test_push_reset_and_pause_all_reach_every_sandbox(lab: Lab) -> None:
+    teacher, first, second = as_teacher(lab), as_student(lab), as_student(lab)
+    try:
+        sandboxes = [open_sandbox(lab, first), open_sandbox(lab, second)]
+        for sandbox, student, goal in zip(sandboxes, (first, second), [(-1.0, 0.5), (0.3, -1.0)], strict=True):
+            wait_for(lambda s=sandbox: s.latest is not None, what="a sandbox running")
+            drag(student, f"{SANDBOX_ROOT}/target", [goal], mine=True)
+            wait_for(lambda s=sandbox, g=goal: s.latest.goal == g, what="a student's own target")
+        gui_set(teacher, teacher.session.panels.cooperative, True)
+        drag(teacher, "/class/target", [(1.4, 1.0)])
+        wait_for(lambda: lab.latest.goal == (1.4, 1.0) and lab.latest.cooperative, what="the teacher's setup")
+        buttons = teacher.session.panels.teacher_buttons
+        gui_set(teacher, buttons, "Push")
+        for sandbox in sandboxes:
+            wait_for(
+                lambda s=sandbox: s.latest.goal == (1.4, 1.0) and s.latest.cooperative, what="the push in a sandbox"
+            )
+        gui_set(teacher, buttons, "Pause all")
+        wait_for(lambda: all(s.runner.paused and s.runner.settled for s in sandboxes), what="every sandbox paused")
+        gui_set(teacher, buttons, "Reset all")
+        wait_for(lambda: all(s.latest.time == 0.0 for s in sandboxes), what="every sandbox reset")
+        for student in (first, second):
+            wait_for(
+                lambda st=student: any("teacher paused" in n for n in st.notifications())
+                and any("teacher reset" in n for n in st.notifications())
+                and any("pushed" in n for n in st.notifications()),
+                what="the students' notifications",
+            )
+        assert not lab.paused  # the class world itself was not paused
+    finally:
+        for wire in (teacher, first, second):
+            wire.close()
+
+
+def test_hidden_tabs_pause_sandboxes_disconnects_free_them_and_the_limit_is_told(lab: Lab) -> None:
+    students = [as_student(lab) for _ in range(3)]
+    try:
+        first = open_sandbox(lab, students[0])
+        open_sandbox(lab, students[1])
+        gui_set(students[2], students[2].session.panels.sandbox_button, True)
+        wait_for(lambda: any("No sandbox free" in n for n in students[2].notifications()), what="the limit")
+        assert len(lab.sandboxes) == 2 and students[2].client_id not in lab.sandboxes
+        visibility = hidden_field(students[0], VISIBILITY_FIELD)
+        gui_set(students[0], visibility, "hidden")
+        wait_for(lambda: first.runner.paused, what="the hidden tab's sandbox to pause")
+        gui_set(students[0], visibility, "visible")
+        wait_for(lambda: not first.runner.paused, what="it to play again")
+        students[1].close()
+        wait_for(lambda: len(lab.sandboxes) == 1, what="the closed tab's sandbox to be freed")
+        open_sandbox(lab, students[2])  # a place is free again
+    finally:
+        for wire in students:
+            wire.close()
