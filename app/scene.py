@@ -62,7 +62,7 @@ class LabScene:
         trail_period: float = 0.2,
         time_mark_period: float = 5.0,
         max_time_marks: int = 40,
-        chunk_points: int = 16,
+        chunk_points: int = 8,
         max_chunks: int = 120,
     ) -> None:
         self.scene = scene

@@ -75,6 +75,8 @@ class Lab:
         max_sandboxes: the most sandboxes open at once.
         scenario_files: scenario files the Scenario menu may load, besides the built-ins (and nothing else).
         render_hz, plot_hz: the most scene drawings, and plot/metrics/status refreshes, per second.
+        sandbox_render_hz: the most drawings per second of each sandbox (each student's own screen;
+            40 of them at 30 Hz would take more than this lab's share of a 2-core laptop).
     """
 
     def __init__(
@@ -91,6 +93,7 @@ class Lab:
         max_sandboxes: int = 40,
         scenario_files: tuple[str | Path, ...] = (),
         render_hz: float = 30.0,
+        sandbox_render_hz: float = 15.0,
         plot_hz: float = 2.0,
         verbose: bool = False,
     ) -> None:
@@ -111,6 +114,7 @@ class Lab:
         self.teacher_token = teacher_token or secrets.token_urlsafe(9)
         self.max_sandboxes = max_sandboxes
         self.render_hz, self.plot_hz = render_hz, plot_hz
+        self.sandbox_render_hz = sandbox_render_hz
         self.sessions: dict[int, Session] = {}
         self.sandboxes: dict[int, LabWorld] = {}
         self._last_refusal: dict[int, float] = {}
@@ -353,6 +357,8 @@ class Lab:
             self._sandbox_thread.remove(world.runner)
             world.detach()
         session.sandbox = None
+        if world is not None and not self.sandboxes:
+            release_memory()  # the last sandbox of a lesson closed: hand its memory back
 
     def _visibility(self, session: Session, hidden: bool) -> None:
         """A sandbox pauses while its tab is hidden and plays again when it shows (if it was playing)."""
@@ -413,7 +419,7 @@ class Lab:
             root=SANDBOX_ROOT,
             speed=self.class_world.runner.speed,
             paused=session.hidden,
-            render_hz=self.render_hz,
+            render_hz=self.sandbox_render_hz,
             plot_hz=self.plot_hz,
             on_event=self._world_events,
         )
@@ -520,3 +526,14 @@ class Lab:
         for event in frame.events:
             self.notices.event(event, clients=viewers)
 
+
+def release_memory() -> None:
+    """Collect garbage and give freed heap pages back to the system (glibc's malloc_trim), so a server
+    that ran a class of sandboxes shrinks again; elsewhere only the collection runs."""
+    import contextlib
+    import ctypes
+    import gc
+
+    gc.collect()
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)

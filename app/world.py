@@ -12,7 +12,9 @@ sandbox into that student's own scene. Threads:
 
 from __future__ import annotations
 
+import math
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -43,6 +45,12 @@ RECORDED_FRAMES = 40_000
 """Frames kept for a download (2000 s at Ts = 0.05 s)."""
 
 
+SURFACE_PATH_POINTS = 150
+"""The (e, d) path drawn on the control surface keeps this many points (re-sent whole when it changed)."""
+SURFACE_PATH_PERIOD = 1.0
+"""At most one path redraw per this many seconds of wall time (the path is the biggest message)."""
+
+
 class LabWorld:
     """A Simulation, its Runner, its scene and its viewers (the sessions showing it)."""
 
@@ -63,6 +71,9 @@ class LabWorld:
         self.name = name
         self.loop = loop
         self.detached = False
+        self.draw_seconds = 0.0
+        """Time spent drawing on viser's loop (for benchmarks/classroom.py)."""
+        self.draws = 0
         self.view = ViewState()
         self.scene = LabScene(scene, root=root)
         self.surface = SurfaceView(scene, root=f"{root}/surface")
@@ -79,7 +90,11 @@ class LabWorld:
         self._draw_posted = False
         self._lock = threading.Lock()
         self._ready = threading.Event()
-        self._surface_path: deque[tuple[float, float]] = deque(maxlen=1200)
+        self._surface_path: deque[tuple[float, float]] = deque(maxlen=SURFACE_PATH_POINTS)
+        self._surface_added = 0
+        self._surface_drawn = -1
+        self._surface_drawn_at = -math.inf
+        """Points added to the path, and that count when it was last drawn (none new: nothing is sent)."""
         self._surface_robot = 0
         self._surface_key: tuple[str, object] | None = None
         self.runner = Runner(
@@ -112,6 +127,14 @@ class LabWorld:
 
     # ------------------------------------------------------------------ viser's loop thread
     def _draw(self) -> None:
+        started = time.perf_counter()
+        try:
+            self._draw_frames()
+        finally:
+            self.draw_seconds += time.perf_counter() - started
+            self.draws += 1
+
+    def _draw_frames(self) -> None:
         with self._lock:
             self._draw_posted = False
             slow, self._slow_wanted = self._slow_wanted, False
@@ -146,6 +169,7 @@ class LabWorld:
             self.recorder.frames.clear()
             self._surface_robot = 0
             self._surface_path.clear()
+            self._surface_drawn = -1
             self._surface_key = None
         if not frame.preview:
             self.scene.add_trail_point(frame)
@@ -155,7 +179,12 @@ class LabWorld:
             self.recorder.append(frame)
             if self._surface_robot < frame.robot_count:
                 i = self._surface_robot
-                self._surface_path.append((float(frame.heading_error[i]), float(frame.distance_error[i])))
+                point = (float(frame.heading_error[i]), float(frame.distance_error[i]))
+                last = self._surface_path[-1] if self._surface_path else None
+                # A point only where the robot's (e, d) moved visibly: a robot at rest sends nothing.
+                if last is None or abs(point[0] - last[0]) > 0.02 or abs(point[1] - last[1]) > 0.005:
+                    self._surface_path.append(point)
+                    self._surface_added += 1
         for viewer in list(self.viewers):
             viewer.book(frame, previous, new_run=new_run)
         if frame.events and self.on_event is not None:
@@ -179,12 +208,14 @@ class LabWorld:
         if view.surface != shown.surface:
             shown.surface = view.surface
             self.surface.set_visible(view.surface)
+            self._surface_drawn = -1
         chosen = view.surface_robot
         if chosen is not None and chosen in frame.names:
             index = frame.names.index(chosen)
             if index != self._surface_robot:
                 self._surface_robot = index
                 self._surface_path.clear()
+                self._surface_drawn = -1
                 self._surface_key = None
 
     def _slow_parts(self, frame: Frame) -> None:
@@ -197,6 +228,7 @@ class LabWorld:
         key = (frame.names[index], config)
         if self._surface_key != key:
             self._surface_key = key
+            self._surface_drawn = -1
             label = f"· {frame.names[index]} · {frame.controllers[index]}"
             if config is None:
                 self.surface.note = (
@@ -210,9 +242,14 @@ class LabWorld:
                     )
                 except Exception as error:  # a controller that cannot be sampled must not stop the lab
                     self.surface.note = f"cannot sample {frame.controllers[index]}: {error}"
-        if self._surface_path:
+        now = time.monotonic()
+        stale = self._surface_drawn != self._surface_added
+        due = self._surface_drawn < 0 or now - self._surface_drawn_at >= SURFACE_PATH_PERIOD
+        if self._surface_path and stale and due:
             path = np.array(self._surface_path)
             self.surface.update_path(path[:, 0], path[:, 1])
+            self._surface_drawn = self._surface_added
+            self._surface_drawn_at = now
 
     def status(self) -> dict[str, object]:
         """What a status line needs from the runner."""

@@ -1,10 +1,9 @@
 """Server-side cost of the browser lab, and the simulation's real-time factor with browsers connected.
 
-Part 1: for 3, 30 and 100 robots, the time the simulation thread spends per pushed frame on the lab's
-work (trails, histories, metrics: ``_after_step``; scene update: ``_render``), with one websocket client
-connected, measured apart from ``Simulation.step()`` itself (printed too). The plots/metrics/status
-refresh (2 Hz) is timed separately. Serialising and sending happen on viser's event-loop thread and are
-not in these figures; part 2 shows whether they hurt.
+Part 1: for 3, 30 and 100 robots, the time the lab spends drawing one frame on viser's event loop
+(histories, metrics, trails, the scene, the panels and their 2 Hz refresh, averaged), with one websocket
+client connected, and ``Simulation.step()`` apart. Serialising and sending also run on that loop;
+part 2 shows whether they hurt.
 
 Part 2: the lab runs the formation scenario at real time × 1 (and × 4) with 1 and 10 websocket clients
 (in a child process, receiving everything the server pushes) and prints the achieved real-time factor.
@@ -26,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.server import Lab
 from khepera_lab.scenario import Scenario, load_scenario
+from khepera_lab.simulation import Simulation
 
 CLIENTS_SCRIPT = textwrap.dedent(
     """
@@ -95,35 +95,31 @@ def start_clients(lab: Lab, count: int) -> subprocess.Popen:
     return process
 
 
-def frame_cost(robots: int, frames: int = 300) -> None:
-    lab = Lab(crowd(robots), port=free_port(), speed=1.0)
+def frame_cost(robots: int, seconds: float = 8.0) -> None:
+    """The class world running at real time with one client: Simulation.step, and the lab's drawing
+    on viser's loop (everything a frame costs the lab: histories, metrics, trails, scene, panels)."""
+    lab = Lab(crowd(robots), port=free_port(), speed=1.0).start()
     clients = start_clients(lab, 1)
     try:
-        # The runner's thread is not started: this loop plays its part, frame by frame.
-        simulation = lab.runner.simulation
-        frame = simulation.step()
-        lab.on_frame(frame)
-        step_ms, lab_ms, slow_ms = [], [], []
-        for k in range(frames):
+        world = lab.class_world
+        simulation = world.runner.simulation
+        simulation.profile = None
+        time.sleep(2.0)
+        draws, spent = world.draws, world.draw_seconds
+        step_ms = []
+        probe = Simulation(crowd(robots))
+        for _ in range(200):
             t0 = time.perf_counter()
-            frame = simulation.step()
-            t1 = time.perf_counter()
-            lab.on_frame(frame)
-            lab.on_render(frame, slow_parts=False)
-            t2 = time.perf_counter()
-            step_ms.append((t1 - t0) * 1e3)
-            lab_ms.append((t2 - t1) * 1e3)
-            if k % 10 == 0:
-                t3 = time.perf_counter()
-                lab.on_render(frame, slow_parts=True)
-                slow_ms.append((time.perf_counter() - t3) * 1e3)
-            time.sleep(0.002)  # let the event loop send
-        segments = lab.scene.trails.segment_count if lab.scene.trails else 0
+            probe.step()
+            step_ms.append((time.perf_counter() - t0) * 1e3)
+        time.sleep(seconds)
+        count = world.draws - draws
+        draw_ms = 1e3 * (world.draw_seconds - spent) / max(count, 1)
+        segments = world.scene.trails.segment_count if world.scene.trails else 0
         print(
-            f"{robots:4d} robots: lab work per pushed frame median {statistics.median(lab_ms):.2f} ms "
-            f"(p90 {sorted(lab_ms)[int(0.9 * len(lab_ms))]:.2f}); "
-            f"Simulation.step {statistics.median(step_ms):.2f} ms; "
-            f"plots+metrics+status refresh {statistics.median(slow_ms):.2f} ms; trail segments {segments}"
+            f"{robots:4d} robots: lab drawing per frame {draw_ms:.2f} ms on viser's loop ({count / seconds:.0f}/s); "
+            f"Simulation.step {statistics.median(step_ms):.2f} ms; achieved RTF {world.runner.achieved_rtf:.3f}; "
+            f"trail segments {segments}"
         )
     finally:
         clients.terminate()
@@ -149,7 +145,7 @@ def real_time_factor(clients: int, speed: float, seconds: float = 8.0) -> None:
 
 
 def main() -> None:
-    print("Part 1: server-side cost per pushed frame (1 client connected)")
+    print("Part 1: server-side cost per frame (1 client connected)")
     for robots in (3, 30, 100):
         frame_cost(robots)
     print("Part 2: real-time factor, formation scenario")
