@@ -189,3 +189,14 @@ def test_lab_and_cli_help_work_without_torch() -> None:
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().endswith("ok")
+
+
+def test_an_ir_aware_policy_samples_a_control_surface_as_in_free_space() -> None:
+    """A surface over (e, d) has no IR readings: the policy sees nothing in range, and nothing fails."""
+    from khepera_lab.surface import control_surface
+
+    controller = make_controller(DDPGControllerConfig(), KheperaIV())
+    surface = control_surface(controller, wheel_limit=0.1, d_range=(0.0, 1.0), resolution=(9, 5))
+    assert np.isfinite(surface.v_left).all() and np.abs(surface.v_left).max() <= 0.1
+    free = Observation(d=0.5, e=0.3, ir_distance=(0.2,) * 8)
+    assert controller.wheel_speeds(Observation(d=0.5, e=0.3)) == pytest.approx(controller.wheel_speeds(free))

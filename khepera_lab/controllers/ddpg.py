@@ -40,6 +40,8 @@ COOPERATIVE_INPUTS = ("e", "d", "d_s")
 IR_INPUTS = tuple(f"ir_{k}" for k in range(8))
 INPUTS = ("e", "d", "d_fine", "d_s", *IR_INPUTS)
 """Every input a policy may take, by name."""
+NOTHING_SEEN = 10.0
+"""An IR distance far beyond any sensor's range (m): what an observation without readings reports."""
 MAX_METADATA_BYTES = 200_000
 MAX_HIDDEN = 1024
 MAX_LAYERS = 8
@@ -47,7 +49,9 @@ _ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "tanh": np.tanh}
 
 
 def input_values(names: Sequence[str], observation: Observation) -> list[float]:
-    """The values of the named inputs for one robot's observation."""
+    """The values of the named inputs for one robot's observation. An observation without IR readings
+    (a control surface sampled over (e, d) alone) reads as nothing in range (:data:`NOTHING_SEEN`,
+    which the actor clips to the top of its trained range)."""
     values = []
     for name in names:
         if name == "e":
@@ -57,7 +61,9 @@ def input_values(names: Sequence[str], observation: Observation) -> list[float]:
         elif name == "d_s":
             values.append(observation.d_s)
         else:  # ir_k (checked against INPUTS when the checkpoint was read)
-            values.append(observation.ir_distance[int(name[3:])])
+            index = int(name[3:])
+            ir = observation.ir_distance
+            values.append(ir[index] if index < len(ir) else NOTHING_SEEN)
     return values
 
 
