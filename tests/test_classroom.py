@@ -128,9 +128,11 @@ def test_push_reset_and_pause_all_reach_every_sandbox(lab: Lab) -> None:
         wait_for(lambda: all(s.latest.time == 0.0 for s in sandboxes), what="every sandbox reset")
         for student in (first, second):
             wait_for(
-                lambda st=student: any("teacher paused" in n for n in st.notifications())
-                and any("teacher reset" in n for n in st.notifications())
-                and any("pushed" in n for n in st.notifications()),
+                lambda st=student: (
+                    any("teacher paused" in n for n in st.notifications())
+                    and any("teacher reset" in n for n in st.notifications())
+                    and any("pushed" in n for n in st.notifications())
+                ),
                 what="the students' notifications",
             )
         assert not lab.paused  # the class world itself was not paused

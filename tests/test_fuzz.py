@@ -10,8 +10,11 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
@@ -107,12 +110,23 @@ def hostile_scenario(draw: st.DrawFn) -> object:
     return data
 
 
+OUTCOMES: Counter[str] = Counter()
+"""Outcome classes of every fuzz case of this module, printed at its end (run with -s to see them)."""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _report_outcomes() -> Iterator[None]:
+    yield
+    print(f"\nfuzz outcomes: {dict(OUTCOMES)}")
+
+
 def check_outcome(code: int, out: Path, captured: pytest.CaptureFixture) -> str:
     err = captured.readouterr().err
     if code == 2:
         lines = [line for line in err.splitlines() if line.strip()]
         assert len(lines) == 1, err
         assert "Traceback" not in err and "error:" in lines[0]
+        OUTCOMES["one-line error"] += 1
         return "error"
     assert code == 0, f"exit {code}: {err}"
     metrics = json.loads((out / "metrics.json").read_text(), parse_constant=_no_constants)
@@ -121,6 +135,7 @@ def check_outcome(code: int, out: Path, captured: pytest.CaptureFixture) -> str:
     for row in rows[1:]:
         for cell in row.split(","):
             assert cell.lower() not in ("nan", "inf", "-inf"), row
+    OUTCOMES["finite run"] += 1
     return "ran"
 
 
@@ -220,3 +235,78 @@ def test_hostile_command_line_options_are_refused_in_one_line(
         assert len([line for line in err.splitlines() if line.strip()]) == 1, err
         return
     assert args.command == command
+
+
+# ------------------------------------------------------------------------------- lab commands
+def _command(draw: st.DrawFn, names: list[str]) -> object:
+    from khepera_lab import commands
+    from khepera_lab.scenario import BoxObstacle, CylinderObstacle, VillelaControllerConfig
+
+    number = draw(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, 1.0, -1.9, 5e300])))
+    name = draw(st.one_of(st.sampled_from(names), st.text(max_size=10)))
+    kind = draw(st.integers(0, 7))
+    if kind == 0:
+        return commands.SetTarget(number, draw(st.floats(-3, 3)))
+    if kind == 1:
+        return commands.MoveObstacle(name, number, draw(st.floats(-3, 3)), draw(st.one_of(st.none(), st.floats())))
+    if kind == 2:
+        return commands.RemoveObstacle(name)
+    if kind == 3:
+        shape = draw(st.sampled_from([None, "wedge", "line", "column", "circle", "diamond"]))
+        return commands.SetFormation(shape=shape, spacing=number)
+    if kind == 4:
+        return commands.SetController(draw(st.one_of(st.integers(-5, 9), st.just(name))), VillelaControllerConfig())
+    if kind == 5:
+        size = abs(number) if math.isfinite(number) else 0.1
+        try:
+            obstacle = draw(st.sampled_from([
+                lambda: BoxObstacle(name="fuzz_box", x=0.0, y=0.9, width=min(size, 1.0) or 0.1, height=0.1),
+                lambda: CylinderObstacle(name="fuzz_cyl", x=number if math.isfinite(number) else 0.0, y=0.0,
+                                         radius=0.05),
+            ]))()
+        except Exception:
+            return commands.RemoveObstacle(name)
+        return commands.AddObstacle(obstacle)
+    if kind == 6:
+        return commands.SetCooperative(draw(st.booleans()))
+    return commands.SetAvoidance(draw(st.booleans()))
+
+
+@st.composite
+def command_lists(draw: st.DrawFn) -> list[object]:
+    names = ["obstacle_1", "obstacle_2", "leader", "follower_1"]
+    return [_command(draw, names) for _ in range(draw(st.integers(1, 6)))]
+
+
+def _command_case(batch: list[object]) -> None:
+    from khepera_lab.commands import CommandError
+    from khepera_lab.simulation import Simulation
+
+    simulation = Simulation(load_scenario("obstacles"))
+    simulation.step()
+    for command in batch:
+        try:
+            simulation.submit(command)  # type: ignore[arg-type]
+            OUTCOMES["command queued"] += 1
+        except CommandError as error:
+            assert "\n" not in str(error)
+            OUTCOMES["command refused at once"] += 1
+        frame = simulation.step()
+        OUTCOMES["command rejected when applied"] += sum(e.kind == "rejected" for e in frame.events)
+        assert np.isfinite(frame.poses).all() and np.isfinite(frame.distance_error).all()
+        assert np.isfinite(frame.d_s) and np.isfinite(np.asarray(frame.goal)).all()
+        half = (frame.scenario.arena.width / 2, frame.scenario.arena.height / 2)
+        assert (np.abs(frame.poses[:, 0]) <= half[0]).all() and (np.abs(frame.poses[:, 1]) <= half[1]).all()
+
+
+@_fuzz(FUZZ_CASES)
+@given(batch=command_lists())
+def test_hostile_lab_commands_are_refused_or_rejected_and_the_world_stays_finite(batch: list[object]) -> None:
+    _command_case(batch)
+
+
+@pytest.mark.slow
+@_fuzz(FUZZ_CASES_SLOW)
+@given(batch=command_lists())
+def test_many_more_hostile_lab_commands(batch: list[object]) -> None:
+    _command_case(batch)

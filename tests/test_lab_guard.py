@@ -72,7 +72,9 @@ def test_a_scenario_value_outside_the_menu_is_dropped_and_no_file_is_read(
     secret.write_text("password: hunter2\n")
     opened: list[str] = []
     real_load = server_module.load_scenario
-    monkeypatch.setattr(server_module, "load_scenario", lambda source, *a, **k: opened.append(str(source)) or real_load(source, *a, **k))
+    monkeypatch.setattr(
+        server_module, "load_scenario", lambda source, *a, **k: opened.append(str(source)) or real_load(source, *a, **k)
+    )
     dropdown = client.session.panels.scenario
     before = (dropdown.value, lab.scenario.name, lab.resets)
     dropped = lab.policy.dropped
@@ -124,8 +126,13 @@ def test_a_drag_to_a_position_of_one_number_is_dropped_and_the_world_steps(lab: 
     for position in ([0.5], [], [math.nan, 0.0, 0.0], ["a", "b", "c"], None):
         send_raw(
             client,
-            {"type": "TransformControlsUpdateMessage", "name": "/class/target", "wxyz": [1, 0, 0, 0],
-             "position": position, "owner": ""},
+            {
+                "type": "TransformControlsUpdateMessage",
+                "name": "/class/target",
+                "wxyz": [1, 0, 0, 0],
+                "position": position,
+                "owner": "",
+            },
         )
     wait_for(lambda: lab.policy.dropped >= dropped + 5, what="five dropped drags")
     still_alive(lab, client)
@@ -163,19 +170,41 @@ JUNK = st.recursive(
     max_leaves=12,
 )
 MESSAGE_FIELDS = {
-    "ViewerCameraMessage": ("wxyz", "position", "fov", "near", "far", "image_height", "image_width",
-                            "look_at", "up_direction"),
+    "ViewerCameraMessage": (
+        "wxyz",
+        "position",
+        "fov",
+        "near",
+        "far",
+        "image_height",
+        "image_width",
+        "look_at",
+        "up_direction",
+    ),
     "GuiUpdateMessage": ("uuid", "updates"),
     "TransformControlsUpdateMessage": ("name", "wxyz", "position", "owner"),
     "TransformControlsDragStartMessage": ("name", "owner"),
     "TransformControlsDragEndMessage": ("name", "owner"),
     "ScenePointerMessage": ("event_type", "ray_origin", "ray_direction", "screen_pos", "modifier"),
-    "FileTransferStartUpload": ("source_component_uuid", "transfer_uuid", "filename", "mime_type",
-                                "part_count", "size_bytes"),
+    "FileTransferStartUpload": (
+        "source_component_uuid",
+        "transfer_uuid",
+        "filename",
+        "mime_type",
+        "part_count",
+        "size_bytes",
+    ),
     "FileTransferPart": ("source_component_uuid", "transfer_uuid", "part_index", "content"),
     "GuiButtonHoldMessage": ("uuid", "frequency"),
-    "SceneNodeClickMessage": ("name", "instance_index", "ray_origin", "ray_direction", "screen_pos", "modifier",
-                              "owner"),
+    "SceneNodeClickMessage": (
+        "name",
+        "instance_index",
+        "ray_origin",
+        "ray_direction",
+        "screen_pos",
+        "modifier",
+        "owner",
+    ),
     "ShareUrlRequest": (),
 }
 

@@ -55,12 +55,23 @@ def _storm(lab: Lab, client: WireClient, seed: int, stop: threading.Event, count
                     msgspec.msgpack.encode(
                         rng.choice(
                             [
-                                {"type": "GuiUpdateMessage", "uuid": panels.speed._impl.uuid,
-                                 "updates": {"value": 1e308}},
-                                {"type": "GuiUpdateMessage", "uuid": panels.follower_controller._impl.uuid,
-                                 "updates": {"value": "/etc/passwd"}},
-                                {"type": "TransformControlsUpdateMessage", "name": "/class/target",
-                                 "wxyz": [1, 0, 0, 0], "position": [0.5], "owner": ""},
+                                {
+                                    "type": "GuiUpdateMessage",
+                                    "uuid": panels.speed._impl.uuid,
+                                    "updates": {"value": 1e308},
+                                },
+                                {
+                                    "type": "GuiUpdateMessage",
+                                    "uuid": panels.follower_controller._impl.uuid,
+                                    "updates": {"value": "/etc/passwd"},
+                                },
+                                {
+                                    "type": "TransformControlsUpdateMessage",
+                                    "name": "/class/target",
+                                    "wxyz": [1, 0, 0, 0],
+                                    "position": [0.5],
+                                    "owner": "",
+                                },
                                 {"type": "ShareUrlRequest"},
                             ]
                         )
@@ -108,8 +119,10 @@ def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switc
             latest = lab.latest
             for client in clients:
                 panels = client.session.panels
-                for handle, value in ((panels.cooperative, latest.cooperative),
-                                      (panels.avoidance, latest.avoidance_enabled)):
+                for handle, value in (
+                    (panels.cooperative, latest.cooperative),
+                    (panels.avoidance, latest.avoidance_enabled),
+                ):
                     if handle.value != value or client.shown.get(handle._impl.uuid) != value:
                         return False
             return True
@@ -120,8 +133,15 @@ def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switc
             latest = lab.latest
             for index, client in enumerate(clients):
                 panels = client.session.panels
-                print(index, latest.cooperative, panels.cooperative.value, client.shown.get(panels.cooperative._impl.uuid),
-                      latest.avoidance_enabled, panels.avoidance.value, client.shown.get(panels.avoidance._impl.uuid))
+                print(
+                    index,
+                    latest.cooperative,
+                    panels.cooperative.value,
+                    client.shown.get(panels.cooperative._impl.uuid),
+                    latest.avoidance_enabled,
+                    panels.avoidance.value,
+                    client.shown.get(panels.avoidance._impl.uuid),
+                )
             raise
         assert lab.speed in (1.0, 2.0, 5.0) and state.goal is not None
         for client in clients:

@@ -73,7 +73,9 @@ def test_the_student_watches_and_the_teacher_drives(pages: tuple[LabPage, LabPag
     before = classroom.latest.cooperative
     teacher.page.get_by_label("Cooperative").click()
     wait_for(lambda: classroom.latest.cooperative is (not before), what="the teacher's click")
-    wait_for(lambda: student.page.get_by_label("Cooperative").is_checked() == (not before), what="the student to see it")
+    wait_for(
+        lambda: student.page.get_by_label("Cooperative").is_checked() == (not before), what="the student to see it"
+    )
     teacher.page.get_by_label("Cooperative").click()
     wait_for(lambda: classroom.latest.cooperative is before, what="back")
     assert teacher.errors == [] and student.errors == []
@@ -93,8 +95,8 @@ def test_a_sandbox_is_drawn_only_for_its_student(
     # The student loads a one-robot scenario whose robot waits in a corner, far from the class's robots.
     source = tmp_path / "corner.yaml"
     source.write_text(
-        "name: corner\nrobots: [{name: leader, role: leader, x: %.2f, y: %.2f, theta: 0.0}]\n"
-        "target: {x: %.2f, y: %.2f}\n" % (*CORNER, *CORNER)
+        f"name: corner\nrobots: [{{name: leader, role: leader, x: {CORNER[0]}, y: {CORNER[1]}, theta: 0.0}}]\n"
+        f"target: {{x: {CORNER[0]}, y: {CORNER[1]}}}\n"
     )
     open_folder(student.page, "Save and load")
     with student.page.expect_file_chooser() as chooser:
@@ -107,11 +109,17 @@ def test_a_sandbox_is_drawn_only_for_its_student(
 
     def student_sees_only_the_sandbox() -> bool:
         shot = student.screenshot(screenshots / "student_sandbox.png")
-        return orange_pixels_near(shot, student.project(corner)) > 20 and orange_pixels_near(shot, student.project(leader)) == 0
+        return (
+            orange_pixels_near(shot, student.project(corner)) > 20
+            and orange_pixels_near(shot, student.project(leader)) == 0
+        )
 
     def teacher_sees_only_the_class() -> bool:
         shot = teacher.screenshot(screenshots / "teacher.png")
-        return orange_pixels_near(shot, teacher.project(leader)) > 20 and orange_pixels_near(shot, teacher.project(corner)) == 0
+        return (
+            orange_pixels_near(shot, teacher.project(leader)) > 20
+            and orange_pixels_near(shot, teacher.project(corner)) == 0
+        )
 
     wait_for(student_sees_only_the_sandbox, timeout=30, what="the student's page to show the sandbox alone")
     wait_for(teacher_sees_only_the_class, timeout=30, what="the projector to show the class alone")

@@ -26,7 +26,7 @@ def orange_pixels(path: Path) -> int:
 def orange_pixels_near(path: Path, pixel: tuple[float, float], radius: int = 25) -> int:
     """Leader-orange pixels within ``radius`` pixels of ``pixel`` (x, y) in a screenshot."""
     rgb = np.asarray(Image.open(path).convert("RGB")).astype(int)
-    x, y = int(round(pixel[0])), int(round(pixel[1]))
+    x, y = round(pixel[0]), round(pixel[1])
     patch = rgb[max(0, y - radius) : y + radius, max(0, x - radius) : x + radius]
     r, g, b = patch[..., 0], patch[..., 1], patch[..., 2]
     return int(np.sum((r > 170) & (g > 60) & (g < 170) & (b < 100)))
