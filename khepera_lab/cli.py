@@ -76,7 +76,35 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "--controllers", choices=["villela", "ddpg"], help="use this controller for every robot"
     )
     _cooperative_flag(parser)
+    _fault_options(parser)
     parser.set_defaults(handler=_run)
+
+
+def _fault_options(parser: argparse.ArgumentParser, robots: bool = True) -> None:
+    parser.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a sensor or radio fault: packet_loss=0.3, latency_steps=4, blackout=5,20, ir_dropout=0.1, "
+        "ir_table_noise=true, drop_timeout=2 (may be repeated; see FaultsConfig)",
+    )
+    if robots:
+        parser.add_argument(
+            "--robot-fault",
+            action="append",
+            default=[],
+            metavar="ROBOT:KIND@T",
+            help="a robot fault at T seconds: follower_1:stop@5, follower_2:wheel@3 (may be repeated)",
+        )
+
+
+def _faults_from(args: argparse.Namespace, base):
+    from khepera_lab.faults import fault_options
+
+    if not args.fault and not getattr(args, "robot_fault", []):
+        return None
+    return fault_options(base, args.fault, getattr(args, "robot_fault", []))
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -84,12 +112,14 @@ def _run(args: argparse.Namespace) -> int:
     from khepera_lab.metrics import format_metrics
     from khepera_lab.recorder import TrajectoryWriter
 
+    loaded = load_scenario(args.scenario)
     scenario = with_overrides(
-        load_scenario(args.scenario),
+        loaded,
         cooperative=args.cooperative,
         controller_set=args.controllers,
         duration=args.duration,
         seed=args.seed,
+        faults=_faults_from(args, loaded.faults),
     )
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -263,6 +293,13 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="output folder (default: runs/evaluate)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _fault_options(parser, robots=False)
+    parser.add_argument(
+        "--robustness",
+        action="store_true",
+        help="instead: sweep packet loss (0, 0.1, 0.3, 0.5, 0.8) and IR noise (off, the Webots table, the "
+        "table plus 10%% dropout), cooperative, and write DIR/robustness.csv, .json, .md and .png",
+    )
     parser.set_defaults(handler=_evaluate)
 
 
@@ -293,8 +330,19 @@ def _evaluate(args: argparse.Namespace) -> int:
     names = [s if isinstance(s, str) else s.name for s in sets]
     if len(set(names)) != len(names):
         raise CliError(f"controller set names must be unique, got {names}")
+    if args.robustness:
+        from khepera_lab.robustness import run_robustness, write_robustness
+
+        with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
+            rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update())
+        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed)
+        print(paths["md"].read_text())
+        print(f"wrote {', '.join(str(p) for p in paths.values())}")
+        return 0
     modes = {"on": [True], "off": [False], "both": [False, True]}[args.modes]
-    config = SuiteConfig(seed=args.seed, layouts=args.layouts)
+    from khepera_lab.scenario import FaultsConfig
+
+    config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=_faults_from(args, FaultsConfig()))
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
         runs = run_suite(config, sets, modes, on_run=lambda run: bar.update())

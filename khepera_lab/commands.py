@@ -15,7 +15,9 @@ from khepera_lab.scenario import (
     BoxObstacle,
     ControllerConfig,
     CylinderObstacle,
+    FaultsConfig,
     FormationShape,
+    RobotFault,
     Scenario,
     Slot,
 )
@@ -83,6 +85,20 @@ class SetFormation:
 
 
 @dataclass(frozen=True)
+class SetFaults:
+    """Sensor and radio faults from the next step on (robot faults in it are ignored: see InjectFault)."""
+
+    faults: FaultsConfig
+
+
+@dataclass(frozen=True)
+class InjectFault:
+    """Make a robot fault happen now (its ``at`` is ignored)."""
+
+    fault: RobotFault
+
+
+@dataclass(frozen=True)
 class Reset:
     """Start over from the scenario (a new one if given), seed included."""
 
@@ -98,6 +114,8 @@ Command = (
     | SetCooperative
     | SetAvoidance
     | SetFormation
+    | SetFaults
+    | InjectFault
     | Reset
 )
 
@@ -117,5 +135,9 @@ def precheck(command: Command, scenario: Scenario) -> None:
             f"{type(command).__name__}: ({command.x:.3f}, {command.y:.3f}) is outside the "
             f"{scenario.arena.width} x {scenario.arena.height} m arena"
         )
+    if isinstance(command, SetFaults) and not isinstance(command.faults, FaultsConfig):
+        raise CommandError(f"SetFaults needs a FaultsConfig, got {type(command.faults).__name__}")
+    if isinstance(command, InjectFault) and not isinstance(command.fault, RobotFault):
+        raise CommandError(f"InjectFault needs a RobotFault, got {type(command.fault).__name__}")
     if isinstance(command, SetFormation) and command.spacing is not None and not command.spacing > 0:
         raise CommandError(f"formation spacing must be > 0, got {command.spacing}")

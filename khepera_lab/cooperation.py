@@ -9,7 +9,9 @@ letting the leader wait for what cannot come (both in :class:`~khepera_lab.scena
   ``wait_timeout`` seconds is left out of d_s (it cannot make it: a slot behind a wall, a robot stuck
   against another) until it does.
 
-The Frame's ``d_s`` stays eq. 7's plain sum; ``d_s_seen`` is what the leader was told.
+The Frame's ``d_s`` stays eq. 7's plain sum; ``d_s_seen`` is what the leader was told (with a faulty
+radio: from its followers' last reported positions, without the followers it has not heard for
+``faults.drop_timeout``).
 """
 
 from __future__ import annotations
@@ -47,9 +49,13 @@ class WaitGuard:
             stuck = full and d > self.tolerance and max(history) - d < self.progress
             self.waited_for[k] = not stuck
 
-    def d_s_seen(self, follower_d: Sequence[float]) -> float:
-        """The d_s the leader waits for: each waited-for follower's error beyond the tolerance, summed."""
+    def d_s_seen(self, follower_d: Sequence[float], exclude: Sequence[bool] | None = None) -> float:
+        """The d_s the leader waits for: each waited-for follower's error beyond the tolerance, summed;
+        ``exclude`` leaves out followers the leader has lost contact with (see :mod:`khepera_lab.faults`)."""
         tolerance = self.tolerance
+        dropped = exclude if exclude is not None else [False] * len(follower_d)
         return sum(
-            max(0.0, d - tolerance) for d, waited in zip(follower_d, self.waited_for, strict=True) if waited
+            max(0.0, d - tolerance)
+            for d, waited, lost in zip(follower_d, self.waited_for, dropped, strict=True)
+            if waited and not lost
         )

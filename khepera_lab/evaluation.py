@@ -67,6 +67,8 @@ class LayoutRun:
     """10 s windows in which a cooperative leader stood still while its followers closed in."""
     stalled: tuple[str, ...] = field(default=())
     """Names of the robots that stalled."""
+    follower_drops: int = 0
+    """How often the leader dropped a silent follower from d_s (a faulty radio)."""
 
 
 def _standstill_windows(frames: Sequence[Frame], robot: int, window_steps: int) -> list[int]:
@@ -136,6 +138,7 @@ def run_layout(
         stalls=len(stalled),
         leader_waits=waits,
         stalled=stalled,
+        follower_drops=metrics.follower_drops,
     )
 
 

@@ -13,7 +13,7 @@ from khepera_lab.controllers.sets import CONTROLLER_SETS, ControllerSet, resolve
 from khepera_lab.frame import Frame
 from khepera_lab.metrics import MetricsAccumulator, RunMetrics, compute_metrics
 from khepera_lab.recorder import Recorder
-from khepera_lab.scenario import Scenario
+from khepera_lab.scenario import FaultsConfig, Scenario
 from khepera_lab.simulation import Simulation
 
 __all__ = [
@@ -34,10 +34,13 @@ def with_overrides(
     controller_set: str | ControllerSet | None = None,
     duration: float | None = None,
     seed: int | None = None,
+    faults: FaultsConfig | None = None,
 ) -> Scenario:
     """A validated copy of the scenario with the given fields replaced (robot-level overrides cleared
     when a controller set is given, so that the set applies to every robot)."""
     data = scenario.model_dump()
+    if faults is not None:
+        data["faults"] = faults.model_dump()
     if cooperative is not None:
         data["formation"]["cooperative"] = cooperative
     if duration is not None:

@@ -88,16 +88,24 @@ class FormationErrors(NamedTuple):
 
 
 def formation_errors(
-    poses: Sequence[Sequence[float]], goal: tuple[float, float], slots: Sequence[Slot]
+    poses: Sequence[Sequence[float]],
+    goal: tuple[float, float],
+    slots: Sequence[Slot],
+    leader_views: Sequence[Sequence[float]] | None = None,
 ) -> FormationErrors:
     """The leader's errors to ``goal`` and each follower's to its slot in the leader's frame.
 
     This is the one place d, e and d_s are computed: the Simulation's Frames and the environments'
-    observations and rewards both come from here.
+    observations and rewards both come from here. ``leader_views`` (one pose per follower) places each
+    follower's slot around the leader's pose as that follower last heard it (a faulty radio); by default
+    around the leader's pose in ``poses``.
     """
     lx, ly, lt = poses[0]
     targets = [goal]
-    targets.extend(slot_position(lx, ly, lt, slot) for slot in slots)
+    if leader_views is None:
+        targets.extend(slot_position(lx, ly, lt, slot) for slot in slots)
+    else:
+        targets.extend(slot_position(*view, slot) for view, slot in zip(leader_views, slots, strict=True))
     n = len(poses)
     d = [0.0] * n
     e = [0.0] * n

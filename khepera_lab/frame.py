@@ -103,6 +103,13 @@ class Frame:
     preview: bool = False
     """A still picture of the world after edits made while paused (:meth:`Simulation.preview`): no time
     passed, nothing moved on its own, wheels and rewards are 0; metrics and histories skip it."""
+    link_age: tuple[float, ...] = ()
+    """Per robot, how old (s) its last radio message is (the older direction; 0 for the leader and with
+    a perfect radio). Empty for frames made before faults existed."""
+    dropped: tuple[bool, ...] = ()
+    """Per robot, whether the leader has dropped it from d_s for silence (False for the leader)."""
+    robot_faults: tuple[str | None, ...] = ()
+    """Per robot, its standing fault (``motors stopped``, a worn wheel), None when sound."""
     commands_applied: int = 0
     """How many commands the simulation had taken when it made this frame (a front end compares it with
     :attr:`Simulation.commands_submitted` to tell a frame that predates a user's edit)."""

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from khepera_lab.formation import shape_slots, slot_position
-from khepera_lab.scenario import Scenario, Slot
+from khepera_lab.scenario import FaultsConfig, Scenario, Slot
 
 SHAPES = ("wedge", "line", "column")
 VILLELA_SPEED = 0.05
@@ -42,6 +42,8 @@ class SuiteConfig:
     layouts: int = 50
     max_obstacles: int = 4
     max_followers: int = 4
+    faults: FaultsConfig | None = None
+    """Sensor and radio faults for every layout (None: none)."""
 
 
 def _inside(x: float, y: float, half_w: float, half_h: float, margin: float) -> bool:
@@ -138,6 +140,7 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                 },
                 "duration": float(duration),
                 "seed": int(rng.integers(2**31)),
+                **({"faults": config.faults.model_dump()} if config.faults is not None else {}),
             }
         )
     raise RuntimeError(f"no valid layout found for seed {seed}, index {index}")

@@ -42,6 +42,12 @@ class RunMetrics:
     leader_arrival_time: float | None
     settle_time: float | None
     collisions: int
+    max_link_age: float = 0.0
+    """The oldest any robot's radio news got (s): 0 with a perfect radio."""
+    follower_drops: int = 0
+    """How often the leader dropped a silent follower from d_s."""
+    faults: tuple[str, ...] = ()
+    """What happened to robots (motor stops, worn wheels, kidnaps, repairs), in order (at most 100)."""
 
     @property
     def leader(self) -> RobotMetrics:
@@ -79,6 +85,9 @@ class MetricsAccumulator:
         self._d_s_max = -math.inf
         self._arrival: float | None = None
         self._settle: float | None = None
+        self._max_link_age = 0.0
+        self._drops = 0
+        self._faults: list[str] = []
 
     def add(self, frame: Frame) -> None:
         """Count one frame (frames in time order, all of one run)."""
@@ -102,6 +111,13 @@ class MetricsAccumulator:
             self._settle = None
         elif self._settle is None:
             self._settle = frame.time
+        if frame.link_age:
+            self._max_link_age = max(self._max_link_age, max(frame.link_age))
+        for event in frame.events:
+            if event.kind == "follower_dropped":
+                self._drops += 1
+            elif event.kind == "fault" and len(self._faults) < 100:
+                self._faults.append(event.message)
         self._last = frame
         self.frames += 1
 
@@ -143,6 +159,9 @@ class MetricsAccumulator:
             leader_arrival_time=self._arrival,
             settle_time=self._settle,
             collisions=int(sum(r.collisions for r in robots)),
+            max_link_age=float(self._max_link_age),
+            follower_drops=self._drops,
+            faults=tuple(self._faults),
         )
 
 

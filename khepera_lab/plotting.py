@@ -92,9 +92,7 @@ def plot_trajectories(
                 x, y, theta = poses[0, i]
                 tip = (x + 0.12 * np.cos(theta), y + 0.12 * np.sin(theta))
                 axes.plot([x, tip[0]], [y, tip[1]], alpha=0.0)  # keeps the arrow inside the axes' limits
-                axes.annotate(
-                    "", xy=tip, xytext=(x, y), arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.2}
-                )
+                axes.annotate("", xy=tip, xytext=(x, y), arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.2})
     target = frames[-1].goal
     axes.plot(*target, "x", color="blue", markersize=12, markeredgewidth=2, label="target")
     axes.set_xlabel("x (m)")
@@ -200,9 +198,7 @@ def plot_evaluation(runs: Sequence) -> Figure:
     modes = sorted({r.cooperative for r in runs})
     sets = list(dict.fromkeys(r.controllers for r in runs))
     baseline = sets[0]
-    figure, axes = plt.subplots(
-        1, len(modes), figsize=(6 * len(modes), 5.2), layout="constrained", squeeze=False
-    )
+    figure, axes = plt.subplots(1, len(modes), figsize=(6 * len(modes), 5.2), layout="constrained", squeeze=False)
     for k, mode in enumerate(modes):
         ax = axes[0, k]
         base = {r.layout: r for r in runs if r.controllers == baseline and r.cooperative == mode}
@@ -216,9 +212,7 @@ def plot_evaluation(runs: Sequence) -> Figure:
             colour = robot_colour(j + 1)
             ax.scatter(x[arrived], y[arrived], s=18, color=colour, label=f"{name} (arrived)")
             if (~arrived).any():
-                ax.scatter(
-                    x[~arrived], y[~arrived], s=40, marker="x", color=colour, label=f"{name} (never arrived)"
-                )
+                ax.scatter(x[~arrived], y[~arrived], s=40, marker="x", color=colour, label=f"{name} (never arrived)")
         ax.set_xlabel(f"{baseline}: total IAE (m·s)")
         ax.set_ylabel("total IAE (m·s)")
         ax.set_title(f"{'cooperative' if mode else 'non-cooperative'}: {len(base)} layouts")
@@ -226,3 +220,36 @@ def plot_evaluation(runs: Sequence) -> Figure:
         ax.legend(fontsize=8)
     figure.suptitle("evaluation suite: formation total IAE, layout by layout")
     return figure
+
+
+def plot_robustness(rows: Sequence, path: str | Path) -> Path:
+    """Total IAE and max d_s against the fault level, per fault family and controller set (the median
+    total IAE with the mean as a faint line; the mean of each run's max d_s)."""
+    families = list(dict.fromkeys(r.family for r in rows))
+    sets = list(dict.fromkeys(r.controllers for r in rows))
+    figure, axes = plt.subplots(
+        2, len(families), figsize=(5.5 * len(families), 7.5), layout="constrained", squeeze=False
+    )
+    for column, family in enumerate(families):
+        for name in sets:
+            own = [r for r in rows if r.family == family and r.controllers == name]
+            x = [r.x for r in own]
+            line = axes[0, column].plot(x, [r.median_total_iae for r in own], marker="o", label=f"{name} (median)")
+            axes[0, column].plot(x, [r.mean_total_iae for r in own], color=line[0].get_color(), alpha=0.35, ls="--")
+            axes[1, column].plot(x, [r.mean_d_s_max for r in own], marker="o", label=name)
+        labels = [r.level for r in rows if r.family == family and r.controllers == sets[0]]
+        ticks = [r.x for r in rows if r.family == family and r.controllers == sets[0]]
+        for row in (0, 1):
+            axes[row, column].set_xticks(ticks, labels, rotation=15 if family == "IR noise" else 0)
+            axes[row, column].grid(alpha=0.3)
+            axes[row, column].legend(fontsize=8)
+        axes[0, column].set_title(f"{family}: formation total IAE")
+        axes[1, column].set_title(f"{family}: max d_s (mean over layouts)")
+        axes[0, column].set_ylabel("total IAE")
+        axes[1, column].set_ylabel("max d_s (m)")
+        axes[1, column].set_xlabel("packet loss probability" if family == "packet loss" else "IR sensor faults")
+    figure.suptitle(f"Robustness of the cooperative formation ({rows[0].layouts} layouts)")
+    path = Path(path)
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path

@@ -36,6 +36,9 @@ COLUMNS = [
     "controller",
     "cooperative",
     "collisions",
+    "link_age",
+    "dropped",
+    "fault",
 ]
 
 
@@ -57,6 +60,9 @@ def frame_rows(frame: Frame) -> Iterator[list]:
             frame.controllers[i],
             frame.cooperative,
             int(frame.collisions[i]),
+            float(frame.link_age[i]) if frame.link_age else 0.0,
+            bool(frame.dropped[i]) if frame.dropped else False,
+            (frame.robot_faults[i] or "") if frame.robot_faults else "",
         ]
 
 

@@ -35,6 +35,7 @@ Name = Annotated[str, Field(pattern=NAME_PATTERN)]
 Coordinate = Annotated[float, Field(ge=-1000.0, le=1000.0)]
 Angle = Annotated[float, Field(ge=-100.0, le=100.0, description="rad")]
 Weight = Annotated[float, Field(ge=-1e6, le=1e6)]
+Seconds = Annotated[float, Field(ge=0.0, le=86400.0)]
 
 
 class ScenarioError(ValueError):
@@ -219,6 +220,60 @@ class SensorNoise(_Model):
     heading_std: float = Field(0.0, ge=0.0, le=math.pi, description="position sensor heading noise (rad)")
 
 
+class StuckSensor(_Model):
+    """One IR sensor of one robot that reports ``distance`` whatever it faces."""
+
+    robot: Name
+    sensor: int = Field(ge=0, le=7, description="firmware index 0..7")
+    distance: float = Field(0.2, ge=0.0, le=2.0, description="the distance it keeps reporting (m)")
+
+
+class RobotFault(_Model):
+    """Something that happens to one robot at time ``at`` (s): its motors stop, one wheel wears (its speed
+    times ``factor``), it is kidnapped (moved to ``x, y, theta``), or it is repaired (all undone)."""
+
+    robot: Name
+    kind: Literal["stop", "wheel", "kidnap", "repair"]
+    at: float = Field(0.0, ge=0.0, le=86400.0, description="simulated time of the fault (s)")
+    wheel: Literal["left", "right"] = "left"
+    factor: float = Field(0.5, ge=0.0, le=1.0, description="the worn wheel's share of its speed")
+    x: Coordinate = 0.0
+    y: Coordinate = 0.0
+    theta: float = Field(0.0, ge=-2 * math.pi, le=2 * math.pi)
+
+
+class FaultsConfig(_Model):
+    """Faults, all seeded and off by default (a run with every one off is the run without faults).
+
+    Sensors: ``ir_table_noise`` adds the Webots table's distance-dependent Gaussian noise (std = the
+    table's third column × the reading); ``ir_dropout`` is the chance that a sensor reads nothing in a
+    step; ``stuck_sensors`` keep reporting one distance. Radio (leader ↔ followers, paper §3): each
+    message is lost with ``packet_loss``, arrives ``latency_steps`` control periods late, and none gets
+    through during ``blackout`` (start, end in s); the leader's d_s and each follower's view of the
+    leader's pose are the last message received. A follower silent for ``drop_timeout`` seconds is left
+    out of the leader's d_s (0: never). ``robot_faults`` happen at their times."""
+
+    ir_table_noise: bool = False
+    ir_dropout: float = Field(0.0, ge=0.0, le=1.0)
+    stuck_sensors: tuple[StuckSensor, ...] = Field((), max_length=100)
+    packet_loss: float = Field(0.0, ge=0.0, le=1.0)
+    latency_steps: int = Field(0, ge=0, le=200)
+    blackout: tuple[Seconds, Seconds] | None = None
+    drop_timeout: float = Field(2.0, ge=0.0, le=3600.0, description="s; 0 keeps silent followers in d_s")
+    robot_faults: tuple[RobotFault, ...] = Field((), max_length=100)
+
+    @property
+    def radio(self) -> bool:
+        """Whether any radio fault is on (off: every message arrives at once)."""
+        return self.packet_loss > 0 or self.latency_steps > 0 or self.blackout is not None
+
+    @model_validator(mode="after")
+    def _blackout_in_order(self) -> FaultsConfig:
+        if self.blackout is not None and self.blackout[1] < self.blackout[0]:
+            raise ValueError(f"blackout must be (start, end) with start <= end, got {self.blackout}")
+        return self
+
+
 class RewardWeights(_Model):
     """Reward weights of SPEC §5: R_f = -w_e e² - w_vd v_d;  R_l = -w_e e² - w_vd v_d - w_ds d_s²."""
 
@@ -243,6 +298,7 @@ class Scenario(_Model):
     controllers: RoleControllers = Field(default_factory=RoleControllers)
     avoidance: BraitenbergConfig = Field(default_factory=BraitenbergConfig)
     sensors: SensorNoise = Field(default_factory=SensorNoise)
+    faults: FaultsConfig = Field(default_factory=FaultsConfig)
     rewards: RewardWeights = Field(default_factory=RewardWeights)
     duration: float = Field(60.0, gt=0.0, le=86400.0, description="seconds of simulated time")
     control_period: float = Field(0.05, ge=0.001, le=1.0, description="Ts (s)")
@@ -261,6 +317,13 @@ class Scenario(_Model):
             raise ValueError("the leader must be the first robot in 'robots'")
         _unique([r.name for r in self.robots], "robot")
         _unique([o.name for o in self.obstacles], "obstacle")
+        names = {r.name for r in self.robots}
+        for fault in (*self.faults.stuck_sensors, *self.faults.robot_faults):
+            if fault.robot not in names:
+                raise ValueError(f"faults: no robot named '{fault.robot}'")
+        for fault in self.faults.robot_faults:
+            if fault.kind == "kidnap" and not self.arena.contains(fault.x, fault.y, self.robot.body_radius):
+                raise ValueError(f"faults: kidnap of '{fault.robot}' to ({fault.x}, {fault.y}) is outside the arena")
         margin = self.robot.body_radius
         for robot in self.robots:
             if not self.arena.contains(robot.x, robot.y, margin):

@@ -28,6 +28,20 @@ def ir_response_table() -> tuple[np.ndarray, np.ndarray]:
     return distance, reading
 
 
+def ir_noise_table() -> tuple[np.ndarray, np.ndarray]:
+    """The Webots table's noise column: (distance_m, std as a fraction of the reading).
+
+    Source: cyberbotics/webots ``Khepera4InfraredSensor.proto``, third column of the long-range
+    ``lookupTable`` (see ``khepera_lab/data/README.md``)."""
+    text = resources.files("khepera_lab.data").joinpath("ir_noise_webots.csv").read_text()
+    rows = list(csv.DictReader(text.splitlines()))
+    distance = np.array([float(r["distance_m"]) for r in rows])
+    fraction = np.array([float(r["noise_fraction"]) for r in rows])
+    distance.flags.writeable = False
+    fraction.flags.writeable = False
+    return distance, fraction
+
+
 class IRResponse:
     """Distance (m, from the sensor's mount point to the surface) to a 10-bit reading and back.
 

@@ -20,23 +20,26 @@ from khepera_lab.commands import (
     AddObstacle,
     Command,
     CommandError,
+    InjectFault,
     MoveObstacle,
     RemoveObstacle,
     Reset,
     SetAvoidance,
     SetController,
     SetCooperative,
+    SetFaults,
     SetFormation,
     SetTarget,
     precheck,
 )
 from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
 from khepera_lab.cooperation import WaitGuard
+from khepera_lab.faults import Radio, RobotFaults, SensorFaults
 from khepera_lab.formation import FormationErrors, formation_errors, formation_slots, shape_slots
 from khepera_lab.frame import Event, FormationState, Frame, PhysicsError, frozen
 from khepera_lab.rewards import step_rewards
 from khepera_lab.robot import saturate_wheels, wrap_angle
-from khepera_lab.scenario import ControllerConfig, Scenario, Slot
+from khepera_lab.scenario import ControllerConfig, FaultsConfig, RobotFault, Scenario, Slot
 from khepera_lab.sensors import IRNoise, IRResponse, PositionSensor
 from khepera_lab.world import World
 
@@ -133,6 +136,10 @@ class Simulation:
             scenario.sensors.position_std, scenario.sensors.heading_std, int(seeds[1].generate_state(1)[0])
         )
         self._applied_wheels: list[tuple[float, float]] = [(0.0, 0.0)] * len(self.names)
+        self.radio: Radio | None = None
+        self._set_faults(scenario.faults, step=0)
+        self.robot_faults = RobotFaults(scenario.faults, self.names)
+        self._silent: list[bool] = [False] * self.followers
         self.step_index = 0
         self.time = 0.0
         self._previous_d: list[float] | None = None
@@ -143,6 +150,25 @@ class Simulation:
     @property
     def slots(self) -> tuple[Slot, ...]:
         return self._formation.slots
+
+    def _set_faults(self, faults: FaultsConfig, step: int) -> None:
+        """Sensor and radio faults from now on (their generators seeded by the scenario seed and ``step``)."""
+        self.faults = faults
+        self.sensor_faults = SensorFaults(faults, self.names, self.ir_response, self.scenario.seed, step)
+        previous = getattr(self, "radio", None)
+        self.radio = Radio(faults, self.followers, self.scenario.seed, step)
+        if previous is not None:  # what each side last heard stays heard
+            self.radio.leader_pose_at_follower = previous.leader_pose_at_follower
+            self.radio.report_at_leader = previous.report_at_leader
+            self.radio.down_heard, self.radio.up_heard = previous.down_heard, previous.up_heard
+            self.radio.sent, self.radio.lost = previous.sent, previous.lost
+
+    def _robot_fault(self, fault: RobotFault) -> None:
+        index, what = self.robot_faults.apply(fault)
+        if fault.kind == "kidnap":
+            self.world.set_robot_pose(index, fault.x, fault.y, fault.theta)
+        name = self.names[index]
+        self._events.append(Event("fault", f"robot '{name}': {what} at t = {self.time:.2f} s", robot=name))
 
     # ---------------------------------------------------------------------------- commands
     def submit(self, command: Command) -> None:
@@ -166,6 +192,23 @@ class Simulation:
                 self._events.append(Event("rejected", f"{name}: {error}", command=name))
 
     def _apply(self, command: Command) -> None:
+        if isinstance(command, SetFaults):
+            if tuple(command.faults.robot_faults) or tuple(command.faults.stuck_sensors):
+                names = set(self.names)
+                for fault in (*command.faults.robot_faults, *command.faults.stuck_sensors):
+                    if fault.robot not in names:
+                        raise CommandError(f"no robot named '{fault.robot}'")
+            self._set_faults(command.faults, self.step_index)
+            return
+        if isinstance(command, InjectFault):
+            if command.fault.robot not in self.names:
+                raise CommandError(f"no robot named '{command.fault.robot}'")
+            if command.fault.kind == "kidnap" and not self.scenario.arena.contains(
+                command.fault.x, command.fault.y, self.scenario.robot.body_radius
+            ):
+                raise CommandError(f"({command.fault.x:.2f}, {command.fault.y:.2f}) is outside the arena")
+            self._robot_fault(command.fault)
+            return
         if isinstance(command, Reset):
             self._build(command.scenario or self.scenario)
             self._events.append(Event("reset", f"started scenario '{self.scenario.name}' over"))
@@ -290,6 +333,7 @@ class Simulation:
             events=events,
             obstacles=self._obstacles_cache,
             preview=True,
+            **self._fault_fields(),
             commands_applied=self.commands_applied,
         )
         self.latest = frame
@@ -306,17 +350,49 @@ class Simulation:
         true_poses = self.world.poses()
         measured = self.position_sensor.measure(true_poses)
         true_distances = self.world.ir_distances(true_poses)
+        for fault in self.robot_faults.due(self.time):
+            self._robot_fault(fault)
+            true_poses = self.world.poses()
+            measured = self.position_sensor.measure(true_poses)
+            true_distances = self.world.ir_distances(true_poses)
         raw = self.ir_noise.apply(self.ir_response.raw(true_distances))
-        sensed = true_distances if self.ir_noise.std == 0 else self.ir_response.distance_from_raw(raw)
+        if self.sensor_faults.active:
+            raw = self.sensor_faults.apply(raw, true_distances)
+        clean = self.ir_noise.std == 0 and not self.sensor_faults.active
+        sensed = true_distances if clean else self.ir_response.distance_from_raw(raw)
         sensed_rows = sensed.tolist()
         if clock:
             sensing_done = clock()
 
         # Errors: the leader to the goal, each follower to its slot in the leader's measured frame.
         pose_rows = measured.tolist()
-        targets, d, e, d_s = formation_errors(pose_rows, self.goal, self._formation.slots)
-        self.wait_guard.update(self.time, d[1:])
-        d_s_seen = self.wait_guard.d_s_seen(d[1:])
+        slots = self._formation.slots
+        targets, d, e, d_s = formation_errors(pose_rows, self.goal, slots)
+        # What each robot knows goes over the radio (paper §3): a follower's slot is placed around the
+        # leader's pose as it last heard it; each follower reports its distance to that slot, and the
+        # leader's d_s sums the last reports it received.
+        own_targets, own_d, own_e = targets, d, e
+        reported_d = d[1:]
+        radio = self.radio
+        assert radio is not None
+        if self.followers and radio.config.radio:
+            leader_views = radio.downlink(self.step_index, self.time, tuple(pose_rows[0]))
+            own_targets, own_d, own_e, _ = formation_errors(pose_rows, self.goal, slots, leader_views)
+            reported_d = radio.uplink(self.step_index, self.time, own_d[1:])
+        elif self.followers:
+            radio.downlink(self.step_index, self.time, tuple(pose_rows[0]))
+            radio.uplink(self.step_index, self.time, d[1:])
+        silent = radio.silent(self.time)
+        if silent != self._silent:
+            for k, (now, before) in enumerate(zip(silent, self._silent, strict=True)):
+                if now != before:
+                    name = self.names[k + 1]
+                    what = "dropped from d_s: not heard" if now else "heard again: back in d_s"
+                    self._events.append(Event("follower_dropped" if now else "follower_back",
+                                              f"'{name}' {what} at t = {self.time:.2f} s", robot=name))
+            self._silent = silent
+        self.wait_guard.update(self.time, reported_d)
+        d_s_seen = self.wait_guard.d_s_seen(reported_d, exclude=silent)
         cooperative = self.cooperative
         rewards = step_rewards(
             e, d, self._previous_d or d, d_s, cooperative, scenario.rewards, scenario.control_period
@@ -330,23 +406,23 @@ class Simulation:
             x, y, theta = pose_rows[i]
             leader_cooperates = cooperative and i == 0
             observation = Observation(
-                d=d[i],
-                e=e[i],
+                d=own_d[i],
+                e=own_e[i],
                 d_s=d_s_seen if leader_cooperates else 0.0,
                 cooperative=leader_cooperates,
                 role=self.roles[i],
                 x=x,
                 y=y,
                 theta=theta,
-                target_x=targets[i][0],
-                target_y=targets[i][1],
+                target_x=own_targets[i][0],
+                target_y=own_targets[i][1],
                 time=self.time,
                 ir_distance=tuple(sensed_rows[i]),
             )
             v_left, v_right = self._control(i, observation)
             if self.avoidance_enabled:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
-            wheels.append(saturate_wheels(v_left, v_right, limit))
+            wheels.append(self.robot_faults.wheels(i, saturate_wheels(v_left, v_right, limit)))
         if scenario.robot.limit_acceleration:
             wheels = self._ramp(wheels, scenario.robot.wheel_acceleration * scenario.control_period)
         if clock:
@@ -387,6 +463,7 @@ class Simulation:
             controller_failures=tuple(self._controller_failures),
             events=events,
             obstacles=self._obstacles_cache,
+            **self._fault_fields(),
             commands_applied=self.commands_applied,
         )
         self.step_index += 1
@@ -432,6 +509,16 @@ class Simulation:
         self.controllers[index] = _Stopped()
         self._events.append(Event("robot_stopped", message, robot=name))
         return 0.0, 0.0
+
+    def _fault_fields(self) -> dict[str, tuple]:
+        radio = self.radio
+        assert radio is not None
+        ages = radio.ages(self.time) if radio.config.radio else [0.0] * self.followers
+        return {
+            "link_age": (0.0, *(round(a, 9) for a in ages)),
+            "dropped": (False, *self._silent),
+            "robot_faults": tuple(self.robot_faults.describe(i) for i in range(len(self.names))),
+        }
 
     def _physics_fault(self, index: int) -> None:
         name = self.names[index]

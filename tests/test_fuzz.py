@@ -7,6 +7,7 @@ slow run (``make test-all``) runs ``FUZZ_CASES_SLOW``.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -57,12 +58,14 @@ HOSTILE_VALUES = [
 
 
 def scalar() -> st.SearchStrategy:
+    """One hostile value, always a fresh copy: later mutations of a case must not reach the shared samples
+    (they would change what the next case draws, which Hypothesis rightly calls flaky)."""
     return st.one_of(
         st.sampled_from(HOSTILE_NUMBERS + HOSTILE_VALUES),
         st.floats(allow_nan=True, allow_infinity=True),
         st.integers(min_value=-(2**70), max_value=2**70),
         st.text(max_size=40),
-    )
+    ).map(copy.deepcopy)
 
 
 def paths_of(data: object, prefix: tuple = ()) -> list[tuple]:
@@ -104,7 +107,8 @@ def hostile_scenario(draw: st.DrawFn) -> object:
             if isinstance(target, dict):
                 target[draw(st.text(max_size=12))] = draw(scalar())
         elif action == "grow":
-            set_path(data, path, [draw(scalar())] * draw(st.sampled_from([2, 9, 300])))
+            value = draw(scalar())
+            set_path(data, path, [copy.deepcopy(value) for _ in range(draw(st.sampled_from([2, 9, 300])))])
         elif isinstance(data, dict) and len(path) == 1:
             data.pop(path[0], None)
     return data

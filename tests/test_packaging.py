@@ -50,6 +50,7 @@ def test_the_wheel_holds_the_package_data_the_lab_and_the_shipped_assets(wheel: 
         "khepera_lab/scenarios/formation.yaml",
         "khepera_lab/data/khepera_iv.toml",
         "khepera_lab/data/ir_response_webots.csv",
+        "khepera_lab/data/ir_noise_webots.csv",
         "khepera_lab_app/cli.py",
         "khepera_lab_app/server.py",
         "khepera_lab/cli.py",
