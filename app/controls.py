@@ -58,6 +58,21 @@ class LabControls(Protocol):
 
     def remove_obstacle(self, name: str, client: Client = None) -> None: ...
 
+    def set_faults(self, settings: FaultSettings, client: Client = None) -> None: ...
+
+    def robot_fault(self, robot: str, action: str, client: Client = None) -> None: ...
+
+
+@dataclass(frozen=True)
+class FaultSettings:
+    """What the Faults panel sets: the radio and the IR sensors (stuck sensors stay as they are)."""
+
+    packet_loss: float = 0.0
+    latency_steps: int = 0
+    blackout: bool = False
+    ir_table_noise: bool = False
+    ir_dropout: float = 0.0
+
 
 @dataclass
 class ViewState:
@@ -70,5 +85,9 @@ class ViewState:
     surface_robot: str | None = None
     """The robot whose control surface and (e, d) path are shown (None: the leader)."""
     click_places_target: bool = True
+    links: bool = True
+    """Draw a radio link from the leader to each follower (it fades while the link is stale)."""
+    kidnap_robot: str | None = None
+    """The robot the next click on the floor moves there ("Kidnap" in the Faults panel)."""
     trail_clears: int = 0
     """Bumped by "Clear trails"; the render step clears when it sees a new value."""

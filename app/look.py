@@ -27,6 +27,11 @@ MARK_COLOUR = (25, 25, 25)
 """Wheels and heading arrows."""
 TARGET_COLOUR = (220, 30, 30)
 OBSTACLE_COLOUR = (140, 100, 70)
+LINK_COLOUR = (0, 190, 255)
+"""A fresh radio link, leader to follower; it fades to LINK_STALE_COLOUR as its last message ages."""
+LINK_STALE_COLOUR = (205, 205, 205)
+LINK_DROPPED_COLOUR = (60, 60, 60)
+LINK_Z = 0.012
 OBSTACLE_HEIGHT = 0.1
 WALL_HEIGHT = 0.08
 TRAIL_Z = 0.002
@@ -37,6 +42,18 @@ def robot_colour(index: int, role: str) -> tuple[int, int, int]:
     if role == "leader":
         return LEADER_COLOUR
     return FOLLOWER_COLOURS[(index - 1) % len(FOLLOWER_COLOURS)]
+
+
+def link_colours(ages: np.ndarray, dropped: np.ndarray, fade_seconds: float) -> np.ndarray:
+    """The colour (k×3 uint8) of each radio link: LINK_COLOUR when just heard, fading linearly to
+    LINK_STALE_COLOUR over ``fade_seconds`` of silence, LINK_DROPPED_COLOUR once out of d_s. Quantised to
+    tenths of the fade, so a link that ages slowly is not redrawn every frame."""
+    share = np.clip(np.asarray(ages, dtype=float) / max(fade_seconds, 1e-6), 0.0, 1.0)
+    share = np.round(share * 10.0) / 10.0
+    fresh, stale = np.array(LINK_COLOUR, dtype=float), np.array(LINK_STALE_COLOUR, dtype=float)
+    colours = fresh[None, :] * (1.0 - share[:, None]) + stale[None, :] * share[:, None]
+    colours[np.asarray(dropped, dtype=bool)] = LINK_DROPPED_COLOUR
+    return np.round(colours).astype(np.uint8)
 
 
 def yaw_quaternions(theta: np.ndarray) -> np.ndarray:

@@ -62,3 +62,7 @@ class Notifier:
             self.notify(body, title=title, clients=clients)
         elif event.kind == "robot_stopped":
             self.notify(event.message, title="Robot stopped", clients=clients)
+        elif event.kind == "fault":
+            self.notify(event.message, title="Fault", clients=clients)
+        elif event.kind in ("follower_dropped", "follower_back"):
+            self.notify(event.message, title="Radio", clients=clients)

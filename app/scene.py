@@ -25,12 +25,14 @@ from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
 
 from .look import (
     FAULT_COLOUR,
+    LINK_Z,
     MARK_COLOUR,
     OBSTACLE_COLOUR,
     OBSTACLE_HEIGHT,
     TARGET_COLOUR,
     WALL_HEIGHT,
     khepera_meshes,
+    link_colours,
     robot_colour,
     yaw_from_quaternion,
     yaw_quaternions,
@@ -85,6 +87,9 @@ class LabScene:
         self._marks: viser.BatchedMeshHandle | None = None
         self._slots: viser.BatchedMeshHandle | None = None
         self._ir: viser.LineSegmentsHandle | None = None
+        self._links: viser.LineSegmentsHandle | None = None
+        self._link_colours: np.ndarray | None = None
+        self.show_links = True
         self._colours = np.zeros((0, 3), dtype=np.uint8)
         self._failures: tuple[str | None, ...] = ()
         self._last_trail_time = -math.inf
@@ -163,10 +168,11 @@ class LabScene:
         if self.trails is not None:
             self.trails.clear()
         self.time_marks.clear()
-        for handle in (self._bodies, self._marks, self._slots, self._ir, self.target_gizmo):
+        for handle in (self._bodies, self._marks, self._slots, self._ir, self._links, self.target_gizmo):
             if handle is not None:
                 handle.remove()
-        self._bodies = self._marks = self._slots = self._ir = None
+        self._bodies = self._marks = self._slots = self._ir = self._links = None
+        self._link_colours = None
         self.target_gizmo = None
         for gizmo in self.obstacle_gizmos.values():
             gizmo.remove()
@@ -352,6 +358,8 @@ class LabScene:
             self._slots.batched_positions = slot_positions
         if self.show_ir:
             self._update_ir(frame)
+        if self.show_links:
+            self._update_links(frame)
         target_name = f"{self.root}/target"
         if frame.goal != self._last_target and target_name not in dragging and self.target_gizmo is not None:
             self.target_gizmo.position = (frame.goal[0], frame.goal[1], 0.0)
@@ -399,6 +407,35 @@ class LabScene:
         else:
             self._ir.points = segments
             self._ir.colors = colours
+
+    def _update_links(self, frame: Frame) -> None:
+        """A line from the leader to each follower, coloured by how old its last radio message is."""
+        count = frame.robot_count
+        if count < 2 or len(frame.link_age) != count:
+            return
+        segments = np.zeros((count - 1, 2, 3), dtype=np.float32)
+        segments[:, 0, :2] = frame.poses[0, :2]
+        segments[:, 1, :2] = frame.poses[1:, :2]
+        segments[:, :, 2] = LINK_Z
+        timeout = frame.faults.drop_timeout if frame.faults is not None else 0.0
+        colours = link_colours(np.array(frame.link_age[1:]), np.array(frame.dropped[1:]), timeout or 2.0)
+        if self._links is None:
+            self._link_colours = colours
+            self._links = self.scene.add_line_segments(
+                f"{self.root}/links", segments, np.repeat(colours[:, None, :], 2, axis=1), thickness=0.012
+            )
+            return
+        self._links.points = segments
+        if self._link_colours is None or not np.array_equal(colours, self._link_colours):
+            self._link_colours = colours
+            self._links.colors = np.repeat(colours[:, None, :], 2, axis=1)
+
+    def set_links_visible(self, visible: bool) -> None:
+        self.show_links = visible
+        if not visible and self._links is not None:
+            self._links.remove()
+            self._links = None
+            self._link_colours = None
 
     def set_ir_visible(self, visible: bool) -> None:
         self.show_ir = visible

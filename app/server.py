@@ -486,10 +486,14 @@ class Lab:
 
     def _click(self, event: viser.SceneClickEvent) -> None:
         session = self.sessions.get(event.client.client_id) if event.client is not None else None
-        if session is None or not session.may_edit() or not session.world.view.click_places_target:
+        if session is None or not session.may_edit():
             return
         point = floor_point(tuple(event.ray_origin), tuple(event.ray_direction))
-        if point is not None and session.world.runner.simulation.scenario.arena.contains(*point):
+        if point is None or not session.world.runner.simulation.scenario.arena.contains(*point):
+            return
+        if session.place_kidnapped(float(point[0]), float(point[1])):
+            return
+        if session.world.view.click_places_target:
             session.move_target(float(point[0]), float(point[1]))
 
     # ---------------------------------------------------------------------------- guarding

@@ -28,13 +28,21 @@ from khepera_lab.commands import (
     SetTarget,
 )
 from khepera_lab.frame import Frame
-from khepera_lab.interaction import clamp_to_arena, live_scenario, new_obstacle, set_role_controller
+from khepera_lab.interaction import (
+    clamp_to_arena,
+    faults_command,
+    kidnap,
+    live_scenario,
+    new_obstacle,
+    robot_fault_command,
+    set_role_controller,
+)
 from khepera_lab.recorder import COLUMNS
 from khepera_lab.scenario import ScenarioError, parse_document, scenario_from_dict
 from khepera_lab.validation import MAX_FILE_BYTES, one_line
 
-from .controls import Client, ViewState
-from .panels import Panels, status_text
+from .controls import Client, FaultSettings, ViewState
+from .panels import Panels, radio_text, status_text
 from .plots import PlotView
 
 if TYPE_CHECKING:
@@ -160,6 +168,58 @@ class Session:
     def remove_obstacle(self, name: str, client: Client = None) -> None:
         self._submit(RemoveObstacle(name), client)
 
+    def set_faults(self, settings: FaultSettings, client: Client = None) -> None:
+        frame = self.world.latest
+        if frame is None or self._refuse(client):
+            return
+        try:
+            command = faults_command(
+                frame,
+                packet_loss=settings.packet_loss,
+                latency_steps=settings.latency_steps,
+                blackout=settings.blackout,
+                ir_table_noise=settings.ir_table_noise,
+                ir_dropout=settings.ir_dropout,
+            )
+        except CommandError as error:
+            self._shown_state = None  # put the faults in force back on the controls
+            self.lab.notices.notify(str(error), title="Not applied", clients=[self.client])
+            return
+        self._submit(command, client)
+
+    def robot_fault(self, robot: str, action: str, client: Client = None) -> None:
+        """A robot fault now; "Kidnap" waits for a click on the floor (where the robot is put)."""
+        frame = self.world.latest
+        if frame is None or self._refuse(client):
+            return
+        if action == "Kidnap":
+            if robot not in frame.names:
+                self.lab.notices.notify(f"no robot named {robot!r:.60}", title="Not applied", clients=[self.client])
+                return
+            self.world.view.kidnap_robot = robot
+            self.lab.notices.notify(
+                f"Click the floor where '{robot}' should be put.", title="Kidnap", clients=[self.client]
+            )
+            return
+        try:
+            command = robot_fault_command(frame, robot, action)
+        except CommandError as error:
+            self.lab.notices.notify(str(error), title="Not applied", clients=[self.client])
+            return
+        self._submit(command, client)
+
+    def place_kidnapped(self, x: float, y: float) -> bool:
+        """Put the robot waiting to be kidnapped at (x, y); False when none is waiting."""
+        robot, frame = self.world.view.kidnap_robot, self.world.latest
+        if robot is None or frame is None:
+            return False
+        self.world.view.kidnap_robot = None
+        try:
+            self._submit(kidnap(frame, robot, x, y), None)
+        except CommandError as error:
+            self.lab.notices.notify(str(error), title="Not applied", clients=[self.client])
+        return True
+
     def turn_obstacle(self, name: str, degrees: float, client: Client = None) -> None:
         frame = self.world.latest
         spec = next((o for o in frame.obstacles if o.name == name), None) if frame is not None else None
@@ -267,7 +327,7 @@ class Session:
         that predates a click would put the old value back on the server's copy of the control, and
         viser then swallows the browser's next click as "no change"."""
         panels = self.panels
-        state = (frame.cooperative, frame.avoidance_enabled, frame.controllers)
+        state = (frame.cooperative, frame.avoidance_enabled, frame.controllers, frame.faults)
         current = frame.commands_applied >= self.world.runner.simulation.commands_submitted
         if new_run or self._needs_run:
             self._needs_run = False
@@ -310,6 +370,7 @@ class Session:
         self.panels.show_status(status_text(frame, **world.status()))  # type: ignore[arg-type]
         if world.metrics is not None and world.metrics.frames:
             self.panels.show_metrics(metrics_markdown(world, frame))
+        self.panels.show_radio(radio_text(frame))
         self.plots.push(world.history)
         if world.surface.note:
             self.panels.show_surface_note(world.surface.note)

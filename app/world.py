@@ -202,6 +202,9 @@ class LabWorld:
         if view.slots != shown.slots:
             shown.slots = view.slots
             self.scene.set_slots_visible(view.slots)
+        if view.links != shown.links:
+            shown.links = view.links
+            self.scene.set_links_visible(view.links)
         if view.ir_rays != shown.ir_rays:
             shown.ir_rays = view.ir_rays
             self.scene.set_ir_visible(view.ir_rays)

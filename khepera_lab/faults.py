@@ -173,13 +173,12 @@ class RobotFaults:
         return wheels[0] * left, wheels[1] * right
 
     def describe(self, index: int) -> str | None:
-        """The robot's standing fault, or None."""
-        if self.motor_stopped[index]:
-            return "motors stopped"
+        """The robot's standing faults (``motors stopped``, ``left wheel at 50%``, both), or None."""
+        parts = ["motors stopped"] if self.motor_stopped[index] else []
         if self.wheel_factor[index] != (1.0, 1.0):
             left, right = self.wheel_factor[index]
-            return f"{'left' if left < 1 else 'right'} wheel at {min(left, right):.0%}"
-        return None
+            parts.append(f"{'left' if left < 1 else 'right'} wheel at {min(left, right):.0%}")
+        return ", ".join(parts) or None
 
 
 # ------------------------------------------------------------------------------ command-line options

@@ -17,12 +17,13 @@ from khepera_lab.scenario import (
     BoxObstacle,
     ControllerConfig,
     CylinderObstacle,
+    FaultsConfig,
     FormationShape,
     Scenario,
     Slot,
 )
 
-EventKind = Literal["reset", "rejected", "robot_stopped"]
+EventKind = Literal["reset", "rejected", "robot_stopped", "fault", "follower_dropped", "follower_back"]
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,9 @@ class Frame:
     """Per robot, whether the leader has dropped it from d_s for silence (False for the leader)."""
     robot_faults: tuple[str | None, ...] = ()
     """Per robot, its standing fault (``motors stopped``, a worn wheel), None when sound."""
+    faults: FaultsConfig | None = None
+    """The sensor and radio faults in force (changed live by ``SetFaults``; None for frames made before
+    faults existed)."""
     commands_applied: int = 0
     """How many commands the simulation had taken when it made this frame (a front end compares it with
     :attr:`Simulation.commands_submitted` to tell a frame that predates a user's edit)."""

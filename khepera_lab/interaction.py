@@ -9,14 +9,21 @@ from __future__ import annotations
 
 import math
 
-from khepera_lab.commands import AddObstacle, SetController
+from pydantic import ValidationError
+
+from khepera_lab.commands import AddObstacle, CommandError, InjectFault, SetController, SetFaults
 from khepera_lab.controllers.sets import role_controller
 from khepera_lab.frame import Frame
-from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle, Scenario
+from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle, FaultsConfig, RobotFault, Scenario
 
 CONTROLLER_CHOICES = {"Villela": "villela", "DDPG": "ddpg"}
 """The labels a user picks from, and the controller set each stands for."""
 OBSTACLE_KINDS = ("box", "cylinder")
+ROBOT_FAULT_KINDS = {"Stop motors": "stop", "Wear wheel": "wheel", "Repair": "repair"}
+"""The robot faults a button makes happen at once (a kidnap needs a place: :func:`kidnap`)."""
+WORN_WHEEL_FACTOR = 0.5
+BLACKOUT_END = 86400.0
+"""A blackout switched on live lasts until it is switched off (or a day of simulated time)."""
 NEW_BOX_SIZE = 0.15
 NEW_CYLINDER_RADIUS = 0.07
 
@@ -70,6 +77,58 @@ def new_obstacle(frame: Frame, kind: str) -> AddObstacle:
     return AddObstacle(obstacle)
 
 
+def faults_command(
+    frame: Frame,
+    *,
+    packet_loss: float,
+    latency_steps: int,
+    blackout: bool,
+    ir_table_noise: bool,
+    ir_dropout: float,
+) -> SetFaults:
+    """The radio and IR faults a panel asks for, on top of the faults in force (stuck sensors kept); a
+    blackout switched on starts now, one already on keeps its start. Bad values raise CommandError."""
+    current = frame.faults or FaultsConfig()
+    window = None
+    if blackout:
+        window = current.blackout if current.blackout is not None else (min(frame.time, BLACKOUT_END), BLACKOUT_END)
+    data = {
+        **current.model_dump(),
+        "packet_loss": packet_loss,
+        "latency_steps": latency_steps,
+        "blackout": window,
+        "ir_table_noise": ir_table_noise,
+        "ir_dropout": ir_dropout,
+        "robot_faults": (),
+    }
+    try:
+        return SetFaults(FaultsConfig.model_validate(data))
+    except ValidationError as error:
+        problem = error.errors()[0]
+        field = ".".join(str(part) for part in problem["loc"]) or "faults"
+        raise CommandError(f"faults.{field}: {problem['msg']} (got {problem.get('input')!r:.60})") from None
+
+
+def robot_fault_command(frame: Frame, robot: str, action: str) -> InjectFault:
+    """A button's robot fault (``Stop motors``, ``Wear wheel``: the left wheel at half speed, ``Repair``)."""
+    if robot not in frame.names:
+        raise CommandError(f"no robot named {robot!r:.60}")
+    kind = ROBOT_FAULT_KINDS.get(action)
+    if kind is None:
+        raise CommandError(f"no robot fault named {action!r:.60}")
+    return InjectFault(RobotFault(robot=robot, kind=kind, factor=WORN_WHEEL_FACTOR))  # type: ignore[arg-type]
+
+
+def kidnap(frame: Frame, robot: str, x: float, y: float) -> InjectFault:
+    """Move ``robot`` to (x, y) (clamped into the arena), keeping its heading: the kidnapped robot problem."""
+    if robot not in frame.names:
+        raise CommandError(f"no robot named {robot!r:.60}")
+    arena = frame.scenario.arena
+    x, y = clamp_to_arena(arena, x, y, margin=frame.scenario.robot.body_radius)
+    theta = math.remainder(float(frame.poses[frame.names.index(robot), 2]), 2 * math.pi)
+    return InjectFault(RobotFault(robot=robot, kind="kidnap", x=x, y=y, theta=theta))
+
+
 def floor_point(
     ray_origin: tuple[float, float, float], ray_direction: tuple[float, float, float]
 ) -> tuple[float, float] | None:
@@ -82,13 +141,15 @@ def floor_point(
 
 def live_scenario(frame: Frame, *, robots_at: str = "start") -> Scenario:
     """The scenario of ``frame`` with what users changed live: goal, obstacles, cooperation, avoidance,
-    formation and each robot's controller; the robots at their start poses (``robots_at="start"``, what
-    Reset restarts from) or where they are now (``"now"``, the layout to save)."""
+    sensor and radio faults, formation and each robot's controller; the robots at their start poses
+    (``robots_at="start"``, what Reset restarts from) or where they are now (``"now"``, the layout to save)."""
     scenario = frame.scenario
     data = scenario.model_dump()
     data["target"] = {"x": frame.goal[0], "y": frame.goal[1]}
     data["obstacles"] = [o.model_dump() for o in frame.obstacles]
     data["avoidance"]["enabled"] = frame.avoidance_enabled
+    if frame.faults is not None:  # the live sensor and radio faults; robot faults stay as scheduled
+        data["faults"] = {**frame.faults.model_dump(), "robot_faults": data["faults"]["robot_faults"]}
     formation = frame.formation
     data["formation"].update(
         cooperative=frame.cooperative,

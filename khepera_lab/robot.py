@@ -44,18 +44,19 @@ class KheperaIV(BaseModel):
     0.813 m/s is the ceiling.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # Chipmunk aborts the whole process on an infinite mass: every number is finite and physically sane.
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     body_radius: float = Field(default_factory=lambda: _default("body", "radius_m"), gt=0, le=0.5)
-    body_height: float = Field(default_factory=lambda: _default("body", "height_m"), gt=0)
-    mass: float = Field(default_factory=lambda: _default("body", "mass_kg"), gt=0)
-    wheel_radius: float = Field(default_factory=lambda: _default("wheels", "radius_m"), gt=0)
-    axle_length: float = Field(default_factory=lambda: _default("wheels", "axle_length_m"), gt=0)
+    body_height: float = Field(default_factory=lambda: _default("body", "height_m"), gt=0, le=1.0)
+    mass: float = Field(default_factory=lambda: _default("body", "mass_kg"), ge=0.01, le=100.0, description="kg")
+    wheel_radius: float = Field(default_factory=lambda: _default("wheels", "radius_m"), gt=0, le=0.5)
+    axle_length: float = Field(default_factory=lambda: _default("wheels", "axle_length_m"), ge=1e-3)
     max_wheel_speed: float = Field(default=0.1, gt=0, le=HARDWARE_MAX_WHEEL_SPEED)
     ir_angles_deg: tuple[float, ...] = Field(default_factory=lambda: tuple(_default("ir", "angles_deg")))
     ir_mount_radius: float = Field(default_factory=lambda: _default("ir", "mount_radius_m"), gt=0)
     ir_range: float = Field(default_factory=lambda: _default("ir", "range_m"), gt=0, le=2.0)
-    ir_max_reading: int = Field(default_factory=lambda: _default("ir", "max_reading"), gt=0)
+    ir_max_reading: int = Field(default_factory=lambda: _default("ir", "max_reading"), gt=0, le=1_000_000)
     limit_acceleration: bool = False
     """Ramp each wheel towards its command at ``wheel_acceleration`` (off: wheels take a command at once,
     the ideal the paper and the shipped policies assume)."""

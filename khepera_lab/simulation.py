@@ -518,6 +518,7 @@ class Simulation:
             "link_age": (0.0, *(round(a, 9) for a in ages)),
             "dropped": (False, *self._silent),
             "robot_faults": tuple(self.robot_faults.describe(i) for i in range(len(self.names))),
+            "faults": self.faults,
         }
 
     def _physics_fault(self, index: int) -> None:

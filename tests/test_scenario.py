@@ -61,6 +61,20 @@ BAD_FILES = {
         "controllers: {leader: {type: pid}}\n",
         "controllers.leader",
     ),
+    # Chipmunk aborts the process (SIGABRT) on an infinite mass; a subnormal one throws the robot out.
+    "infinite_mass.yaml": (
+        "name: x\nrobots: [{name: a, role: leader, x: 0, y: 0}]\ntarget: {x: 1, y: 0}\nrobot: {mass: .inf}\n",
+        "robot.mass",
+    ),
+    "subnormal_mass.yaml": (
+        "name: x\nrobots: [{name: a, role: leader, x: 0, y: 0}]\ntarget: {x: 1, y: 0}\nrobot: {mass: 5.0e-324}\n",
+        "robot.mass",
+    ),
+    "huge_wheels.yaml": (
+        "name: x\nrobots: [{name: a, role: leader, x: 0, y: 0}]\ntarget: {x: 1, y: 0}\n"
+        "robot: {wheel_radius: 1.0e+308}\n",
+        "robot.wheel_radius",
+    ),
     "bad_period.yaml": (
         "name: x\nrobots: [{name: a, role: leader, x: 0, y: 0}]\ntarget: {x: 1, y: 0}\ncontrol_period: 0\n",
         "control_period",
