@@ -433,6 +433,14 @@ def _write_index(
         cells = [run.scenario, run.controller_set, run.cooperative, m.iae_total, m.ise_total]
         rows.append([*cells, arrival, m.d_s_max, m.collisions])
     lines += ["## Runs", "", markdown_table(header, rows)]
+    if (out / "robustness" / "robustness.md").is_file():  # written by `evaluate --robustness --out OUT/robustness`
+        lines += [
+            "",
+            "## Robustness",
+            "",
+            "Faults against the cooperative formation (`khepera-lab evaluate --robustness`): "
+            "[robustness/robustness.md](robustness/robustness.md), ![robustness](robustness/robustness.png)",
+        ]
     for scenario in scenarios:
         lines += [
             "",
