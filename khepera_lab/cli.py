@@ -1,4 +1,4 @@
-"""The ``khepera-lab`` command line: run, compare, scenarios, serve, train, surface, report."""
+"""The ``khepera-lab`` command line: run, compare, scenarios, report, evaluate, sweep, serve, train, surface."""
 
 from __future__ import annotations
 
@@ -294,6 +294,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     _fault_options(parser, robots=False)
+    _ray_options(parser, what="layouts")
     parser.add_argument(
         "--robustness",
         action="store_true",
@@ -345,10 +346,92 @@ def _evaluate(args: argparse.Namespace) -> int:
     config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=_faults_from(args, FaultsConfig()))
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
-        runs = run_suite(config, sets, modes, on_run=lambda run: bar.update())
+        if args.workers is None and args.address is None:
+            runs = run_suite(config, sets, modes, on_run=lambda run: bar.update())
+        else:
+            from khepera_lab.distributed import run_suite_on_ray, stop_ray
+
+            try:
+                runs = run_suite_on_ray(
+                    config, sets, modes, workers=args.workers, address=args.address, on_run=lambda run: bar.update()
+                )
+            finally:
+                stop_ray()
     paths = write_evaluation(runs, config, args.out)
     print(markdown_table(SUMMARY_HEADER, summary_rows(summarise(runs))))
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _ray_options(parser: argparse.ArgumentParser, *, what: str) -> None:
+    parser.add_argument(
+        "--workers",
+        type=cli_int("--workers", 1, 1024),
+        default=None,
+        help=f"spread the {what} over Ray on this many CPUs at a time (local Ray: this many cores; "
+        "needs pip install 'khepera-lab[sweep]')",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        type=_ray_address,
+        help="an existing Ray cluster: auto, HOST:PORT or ray://HOST:10001 (default: a local Ray)",
+    )
+
+
+def _ray_address(text: str) -> str:
+    import re
+
+    if text != "auto" and not re.fullmatch(r"(ray://)?[A-Za-z0-9_.\-\[\]:]{1,200}:\d{1,5}", text):
+        raise argparse.ArgumentTypeError(f"--address: expected auto, HOST:PORT or ray://HOST:PORT, got {text!r:.80}")
+    return text
+
+
+# ------------------------------------------------------------------------------------------ sweep
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "sweep",
+        help="train and evaluate many policies on Ray Tune (a grid or random search over train settings)",
+        description="Run the sweep SPEC (YAML: name, role, steps, seeds, search, parameters, evaluation, "
+        "rank_by) on Ray Tune: every trial trains a DDPG policy and evaluates it on the layout suite against "
+        "Villela. Results stream into DIR (trials/, trials.jsonl, results.csv, ranked.md, sweep.png); the "
+        "same command resumes an interrupted sweep. Needs pip install 'khepera-lab[sweep]'.",
+    )
+    parser.add_argument("spec", metavar="SPEC.yaml", type=cli_path("SPEC"), help="the sweep spec")
+    parser.add_argument("--out", type=cli_path("--out"), required=True, help="the sweep's folder")
+    _ray_options(parser, what="trials")
+    parser.add_argument(
+        "--export-best",
+        type=cli_path("--export-best"),
+        default=None,
+        metavar="FOLDER",
+        help="copy the best trial's policy folder here (e.g. assets/policies/NAME) when the sweep ends",
+    )
+    parser.add_argument("--verbose", action="store_true", help="show Ray Tune's own progress table")
+    parser.set_defaults(handler=_sweep)
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from khepera_lab.distributed import import_ray, stop_ray
+    from khepera_lab.sweep import SweepInterrupted, export_policy, load_sweep_spec, run_sweep
+
+    spec = load_sweep_spec(args.spec)
+    import_ray()
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise ValueError("a sweep trains policies, which needs torch: pip install 'khepera-lab[train]'") from None
+    print(f"sweep {spec.name}: {spec.trials} trials of {spec.steps} steps, ranked by {spec.rank_by}")
+    try:
+        run_sweep(spec, args.out, address=args.address, workers=args.workers, verbose=args.verbose)
+    except SweepInterrupted as stopped:
+        print(f"khepera-lab sweep: {stopped}", file=sys.stderr)
+        return 130
+    finally:
+        stop_ray()
+    print((args.out / "ranked.md").read_text())
+    if args.export_best is not None:
+        print(f"best policy exported to {export_policy(spec, args.out, args.export_best)}")
     return 0
 
 
@@ -454,6 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenarios(sub)
     _add_report(sub)
     _add_evaluate(sub)
+    _add_sweep(sub)
     _serve_parser()(sub)
     add_rl_parsers(sub)
     _add_surface(sub)

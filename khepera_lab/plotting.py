@@ -253,3 +253,31 @@ def plot_robustness(rows: Sequence, path: str | Path) -> Path:
     figure.savefig(path, dpi=110)
     plt.close(figure)
     return path
+
+
+def plot_sweep(rows: Sequence[dict], parameters: Sequence[str], figure_name: str) -> Figure:
+    """A sweep's rank figure against each swept parameter: one point per trial (seeds side by side),
+    the mean over seeds as a line for numeric parameters."""
+    figure, axes = plt.subplots(
+        1, len(parameters), figsize=(4.8 * len(parameters), 3.8), layout="constrained", squeeze=False
+    )
+    for column, name in enumerate(parameters):
+        axis = axes[0, column]
+        points = [(row["params"].get(name), row.get("score")) for row in rows if row.get("score") is not None]
+        numeric = all(isinstance(x, int | float) and not isinstance(x, bool) for x, _ in points)
+        labels = sorted({str(x) for x, _ in points}) if not numeric else []
+        positions = [float(x) if numeric else float(labels.index(str(x))) for x, _ in points]  # type: ignore[arg-type]
+        axis.scatter(positions, [float(y) for _, y in points], alpha=0.7)
+        means: dict[float, list[float]] = {}
+        for x, (_, y) in zip(positions, points, strict=True):
+            means.setdefault(x, []).append(float(y))
+        xs = sorted(means)
+        axis.plot(xs, [float(np.mean(means[x])) for x in xs], color="black", alpha=0.5, label="mean over seeds")
+        if not numeric:
+            axis.set_xticks(range(len(labels)), labels)
+        axis.set_xlabel(name)
+        axis.set_ylabel(figure_name)
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+    figure.suptitle(f"Sweep: {figure_name} per trial")
+    return figure

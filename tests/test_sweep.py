@@ -1,0 +1,160 @@
+"""Sweeps and evaluation on a real local Ray (2 CPUs, no dashboard, 127.0.0.1): a 2-trial sweep with tiny
+budgets, interrupted and resumed, its best policy exported and driving a robot; ``evaluate --workers 2``
+row for row equal to ``evaluate``; sweep specs and Ray options refused in one line."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from khepera_lab.cli import main
+from khepera_lab.controllers.base import Observation, make_controller
+from khepera_lab.robot import KheperaIV
+from khepera_lab.scenario import DDPGControllerConfig, ScenarioError
+from khepera_lab.sweep import load_sweep_spec
+
+from .helpers import wait_for
+
+TINY_SWEEP = {
+    "name": "tiny",
+    "role": "follower",
+    "steps": 200,
+    "seeds": [3],
+    "parameters": {"task.distance_weight": [5.0, 10.0]},
+    "fixed": {"task.validate_every": 0},
+    "evaluation": {"layouts": 2, "modes": ["on"]},
+    "eval_episodes": 2,
+}
+
+
+def _sweep_command(spec: Path, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "khepera_lab.cli", "sweep", str(spec), "--out", str(out), *extra]
+
+
+@pytest.mark.slow
+def test_a_sweep_streams_results_resumes_after_an_interruption_and_exports_its_best(tmp_path: Path) -> None:
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump(TINY_SWEEP))
+    out = tmp_path / "sweep"
+    # One trial at a time, so that the interruption comes between the first and the second.
+    first = subprocess.Popen(
+        _sweep_command(spec, out, "--workers", "1"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        wait_for(lambda: len(list((out / "trials").glob("*/result.json"))) >= 1, timeout=240, what="a first trial")
+        first.send_signal(signal.SIGINT)
+        output, _ = first.communicate(timeout=120)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    finished = list((out / "trials").glob("*/result.json"))
+    assert first.returncode == 130, output[-2000:]
+    assert len(finished) == 1, output[-2000:]
+    assert "the same command resumes it" in output
+    kept = {path: path.read_text() for path in finished}
+    policy_time = (finished[0].parent / "policy.safetensors").stat().st_mtime_ns
+
+    resumed = subprocess.run(
+        _sweep_command(spec, out, "--workers", "2", "--export-best", str(tmp_path / "best")),
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    assert resumed.returncode == 0, resumed.stdout[-2000:] + resumed.stderr[-2000:]
+    # The finished trial was not trained again; the other one ran.
+    assert all(path.read_text() == text for path, text in kept.items())
+    assert (finished[0].parent / "policy.safetensors").stat().st_mtime_ns == policy_time
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert len(rows) == 2
+    assert sorted(float(r["task.distance_weight"]) for r in rows) == [5.0, 10.0]
+    assert [int(r["rank"]) for r in rows] == [1, 2]
+    scores = [float(r["median_total_iae_ratio"]) for r in rows]
+    assert scores == sorted(scores) and all(s > 0 for s in scores)
+    assert all(float(r["wall_time_s"]) >= float(r["train_s"]) > 0 for r in rows)
+    assert all(Path(r["learning_curve"]).is_file() for r in rows)
+    assert "2 of 2 trials" in (out / "ranked.md").read_text()
+    assert (out / "sweep.png").stat().st_size > 5000
+    assert len((out / "trials.jsonl").read_text().splitlines()) == 2
+
+    best = tmp_path / "best"
+    for name in ("policy.safetensors", "config.json", "command.txt", "learning_curve.csv", "sweep_result.json"):
+        assert (best / name).is_file(), name
+    assert json.loads((best / "sweep_result.json").read_text())["key"] == rows[0]["key"]
+    controller = make_controller(DDPGControllerConfig(policy=str(best), cooperative_policy=None), KheperaIV())
+    v_left, v_right = controller.wheel_speeds(Observation(d=0.5, e=0.3, role="follower", ir_distance=(0.2,) * 8))
+    assert abs(v_left) <= 0.1 + 1e-9 and abs(v_right) <= 0.1 + 1e-9 and (v_left, v_right) != (0.0, 0.0)
+    # A second export to the same place is refused: it would overwrite a policy.
+    again = main(["sweep", str(spec), "--out", str(out), "--workers", "2", "--export-best", str(best)])
+    assert again == 2
+
+
+@pytest.mark.slow
+def test_evaluate_on_two_ray_workers_equals_the_single_process_table(tmp_path: Path) -> None:
+    common = ["evaluate", "--layouts", "3", "--modes", "both", "--no-progress"]
+    assert main([*common, "--out", str(tmp_path / "one")]) == 0
+    assert main([*common, "--out", str(tmp_path / "ray"), "--workers", "2"]) == 0
+    single = (tmp_path / "one" / "runs.csv").read_text()
+    assert single == (tmp_path / "ray" / "runs.csv").read_text()
+    assert len(single.splitlines()) == 1 + 3 * 2 * 2
+    assert (tmp_path / "one" / "summary.md").read_text() == (tmp_path / "ray" / "summary.md").read_text()
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"parameters": {"task.no_such_field": [1]}}, "no_such_field"),
+        ({"parameters": {"oops": [1]}}, "task.FIELD or ddpg.FIELD"),
+        ({"parameters": {"task.distance_weight": ["many"]}}, "distance_weight"),
+        ({"parameters": {"task.distance_weight": {"low": 1, "high": 2}}}, "search: random"),
+        ({"search": "random", "parameters": {"ddpg.actor_lr": {"low": -1, "high": 2, "log": True}}}, "log range"),
+        ({"steps": -5}, "steps"),
+        ({"seeds": [1, 1]}, "seeds"),
+        ({"rank_by": "vibes"}, "rank_by"),
+        ({"evaluation": {"modes": ["off"]}}, "rank_mode"),
+        ({"name": "../x"}, "name"),
+    ],
+)
+def test_bad_sweep_specs_are_refused_naming_the_field(change: dict, field: str, tmp_path: Path) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({**TINY_SWEEP, **change}))
+    with pytest.raises(ScenarioError) as caught:
+        load_sweep_spec(path)
+    assert field in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_yaml_on_and_off_are_modes_not_booleans(tmp_path: Path) -> None:
+    path = tmp_path / "modes.yaml"
+    path.write_text(
+        "name: modes\nsteps: 100\nparameters: {task.distance_weight: [1.0, 2.0]}\n"
+        "evaluation: {modes: [on, off]}\nrank_mode: off\n"
+    )
+    spec = load_sweep_spec(path)
+    assert spec.evaluation.modes == ("on", "off") and spec.rank_mode == "off" and spec.trials == 2
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "--layouts", "1", "--workers", "0"],
+        ["evaluate", "--layouts", "1", "--address", "http://example.org"],
+        ["evaluate", "--layouts", "1", "--address", "x" * 300 + ":1"],
+    ],
+)
+def test_bad_ray_options_get_one_line(argv: list[str], capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as stopped:
+        main(argv)
+    assert stopped.value.code == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and ("--workers" in error or "--address" in error)
