@@ -12,6 +12,9 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import viser
+from viser._messages import GuiUpdateMessage
+
+from khepera_lab.frame import Frame
 
 Client = viser.ClientHandle | None
 """The browser a request comes from (None: the server itself); errors are shown to it."""
@@ -63,6 +66,16 @@ class LabControls(Protocol):
     def robot_fault(self, robot: str, action: str, client: Client = None) -> None: ...
 
 
+class Viewer(Protocol):
+    """A browser looking at a world (a :class:`~app.session.Session`): what a LabWorld calls on it."""
+
+    client: viser.ClientHandle
+
+    def book(self, frame: Frame, previous: Frame | None, *, new_run: bool) -> None: ...
+
+    def draw(self, frame: Frame, *, slow: bool) -> None: ...
+
+
 @dataclass(frozen=True)
 class FaultSettings:
     """What the Faults panel sets: the radio and the IR sensors (stuck sensors stay as they are)."""
@@ -91,3 +104,15 @@ class ViewState:
     """The robot the next click on the floor moves there ("Kidnap" in the Faults panel)."""
     trail_clears: int = 0
     """Bumped by "Clear trails"; the render step clears when it sees a new value."""
+
+
+def show_value(handle: viser.GuiInputHandle, value: object) -> None:
+    """Set a control's value and make sure its browser is told, changed or not: viser's setter sends
+    nothing when the server's copy already equals ``value``, but the browser may show something else
+    (its own click, still on its way or refused)."""
+    if handle.value != value:
+        handle.value = value
+    else:
+        handle._impl.gui_api._websock_interface.queue_message(
+            GuiUpdateMessage(handle._impl.uuid, {"value": value})
+        )

@@ -15,13 +15,13 @@ from __future__ import annotations
 import math
 
 import viser
-from viser._messages import GuiUpdateMessage
 
 from khepera_lab.frame import Frame
 from khepera_lab.interaction import CONTROLLER_CHOICES, controller_label
 from khepera_lab.scenario import FormationShape
 
-from .controls import FaultSettings, LabControls, ViewState
+from .controls import LabControls, ViewState, show_value
+from .fault_panel import FaultPanel
 
 CONTROLLER_LABELS = tuple(CONTROLLER_CHOICES)
 FORMATION_SHAPES: tuple[FormationShape, ...] = ("wedge", "line", "column", "diamond", "circle")
@@ -29,8 +29,6 @@ SPACING_RANGE = (0.2, 1.5)
 SPEED_RANGE = (0.1, 10.0)
 NO_OBSTACLE = "(none)"
 CHARTS = ("Distance", "Wheels", "Rewards")
-ROBOT_FAULTS = ("Stop motors", "Wear wheel", "Kidnap", "Repair")
-LATENCY_MAX = 40
 # Notifications go to the lower left, where they hide neither the panel's first controls (viser shows
 # "Software WebGL rendering detected" top left on machines without a GPU) nor the arena.
 NOTIFICATION_STYLE = "<style>.mantine-Notifications-root{top:auto!important;bottom:1em!important}</style>"
@@ -117,24 +115,7 @@ class Panels:
             )
             self.remove_obstacle = gui.add_button("Remove obstacle", color="red", disabled=True)
 
-        with gui.add_folder("Faults", expand_by_default=False):
-            gui.add_markdown("The leader ↔ follower radio (paper §3) and the IR sensors; a robot that fails.")
-            self.packet_loss = gui.add_slider(
-                "Packet loss", min=0.0, max=1.0, step=0.05, initial_value=0.0, hint="chance a message is lost"
-            )
-            self.latency = gui.add_slider(
-                "Latency (periods)", min=0, max=LATENCY_MAX, step=1, initial_value=0, hint="control periods late"
-            )
-            self.blackout = gui.add_checkbox("Radio blackout", initial_value=False, hint="no message gets through")
-            self.ir_table_noise = gui.add_checkbox(
-                "IR noise (Webots table)", initial_value=False, hint="distance-dependent Gaussian noise"
-            )
-            self.ir_dropout = gui.add_slider(
-                "IR dropout", min=0.0, max=1.0, step=0.05, initial_value=0.0, hint="chance a sensor reads nothing"
-            )
-            self.fault_robot = gui.add_dropdown("Robot", ("leader",), initial_value="leader")
-            self.robot_fault = gui.add_button_group("Make it", ROBOT_FAULTS)
-            self.radio_status = gui.add_markdown("")
+        self.faults = FaultPanel(gui, controls)
 
         with gui.add_folder("Metrics"):
             self.metrics = gui.add_markdown("")
@@ -260,17 +241,6 @@ class Panels:
             if self.obstacle_choice.value != NO_OBSTACLE:
                 controls.remove_obstacle(self.obstacle_choice.value, event.client)
 
-        for handle in (self.packet_loss, self.latency, self.blackout, self.ir_table_noise, self.ir_dropout):
-
-            @handle.on_update
-            async def _(event: viser.GuiEvent) -> None:
-                if from_browser(event):
-                    controls.set_faults(self.fault_settings(), event.client)
-
-        @self.robot_fault.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            controls.robot_fault(self.fault_robot.value, self.robot_fault.value, event.client)
-
         @self.show_links.on_update
         async def _(event: viser.GuiEvent) -> None:
             controls.view().links = bool(self.show_links.value)
@@ -342,12 +312,7 @@ class Panels:
             self.formation_shape,
             self.formation_spacing,
             self.obstacle_choice,
-            self.packet_loss,
-            self.latency,
-            self.blackout,
-            self.ir_table_noise,
-            self.ir_dropout,
-            self.fault_robot,
+            *self.faults.inputs,
             # The view is the world's, drawn for everyone who looks at it: read-only too.
             self.click_places_target,
             self.show_trails,
@@ -360,7 +325,7 @@ class Panels:
         ):
             handle.disabled = not editable
         # viser cannot disable a button group: a read-only panel hides them (the guard refuses them too).
-        for group in (self.step_reset, self.add_obstacle, self.robot_fault):
+        for group in (self.step_reset, self.add_obstacle, self.faults.robot_fault):
             group.visible = editable
         self.upload.disabled = not editable
         self._show_obstacle_choice()
@@ -406,8 +371,7 @@ class Panels:
             self._names = frame.names
             self.surface_robot.options = frame.names
             self.surface_robot.value = frame.names[0]
-            self.fault_robot.options = frame.names
-            self.fault_robot.value = frame.names[-1]
+            self.faults.set_robots(frame.names)
         self.sync_obstacles(frame)
 
     def sync_state(self, frame: Frame) -> None:
@@ -423,22 +387,7 @@ class Panels:
             if follower is not None:
                 show_value(self.follower_controller, follower)
         if frame.faults is not None:
-            faults = frame.faults
-            show_value(self.packet_loss, float(faults.packet_loss))
-            show_value(self.latency, int(min(faults.latency_steps, LATENCY_MAX)))
-            show_value(self.blackout, faults.blackout is not None)
-            show_value(self.ir_table_noise, faults.ir_table_noise)
-            show_value(self.ir_dropout, float(faults.ir_dropout))
-
-    def fault_settings(self) -> FaultSettings:
-        """What the Faults controls show now."""
-        return FaultSettings(
-            packet_loss=float(self.packet_loss.value),
-            latency_steps=int(self.latency.value),
-            blackout=bool(self.blackout.value),
-            ir_table_noise=bool(self.ir_table_noise.value),
-            ir_dropout=float(self.ir_dropout.value),
-        )
+            self.faults.sync(frame.faults)
 
     def sync_obstacles(self, frame: Frame) -> None:
         self._boxes = {o.name: math.degrees(o.angle) for o in frame.obstacles if o.kind == "box"}
@@ -466,24 +415,8 @@ class Panels:
     def show_metrics(self, markdown: str) -> None:
         self.metrics.content = markdown
 
-    def show_radio(self, markdown: str) -> None:
-        if self.radio_status.content != markdown:
-            self.radio_status.content = markdown
-
     def show_surface_note(self, text: str) -> None:
         self.surface_note.content = text
-
-
-def show_value(handle: viser.GuiInputHandle, value: object) -> None:
-    """Set a control's value and make sure its browser is told, changed or not: viser's setter sends
-    nothing when the server's copy already equals ``value``, but the browser may show something else
-    (its own click, still on its way or refused)."""
-    if handle.value != value:
-        handle.value = value
-    else:
-        handle._impl.gui_api._websock_interface.queue_message(
-            GuiUpdateMessage(handle._impl.uuid, {"value": value})
-        )
 
 
 def status_text(frame: Frame, *, paused: bool, achieved_rtf: float, speed: float, behind: bool) -> str:
@@ -501,26 +434,3 @@ def status_text(frame: Frame, *, paused: bool, achieved_rtf: float, speed: float
     mode = "cooperative" if frame.cooperative else "non-cooperative"
     return f"t = {frame.time:.1f} s · {pace}  \n{mode} · {arrived} · d_s = {frame.d_s:.3f} m{stopped_text}"
 
-
-def radio_text(frame: Frame, max_rows: int = 12) -> str:
-    """The Faults panel's radio line: how old each follower's last message is, who is out of d_s, and
-    which robots have failed. Empty for a world without followers or faults."""
-    if frame.faults is None or frame.robot_count < 2 or len(frame.link_age) != frame.robot_count:
-        return ""
-    faults = frame.faults
-    radio = []
-    if faults.packet_loss > 0:
-        radio.append(f"loss {faults.packet_loss:.0%}")
-    if faults.latency_steps:
-        radio.append(f"latency {faults.latency_steps * frame.control_period:.2f} s")
-    if faults.blackout is not None and faults.blackout[0] <= frame.time <= faults.blackout[1]:
-        radio.append("**blackout**")
-    lines = [f"radio: {', '.join(radio) if radio else 'perfect'}"]
-    for i in range(1, min(frame.robot_count, max_rows + 1)):
-        age = frame.link_age[i]
-        state = "**out of d_s**" if frame.dropped[i] else ("stale" if age > frame.control_period * 1.5 else "fresh")
-        fault = frame.robot_faults[i] if i < len(frame.robot_faults) else None
-        lines.append(f"{frame.names[i]}: last heard {age:.1f} s ago ({state})" + (f" · {fault}" if fault else ""))
-    if frame.robot_faults and frame.robot_faults[0]:
-        lines.append(f"{frame.names[0]}: {frame.robot_faults[0]}")
-    return "  \n".join(lines)

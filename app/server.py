@@ -29,19 +29,18 @@ from viser import _messages as messages
 
 from khepera_lab.commands import Command, CommandError
 from khepera_lab.frame import Frame
-from khepera_lab.interaction import floor_point, live_scenario
+from khepera_lab.interaction import floor_point
 from khepera_lab.runner import RunnerThread
 from khepera_lab.scenario import Scenario, ScenarioError, builtin_names, load_scenario
 
 from . import guard
+from .classroom import CLASS_ROOT, Classroom
 from .controls import Client
 from .loop import ViserLoop
 from .notices import Notifier
 from .session import Session
 from .world import LabWorld
 
-CLASS_ROOT = "/class"
-SANDBOX_ROOT = "/mine"
 TOKEN_FIELD = "__teacher_token"
 VISIBILITY_FIELD = "__visibility"
 REFUSAL_EVERY = 5.0
@@ -116,7 +115,6 @@ class Lab:
         self.render_hz, self.plot_hz = render_hz, plot_hz
         self.sandbox_render_hz = sandbox_render_hz
         self.sessions: dict[int, Session] = {}
-        self.sandboxes: dict[int, LabWorld] = {}
         self._last_refusal: dict[int, float] = {}
         self._wait_for_browser = wait_for_browser and not paused
 
@@ -146,7 +144,8 @@ class Lab:
         self.class_world.scene.on_drag = lambda *drag: self._drag(self.class_world, *drag)
         self._class_thread = RunnerThread("khepera-lab-class")
         self._class_thread.add(self.class_world.runner)
-        self._sandbox_thread = RunnerThread("khepera-lab-sandboxes")
+        self.classroom_worlds = Classroom(self)
+        self._sandbox_thread = self.classroom_worlds.thread
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self.server.scene.on_click()(self._click)
@@ -352,13 +351,7 @@ class Lab:
             return
         if session in session.world.viewers:
             session.world.viewers.remove(session)
-        world = self.sandboxes.pop(client_id, None)
-        if world is not None:
-            self._sandbox_thread.remove(world.runner)
-            world.detach()
-        session.sandbox = None
-        if world is not None and not self.sandboxes:
-            release_memory()  # the last sandbox of a lesson closed: hand its memory back
+        self.classroom_worlds.forget(session)
 
     def _visibility(self, session: Session, hidden: bool) -> None:
         """A sandbox pauses while its tab is hidden and plays again when it shows (if it was playing)."""
@@ -393,84 +386,21 @@ class Lab:
         camera.up_direction = (0.0, 0.0, 1.0)
 
     # ---------------------------------------------------------------------------- sandboxes
+    @property
+    def sandboxes(self) -> dict[int, LabWorld]:
+        """The students' sandboxes by client id."""
+        return self.classroom_worlds.sandboxes
+
     def open_sandbox(self, session: Session) -> None:
         """Give ``session``'s student a world of their own, started from the class world as it is now."""
-        self.loop.post(lambda: self._open_sandbox(session))
-
-    def _open_sandbox(self, session: Session) -> None:
-        if session.sandbox is not None or session.client.client_id not in self.sessions:
-            return
-        if len(self.sandboxes) >= self.max_sandboxes:
-            self.notices.notify(
-                f"The class has {self.max_sandboxes} sandboxes open, the most this lab allows; "
-                "ask the teacher, or try again when one closes.",
-                title="No sandbox free",
-                clients=[session.client],
-            )
-            return
-        frame = self.latest
-        scenario = live_scenario(frame, robots_at="now") if frame is not None else self.scenario
-        client = session.client
-        world = LabWorld(
-            f"sandbox-{client.client_id}",
-            scenario,
-            client.scene,
-            self.loop,
-            root=SANDBOX_ROOT,
-            speed=self.class_world.runner.speed,
-            paused=session.hidden,
-            render_hz=self.sandbox_render_hz,
-            plot_hz=self.plot_hz,
-            on_event=self._world_events,
-        )
-        world.scene.on_drag = lambda *drag: self._drag(world, *drag)
-        session.class_hidden = client.scene.add_frame(CLASS_ROOT, visible=False, show_axes=False)
-        session.sandbox = world
-        self.sandboxes[client.client_id] = world
-        session.show_world(world)
-        self._sandbox_thread.add(world.runner)
+        self.loop.post(lambda: self.classroom_worlds.open(session))
 
     def close_sandbox(self, session: Session) -> None:
-        self.loop.post(lambda: self._close_sandbox(session))
-
-    def _close_sandbox(self, session: Session) -> None:
-        world = session.sandbox
-        if world is None:
-            return
-        self.sandboxes.pop(session.client.client_id, None)
-        self._sandbox_thread.remove(world.runner)
-        session.sandbox = None
-        session.show_world(self.class_world)
-        world.close()
-        if session.class_hidden is not None:
-            session.class_hidden.visible = True
-        self.class_world.runner.request_redraw()
+        self.loop.post(lambda: self.classroom_worlds.close(session))
 
     def teacher_action(self, action: str, session: Session) -> None:
         """Push the class world into every sandbox, reset them all, or pause them all."""
-        frame = self.latest
-        worlds = list(self.sandboxes.items())
-        if action == "Push" and frame is not None:
-            scenario = live_scenario(frame, robots_at="now")
-            for _, world in worlds:
-                world.runner.reset(scenario)
-            note = "The teacher pushed the class's world into your sandbox."
-        elif action == "Reset all":
-            for _, world in worlds:
-                world.runner.reset()
-            note = "The teacher reset every sandbox."
-        elif action == "Pause all":
-            for _, world in worlds:
-                world.runner.pause()
-            note = "The teacher paused every sandbox."
-        else:
-            return
-        students = [self.sessions[cid].client for cid, _ in worlds if cid in self.sessions]
-        if students:
-            self.notices.notify(note, title="From the teacher", clients=students)
-        self.notices.notify(
-            f"{action}: {len(worlds)} sandbox(es).", title="Classroom", clients=[session.client]
-        )
+        self.classroom_worlds.teacher_action(action, session)
 
     # --------------------------------------------------------------------- scene gestures
     def _drag(
@@ -530,14 +460,3 @@ class Lab:
         for event in frame.events:
             self.notices.event(event, clients=viewers)
 
-
-def release_memory() -> None:
-    """Collect garbage and give freed heap pages back to the system (glibc's malloc_trim), so a server
-    that ran a class of sandboxes shrinks again; elsewhere only the collection runs."""
-    import contextlib
-    import ctypes
-    import gc
-
-    gc.collect()
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6").malloc_trim(0)

@@ -13,7 +13,7 @@ import io
 import json
 import math
 import zipfile
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import viser
 import yaml
@@ -38,22 +38,41 @@ from khepera_lab.interaction import (
     set_role_controller,
 )
 from khepera_lab.recorder import COLUMNS
-from khepera_lab.scenario import ScenarioError, parse_document, scenario_from_dict
+from khepera_lab.scenario import Scenario, ScenarioError, parse_document, scenario_from_dict
 from khepera_lab.validation import MAX_FILE_BYTES, one_line
 
 from .controls import Client, FaultSettings, ViewState
-from .panels import Panels, radio_text, status_text
+from .fault_panel import radio_text
+from .loop import ViserLoop
+from .notices import Notifier
+from .panels import Panels, status_text
 from .plots import PlotView
+from .world import LabWorld
 
-if TYPE_CHECKING:
-    from .server import Lab
-    from .world import LabWorld
+
+class LabHost(Protocol):
+    """What a Session asks of the lab that holds it (:class:`~app.server.Lab`)."""
+
+    classroom: bool
+    scenario_choices: list[str]
+    class_world: LabWorld
+    sandboxes: dict[int, LabWorld]
+    loop: ViserLoop
+    notices: Notifier
+
+    def scenario_by_choice(self, name: str, client: viser.ClientHandle | None = None) -> Scenario | None: ...
+
+    def open_sandbox(self, session: Session) -> None: ...
+
+    def close_sandbox(self, session: Session) -> None: ...
+
+    def teacher_action(self, action: str, session: Session) -> None: ...
 
 
 class Session:
     """One connected browser."""
 
-    def __init__(self, lab: Lab, client: viser.ClientHandle, world: LabWorld, *, teacher: bool) -> None:
+    def __init__(self, lab: LabHost, client: viser.ClientHandle, world: LabWorld, *, teacher: bool) -> None:
         self.lab = lab
         self.client = client
         self.teacher = teacher
@@ -370,7 +389,7 @@ class Session:
         self.panels.show_status(status_text(frame, **world.status()))  # type: ignore[arg-type]
         if world.metrics is not None and world.metrics.frames:
             self.panels.show_metrics(metrics_markdown(world, frame))
-        self.panels.show_radio(radio_text(frame))
+        self.panels.faults.show_radio(radio_text(frame))
         self.plots.push(world.history)
         if world.surface.note:
             self.panels.show_surface_note(world.surface.note)

@@ -17,7 +17,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 import viser
@@ -30,14 +29,11 @@ from khepera_lab.runner import Runner
 from khepera_lab.scenario import Scenario
 from khepera_lab.simulation import Simulation
 
-from .controls import ViewState
+from .controls import Viewer, ViewState
 from .loop import ViserLoop
 from .plots import PlotHistory
 from .scene import LabScene
 from .surface_view import SurfaceView
-
-if TYPE_CHECKING:
-    from .session import Session
 
 MAX_QUEUED = 2_000
 """Frames kept for the next drawing at most (a loop that falls far behind drops the oldest)."""
@@ -80,7 +76,7 @@ class LabWorld:
         self.history = PlotHistory()
         self.metrics: MetricsAccumulator | None = None
         self.recorder = Recorder(max_frames=RECORDED_FRAMES)
-        self.viewers: list[Session] = []
+        self.viewers: list[Viewer] = []
         self.on_event = on_event
         self.resets = 0
         self.latest: Frame | None = None

@@ -3,7 +3,7 @@ and, through :mod:`khepera_lab.sweep`, training trials as Ray Tune trials.
 
 Ray is an optional extra (``pip install 'khepera-lab[sweep]'``) and is imported only here, inside the
 functions. :func:`start_ray` either starts Ray in this process on the local cores (no dashboard, no
-usage report, bound to 127.0.0.1) or joins an existing cluster by address (``auto``, ``ray://host:10001``
+usage report, every server bound to 127.0.0.1) or joins an existing cluster by address (``auto``, ``ray://host:10001``
 or ``host:6379``), so the same command runs on a laptop and on a cluster. Every node of a cluster needs
 khepera-lab installed (the same version) in the Python that runs Ray.
 """
@@ -26,23 +26,41 @@ class RayMissingError(ValueError):
     """Ray is not installed: the message says how to install it, in one line."""
 
 
+def check_ray() -> None:
+    """A one-line RayMissingError, saying how to install it, when Ray is not installed (Ray is not imported:
+    a local Ray must be configured before its first import)."""
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise RayMissingError(f"this needs Ray, which is not installed: {INSTALL_HINT}")
+
+
 def import_ray() -> Any:
     """The ``ray`` module, or a one-line RayMissingError saying how to install it."""
-    try:
-        import ray
-    except ImportError:
-        raise RayMissingError(f"this needs Ray, which is not installed: {INSTALL_HINT}") from None
+    check_ray()
+    import ray
+
     return ray
 
 
 def start_ray(address: str | None, workers: int | None) -> Any:
     """Connect to Ray: the cluster at ``address``, or (None) a local Ray on ``workers`` CPUs (default:
     every core). Returns the ``ray`` module. A Ray already running in this process is reused."""
-    ray = import_ray()
-    if ray.is_initialized():
-        return ray
+    check_ray()
     # Ray reports anonymous usage to its makers unless told not to; a lab must not phone home.
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if address is None:
+        # A local Ray binds its servers to the machine's network address unless it is in single-machine
+        # mode (Ray's switch for macOS and Windows): then everything stays on 127.0.0.1, so a local sweep
+        # is not reachable from a classroom network. Ray reads the switch when it is first imported.
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    ray = import_ray()
+    if address is None:
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False  # in case Ray was imported before the switch was set
+    if ray.is_initialized():
+        return ray
     # The trial processes must find this package the way the driver does (a checkout on sys.path).
     package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
@@ -51,7 +69,7 @@ def start_ray(address: str | None, workers: int | None) -> Any:
     options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
     try:
         if address is None:
-            ray.init(num_cpus=workers or os.cpu_count() or 1, _node_ip_address="127.0.0.1", **options)
+            ray.init(num_cpus=workers or os.cpu_count() or 1, **options)
         else:
             ray.init(address=address, **options)
     except (ConnectionError, RuntimeError, ValueError) as error:

@@ -23,7 +23,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from khepera_lab.scenario import FaultsConfig, RobotFault
+from khepera_lab.formation import formation_errors
+from khepera_lab.scenario import FaultsConfig, RobotFault, Slot
 from khepera_lab.sensors import IRResponse, ir_noise_table
 
 Pose = tuple[float, float, float]
@@ -88,37 +89,59 @@ class Radio:
             return
         queue.append((step + config.latency_steps, payload))
 
-    def downlink(self, step: int, time: float, leader_pose: Pose) -> list[Pose]:
-        """The leader sends its pose; returns the pose each follower now believes the leader has."""
-        views = self.leader_pose_at_follower
-        for k in range(self.followers):
+    def _carry(
+        self, queues: list[deque], views: list, heard: list[float], step: int, time: float, payloads: Sequence
+    ) -> list:
+        """Send one message per follower over one direction; returns the last one each receiver has."""
+        for k, payload in enumerate(payloads):
             if views[k] is None:  # at the start everyone knows where everyone starts
-                views[k] = leader_pose
+                views[k] = payload
             if not self.config.radio:
-                views[k], self.down_heard[k] = leader_pose, time
+                views[k], heard[k] = payload, time
                 continue
-            self._send(self._down[k], step, time, leader_pose)
-            queue = self._down[k]
+            self._send(queues[k], step, time, payload)
+            queue = queues[k]
             while queue and queue[0][0] <= step:
                 views[k] = queue.popleft()[1]
-                self.down_heard[k] = time
+                heard[k] = time
         return [view for view in views if view is not None]
+
+    def downlink(self, step: int, time: float, leader_pose: Pose) -> list[Pose]:
+        """The leader sends its pose; returns the pose each follower now believes the leader has."""
+        poses = [leader_pose] * self.followers
+        return self._carry(self._down, self.leader_pose_at_follower, self.down_heard, step, time, poses)
 
     def uplink(self, step: int, time: float, follower_d: Sequence[float]) -> list[float]:
         """Each follower reports its distance to its slot; returns the last report the leader has of each."""
-        views = self.report_at_leader
-        for k, report in enumerate(follower_d):
-            if views[k] is None:
-                views[k] = report
-            if not self.config.radio:
-                views[k], self.up_heard[k] = report, time
-                continue
-            self._send(self._up[k], step, time, report)
-            queue = self._up[k]
-            while queue and queue[0][0] <= step:
-                views[k] = queue.popleft()[1]
-                self.up_heard[k] = time
-        return [view for view in views if view is not None]
+        return self._carry(self._up, self.report_at_leader, self.up_heard, step, time, list(follower_d))
+
+    def exchange(
+        self,
+        step: int,
+        time: float,
+        pose_rows: list[list[float]],
+        goal: tuple[float, float],
+        slots: Sequence[Slot],
+        errors: tuple[list, list, list],
+    ) -> tuple[list, list, list, list[float]]:
+        """One control period of radio traffic (paper §3): a follower's slot is placed around the leader's
+        pose as it last heard it, each follower reports its distance to that slot, and the leader gets the
+        last reports it received. ``errors`` are the true (targets, d, e); returns what each robot works
+        from (targets, d, e) and the followers' distances as the leader knows them."""
+        targets, d, e = errors
+        if not self.followers:
+            return targets, d, e, []
+        if not self.config.radio:  # a perfect radio: everyone knows everything at once
+            self.downlink(step, time, tuple(pose_rows[0]))  # type: ignore[arg-type]
+            return targets, d, e, self.uplink(step, time, d[1:])
+        leader_views = self.downlink(step, time, tuple(pose_rows[0]))  # type: ignore[arg-type]
+        own_targets, own_d, own_e, _ = formation_errors(pose_rows, goal, slots, leader_views)
+        return own_targets, own_d, own_e, self.uplink(step, time, own_d[1:])
+
+    @staticmethod
+    def changes(silent: list[bool], before: list[bool]) -> list[tuple[int, bool]]:
+        """(follower index, now silent) for each follower whose silence changed."""
+        return [(k, now) for k, (now, was) in enumerate(zip(silent, before, strict=True)) if now != was]
 
     def ages(self, time: float) -> list[float]:
         """Per follower, how old (s) the older of its two last messages is."""

@@ -13,6 +13,7 @@ from typing import Literal
 
 import numpy as np
 
+from khepera_lab.formation import FormationErrors
 from khepera_lab.scenario import (
     BoxObstacle,
     ControllerConfig,
@@ -129,3 +130,31 @@ class Frame:
 
 class PhysicsError(RuntimeError):
     """The physics guard caught a robot outside the arena or with a non-finite pose (strict runs stop)."""
+
+
+@dataclass
+class StepProfile:
+    """Seconds spent in each stage of ``step()`` over ``steps`` steps (``Simulation(profile=True)``).
+
+    ``sensing`` includes applying queued commands, ``frame`` building the Frame.
+    """
+
+    steps: int = 0
+    sensing: float = 0.0
+    control: float = 0.0
+    physics: float = 0.0
+    frame: float = 0.0
+
+
+@dataclass(frozen=True)
+class WorldView:
+    """The world as it is now, noise-free, from :meth:`Simulation.observe` (for environments)."""
+
+    poses: np.ndarray
+    """N×3 true poses (x, y, theta unwrapped)."""
+    errors: FormationErrors
+    """Target points, d, e and d_s, computed as the next Frame computes them (without sensor noise)."""
+    d_s_seen: float
+    """The d_s a cooperative leader would be told now (see :mod:`khepera_lab.cooperation`)."""
+    ir_distance: np.ndarray | None
+    """N×8 true IR distances (m), when asked for."""

@@ -13,33 +13,33 @@ from importlib import resources
 import numpy as np
 
 
+def _data_table(filename: str, column: str) -> tuple[np.ndarray, np.ndarray]:
+    """(distance_m, ``column``) of a packaged CSV table, read-only arrays."""
+    text = resources.files("khepera_lab.data").joinpath(filename).read_text()
+    rows = list(csv.DictReader(text.splitlines()))
+    distance = np.array([float(r["distance_m"]) for r in rows])
+    values = np.array([float(r[column]) for r in rows])
+    distance.flags.writeable = False
+    values.flags.writeable = False
+    return distance, values
+
+
 @lru_cache(maxsize=1)
 def ir_response_table() -> tuple[np.ndarray, np.ndarray]:
     """The Webots Khepera IV IR lookup table: (distance_m, reading), distance increasing.
 
     Source: cyberbotics/webots ``Khepera4InfraredSensor.proto`` (see ``khepera_lab/data/README.md``).
     """
-    text = resources.files("khepera_lab.data").joinpath("ir_response_webots.csv").read_text()
-    rows = list(csv.DictReader(text.splitlines()))
-    distance = np.array([float(r["distance_m"]) for r in rows])
-    reading = np.array([float(r["reading"]) for r in rows])
-    distance.flags.writeable = False
-    reading.flags.writeable = False
-    return distance, reading
+    return _data_table("ir_response_webots.csv", "reading")
 
 
+@lru_cache(maxsize=1)
 def ir_noise_table() -> tuple[np.ndarray, np.ndarray]:
     """The Webots table's noise column: (distance_m, std as a fraction of the reading).
 
     Source: cyberbotics/webots ``Khepera4InfraredSensor.proto``, third column of the long-range
     ``lookupTable`` (see ``khepera_lab/data/README.md``)."""
-    text = resources.files("khepera_lab.data").joinpath("ir_noise_webots.csv").read_text()
-    rows = list(csv.DictReader(text.splitlines()))
-    distance = np.array([float(r["distance_m"]) for r in rows])
-    fraction = np.array([float(r["noise_fraction"]) for r in rows])
-    distance.flags.writeable = False
-    fraction.flags.writeable = False
-    return distance, fraction
+    return _data_table("ir_noise_webots.csv", "noise_fraction")
 
 
 class IRResponse:

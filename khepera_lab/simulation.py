@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import queue
 import threading
-from dataclasses import dataclass
 from time import perf_counter
 
 import numpy as np
@@ -33,10 +32,11 @@ from khepera_lab.commands import (
     precheck,
 )
 from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
+from khepera_lab.controllers.base import StoppedController
 from khepera_lab.cooperation import WaitGuard
 from khepera_lab.faults import Radio, RobotFaults, SensorFaults
-from khepera_lab.formation import FormationErrors, formation_errors, formation_slots, shape_slots
-from khepera_lab.frame import Event, FormationState, Frame, PhysicsError, frozen
+from khepera_lab.formation import formation_errors, formation_slots, shape_slots
+from khepera_lab.frame import Event, FormationState, Frame, PhysicsError, StepProfile, WorldView, frozen
 from khepera_lab.rewards import step_rewards
 from khepera_lab.robot import saturate_wheels, wrap_angle
 from khepera_lab.scenario import ControllerConfig, FaultsConfig, RobotFault, Scenario, Slot
@@ -44,46 +44,6 @@ from khepera_lab.sensors import IRNoise, IRResponse, PositionSensor
 from khepera_lab.world import World
 
 __all__ = ["CommandError", "Simulation", "StepProfile", "WorldView"]
-
-
-@dataclass
-class StepProfile:
-    """Seconds spent in each stage of ``step()`` over ``steps`` steps (``Simulation(profile=True)``).
-
-    ``sensing`` includes applying queued commands, ``frame`` building the Frame.
-    """
-
-    steps: int = 0
-    sensing: float = 0.0
-    control: float = 0.0
-    physics: float = 0.0
-    frame: float = 0.0
-
-
-@dataclass(frozen=True)
-class WorldView:
-    """The world as it is now, noise-free, from :meth:`Simulation.observe` (for environments)."""
-
-    poses: np.ndarray
-    """N×3 true poses (x, y, theta unwrapped)."""
-    errors: FormationErrors
-    """Target points, d, e and d_s, computed as the next Frame computes them (without sensor noise)."""
-    d_s_seen: float
-    """The d_s a cooperative leader would be told now (see :mod:`khepera_lab.cooperation`)."""
-    ir_distance: np.ndarray | None
-    """N×8 true IR distances (m), when asked for."""
-
-
-class _Stopped:
-    """What a failed robot runs until its controller is set again or the simulation resets."""
-
-    name = "stopped"
-
-    def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
-        return 0.0, 0.0
-
-    def reset(self) -> None:
-        pass
 
 
 class Simulation:
@@ -368,29 +328,17 @@ class Simulation:
         pose_rows = measured.tolist()
         slots = self._formation.slots
         targets, d, e, d_s = formation_errors(pose_rows, self.goal, slots)
-        # What each robot knows goes over the radio (paper §3): a follower's slot is placed around the
-        # leader's pose as it last heard it; each follower reports its distance to that slot, and the
-        # leader's d_s sums the last reports it received.
-        own_targets, own_d, own_e = targets, d, e
-        reported_d = d[1:]
         radio = self.radio
         assert radio is not None
-        if self.followers and radio.config.radio:
-            leader_views = radio.downlink(self.step_index, self.time, tuple(pose_rows[0]))
-            own_targets, own_d, own_e, _ = formation_errors(pose_rows, self.goal, slots, leader_views)
-            reported_d = radio.uplink(self.step_index, self.time, own_d[1:])
-        elif self.followers:
-            radio.downlink(self.step_index, self.time, tuple(pose_rows[0]))
-            radio.uplink(self.step_index, self.time, d[1:])
+        own_targets, own_d, own_e, reported_d = radio.exchange(self.step_index, self.time, pose_rows, self.goal,
+                                                               slots, (targets, d, e))
         silent = radio.silent(self.time)
-        if silent != self._silent:
-            for k, (now, before) in enumerate(zip(silent, self._silent, strict=True)):
-                if now != before:
-                    name = self.names[k + 1]
-                    what = "dropped from d_s: not heard" if now else "heard again: back in d_s"
-                    self._events.append(Event("follower_dropped" if now else "follower_back",
-                                              f"'{name}' {what} at t = {self.time:.2f} s", robot=name))
-            self._silent = silent
+        for k, now in radio.changes(silent, self._silent):
+            name = self.names[k + 1]
+            what = "dropped from d_s: not heard" if now else "heard again: back in d_s"
+            kind = "follower_dropped" if now else "follower_back"
+            self._events.append(Event(kind, f"'{name}' {what} at t = {self.time:.2f} s", robot=name))
+        self._silent = silent
         self.wait_guard.update(self.time, reported_d)
         d_s_seen = self.wait_guard.d_s_seen(reported_d, exclude=silent)
         cooperative = self.cooperative
@@ -506,7 +454,7 @@ class Simulation:
         name = self.names[index]
         message = f"robot '{name}' stopped: controller '{self.controllers[index].name}' {why}"
         self._controller_failures[index] = message
-        self.controllers[index] = _Stopped()
+        self.controllers[index] = StoppedController()
         self._events.append(Event("robot_stopped", message, robot=name))
         return 0.0, 0.0
 
@@ -528,7 +476,7 @@ class Simulation:
             raise PhysicsError(f"{why}; the run is stopped (scenario '{self.scenario.name}')")
         message = f"{why}: put back and stopped"
         self._controller_failures[index] = message
-        self.controllers[index] = _Stopped()
+        self.controllers[index] = StoppedController()
         self._events.append(Event("robot_stopped", message, robot=name))
 
     def run(self, steps: int | None = None) -> list[Frame]:

@@ -277,14 +277,29 @@ def run_trial(spec: SweepSpec, params: dict[str, object], seed: int, out: Path) 
     return result
 
 
-def _tune_trial(config: dict[str, Any]) -> None:
-    """The Ray Tune trainable: one trial, reported once when it ends."""
+def _trial_trainable() -> type:
+    """The Ray Tune trainable: one trial, reported once when it ends. A class trainable, so the trial runs
+    in its actor's main thread (a function trainable runs it in a second thread beside Tune's)."""
     from ray import tune
 
-    spec = SweepSpec.model_validate(config["spec"])
-    result = run_trial(spec, dict(config["params"]), int(config["seed"]), Path(config["out"]))
-    tune.report({k: v for k, v in result.items() if k not in ("params", "evaluation", "train_evaluation")}
-                | {"row": json.dumps(result, default=float)})
+    class SweepTrial(tune.Trainable):
+        def setup(self, config: dict[str, Any]) -> None:
+            self.spec = SweepSpec.model_validate(config["spec"])
+            self.params, self.seed, self.out = dict(config["params"]), int(config["seed"]), Path(config["out"])
+
+        def step(self) -> dict[str, Any]:
+            result = run_trial(self.spec, self.params, self.seed, self.out)
+            flat = {k: v for k, v in result.items() if k not in ("params", "evaluation", "train_evaluation")}
+            return {**flat, "row": json.dumps(result, default=float), "done": True}
+
+        # Tune saves a finished class trainable; the trial's state is its folder under DIR/trials.
+        def save_checkpoint(self, checkpoint_dir: str) -> None:
+            (Path(checkpoint_dir) / "trial.json").write_text(json.dumps({"key": trial_key(self.params, self.seed)}))
+
+        def load_checkpoint(self, checkpoint: str | dict | None) -> None:
+            return None
+
+    return SweepTrial
 
 
 # ----------------------------------------------------------------------------------------- the sweep
@@ -418,7 +433,7 @@ def run_sweep(
             write_results(spec, out)
 
     storage = (out / "tune").resolve()
-    trainable = tune.with_resources(_tune_trial, {"cpu": spec.cpus_per_trial})
+    trainable = tune.with_resources(_trial_trainable(), {"cpu": spec.cpus_per_trial})
     run_config = tune.RunConfig(
         name="tune",
         storage_path=str(storage.parent),

@@ -11,7 +11,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from app.server import SANDBOX_ROOT, TOKEN_FIELD, VISIBILITY_FIELD, Lab
+from app.classroom import SANDBOX_ROOT
+from app.server import TOKEN_FIELD, VISIBILITY_FIELD, Lab
 
 from .helpers import free_port, wait_for
 from .wire import WireClient, connect, drag, gui_set

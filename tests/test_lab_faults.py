@@ -50,41 +50,41 @@ def test_a_blackout_from_the_panel_makes_links_stale_and_drops_the_followers(lab
     panels = client.session.panels
     wait_for(lambda: lab.class_world.scene._links is not None, what="link lines")
     assert all(tuple(c) == LINK_COLOUR for c in _links(lab))  # a perfect radio: every link fresh
-    gui_set(client, panels.blackout, True)
+    gui_set(client, panels.faults.blackout, True)
     wait_for(lambda: lab.latest.faults is not None and lab.latest.faults.blackout is not None, what="the blackout")
     start = lab.latest.faults.blackout[0]
     wait_for(lambda: all(lab.latest.dropped[1:]), timeout=30, what="the followers dropped from d_s")
     assert lab.latest.time > start + lab.latest.faults.drop_timeout
     assert min(lab.latest.link_age[1:]) > lab.latest.faults.drop_timeout
     wait_for(lambda: all(tuple(c) == LINK_DROPPED_COLOUR for c in _links(lab)), what="dark link lines")
-    wait_for(lambda: "out of d_s" in panels.radio_status.content, what="the radio status")
+    wait_for(lambda: "out of d_s" in panels.faults.radio_status.content, what="the radio status")
     # The leader no longer waits for anyone: d_s counts only followers it hears.
     assert lab.latest.d_s_seen == 0.0 and lab.latest.d_s > 0.0
-    gui_set(client, panels.blackout, False)
+    gui_set(client, panels.faults.blackout, False)
     wait_for(lambda: not any(lab.latest.dropped), timeout=30, what="the followers back in d_s")
     wait_for(lambda: all(tuple(c) == LINK_COLOUR for c in _links(lab)), what="fresh link lines again")
 
 
 def test_packet_loss_ages_links_and_survives_a_reset(lab: Lab, client: WireClient) -> None:
     panels = client.session.panels
-    gui_set(client, panels.packet_loss, 0.8)
-    gui_set(client, panels.latency, 4)
+    gui_set(client, panels.faults.packet_loss, 0.8)
+    gui_set(client, panels.faults.latency, 4)
     wait_for(lambda: lab.latest.faults is not None and lab.latest.faults.latency_steps == 4, what="the faults")
     assert lab.latest.faults.packet_loss == 0.8
     wait_for(lambda: max(lab.latest.link_age[1:]) >= 4 * lab.latest.control_period, what="stale links")
-    wait_for(lambda: "loss 80%" in panels.radio_status.content, what="the radio status")
+    wait_for(lambda: "loss 80%" in panels.faults.radio_status.content, what="the radio status")
     gui_set(client, panels.step_reset, "Reset")
     wait_for(lambda: lab.class_world.resets >= 2, what="the reset")
     wait_for(lambda: lab.latest.time > 0.5, what="the run to go on")
     assert lab.latest.faults.packet_loss == 0.8 and lab.latest.faults.latency_steps == 4
-    assert panels.packet_loss.value == 0.8
+    assert panels.faults.packet_loss.value == 0.8
 
 
 def test_robot_buttons_stop_wear_kidnap_and_repair(lab: Lab, client: WireClient) -> None:
     panels = client.session.panels
-    wait_for(lambda: panels.fault_robot.options == lab.latest.names, what="the robot choice")
-    gui_set(client, panels.fault_robot, "follower_1")
-    gui_set(client, panels.robot_fault, "Stop motors")
+    wait_for(lambda: panels.faults.fault_robot.options == lab.latest.names, what="the robot choice")
+    gui_set(client, panels.faults.fault_robot, "follower_1")
+    gui_set(client, panels.faults.robot_fault, "Stop motors")
     index = lab.latest.names.index("follower_1")
     wait_for(lambda: lab.latest.robot_faults[index] is not None, what="the motor failure")
     assert "stop" in lab.latest.robot_faults[index]
@@ -92,9 +92,9 @@ def test_robot_buttons_stop_wear_kidnap_and_repair(lab: Lab, client: WireClient)
     t = lab.latest.time
     wait_for(lambda: lab.latest.time > t + 1.0, what="time to pass")
     assert np.allclose(lab.latest.poses[index], held, atol=0.01)  # it can be pushed, not drive
-    gui_set(client, panels.robot_fault, "Wear wheel")
+    gui_set(client, panels.faults.robot_fault, "Wear wheel")
     wait_for(lambda: "wheel" in (lab.latest.robot_faults[index] or ""), what="the worn wheel")
-    gui_set(client, panels.robot_fault, "Kidnap")
+    gui_set(client, panels.faults.robot_fault, "Kidnap")
     wait_for(lambda: lab.class_world.view.kidnap_robot == "follower_1", what="the kidnap to wait for a click")
     client.send(
         _messages.ScenePointerMessage(
@@ -108,7 +108,7 @@ def test_robot_buttons_stop_wear_kidnap_and_repair(lab: Lab, client: WireClient)
     wait_for(lambda: np.hypot(*(lab.latest.poses[index, :2] - (-0.9, -0.9))) < 0.05, what="the kidnapped robot")
     assert lab.class_world.view.kidnap_robot is None
     assert lab.latest.goal != pytest.approx((-0.9, -0.9))  # the click moved the robot, not the target
-    gui_set(client, panels.robot_fault, "Repair")
+    gui_set(client, panels.faults.robot_fault, "Repair")
     wait_for(lambda: lab.latest.robot_faults[index] is None, what="the repair")
     assert lab.error is None
 
@@ -119,9 +119,10 @@ def test_a_read_only_student_cannot_set_faults() -> None:
         try:
             panels = student.session.panels
             wait_for(lambda: student.session.drawn, what="the student's panel")
-            assert panels.blackout.disabled and panels.packet_loss.disabled and not panels.robot_fault.visible
-            gui_set(student, panels.blackout, True)
-            gui_set(student, panels.robot_fault, "Stop motors")
+            faults = panels.faults
+            assert faults.blackout.disabled and faults.packet_loss.disabled and not faults.robot_fault.visible
+            gui_set(student, panels.faults.blackout, True)
+            gui_set(student, panels.faults.robot_fault, "Stop motors")
             t = lab.latest.time
             wait_for(lambda: lab.latest.time > t + 0.5, what="time to pass")
             assert lab.latest.faults is not None and lab.latest.faults.blackout is None

@@ -158,3 +158,42 @@ def test_bad_ray_options_get_one_line(argv: list[str], capsys: pytest.CaptureFix
     assert stopped.value.code == 2
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and ("--workers" in error or "--address" in error)
+
+
+def _listening() -> set[tuple[str, int]]:
+    """Every listening TCP socket of this machine as (address, port), from /proc/net/tcp and tcp6."""
+    import ipaddress
+
+    found = set()
+    for name, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
+        for line in Path(name).read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] != "0A":  # LISTEN
+                continue
+            address, port = fields[1].split(":")
+            raw = bytes.fromhex(address)
+            # The kernel prints each 32-bit word in host (little-endian) order.
+            words = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+            ip = ipaddress.ip_address(words) if width == 8 else ipaddress.IPv6Address(words)
+            if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+                ip = ip.ipv4_mapped
+            found.add((str(ip), int(port, 16)))
+    return found
+
+
+@pytest.mark.slow
+def test_a_local_ray_listens_on_loopback_only() -> None:
+    """A sweep on a classroom laptop must not open Ray's unauthenticated servers to the network."""
+    import ipaddress
+
+    from khepera_lab.distributed import start_ray, stop_ray
+
+    before = _listening()
+    ray = start_ray(None, 2)
+    try:
+        assert ray.get(ray.remote(lambda: 41 + 1).remote()) == 42  # workers are up
+        opened = _listening() - before
+        assert opened, "Ray opened no server?"
+        assert all(ipaddress.ip_address(ip).is_loopback for ip, _ in opened), sorted(opened)
+    finally:
+        stop_ray()

@@ -74,3 +74,15 @@ def make_controller(config: object, robot: KheperaIV) -> Controller:
     if factory is None:
         raise ValueError(f"unknown controller type {type_name!r} (known: {', '.join(controller_names())})")
     return factory(config, robot)
+
+
+class StoppedController:
+    """What a failed robot runs until its controller is set again or the simulation resets."""
+
+    name = "stopped"
+
+    def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
+        return 0.0, 0.0
+
+    def reset(self) -> None:
+        pass

@@ -1,0 +1,152 @@
+"""The students' sandboxes: each a private world started from the class world, and the teacher's tools.
+
+A :class:`Classroom` belongs to a :class:`~app.server.Lab`; every method runs on viser's event loop. A
+sandbox is a :class:`~app.world.LabWorld` drawn only into its student's scene (the class's nodes are
+hidden for that browser meanwhile), stepped by one shared :class:`~khepera_lab.runner.RunnerThread`.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from khepera_lab.frame import Frame
+from khepera_lab.interaction import live_scenario
+from khepera_lab.runner import RunnerThread
+from khepera_lab.scenario import Scenario
+
+from .controls import Client
+from .loop import ViserLoop
+from .notices import Notifier
+from .session import Session
+from .world import LabWorld
+
+CLASS_ROOT = "/class"
+SANDBOX_ROOT = "/mine"
+
+
+class ClassHost(Protocol):
+    """What the classroom needs of its lab."""
+
+    loop: ViserLoop
+    notices: Notifier
+    sessions: dict[int, Session]
+    class_world: LabWorld
+    max_sandboxes: int
+    sandbox_render_hz: float
+    plot_hz: float
+
+    @property
+    def latest(self) -> Frame | None: ...
+
+    @property
+    def scenario(self) -> Scenario: ...
+
+    def _world_events(self, world: LabWorld, frame: Frame) -> None: ...
+
+    def _drag(self, world: LabWorld, what: str, x: float, y: float, yaw: float | None, client: Client) -> None: ...
+
+
+class Classroom:
+    """Opens, closes and frees the sandboxes of a lab; pushes, resets and pauses them for the teacher."""
+
+    def __init__(self, lab: ClassHost) -> None:
+        self.lab = lab
+        self.sandboxes: dict[int, LabWorld] = {}
+        self.thread = RunnerThread("khepera-lab-sandboxes")
+
+    def open(self, session: Session) -> None:
+        """A world of the student's own, from the class world as it is now (if the limit allows)."""
+        lab = self.lab
+        if session.sandbox is not None or session.client.client_id not in lab.sessions:
+            return
+        if len(self.sandboxes) >= lab.max_sandboxes:
+            lab.notices.notify(
+                f"The class has {lab.max_sandboxes} sandboxes open, the most this lab allows; "
+                "ask the teacher, or try again when one closes.",
+                title="No sandbox free",
+                clients=[session.client],
+            )
+            return
+        frame = lab.latest
+        scenario = live_scenario(frame, robots_at="now") if frame is not None else lab.scenario
+        client = session.client
+        world = LabWorld(
+            f"sandbox-{client.client_id}",
+            scenario,
+            client.scene,
+            lab.loop,
+            root=SANDBOX_ROOT,
+            speed=lab.class_world.runner.speed,
+            paused=session.hidden,
+            render_hz=lab.sandbox_render_hz,
+            plot_hz=lab.plot_hz,
+            on_event=lab._world_events,
+        )
+        world.scene.on_drag = lambda *drag: lab._drag(world, *drag)
+        session.class_hidden = client.scene.add_frame(CLASS_ROOT, visible=False, show_axes=False)
+        session.sandbox = world
+        self.sandboxes[client.client_id] = world
+        session.show_world(world)
+        self.thread.add(world.runner)
+
+    def close(self, session: Session) -> None:
+        """Back to the class: the sandbox is closed and its nodes removed."""
+        world = session.sandbox
+        if world is None:
+            return
+        self.sandboxes.pop(session.client.client_id, None)
+        self.thread.remove(world.runner)
+        session.sandbox = None
+        session.show_world(self.lab.class_world)
+        world.close()
+        if session.class_hidden is not None:
+            session.class_hidden.visible = True
+        self.lab.class_world.runner.request_redraw()
+
+    def forget(self, session: Session) -> None:
+        """The student's browser has gone: stop its sandbox (its scene went with it) and, when it was the
+        last, hand the lesson's memory back."""
+        world = self.sandboxes.pop(session.client.client_id, None)
+        if world is not None:
+            self.thread.remove(world.runner)
+            world.detach()
+        session.sandbox = None
+        if world is not None and not self.sandboxes:
+            release_memory()
+
+    def teacher_action(self, action: str, session: Session) -> None:
+        """Push the class world into every sandbox, reset them all, or pause them all."""
+        lab = self.lab
+        frame = lab.latest
+        worlds = list(self.sandboxes.items())
+        if action == "Push" and frame is not None:
+            scenario = live_scenario(frame, robots_at="now")
+            for _, world in worlds:
+                world.runner.reset(scenario)
+            note = "The teacher pushed the class's world into your sandbox."
+        elif action == "Reset all":
+            for _, world in worlds:
+                world.runner.reset()
+            note = "The teacher reset every sandbox."
+        elif action == "Pause all":
+            for _, world in worlds:
+                world.runner.pause()
+            note = "The teacher paused every sandbox."
+        else:
+            return
+        students = [lab.sessions[cid].client for cid, _ in worlds if cid in lab.sessions]
+        if students:
+            lab.notices.notify(note, title="From the teacher", clients=students)
+        lab.notices.notify(f"{action}: {len(worlds)} sandbox(es).", title="Classroom", clients=[session.client])
+
+
+def release_memory() -> None:
+    """Collect garbage and give freed heap pages back to the system (glibc's malloc_trim), so a server
+    that ran a class of sandboxes shrinks again; elsewhere only the collection runs."""
+    import contextlib
+    import ctypes
+    import gc
+
+    gc.collect()
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
