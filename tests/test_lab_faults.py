@@ -17,7 +17,7 @@ from app.look import LINK_COLOUR, LINK_DROPPED_COLOUR, link_colours
 from app.server import Lab
 
 from .helpers import free_port, wait_for
-from .wire import WireClient, connect, gui_set
+from .wire import WireClient, connect, connected, gui_set
 
 
 @pytest.fixture
@@ -28,9 +28,8 @@ def lab() -> Iterator[Lab]:
 
 @pytest.fixture
 def client(lab: Lab) -> Iterator[WireClient]:
-    wire = connect(lab)
-    yield wire
-    wire.close()
+    with connected(lab) as wire:
+        yield wire
 
 
 def _links(lab: Lab) -> np.ndarray:

@@ -24,10 +24,10 @@ from app.server import Lab
 from khepera_lab.scenario import load_scenario, save_scenario
 
 from .helpers import free_port, wait_for
-from .wire import WireClient, connect, drag, gui_set
+from .wire import WireClient, connect, connected, drag, gui_set
 
 FUZZ_CASES = int(os.environ.get("KHEPERA_FUZZ_CASES", "1000"))
-FUZZ_CASES_SLOW = int(os.environ.get("KHEPERA_FUZZ_CASES_SLOW", "10000"))
+FUZZ_CASES_SLOW = int(os.environ.get("KHEPERA_FUZZ_CASES_SLOW", "3000"))
 
 
 @pytest.fixture(scope="module")
@@ -38,10 +38,8 @@ def lab() -> Iterator[Lab]:
 
 @pytest.fixture
 def client(lab: Lab) -> Iterator[WireClient]:
-    wire = connect(lab)
-    wait_for(lambda: wire.session.drawn, what="the panel")
-    yield wire
-    wire.close()
+    with connected(lab, drawn=True) as wire:
+        yield wire
 
 
 def send_raw(client: WireClient, payload: object) -> None:

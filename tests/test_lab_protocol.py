@@ -20,7 +20,7 @@ from app.server import Lab
 from khepera_lab.commands import SetController
 
 from .helpers import free_port, wait_for
-from .wire import WireClient, connect, drag, gui_set
+from .wire import WireClient, connect, connected, drag, gui_set
 
 TARGET = "/class/target"
 
@@ -33,9 +33,8 @@ def lab() -> Iterator[Lab]:
 
 @pytest.fixture
 def client(lab: Lab) -> Iterator[WireClient]:
-    wire = connect(lab)
-    yield wire
-    wire.close()
+    with connected(lab) as wire:
+        yield wire
 
 
 def test_dragging_the_target_moves_the_leaders_goal(lab: Lab, client: WireClient) -> None:

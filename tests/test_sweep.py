@@ -197,3 +197,18 @@ def test_a_local_ray_listens_on_loopback_only() -> None:
         assert all(ipaddress.ip_address(ip).is_loopback for ip, _ in opened), sorted(opened)
     finally:
         stop_ray()
+
+
+def test_without_ray_sweep_says_how_to_install_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump(TINY_SWEEP))
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "pip install 'khepera-lab[sweep]'" in error
+    assert not (tmp_path / "out").exists()

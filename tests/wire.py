@@ -6,7 +6,9 @@ messages a hostile client could send.
 
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections.abc import Iterator
 
 import msgspec
 import viser
@@ -121,3 +123,17 @@ def connect(lab, timeout: float = 15.0) -> WireClient:
     )
     wire.client_id = wire.session.client.client_id
     return wire
+
+
+@contextlib.contextmanager
+def connected(lab, *, drawn: bool = False) -> Iterator[WireClient]:
+    """A WireClient connected to ``lab`` for a ``with`` block (once its panel is drawn, with ``drawn``)."""
+    from .helpers import wait_for
+
+    wire = connect(lab)
+    try:
+        if drawn:
+            wait_for(lambda: wire.session.drawn, what="the panel")
+        yield wire
+    finally:
+        wire.close()

@@ -1,5 +1,6 @@
 # The README's example sweep: the follower's added distance term (-w·d, TaskConfig.distance_weight)
-# at 0 (the paper's reward), 5 and 10 (the shipped policy's), three seeds each, on a short budget.
+# at 0 (no distance term; the other shaped terms stay), 5 and 10 (the shipped policy's), three seeds
+# each, on a short budget (12k steps against the shipped 40k).
 # Run: khepera-lab sweep docs/sweeps/follower_distance_weight.yaml --out docs/sweeps/follower_distance_weight
 name: follower_distance_weight
 role: follower
