@@ -3,7 +3,8 @@
 The race this hunts ended the lab in viser's message buffer ("deque mutated during iteration") when the
 simulation thread drew into viser while its event loop flushed. After the storm the server must be
 alive, the world still stepping, and every client consistent: each one's controls show the world's
-state, as the server's copy of them does. ``KHEPERA_STRESS_SECONDS`` sets the length (default 60 s).
+state, as the server's copy of them does. ``KHEPERA_STRESS_SECONDS`` sets the length (default 60 s),
+``KHEPERA_STRESS_RATE`` each client's frames per second (default 50).
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ pytestmark = pytest.mark.slow
 
 CLIENTS = 20
 SECONDS = float(os.environ.get("KHEPERA_STRESS_SECONDS", "60"))
+RATE = float(os.environ.get("KHEPERA_STRESS_RATE", "50"))
+"""Frames per second each client sends, on average (20 clients: 1,000 frames/s in all). Under a 1 µs
+switch interval the lab takes about that many for minutes on end; at 200 a client (4,000/s) its inbound
+backlog outgrows the clients' 20 s keepalive after about two minutes."""
 
 
 @pytest.fixture
@@ -36,10 +41,12 @@ def tiny_switch_interval() -> Iterator[None]:
     sys.setswitchinterval(previous)
 
 
-def _storm(lab: Lab, client: WireClient, seed: int, stop: threading.Event, counts: dict[str, int]) -> None:
+def _storm(
+    lab: Lab, client: WireClient, seed: int, stop: threading.Event, counts: dict[str, int], reasons: list[str]
+) -> None:
     rng = random.Random(seed)
     panels = client.session.panels
-    while not stop.wait(rng.uniform(0.0, 0.01)):  # about 200 frames/s per client, 4000/s in all
+    while not stop.wait(rng.uniform(0.0, 2.0 / RATE)):
         choice = rng.random()
         try:
             if choice < 0.3:
@@ -84,8 +91,9 @@ def _storm(lab: Lab, client: WireClient, seed: int, stop: threading.Event, count
                 counts["invalid"] += 1
                 continue
             counts["valid"] += 1
-        except Exception:  # the socket closed under us: the assertions below say whether that was the server
+        except Exception as error:  # the socket closed under us: the assertions below say whether that was the server
             counts["errors"] += 1
+            reasons.append(f"{type(error).__name__}: {error}"[:200])
             return
 
 
@@ -96,8 +104,9 @@ def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switc
             wait_for(lambda c=client: c.session.drawn, what="every panel")
         stop = threading.Event()
         counts = {"valid": 0, "invalid": 0, "errors": 0}
+        reasons: list[str] = []
         threads = [
-            threading.Thread(target=_storm, args=(lab, client, seed, stop, counts), daemon=True)
+            threading.Thread(target=_storm, args=(lab, client, seed, stop, counts, reasons), daemon=True)
             for seed, client in enumerate(clients)
         ]
         for thread in threads:
@@ -108,7 +117,8 @@ def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switc
             thread.join(timeout=30)
         sys.setswitchinterval(0.005)
         print(f"storm: {counts['valid']} valid and {counts['invalid']} invalid frames from {CLIENTS} clients")
-        assert counts["errors"] == 0 and counts["valid"] > 100 and counts["invalid"] > 100
+        assert counts["errors"] == 0, reasons[:3]
+        assert counts["valid"] > 100 and counts["invalid"] > 100
         assert lab.error is None and lab.class_world.runner.listener_errors == 0 and lab.loop.failures == 0
         lab.play()
         t = lab.latest.time
