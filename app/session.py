@@ -349,12 +349,12 @@ class Session:
         state = (frame.cooperative, frame.avoidance_enabled, frame.controllers, frame.faults)
         current = frame.commands_applied >= self.world.runner.simulation.commands_submitted
         if new_run or self._needs_run:
-            self._needs_run = False
             panels.on_new_run(frame, with_state=current)
             panels.sync_view(self.world.view)
             self._shown_state = state if current else None
             self.plots.restart(frame)
             self._place()
+            self._needs_run = False  # last: `drawn` means the whole panel, permissions included, is set
             return
         assert previous is not None
         if any(e.kind == "rejected" and e.command == "SetController" for e in frame.events):

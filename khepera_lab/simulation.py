@@ -258,43 +258,21 @@ class Simulation:
         paused show at once). Sensors read without noise, so a preview draws nothing from the seeded
         noise generators; the Frame is marked ``preview``."""
         self._apply_pending()
-        scenario = self.scenario
         poses = self.world.poses()
         distances = self.world.ir_distances(poses)
         targets, d, e, d_s = formation_errors(poses.tolist(), self.goal, self._formation.slots)
         n = len(self.names)
         poses[:, 2] = [wrap_angle(t) for t in poses[:, 2].tolist()]
-        events, self._events = tuple(self._events), []
-        frame = Frame(
-            step=self.step_index,
-            time=self.time,
-            scenario=scenario,
-            names=self.names,
-            roles=self.roles,
-            poses=frozen(poses),
-            wheel_speeds=frozen(np.zeros((n, 2))),
-            ir_raw=frozen(self.ir_response.raw(distances)),
-            ir_distance=frozen(distances),
-            target_points=frozen(np.array(targets)),
-            distance_error=frozen(np.array(d)),
-            heading_error=frozen(np.array(e)),
-            rewards=frozen(np.zeros(n)),
-            collisions=frozen(np.array(self.world.collisions)),
+        frame = self._frame(
+            poses,
+            wheels=np.zeros((n, 2)),
+            raw=self.ir_response.raw(distances),
+            sensed=distances,
+            errors=(targets, d, e),
+            rewards=np.zeros(n),
             d_s=d_s,
             d_s_seen=self.wait_guard.d_s_seen(d[1:]),
-            goal=self.goal,
-            formation=self._formation,
-            cooperative=self.cooperative,
-            avoidance_enabled=self.avoidance_enabled,
-            arrived=d[0] < scenario.target_tolerance,
-            controllers=tuple(c.name for c in self.controllers),
-            controller_configs=tuple(self._controller_configs),
-            controller_failures=tuple(self._controller_failures),
-            events=events,
-            obstacles=self._obstacles_cache,
             preview=True,
-            **self._fault_fields(),
-            commands_applied=self.commands_applied,
         )
         self.latest = frame
         return frame
@@ -383,36 +361,15 @@ class Simulation:
 
         poses = true_poses
         poses[:, 2] = [wrap_angle(t) for t in poses[:, 2].tolist()]
-        events, self._events = tuple(self._events), []
-        frame = Frame(
-            step=self.step_index,
-            time=self.time,
-            scenario=scenario,
-            names=self.names,
-            roles=self.roles,
-            poses=frozen(poses),
-            wheel_speeds=frozen(np.array(wheels)),
-            ir_raw=frozen(raw),
-            ir_distance=frozen(sensed),
-            target_points=frozen(np.array(targets)),
-            distance_error=frozen(np.array(d)),
-            heading_error=frozen(np.array(e)),
-            rewards=frozen(np.array(rewards)),
-            collisions=frozen(np.array(self.world.collisions)),
+        frame = self._frame(
+            poses,
+            wheels=np.array(wheels),
+            raw=raw,
+            sensed=sensed,
+            errors=(targets, d, e),
+            rewards=np.array(rewards),
             d_s=d_s,
             d_s_seen=d_s_seen,
-            goal=self.goal,
-            formation=self._formation,
-            cooperative=cooperative,
-            avoidance_enabled=self.avoidance_enabled,
-            arrived=d[0] < scenario.target_tolerance,
-            controllers=tuple(c.name for c in self.controllers),
-            controller_configs=tuple(self._controller_configs),
-            controller_failures=tuple(self._controller_failures),
-            events=events,
-            obstacles=self._obstacles_cache,
-            **self._fault_fields(),
-            commands_applied=self.commands_applied,
         )
         self.step_index += 1
         self.time = self.step_index * scenario.control_period
@@ -425,6 +382,54 @@ class Simulation:
             profile.physics += physics_done - control_done
             profile.frame += clock() - physics_done
         return frame
+
+    def _frame(
+        self,
+        poses: np.ndarray,
+        *,
+        wheels: np.ndarray,
+        raw: np.ndarray,
+        sensed: np.ndarray,
+        errors: tuple[list, list, list],
+        rewards: np.ndarray,
+        d_s: float,
+        d_s_seen: float,
+        preview: bool = False,
+    ) -> Frame:
+        """The Frame of the world now, from what this step (or preview) measured; takes the events."""
+        targets, d, e = errors
+        events, self._events = tuple(self._events), []
+        return Frame(
+            step=self.step_index,
+            time=self.time,
+            scenario=self.scenario,
+            names=self.names,
+            roles=self.roles,
+            poses=frozen(poses),
+            wheel_speeds=frozen(wheels),
+            ir_raw=frozen(raw),
+            ir_distance=frozen(sensed),
+            target_points=frozen(np.array(targets)),
+            distance_error=frozen(np.array(d)),
+            heading_error=frozen(np.array(e)),
+            rewards=frozen(rewards),
+            collisions=frozen(np.array(self.world.collisions)),
+            d_s=d_s,
+            d_s_seen=d_s_seen,
+            goal=self.goal,
+            formation=self._formation,
+            cooperative=self.cooperative,
+            avoidance_enabled=self.avoidance_enabled,
+            arrived=d[0] < self.scenario.target_tolerance,
+            controllers=tuple(c.name for c in self.controllers),
+            controller_configs=tuple(self._controller_configs),
+            controller_failures=tuple(self._controller_failures),
+            events=events,
+            obstacles=self._obstacles_cache,
+            preview=preview,
+            **self._fault_fields(),
+            commands_applied=self.commands_applied,
+        )
 
     def _ramp(self, wheels: list[tuple[float, float]], most: float) -> list[tuple[float, float]]:
         """Each wheel moved from its last applied speed towards its command by at most ``most`` (m/s)."""
