@@ -2,17 +2,17 @@
 
 A :class:`Classroom` belongs to a :class:`~app.server.Lab`; every method runs on viser's event loop. A
 sandbox is a :class:`~app.world.LabWorld` drawn only into its student's scene (the class's nodes are
-hidden for that browser meanwhile), stepped by one shared :class:`~khepera_lab.runner.RunnerThread`.
+hidden for that browser meanwhile), stepped by one shared :class:`~khepera_lab.sim.runner.RunnerThread`.
 """
 
 from __future__ import annotations
 
 from typing import Protocol
 
-from khepera_lab.frame import Frame
-from khepera_lab.interaction import live_scenario
-from khepera_lab.runner import RunnerThread
-from khepera_lab.scenario import Scenario
+from khepera_lab.model.scenario import Scenario
+from khepera_lab.sim.frame import Frame
+from khepera_lab.sim.interaction import live_scenario
+from khepera_lab.sim.runner import RunnerThread
 
 from .controls import Client
 from .loop import ViserLoop

@@ -10,7 +10,7 @@ import signal
 import socket
 import threading
 
-from khepera_lab.validation import InputError, cli_float, cli_int, shown
+from khepera_lab.model.validation import InputError, cli_float, cli_int, shown
 
 
 def add_serve_parser(sub: argparse._SubParsersAction) -> None:

@@ -14,7 +14,7 @@ from typing import Protocol
 import viser
 from viser._messages import GuiUpdateMessage
 
-from khepera_lab.frame import Frame
+from khepera_lab.sim.frame import Frame
 
 Client = viser.ClientHandle | None
 """The browser a request comes from (None: the server itself); errors are shown to it."""

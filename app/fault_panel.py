@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import viser
 
-from khepera_lab.frame import Frame
-from khepera_lab.scenario import FaultsConfig
+from khepera_lab.model.scenario import FaultsConfig
+from khepera_lab.sim.frame import Frame
 
 from .controls import FaultSettings, LabControls, show_value
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from khepera_lab.robot import KheperaIV
+from khepera_lab.model.robot import KheperaIV
 
 LEADER_COLOUR = (230, 120, 20)
 FOLLOWER_COLOURS = (

@@ -13,7 +13,7 @@ import time
 
 import viser
 
-from khepera_lab.frame import Event
+from khepera_lab.sim.frame import Event
 
 from .loop import ViserLoop
 

@@ -16,9 +16,9 @@ import math
 
 import viser
 
-from khepera_lab.frame import Frame
-from khepera_lab.interaction import CONTROLLER_CHOICES, controller_label
-from khepera_lab.scenario import FormationShape
+from khepera_lab.model.scenario import FormationShape
+from khepera_lab.sim.frame import Frame
+from khepera_lab.sim.interaction import CONTROLLER_CHOICES, controller_label
 
 from .controls import LabControls, ViewState, show_value
 from .fault_panel import FaultPanel

@@ -14,7 +14,7 @@ import numpy as np
 import viser
 import viser.uplot
 
-from khepera_lab.frame import Frame
+from khepera_lab.sim.frame import Frame
 
 from .look import robot_colour
 

@@ -1,6 +1,6 @@
 """The 3D scene: arena, Khepera IV look-alikes, trails with time marks, target, obstacles, slots, IR rays.
 
-Everything here is drawn from :class:`khepera_lab.frame.Frame` objects and never touches the
+Everything here is drawn from :class:`khepera_lab.sim.frame.Frame` objects and never touches the
 simulation. Costs were chosen from measurements (see ``benchmarks/lab_frame.py``):
 
 * Robots are two batched meshes (coloured bodies; dark wheels and heading arrows) whose instance poses
@@ -19,9 +19,9 @@ import numpy as np
 import trimesh
 import viser
 
-from khepera_lab.frame import Frame
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import Arena, BoxObstacle, CylinderObstacle
+from khepera_lab.sim.frame import Frame
 
 from .look import (
     FAULT_COLOUR,

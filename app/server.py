@@ -27,11 +27,11 @@ from pathlib import Path
 import viser
 from viser import _messages as messages
 
-from khepera_lab.commands import Command, CommandError
-from khepera_lab.frame import Frame
-from khepera_lab.interaction import floor_point
-from khepera_lab.runner import RunnerThread
-from khepera_lab.scenario import Scenario, ScenarioError, builtin_names, load_scenario
+from khepera_lab.model.scenario import Scenario, ScenarioError, builtin_names, load_scenario
+from khepera_lab.sim.commands import Command, CommandError
+from khepera_lab.sim.frame import Frame
+from khepera_lab.sim.interaction import floor_point
+from khepera_lab.sim.runner import RunnerThread
 
 from . import guard
 from .classroom import CLASS_ROOT, Classroom

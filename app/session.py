@@ -18,7 +18,10 @@ from typing import Protocol
 import viser
 import yaml
 
-from khepera_lab.commands import (
+from khepera_lab.experiments.recorder import COLUMNS
+from khepera_lab.model.scenario import Scenario, ScenarioError, parse_document, scenario_from_dict
+from khepera_lab.model.validation import MAX_FILE_BYTES, one_line
+from khepera_lab.sim.commands import (
     CommandError,
     MoveObstacle,
     RemoveObstacle,
@@ -27,8 +30,8 @@ from khepera_lab.commands import (
     SetFormation,
     SetTarget,
 )
-from khepera_lab.frame import Frame
-from khepera_lab.interaction import (
+from khepera_lab.sim.frame import Frame
+from khepera_lab.sim.interaction import (
     clamp_to_arena,
     faults_command,
     kidnap,
@@ -37,9 +40,6 @@ from khepera_lab.interaction import (
     robot_fault_command,
     set_role_controller,
 )
-from khepera_lab.recorder import COLUMNS
-from khepera_lab.scenario import Scenario, ScenarioError, parse_document, scenario_from_dict
-from khepera_lab.validation import MAX_FILE_BYTES, one_line
 
 from .controls import Client, FaultSettings, ViewState
 from .fault_panel import radio_text
@@ -399,7 +399,7 @@ class Session:
 
 def metrics_markdown(world: LabWorld, frame: Frame, max_rows: int = 12) -> str:
     """The running IAE/ISE table of a world (what ``compute_metrics`` gives for the same frames)."""
-    from khepera_lab.tables import markdown_table
+    from khepera_lab.experiments.tables import markdown_table
 
     metrics = world.metrics
     assert metrics is not None

@@ -1,6 +1,6 @@
 """The control surface of a controller as a 3D surface beside the arena (paper Fig. 18-19).
 
-Two coloured surfaces, v_L(e, d) and v_R(e, d), sampled by :func:`khepera_lab.surface.control_surface`,
+Two coloured surfaces, v_L(e, d) and v_R(e, d), sampled by :func:`khepera_lab.controllers.surface.control_surface`,
 with the chosen robot's recent (e, d) path drawn on each (its height read off the surface, so the path
 lies on it). The surfaces stand next to the arena in the same 3D scene, so the projector shows robots
 and surface at once; the panel can hide them.
@@ -15,9 +15,9 @@ import trimesh
 import viser
 
 from khepera_lab.controllers import make_controller
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import Arena, ControllerConfig
-from khepera_lab.surface import ControlSurface, control_surface
+from khepera_lab.controllers.surface import ControlSurface, control_surface
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import Arena, ControllerConfig
 
 SURFACE_WIDTH = 1.2  # metres of scene along e
 SURFACE_DEPTH = 1.0  # metres of scene along d

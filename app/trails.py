@@ -13,7 +13,7 @@ from collections import deque
 import numpy as np
 import viser
 
-from khepera_lab.frame import Frame
+from khepera_lab.sim.frame import Frame
 
 from .look import TRAIL_Z
 

@@ -21,13 +21,13 @@ from collections.abc import Callable
 import numpy as np
 import viser
 
-from khepera_lab.commands import Command
-from khepera_lab.frame import Frame
-from khepera_lab.metrics import MetricsAccumulator
-from khepera_lab.recorder import Recorder
-from khepera_lab.runner import Runner
-from khepera_lab.scenario import Scenario
-from khepera_lab.simulation import Simulation
+from khepera_lab.experiments.metrics import MetricsAccumulator
+from khepera_lab.experiments.recorder import Recorder
+from khepera_lab.model.scenario import Scenario
+from khepera_lab.sim.commands import Command
+from khepera_lab.sim.frame import Frame
+from khepera_lab.sim.runner import Runner
+from khepera_lab.sim.simulation import Simulation
 
 from .controls import Viewer, ViewState
 from .loop import ViserLoop

@@ -24,8 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.server import Lab
-from khepera_lab.scenario import Scenario, load_scenario
-from khepera_lab.simulation import Simulation
+from khepera_lab.model.scenario import Scenario, load_scenario
+from khepera_lab.sim.simulation import Simulation
 
 CLIENTS_SCRIPT = textwrap.dedent(
     """

@@ -5,7 +5,7 @@ against the same trial run bare, all in this process on this machine.
   flight on a local Ray of 2 CPUs (started once; its start-up time is printed on its own, and the
   workers are warmed by a small suite first). Speed-up = time on 1 worker / time on 2 (target ≥ 1.7).
   The tables must be equal row for row.
-* **per-trial overhead**: one trial (train + evaluate, :func:`khepera_lab.sweep.run_trial`) run bare in a
+* **per-trial overhead**: one trial (train + evaluate, :func:`khepera_lab.rl.sweep.run_trial`) run bare in a
   fresh Python process (what running ``train`` and then ``evaluate`` by hand costs: an interpreter, its
   imports, the work), then a one-trial sweep of the same settings through Ray Tune (``run_sweep``, Ray
   already started). Overhead = (sweep wall time - bare wall time) / bare wall time (target ≤ 10 %); the
@@ -27,10 +27,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from khepera_lab.distributed import run_suite_on_ray, start_ray, stop_ray
-from khepera_lab.evaluation import run_row, run_suite
-from khepera_lab.layouts import SuiteConfig
-from khepera_lab.sweep import SweepSpec, run_sweep, run_trial
+from khepera_lab.experiments.distributed import run_suite_on_ray, start_ray, stop_ray
+from khepera_lab.experiments.evaluation import run_row, run_suite
+from khepera_lab.experiments.layouts import SuiteConfig
+from khepera_lab.rl.sweep import SweepSpec, run_sweep, run_trial
 
 SETS = ("villela", "ddpg")
 MODES = (False, True)
@@ -103,7 +103,7 @@ def _trial(steps: int, trial_layouts: int) -> dict[str, object]:
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
         script = (
-            "import sys; from pathlib import Path; from khepera_lab.sweep import SweepSpec, run_trial; "
+            "import sys; from pathlib import Path; from khepera_lab.rl.sweep import SweepSpec, run_trial; "
             f"run_trial(SweepSpec.model_validate_json({spec.model_dump_json()!r}), "
             "{'task.distance_weight': 10.0}, 11, Path(sys.argv[1]))"
         )

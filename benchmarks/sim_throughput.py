@@ -23,9 +23,9 @@ import time
 import numpy as np
 import pymunk
 
-from khepera_lab.recorder import Recorder
-from khepera_lab.scenario import Scenario, load_scenario
-from khepera_lab.simulation import Simulation
+from khepera_lab.experiments.recorder import Recorder
+from khepera_lab.model.scenario import Scenario, load_scenario
+from khepera_lab.sim.simulation import Simulation
 
 
 def crowd_scenario(robots: int) -> Scenario:

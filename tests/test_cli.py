@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from khepera_lab.cli import main
-from khepera_lab.recorder import COLUMNS
+from khepera_lab.experiments.recorder import COLUMNS
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from khepera_lab.commands import AddObstacle
-from khepera_lab.robot import HARDWARE_MAX_WHEEL_SPEED as V
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
-from khepera_lab.simulation import Simulation
-from khepera_lab.world import World
+from khepera_lab.model.robot import HARDWARE_MAX_WHEEL_SPEED as V
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import Arena, BoxObstacle, CylinderObstacle
+from khepera_lab.sim.commands import AddObstacle
+from khepera_lab.sim.simulation import Simulation
+from khepera_lab.sim.world import World
 
 from .helpers import scenario
 

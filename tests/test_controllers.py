@@ -7,9 +7,9 @@ import math
 import pytest
 
 from khepera_lab.controllers import BraitenbergLayer, Observation, controller_names, make_controller
-from khepera_lab.formation import position_errors, shape_slots, slot_position
-from khepera_lab.robot import KheperaIV, saturate_wheels, unicycle_to_wheels, wheels_to_unicycle, wrap_angle
-from khepera_lab.scenario import BraitenbergConfig, ConstantControllerConfig, VillelaControllerConfig
+from khepera_lab.model.robot import KheperaIV, saturate_wheels, unicycle_to_wheels, wheels_to_unicycle, wrap_angle
+from khepera_lab.model.scenario import BraitenbergConfig, ConstantControllerConfig, VillelaControllerConfig
+from khepera_lab.sim.formation import position_errors, shape_slots, slot_position
 
 L = KheperaIV().axle_length
 VILLELA = make_controller(VillelaControllerConfig(), KheperaIV())

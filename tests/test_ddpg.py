@@ -19,11 +19,11 @@ from khepera_lab.controllers.ddpg import (
     load_actor_checkpoint,
     save_actor_checkpoint,
 )
-from khepera_lab.experiment import run_scenario, with_overrides
+from khepera_lab.experiments.runs import run_scenario, with_overrides
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import DDPGControllerConfig, load_scenario
 from khepera_lab.rl.ddpg import DDPGConfig
 from khepera_lab.rl.train import default_task, run_training
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import DDPGControllerConfig, load_scenario
 
 
 def _tiny_config() -> DDPGConfig:
@@ -179,8 +179,8 @@ def test_lab_and_cli_help_work_without_torch() -> None:
     code = (
         "import sys; sys.modules['torch'] = None\n"
         "from khepera_lab.cli import build_parser\n"
-        "from khepera_lab.experiment import run_scenario, with_overrides\n"
-        "from khepera_lab.scenario import load_scenario\n"
+        "from khepera_lab.experiments.runs import run_scenario, with_overrides\n"
+        "from khepera_lab.model.scenario import load_scenario\n"
         "build_parser().format_help()\n"
         "r = run_scenario(with_overrides(load_scenario('single'), controller_set='ddpg', duration=1.0))\n"
         "assert r.frames[-1].controllers == ('ddpg',), r.frames[-1].controllers\n"
@@ -193,7 +193,7 @@ def test_lab_and_cli_help_work_without_torch() -> None:
 
 def test_an_ir_aware_policy_samples_a_control_surface_as_in_free_space() -> None:
     """A surface over (e, d) has no IR readings: the policy sees nothing in range, and nothing fails."""
-    from khepera_lab.surface import control_surface
+    from khepera_lab.controllers.surface import control_surface
 
     controller = make_controller(DDPGControllerConfig(), KheperaIV())
     surface = control_surface(controller, wheel_limit=0.1, d_range=(0.0, 1.0), resolution=(9, 5))

@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 
 from khepera_lab.cli import main
-from khepera_lab.evaluation import STALL_WINDOW, count_stalls, run_layout
-from khepera_lab.formation import shape_slots, slot_position
-from khepera_lab.layouts import ROBOT_CLEARANCE, SuiteConfig, generate_layout
-from khepera_lab.simulation import Simulation
+from khepera_lab.experiments.evaluation import STALL_WINDOW, count_stalls, run_layout
+from khepera_lab.experiments.layouts import ROBOT_CLEARANCE, SuiteConfig, generate_layout
+from khepera_lab.sim.formation import shape_slots, slot_position
+from khepera_lab.sim.simulation import Simulation
 
 from .helpers import scenario
 

@@ -10,10 +10,8 @@ import numpy as np
 import pytest
 
 from khepera_lab.cli import main
-from khepera_lab.commands import InjectFault, SetFaults
-from khepera_lab.experiment import with_overrides
-from khepera_lab.faults import fault_options
-from khepera_lab.scenario import (
+from khepera_lab.experiments.runs import with_overrides
+from khepera_lab.model.scenario import (
     ConstantControllerConfig,
     FaultsConfig,
     RobotFault,
@@ -22,9 +20,11 @@ from khepera_lab.scenario import (
     load_scenario,
     scenario_from_dict,
 )
-from khepera_lab.sensors import ir_noise_table
-from khepera_lab.simulation import Simulation
-from khepera_lab.validation import InputError
+from khepera_lab.model.validation import InputError
+from khepera_lab.sim.commands import InjectFault, SetFaults
+from khepera_lab.sim.faults import fault_options
+from khepera_lab.sim.sensors import ir_noise_table
+from khepera_lab.sim.simulation import Simulation
 
 
 def fingerprint(frames) -> str:

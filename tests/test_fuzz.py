@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from khepera_lab.cli import main
-from khepera_lab.scenario import builtin_names, load_scenario
+from khepera_lab.model.scenario import builtin_names, load_scenario
 
 FUZZ_CASES = int(os.environ.get("KHEPERA_FUZZ_CASES", "1000"))
 FUZZ_CASES_SLOW = int(os.environ.get("KHEPERA_FUZZ_CASES_SLOW", "3000"))
@@ -243,8 +243,8 @@ def test_hostile_command_line_options_are_refused_in_one_line(
 
 # ------------------------------------------------------------------------------- lab commands
 def _command(draw: st.DrawFn, names: list[str]) -> object:
-    from khepera_lab import commands
-    from khepera_lab.scenario import BoxObstacle, CylinderObstacle, VillelaControllerConfig
+    from khepera_lab.sim import commands
+    from khepera_lab.model.scenario import BoxObstacle, CylinderObstacle, VillelaControllerConfig
 
     number = draw(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, 1.0, -1.9, 5e300])))
     name = draw(st.one_of(st.sampled_from(names), st.text(max_size=10)))
@@ -283,8 +283,8 @@ def command_lists(draw: st.DrawFn) -> list[object]:
 
 
 def _command_case(batch: list[object]) -> None:
-    from khepera_lab.commands import CommandError
-    from khepera_lab.simulation import Simulation
+    from khepera_lab.sim.commands import CommandError
+    from khepera_lab.sim.simulation import Simulation
 
     simulation = Simulation(load_scenario("obstacles"))
     simulation.step()

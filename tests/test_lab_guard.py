@@ -21,7 +21,7 @@ from viser import _messages
 
 import app.server as server_module
 from app.server import Lab
-from khepera_lab.scenario import load_scenario, save_scenario
+from khepera_lab.model.scenario import load_scenario, save_scenario
 
 from .helpers import free_port, wait_for
 from .wire import WireClient, connect, connected, drag, gui_set

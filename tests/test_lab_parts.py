@@ -19,8 +19,8 @@ from app.plots import RingHistory
 from app.surface_view import SurfaceView, bilinear
 from app.trails import TrailChunks
 from khepera_lab.cli import build_parser
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import VillelaControllerConfig, load_scenario
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import VillelaControllerConfig, load_scenario
 
 from .helpers import ROOT as REPO
 from .helpers import free_port

@@ -17,7 +17,7 @@ import pytest
 from viser import _messages
 
 from app.server import Lab
-from khepera_lab.commands import SetController
+from khepera_lab.sim.commands import SetController
 
 from .helpers import free_port, wait_for
 from .wire import WireClient, connect, connected, drag, gui_set

@@ -47,13 +47,14 @@ def test_the_wheel_claims_only_its_own_import_names(wheel: Path) -> None:
 def test_the_wheel_holds_the_package_data_the_lab_and_the_shipped_assets(wheel: Path) -> None:
     names = set(zipfile.ZipFile(wheel).namelist())
     for required in (
-        "khepera_lab/scenarios/formation.yaml",
-        "khepera_lab/data/khepera_iv.toml",
-        "khepera_lab/data/ir_response_webots.csv",
-        "khepera_lab/data/ir_noise_webots.csv",
+        "khepera_lab/model/scenarios/formation.yaml",
+        "khepera_lab/model/data/khepera_iv.toml",
+        "khepera_lab/model/data/ir_response_webots.csv",
+        "khepera_lab/model/data/ir_noise_webots.csv",
         "khepera_lab_app/cli.py",
         "khepera_lab_app/server.py",
-        "khepera_lab/cli.py",
+        "khepera_lab/cli/command.py",
+        "khepera_lab/sim/simulation.py",
     ):
         assert required in names
     shipped = {
@@ -77,7 +78,7 @@ def test_the_unpacked_wheel_runs_ddpg_from_its_own_assets(wheel: Path, tmp_path:
     unpacked = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(unpacked)
     code = WITHOUT_CHECKOUT + (
-        "import khepera_lab, khepera_lab.assets as a;"
+        "import khepera_lab, khepera_lab.model.assets as a;"
         "assert khepera_lab.__file__.startswith(site), khepera_lab.__file__;"
         "print(a.assets_dir());"
         "from khepera_lab.cli import main; sys.exit(main(['run', 'single', '--controllers', 'ddpg',"

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from khepera_lab.commands import SetAvoidance, SetCooperative
-from khepera_lab.experiment import RunResult, run_scenario, with_overrides
-from khepera_lab.scenario import load_scenario
-from khepera_lab.simulation import Simulation
+from khepera_lab.experiments.runs import RunResult, run_scenario, with_overrides
+from khepera_lab.model.scenario import load_scenario
+from khepera_lab.sim.commands import SetAvoidance, SetCooperative
+from khepera_lab.sim.simulation import Simulation
 
 TOLERANCE = 0.05
 

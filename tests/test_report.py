@@ -11,10 +11,10 @@ import matplotlib.image
 import pytest
 
 from khepera_lab.cli import main
-from khepera_lab.experiment import compare
-from khepera_lab.report import run_report_experiments, write_report
-from khepera_lab.scenario import load_scenario, save_scenario
-from khepera_lab.validation import InputError
+from khepera_lab.experiments.report import run_report_experiments, write_report
+from khepera_lab.experiments.runs import compare
+from khepera_lab.model.scenario import load_scenario, save_scenario
+from khepera_lab.model.validation import InputError
 
 DURATION = 8.0
 pytestmark = pytest.mark.slow  # the whole report, with figures: about 20 s

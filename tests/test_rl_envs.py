@@ -10,9 +10,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test
 
-from khepera_lab.rewards import follower_reward, leader_reward
+from khepera_lab.model.scenario import RewardWeights
 from khepera_lab.rl.envs import CooperativeLeaderEnv, FormationEnv, GoToTargetEnv
-from khepera_lab.scenario import RewardWeights
+from khepera_lab.sim.rewards import follower_reward, leader_reward
 
 
 def _check(env) -> None:
@@ -121,7 +121,7 @@ def test_formation_rewards_include_d_s_only_when_cooperative() -> None:
 def test_gymnasium_make_finds_the_environments_by_id(env_id: str) -> None:
     import gymnasium
 
-    import khepera_lab  # noqa: F401  (registers the ids)
+    import khepera_lab.rl  # noqa: F401  (registers the ids)
 
     env = gymnasium.make(env_id, max_episode_steps=40)
     _check(env.unwrapped)

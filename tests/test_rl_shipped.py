@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from khepera_lab.experiment import compare
-from khepera_lab.scenario import load_scenario
+from khepera_lab.experiments.runs import compare
+from khepera_lab.model.scenario import load_scenario
 
 
 def test_the_cooperative_ddpg_leader_waits_for_its_followers() -> None:

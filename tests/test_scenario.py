@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from khepera_lab.scenario import ScenarioError, builtin_names, load_scenario, save_scenario
+from khepera_lab.model.scenario import ScenarioError, builtin_names, load_scenario, save_scenario
 
 
 def test_the_three_paper_scenarios_are_built_in() -> None:

@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
-from khepera_lab.sensors import IRNoise, IRResponse, PositionSensor
-from khepera_lab.world import World
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import Arena, BoxObstacle, CylinderObstacle
+from khepera_lab.sim.sensors import IRNoise, IRResponse, PositionSensor
+from khepera_lab.sim.world import World
 
 from .helpers import DATA
 

@@ -11,7 +11,15 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from khepera_lab.commands import (
+from khepera_lab.controllers import Observation
+from khepera_lab.experiments.recorder import COLUMNS, Recorder
+from khepera_lab.model.scenario import (
+    ConstantControllerConfig,
+    CylinderObstacle,
+    VillelaControllerConfig,
+    load_scenario,
+)
+from khepera_lab.sim.commands import (
     AddObstacle,
     CommandError,
     MoveObstacle,
@@ -23,15 +31,7 @@ from khepera_lab.commands import (
     SetFormation,
     SetTarget,
 )
-from khepera_lab.controllers import Observation
-from khepera_lab.recorder import COLUMNS, Recorder
-from khepera_lab.scenario import (
-    ConstantControllerConfig,
-    CylinderObstacle,
-    VillelaControllerConfig,
-    load_scenario,
-)
-from khepera_lab.simulation import Simulation
+from khepera_lab.sim.simulation import Simulation
 
 from .helpers import scenario
 
@@ -262,7 +262,7 @@ def test_the_physics_guard_stops_a_robot_that_blew_up_and_keeps_every_frame_fini
 
 
 def test_a_strict_run_stops_at_the_physics_fault() -> None:
-    from khepera_lab.frame import PhysicsError
+    from khepera_lab.sim.frame import PhysicsError
 
     simulation = Simulation(load_scenario("formation"), strict_physics=True)
     simulation.step()

@@ -10,11 +10,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from khepera_lab.experiment import stream_scenario
-from khepera_lab.metrics import MetricsAccumulator, compute_metrics
-from khepera_lab.recorder import COLUMNS, Recorder, TrajectoryWriter
-from khepera_lab.scenario import load_scenario
-from khepera_lab.simulation import Simulation
+from khepera_lab.experiments.metrics import MetricsAccumulator, compute_metrics
+from khepera_lab.experiments.recorder import COLUMNS, Recorder, TrajectoryWriter
+from khepera_lab.experiments.runs import stream_scenario
+from khepera_lab.model.scenario import load_scenario
+from khepera_lab.sim.simulation import Simulation
 
 
 def test_accumulated_metrics_equal_sums_over_the_frames() -> None:

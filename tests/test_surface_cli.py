@@ -11,9 +11,9 @@ import pytest
 
 from khepera_lab.cli import main
 from khepera_lab.controllers import make_controller
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import DDPGControllerConfig, VillelaControllerConfig
-from khepera_lab.surface import control_surface
+from khepera_lab.controllers.surface import control_surface
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import DDPGControllerConfig, VillelaControllerConfig
 
 
 def _read(path: Path) -> dict[str, np.ndarray]:

@@ -17,9 +17,9 @@ import yaml
 
 from khepera_lab.cli import main
 from khepera_lab.controllers.base import Observation, make_controller
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import DDPGControllerConfig, ScenarioError
-from khepera_lab.sweep import load_sweep_spec
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import DDPGControllerConfig, ScenarioError
+from khepera_lab.rl.sweep import load_sweep_spec
 
 from .helpers import wait_for
 
@@ -186,7 +186,7 @@ def test_a_local_ray_listens_on_loopback_only() -> None:
     """A sweep on a classroom laptop must not open Ray's unauthenticated servers to the network."""
     import ipaddress
 
-    from khepera_lab.distributed import start_ray, stop_ray
+    from khepera_lab.experiments.distributed import start_ray, stop_ray
 
     before = _listening()
     ray = start_ray(None, 2)

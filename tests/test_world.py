@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from khepera_lab.robot import HARDWARE_MAX_WHEEL_SPEED, KheperaIV, unicycle_step, wheels_to_unicycle
-from khepera_lab.scenario import Arena, BoxObstacle, CylinderObstacle
-from khepera_lab.simulation import Simulation
-from khepera_lab.world import World, WorldError
+from khepera_lab.model.robot import HARDWARE_MAX_WHEEL_SPEED, KheperaIV, unicycle_step, wheels_to_unicycle
+from khepera_lab.model.scenario import Arena, BoxObstacle, CylinderObstacle
+from khepera_lab.sim.simulation import Simulation
+from khepera_lab.sim.world import World, WorldError
 
 from .helpers import scenario
 
@@ -86,7 +86,7 @@ def test_the_arena_walls_hold_at_the_hardware_limit() -> None:
 def test_an_obstacle_dropped_onto_a_robot_pushes_it_out_without_exploding() -> None:
     sim = Simulation(scenario(controllers={"leader": {"type": "constant", "v_left": 0.05, "v_right": 0.05}}))
     sim.step()
-    from khepera_lab.commands import AddObstacle
+    from khepera_lab.sim.commands import AddObstacle
 
     sim.submit(AddObstacle(BoxObstacle(name="dropped", x=0.03, y=0.01, width=0.3, height=0.2)))
     sim.submit(AddObstacle(CylinderObstacle(name="dropped_too", x=-0.05, y=0.0, radius=0.1)))
@@ -100,12 +100,12 @@ def test_an_obstacle_dropped_onto_a_robot_pushes_it_out_without_exploding() -> N
 
 
 def test_same_scenario_and_seed_give_bit_identical_trajectories() -> None:
-    from khepera_lab.scenario import load_scenario
+    from khepera_lab.model.scenario import load_scenario
 
     base = load_scenario("obstacles").model_dump()
     base["sensors"] = {"ir_std": 8.0, "position_std": 0.002, "heading_std": 0.01}
     base["duration"] = 20.0
-    from khepera_lab.scenario import Scenario
+    from khepera_lab.model.scenario import Scenario
 
     runs = []
     for _ in range(2):

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple, Protocol, runtime_checkable
 
-from khepera_lab.robot import KheperaIV
+from khepera_lab.model.robot import KheperaIV
 
 
 class Observation(NamedTuple):

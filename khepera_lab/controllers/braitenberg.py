@@ -16,7 +16,7 @@ way, and letting it re-trigger the hold kept a leader driving past its target fo
 
 from __future__ import annotations
 
-from khepera_lab.scenario import BraitenbergConfig
+from khepera_lab.model.scenario import BraitenbergConfig
 
 # Sensor order of the firmware (khepera_iv.toml): back-left, left, front-left, front, front-right,
 # right, back-right, back.

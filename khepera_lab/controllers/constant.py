@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from khepera_lab.controllers.base import Observation, register_controller
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import ConstantControllerConfig
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import ConstantControllerConfig
 
 
 class ConstantController:

@@ -28,11 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from khepera_lab.assets import resolve_policy
 from khepera_lab.controllers.base import Observation, register_controller
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import DDPGControllerConfig
-from khepera_lab.validation import nesting_depth, shown
+from khepera_lab.model.assets import resolve_policy
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import DDPGControllerConfig
+from khepera_lab.model.validation import nesting_depth, shown
 
 CHECKPOINT_FORMAT = "khepera-lab-ddpg-actor/1"
 POSITION_INPUTS = ("e", "d")

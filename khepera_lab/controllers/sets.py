@@ -14,7 +14,7 @@ from pathlib import Path
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from khepera_lab.scenario import (
+from khepera_lab.model.scenario import (
     ControllerConfig,
     DDPGControllerConfig,
     Scenario,

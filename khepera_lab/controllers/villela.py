@@ -16,8 +16,8 @@ from __future__ import annotations
 import math
 
 from khepera_lab.controllers.base import Observation, register_controller
-from khepera_lab.robot import KheperaIV, unicycle_to_wheels
-from khepera_lab.scenario import VillelaControllerConfig
+from khepera_lab.model.robot import KheperaIV, unicycle_to_wheels
+from khepera_lab.model.scenario import VillelaControllerConfig
 
 
 class VillelaController:

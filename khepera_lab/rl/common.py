@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from khepera_lab.controllers import Observation
-from khepera_lab.scenario import CylinderObstacle
+from khepera_lab.model.scenario import CylinderObstacle
 
 IR_EXTRA = "ir"
 """Name of the optional extra observation: the 8 IR distances (m)."""

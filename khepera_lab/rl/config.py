@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-from khepera_lab.scenario import RewardWeights
+from khepera_lab.model.scenario import RewardWeights
 
 Role = Literal["follower", "leader"]
 

@@ -1,10 +1,10 @@
-"""Gymnasium and PettingZoo environments: thin adapters over :class:`~khepera_lab.simulation.Simulation`.
+"""Gymnasium and PettingZoo environments: thin adapters over :class:`~khepera_lab.sim.simulation.Simulation`.
 
-There is no second simulator here. Each environment builds a :class:`~khepera_lab.scenario.Scenario` with
+There is no second simulator here. Each environment builds a :class:`~khepera_lab.model.scenario.Scenario` with
 random start poses and target, runs it in a real ``Simulation`` (pymunk world, Braitenberg layer when
 enabled, saturation at the wheel limit), and drives the learning robots through
 :meth:`Simulation.install_controller` with a controller that returns the agent's action. Observations and
-rewards after an action come from :meth:`Simulation.observe` and :mod:`khepera_lab.rewards`, the code
+rewards after an action come from :meth:`Simulation.observe` and :mod:`khepera_lab.sim.rewards`, the code
 path of the Frames: they equal what the next ``Frame`` reports.
 
 * :class:`GoToTargetEnv` (``KheperaGoToTarget-v0``) -- one robot's position control (a follower, or a
@@ -14,7 +14,7 @@ path of the Frames: they equal what the next ``Frame`` reports.
   ``FormationEnv`` as a Gymnasium env, the followers driven by a fixed (trained) follower policy; this is
   what the cooperative leader trains on.
 
-The Gymnasium ids are registered when ``khepera_lab`` is imported (:mod:`khepera_lab.rl.registration`).
+The Gymnasium ids are registered when ``khepera_lab.rl`` is imported (:mod:`khepera_lab.rl.registration`).
 """
 
 from khepera_lab.rl.common import IR_EXTRA, ActionController

@@ -2,7 +2,7 @@
 
 Like :mod:`khepera_lab.rl.go_to_target`, a thin adapter over a real Simulation: every agent's action
 drives its robot through :meth:`Simulation.install_controller`, and observations and rewards come from
-:meth:`Simulation.observe` and :func:`khepera_lab.rewards.step_rewards`, the code path of the Frames.
+:meth:`Simulation.observe` and :func:`khepera_lab.sim.rewards.step_rewards`, the code path of the Frames.
 """
 
 from __future__ import annotations
@@ -17,18 +17,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from khepera_lab.formation import shape_slots, slot_position
-from khepera_lab.layouts import place_obstacles
-from khepera_lab.rewards import step_rewards
-from khepera_lab.rl.common import (
-    ActionController,
-    check_features,
-    feature_bounds,
-    feature_values,
-    wheel_action,
-)
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import (
+from khepera_lab.experiments.layouts import place_obstacles
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import (
     Arena,
     BraitenbergConfig,
     FormationConfig,
@@ -37,7 +28,16 @@ from khepera_lab.scenario import (
     Scenario,
     Target,
 )
-from khepera_lab.simulation import Simulation
+from khepera_lab.rl.common import (
+    ActionController,
+    check_features,
+    feature_bounds,
+    feature_values,
+    wheel_action,
+)
+from khepera_lab.sim.formation import shape_slots, slot_position
+from khepera_lab.sim.rewards import step_rewards
+from khepera_lab.sim.simulation import Simulation
 
 
 class FormationEnv(ParallelEnv):
@@ -48,7 +48,7 @@ class FormationEnv(ParallelEnv):
     (default: the paper's wedge, 0.5 m) relative to the leader's pose. Agents: ``leader``,
     ``follower_1`` .. ``follower_N``; all act at once every control period Ts. With ``cooperative=True``
     the leader also observes the d_s it is told (paper eq. 7, with the guards of
-    :mod:`khepera_lab.cooperation`) and its reward penalises the formation error. Up to
+    :mod:`khepera_lab.sim.cooperation`) and its reward penalises the formation error. Up to
     ``max_obstacles`` obstacles stand across the followers' lanes in a share ``obstacle_probability``
     of the episodes; ``avoidance=True`` runs the Braitenberg layer after every agent, as in the lab.
 
@@ -65,7 +65,7 @@ class FormationEnv(ParallelEnv):
     ## Rewards (SPEC §5, computed after the actions are applied)
     * leader: ``R_l = -w_e·e_l² - w_vd·v_dl - w_ds·d_s²`` (the last term only when cooperative), minus
       ``d_s_weight·d_s`` when cooperative; d_s here is what the leader is shown (``d_s_seen``: followers
-      that made no progress for ``wait_timeout`` drop out, see :mod:`khepera_lab.cooperation`), so a
+      that made no progress for ``wait_timeout`` drop out, see :mod:`khepera_lab.sim.cooperation`), so a
       stuck follower does not teach the leader to wait forever; ``infos`` report both;
     * follower_i: ``R_f = -w_e·e_fi² - w_vd·v_dfi``; paper weights 10, 12, 10 and 10, 36;
     * each minus ``distance_weight·d`` of its own distance and ``conflict_weight`` times the wheel-speed
@@ -78,7 +78,7 @@ class FormationEnv(ParallelEnv):
     ``target_distance`` inside the margin; each follower at its slot plus a random offset of length up
     to ``follower_offset`` and a uniform heading, resampled until no two robots are closer than
     ``min_separation`` and everyone is inside the margin; obstacles by
-    :func:`khepera_lab.layouts.place_obstacles`, clear of every start, the target and the final slots.
+    :func:`khepera_lab.experiments.layouts.place_obstacles`, clear of every start, the target and the final slots.
 
     ## Episode End
     No termination; every agent is truncated after ``max_episode_steps`` (default 600, 30 s).

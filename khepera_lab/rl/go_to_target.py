@@ -1,6 +1,6 @@
 """The go-to-target environment: one Khepera IV's position control, as a Gymnasium env over Simulation.
 
-There is no second simulator here: every episode is a real :class:`~khepera_lab.simulation.Simulation`
+There is no second simulator here: every episode is a real :class:`~khepera_lab.sim.simulation.Simulation`
 (pymunk world, Braitenberg layer when enabled, saturation at the wheel limit) whose robot is driven by
 the agent's action through :meth:`Simulation.install_controller`. Observations and rewards come from
 :meth:`Simulation.observe`, the same code path as the Frames, so they equal what the next Frame reports.
@@ -16,17 +16,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from khepera_lab.commands import SetTarget
-from khepera_lab.rewards import follower_reward
-from khepera_lab.rl.common import (
-    ActionController,
-    check_features,
-    feature_bounds,
-    feature_values,
-    wheel_action,
-)
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import (
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import (
     Arena,
     BraitenbergConfig,
     CylinderObstacle,
@@ -35,7 +26,16 @@ from khepera_lab.scenario import (
     Scenario,
     Target,
 )
-from khepera_lab.simulation import Simulation
+from khepera_lab.rl.common import (
+    ActionController,
+    check_features,
+    feature_bounds,
+    feature_values,
+    wheel_action,
+)
+from khepera_lab.sim.commands import SetTarget
+from khepera_lab.sim.rewards import follower_reward
+from khepera_lab.sim.simulation import Simulation
 
 RewardKind = Literal["shaped", "paper"]
 

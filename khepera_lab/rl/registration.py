@@ -1,6 +1,6 @@
 """Gymnasium ids for the environments, so that ``gymnasium.make(...)``-based scripts find them.
 
-Registered when ``khepera_lab`` is imported; the entry points are strings, so the environments (and
+Registered when ``khepera_lab.rl`` is imported; the entry points are strings, so the environments (and
 pettingzoo) are imported only when an environment is made.
 """
 

@@ -26,10 +26,10 @@ from typing import Any
 import numpy as np
 
 from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor, check_role, load_policy, save_actor_checkpoint
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import Arena, RewardWeights
 from khepera_lab.rl.config import DDPGConfig, Role, TaskConfig, default_ddpg, default_task
 from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
-from khepera_lab.robot import KheperaIV
-from khepera_lab.scenario import Arena, RewardWeights
 
 __all__ = ["TaskConfig", "actor_spec", "default_ddpg", "default_task", "evaluate", "make_env", "run_training"]
 
@@ -167,11 +167,11 @@ def validate_in_formations(
     """The greedy policy on ``layouts`` formation layouts of the validation seed, as it is used: every
     robot driven by it (a follower policy, non-cooperative), or the leader by it and the followers by
     ``follower`` (a cooperative policy). Reports the mean total IAE, arrivals, stalls and a score."""
-    from khepera_lab.evaluation import count_stalls
-    from khepera_lab.experiment import with_overrides
-    from khepera_lab.layouts import generate_layout
-    from khepera_lab.metrics import compute_metrics
-    from khepera_lab.simulation import Simulation
+    from khepera_lab.experiments.evaluation import count_stalls
+    from khepera_lab.experiments.layouts import generate_layout
+    from khepera_lab.experiments.metrics import compute_metrics
+    from khepera_lab.experiments.runs import with_overrides
+    from khepera_lab.sim.simulation import Simulation
 
     cooperative = task.role == "leader"
     iae, arrived, stalls, d_s = [], [], [], []

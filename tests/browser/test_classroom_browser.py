@@ -21,7 +21,7 @@ import pytest
 from playwright.sync_api import Browser
 
 from app.server import Lab
-from khepera_lab.recorder import COLUMNS
+from khepera_lab.experiments.recorder import COLUMNS
 from tests.browser.conftest import VIEWPORT, LabPage
 from tests.browser.test_lab_browser import orange_pixels_near
 from tests.helpers import free_port, wait_for

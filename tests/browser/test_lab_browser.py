@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from app.server import Lab
-from khepera_lab.commands import SetController
+from khepera_lab.sim.commands import SetController
 from tests.browser.conftest import LabPage, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]

@@ -1,0 +1,184 @@
+"""The ``evaluate`` and ``sweep`` subcommands: the layout suite, robustness, and Ray Tune sweeps."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+from khepera_lab.cli.options import SEED, CliError, fault_arguments, faults_from
+from khepera_lab.model.validation import cli_int, cli_path
+
+
+def add_evaluate(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "evaluate",
+        help="run the evaluation suite: random formation layouts under controller sets and modes",
+        description="Run a seeded family of random formation layouts (2-4 followers, wedge/line/column, "
+        "0-4 obstacles, some across the followers' lanes, slots near walls) under each controller set and "
+        "cooperation mode, and write DIR/runs.csv (one row per layout, set and mode), DIR/summary.json, "
+        "DIR/summary.md and DIR/evaluation.png. The same seed gives the same table.",
+    )
+    parser.add_argument(
+        "--layouts", type=cli_int("--layouts", 1, 10_000), default=50, help="how many layouts (default: 50)"
+    )
+    parser.add_argument("--seed", type=SEED, default=2025, help="the suite's seed (default: 2025)")
+    parser.add_argument(
+        "--sets", default="villela,ddpg", help="comma-separated controller sets (default: villela,ddpg)"
+    )
+    parser.add_argument(
+        "--set-file",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a YAML file with your own controller set (name, leader, follower); may be repeated",
+    )
+    parser.add_argument(
+        "--modes", choices=["on", "off", "both"], default="both", help="cooperation modes (default: both)"
+    )
+    parser.add_argument(
+        "--out",
+        type=cli_path("--out"),
+        default=Path("runs/evaluate"),
+        help="output folder (default: runs/evaluate)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fault_arguments(parser, robots=False)
+    _ray_options(parser, what="layouts")
+    parser.add_argument(
+        "--robustness",
+        action="store_true",
+        help="instead: sweep packet loss (0, 0.1, 0.3, 0.5, 0.8) and IR noise (off, the Webots table, the "
+        "table plus 10%% dropout), cooperative, and write DIR/robustness.csv, .json, .md and .png",
+    )
+    parser.set_defaults(handler=_evaluate)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from khepera_lab.controllers.sets import CONTROLLER_SETS, load_controller_set
+    from khepera_lab.experiments.evaluation import (
+        SUMMARY_HEADER,
+        SuiteConfig,
+        layout_jobs,
+        run_suite,
+        summarise,
+        summary_rows,
+        write_evaluation,
+    )
+    from khepera_lab.experiments.tables import markdown_table
+
+    if not 1 <= args.layouts <= 10_000:
+        raise CliError(f"--layouts must be between 1 and 10000, got {args.layouts}")
+    sets: list = [s.strip() for s in args.sets.split(",") if s.strip()]
+    unknown = [s for s in sets if s not in CONTROLLER_SETS]
+    if unknown:
+        raise CliError(f"unknown controller set(s) {unknown} (known: {', '.join(CONTROLLER_SETS)})")
+    sets += [load_controller_set(path) for path in args.set_file]
+    if not sets:
+        raise CliError("--sets and --set-file name no controller set")
+    names = [s if isinstance(s, str) else s.name for s in sets]
+    if len(set(names)) != len(names):
+        raise CliError(f"controller set names must be unique, got {names}")
+    if args.robustness:
+        from khepera_lab.experiments.robustness import run_robustness, write_robustness
+
+        with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
+            rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update())
+        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed)
+        print(paths["md"].read_text())
+        print(f"wrote {', '.join(str(p) for p in paths.values())}")
+        return 0
+    modes = {"on": [True], "off": [False], "both": [False, True]}[args.modes]
+    from khepera_lab.model.scenario import FaultsConfig
+
+    config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()))
+    total = len(layout_jobs(config, sets, modes))
+    with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
+        if args.workers is None and args.address is None:
+            runs = run_suite(config, sets, modes, on_run=lambda run: bar.update())
+        else:
+            from khepera_lab.experiments.distributed import run_suite_on_ray, stop_ray
+
+            try:
+                runs = run_suite_on_ray(
+                    config, sets, modes, workers=args.workers, address=args.address, on_run=lambda run: bar.update()
+                )
+            finally:
+                stop_ray()
+    paths = write_evaluation(runs, config, args.out)
+    print(markdown_table(SUMMARY_HEADER, summary_rows(summarise(runs))))
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _ray_options(parser: argparse.ArgumentParser, *, what: str) -> None:
+    parser.add_argument(
+        "--workers",
+        type=cli_int("--workers", 1, 1024),
+        default=None,
+        help=f"spread the {what} over Ray on this many CPUs at a time (local Ray: this many cores; "
+        "needs pip install 'khepera-lab[sweep]')",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        type=_ray_address,
+        help="an existing Ray cluster: auto, HOST:PORT or ray://HOST:10001 (default: a local Ray)",
+    )
+
+
+def _ray_address(text: str) -> str:
+    if text != "auto" and not re.fullmatch(r"(ray://)?[A-Za-z0-9_.\-\[\]:]{1,200}:\d{1,5}", text):
+        raise argparse.ArgumentTypeError(f"expected auto, HOST:PORT or ray://HOST:PORT, got {text!r:.80}")
+    return text
+
+
+# ------------------------------------------------------------------------------------------ sweep
+def add_sweep(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "sweep",
+        help="train and evaluate many policies on Ray Tune (a grid or random search over train settings)",
+        description="Run the sweep SPEC (YAML: name, role, steps, seeds, search, parameters, evaluation, "
+        "rank_by) on Ray Tune: every trial trains a DDPG policy and evaluates it on the layout suite against "
+        "Villela. Results stream into DIR (trials/, trials.jsonl, results.csv, ranked.md, sweep.png); the "
+        "same command resumes an interrupted sweep. Needs pip install 'khepera-lab[sweep]'.",
+    )
+    parser.add_argument("spec", metavar="SPEC.yaml", type=cli_path("SPEC"), help="the sweep spec")
+    parser.add_argument("--out", type=cli_path("--out"), required=True, help="the sweep's folder")
+    _ray_options(parser, what="trials")
+    parser.add_argument(
+        "--export-best",
+        type=cli_path("--export-best"),
+        default=None,
+        metavar="FOLDER",
+        help="copy the best trial's policy folder here (e.g. assets/policies/NAME) when the sweep ends",
+    )
+    parser.add_argument("--verbose", action="store_true", help="show Ray Tune's own progress table")
+    parser.set_defaults(handler=_sweep)
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from khepera_lab.experiments.distributed import check_ray, stop_ray
+    from khepera_lab.rl.sweep import SweepInterrupted, export_policy, load_sweep_spec, run_sweep
+
+    spec = load_sweep_spec(args.spec)
+    check_ray()
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise ValueError("a sweep trains policies, which needs torch: pip install 'khepera-lab[train]'") from None
+    print(f"sweep {spec.name}: {spec.trials} trials of {spec.steps} steps, ranked by {spec.rank_by}")
+    try:
+        run_sweep(spec, args.out, address=args.address, workers=args.workers, verbose=args.verbose)
+    except SweepInterrupted as stopped:
+        print(f"khepera-lab sweep: {stopped}", file=sys.stderr)
+        return 130
+    finally:
+        stop_ray()
+    print((args.out / "ranked.md").read_text())
+    if args.export_best is not None:
+        print(f"best policy exported to {export_policy(spec, args.out, args.export_best)}")
+    return 0

@@ -1,0 +1,152 @@
+"""The ``train`` subcommand. Nothing heavy is imported until it runs (no torch for ``--help``)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+from pathlib import Path
+
+from khepera_lab.model.validation import cli_float, cli_int, cli_path
+
+
+def add_rl_parsers(sub: argparse._SubParsersAction) -> None:
+    """Add ``train`` to the ``khepera-lab`` command line."""
+    _add_train(sub)
+
+
+# ------------------------------------------------------------------------------------------ train
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "train",
+        help="train the DDPG follower or cooperative leader policy on the CPU",
+        description="Train a DDPG policy (paper §3) and write DIR/policy.safetensors, config.json, "
+        "learning_curve.csv, learning_curve.png and command.txt. 'follower' learns (e, d) -> (v_L, v_R) "
+        "with reward R_f; 'leader' learns (e_l, d_l, d_s) -> (v_L, v_R) with reward R_l, its followers "
+        "driven by a trained follower policy. Needs torch (pip install 'khepera-lab[train]').",
+    )
+    parser.add_argument(
+        "role",
+        choices=["follower", "leader"],
+        help="follower: (e, d) from scratch; leader: the cooperative leader (e_l, d_l, d_s), started "
+        "from the follower",
+    )
+    parser.add_argument(
+        "--seed", type=cli_int("--seed", 0, 2**31 - 1), default=0, help="random seed (default: 0)"
+    )
+    parser.add_argument(
+        "--steps",
+        type=cli_int("--steps", 1, 10_000_000),
+        help="environment steps (default: the shipped policy's)",
+    )
+    parser.add_argument("--out", type=cli_path("--out"), help="output folder (default: runs/train/ROLE)")
+    parser.add_argument(
+        "--follower",
+        default="follower",
+        help="leader only: the follower policy that drives the followers, a shipped name or a checkpoint "
+        "path (default: the shipped follower)",
+    )
+    parser.add_argument(
+        "--init",
+        metavar="POLICY",
+        help="start the actor from this trained policy, a shipped name or a checkpoint path, or 'none' "
+        "(default: the shipped policy's recipe)",
+    )
+    parser.add_argument(
+        "--obstacle-probability",
+        type=cli_float("--obstacle-probability", 0.0, 1.0),
+        help="followers only: share of training episodes with an obstacle on the way, the avoidance "
+        "layer on (default: the shipped policy's)",
+    )
+    parser.add_argument(
+        "--distance-weight",
+        type=cli_float("--distance-weight", 0.0, 1000.0),
+        help="weight w_d of the added reward term -w_d·d (default: the shipped policy's; 0 is the paper's "
+        "reward exactly)",
+    )
+    parser.add_argument(
+        "--eval-episodes",
+        type=cli_int("--eval-episodes", 0, 10_000),
+        default=100,
+        help="seeded evaluation episodes after training (default: 100)",
+    )
+    parser.add_argument(
+        "--task",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set a TaskConfig field (e.g. conflict_weight=20); may be repeated",
+    )
+    parser.add_argument(
+        "--ddpg",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set a DDPGConfig field (e.g. total_steps=20000, noise=gaussian); may be repeated",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise ValueError("training needs torch: pip install 'khepera-lab[train]'") from None
+    from khepera_lab.rl.config import apply_overrides, default_ddpg, default_task
+    from khepera_lab.rl.train import run_training
+
+    out = args.out or Path("runs/train") / args.role
+    task = default_task(args.role)
+    if args.role == "leader":
+        task.follower_policy = args.follower
+        task.init_policy = args.follower
+    if args.init is not None:
+        task.init_policy = None if args.init == "none" else args.init
+    if args.obstacle_probability is not None:
+        task.obstacle_probability = args.obstacle_probability
+        task.avoidance = task.avoidance or args.obstacle_probability > 0
+    if args.distance_weight is not None:
+        task.distance_weight = args.distance_weight
+    ddpg = default_ddpg(args.role)
+    task_settings = apply_overrides(task, args.task, "task")
+    ddpg_settings = apply_overrides(ddpg, args.ddpg, "ddpg")
+    words = ["khepera-lab", "train", args.role, "--seed", str(args.seed)]
+    if args.steps is not None:
+        words += ["--steps", str(args.steps)]
+    words += ["--out", str(out)]
+    if args.role == "leader" and args.follower != "follower":
+        words += ["--follower", args.follower]
+    if args.init is not None:
+        words += ["--init", args.init]
+    if args.obstacle_probability is not None:
+        words += ["--obstacle-probability", f"{args.obstacle_probability:g}"]
+    if args.distance_weight is not None:
+        words += ["--distance-weight", f"{args.distance_weight:g}"]
+    for setting in task_settings:
+        words += ["--task", setting]
+    for setting in ddpg_settings:
+        words += ["--ddpg", setting]
+    summary = run_training(
+        args.role,
+        out,
+        seed=args.seed,
+        steps=args.steps,
+        task=task,
+        ddpg=ddpg,
+        command_line=shlex.join(words),
+        progress=not args.no_progress,
+        eval_episodes=args.eval_episodes,
+    )
+    evaluation = summary.get("evaluation") or {}
+    print(
+        f"trained {args.role} in {summary['wall_time_s']:.0f} s ({summary['episodes']} episodes, "
+        f"{summary['updates_per_s']:.0f} updates/s)"
+        + (
+            f"; evaluation: {evaluation['success_rate']:.0%} reach the target, mean return "
+            f"{evaluation['mean_return']:.1f}"
+            if evaluation
+            else ""
+        )
+    )
+    print(f"wrote {out}/policy.safetensors, config.json, learning_curve.csv, learning_curve.png")
+    return 0

@@ -1,0 +1,482 @@
+"""Scenarios: everything one experiment fixes, as validated pydantic models, in YAML or JSON files.
+
+A scenario fixes the arena, obstacles, robots and their initial poses, the formation slots, the target,
+the controllers per role, the Braitenberg layer, sensor noise, reward weights, duration, the control
+period Ts, the physics substeps and the seed. Built-in scenarios live in ``khepera_lab/model/scenarios`` and
+are loaded by name (``single``, ``formation``, ``obstacles``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.validation import (
+    MAX_OBSTACLES,
+    MAX_ROBOT_STEPS,
+    MAX_ROBOTS,
+    NAME_PATTERN,
+    InputError,
+    check_depth,
+    one_line,
+    read_text_file,
+    shown,
+)
+
+Name = Annotated[str, Field(pattern=NAME_PATTERN)]
+"""Names of scenarios, robots and obstacles: safe as parts of file and scene paths."""
+Coordinate = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+Angle = Annotated[float, Field(ge=-100.0, le=100.0, description="rad")]
+Weight = Annotated[float, Field(ge=-1e6, le=1e6)]
+Seconds = Annotated[float, Field(ge=0.0, le=86400.0)]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be loaded or is invalid; the message names the file, field and problem."""
+
+
+class _Model(BaseModel):
+    """Scenario parts are immutable once validated: a running Simulation and every Frame can share them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Arena(_Model):
+    """A rectangle centred on the origin, with walls of the given thickness outside it."""
+
+    width: float = Field(4.0, gt=0.3, le=100.0, description="inner width along x (m)")
+    height: float = Field(3.0, gt=0.3, le=100.0, description="inner height along y (m)")
+    wall_thickness: float = Field(0.02, gt=0.0, le=1.0)
+
+    def contains(self, x: float, y: float, margin: float = 0.0) -> bool:
+        return abs(x) <= self.width / 2 - margin and abs(y) <= self.height / 2 - margin
+
+
+class BoxObstacle(_Model):
+    kind: Literal["box"] = "box"
+    name: Name
+    x: Coordinate
+    y: Coordinate
+    width: float = Field(gt=0.0, le=100.0)
+    height: float = Field(gt=0.0, le=100.0)
+    angle: Angle = 0.0
+
+    @property
+    def reach(self) -> float:
+        """The radius of the circle around its centre that holds it (m)."""
+        return 0.5 * math.hypot(self.width, self.height)
+
+
+class CylinderObstacle(_Model):
+    kind: Literal["cylinder"] = "cylinder"
+    name: Name
+    x: Coordinate
+    y: Coordinate
+    radius: float = Field(gt=0.0, le=50.0)
+
+    @property
+    def reach(self) -> float:
+        return self.radius
+
+
+Obstacle = Annotated[BoxObstacle | CylinderObstacle, Field(discriminator="kind")]
+
+
+class ConstantControllerConfig(_Model):
+    """Fixed wheel speeds, for kinematics checks and teaching."""
+
+    type: Literal["constant"] = "constant"
+    v_left: float = Field(0.0, ge=-10.0, le=10.0)
+    v_right: float = Field(0.0, ge=-10.0, le=10.0)
+
+
+class VillelaControllerConfig(_Model):
+    """Villela's law (paper eq. 4-5); with ``k_f`` > 0 a cooperative leader also applies eq. 6."""
+
+    type: Literal["villela"] = "villela"
+    v_max: float = Field(0.05, gt=0.0, le=1.0)
+    omega_max: float = Field(math.pi / 4, gt=0.0, le=20.0)
+    k_r: float = Field(0.05, gt=0.0, le=10.0, description="docking radius (m)")
+    stop_radius: float = Field(0.02, ge=0.0, le=10.0)
+    k_f: float = Field(
+        2.0, ge=0.0, le=100.0, description="cooperative gain on d_s (paper eq. 6), used by a leader"
+    )
+
+
+class DDPGControllerConfig(_Model):
+    """A trained DDPG actor, evaluated in numpy.
+
+    ``policy`` drives the robot from (e, d); a cooperative leader uses ``cooperative_policy`` from
+    (e_l, d_l, d_s) instead. Each names a shipped policy in ``assets/policies`` or a checkpoint path.
+    """
+
+    type: Literal["ddpg"] = "ddpg"
+    policy: str = Field("follower", min_length=1, max_length=300, pattern=r"^[^\x00-\x1f]+$")
+    cooperative_policy: str | None = Field("leader", min_length=1, max_length=300, pattern=r"^[^\x00-\x1f]+$")
+
+
+ControllerConfig = Annotated[
+    ConstantControllerConfig | VillelaControllerConfig | DDPGControllerConfig, Field(discriminator="type")
+]
+
+
+class RoleControllers(_Model):
+    leader: ControllerConfig = Field(default_factory=VillelaControllerConfig)
+    follower: ControllerConfig = Field(default_factory=VillelaControllerConfig)
+
+
+class BraitenbergConfig(_Model):
+    """Obstacle avoidance after the position controller (SPEC §3), weights of the authors' code.
+
+    ``mode`` ``add`` adds the weighted turns to the position controller's wheel speeds (the authors'
+    code); ``override`` is the classic Braitenberg vehicle: while a sensor sees something the layer drives
+    alone, at ``speed_scale`` on both wheels plus the same turns. ``hold_time`` keeps the robot driving
+    straight at ``speed_scale`` for that long after the last detection, so that it clears the obstacle
+    before its position controller turns it back (0: the controller's output passes straight through as
+    soon as nothing is seen).
+    """
+
+    enabled: bool = True
+    mode: Literal["add", "override"] = "add"
+    hold_time: float = Field(0.0, ge=0.0, le=10.0, description="straight driving after a detection (s)")
+    sensing_range: float = Field(0.2, gt=0.0, le=2.0, description="distance of zero closeness (m)")
+    speed_scale: float = Field(0.05, gt=0.0, le=1.0, description="V_max the weights multiply (m/s)")
+    front_weights: tuple[
+        Annotated[float, Field(ge=-100.0, le=100.0)],
+        Annotated[float, Field(ge=-100.0, le=100.0)],
+        Annotated[float, Field(ge=-100.0, le=100.0)],
+    ] = (5.0, 3.0, 2.0)
+    side_weight: float = Field(6.0, ge=-100.0, le=100.0)
+    diagonal_weight: float = Field(4.0, ge=-100.0, le=100.0)
+    min_side_distance: float = Field(0.0, ge=0.0, le=2.0)
+
+
+class RobotConfig(_Model):
+    name: Name
+    role: Literal["leader", "follower"]
+    x: Coordinate
+    y: Coordinate
+    theta: Angle = 0.0
+    controller: ControllerConfig | None = Field(
+        None, description="overrides the role's controller for this robot"
+    )
+
+
+class Slot(_Model):
+    """A follower's place relative to the leader's pose: distance rho (m) and bearing phi (rad)."""
+
+    rho: float = Field(gt=0.0, le=50.0)
+    phi: Angle
+
+
+FormationShape = Literal["wedge", "line", "column", "diamond", "circle"]
+
+
+class FormationConfig(_Model):
+    """The formation's shape, and how a cooperative leader hears about its followers.
+
+    With cooperation on, the leader is told d_s (paper eq. 7) over the followers it waits for: a
+    follower within ``slot_tolerance`` of its slot adds only what exceeds it, and one that has not come
+    ``wait_progress`` closer to its slot in the last ``wait_timeout`` seconds (it cannot: a slot behind
+    a wall, an obstacle in the way, a broken robot) is left out until it does, so the leader never waits
+    forever. ``wait_timeout: null`` and ``slot_tolerance: 0`` give eq. 7 exactly. The Frames' ``d_s``
+    is always eq. 7's; what the leader was told is ``d_s_seen``.
+    """
+
+    shape: FormationShape | None = "wedge"
+    spacing: float = Field(0.4, gt=0.0, le=20.0)
+    slots: tuple[Slot, ...] | None = Field(None, max_length=MAX_ROBOTS)
+    cooperative: bool = False
+    slot_tolerance: float = Field(0.0, ge=0.0, le=1.0, description="m of slot error the leader ignores")
+    wait_timeout: float | None = Field(
+        10.0, gt=0.0, le=600.0, description="s a follower may go without progress before it is not waited for"
+    )
+    wait_progress: float = Field(0.02, gt=0.0, le=1.0, description="m of progress that counts")
+
+    @model_validator(mode="after")
+    def _shape_or_slots(self) -> FormationConfig:
+        if self.shape is None and self.slots is None:
+            raise ValueError("give either a formation shape or explicit slots")
+        return self
+
+
+class Target(_Model):
+    x: Coordinate
+    y: Coordinate
+
+
+class SensorNoise(_Model):
+    ir_std: float = Field(
+        0.0, ge=0.0, le=1023.0, description="Gaussian noise on raw IR readings (0..1023 units)"
+    )
+    position_std: float = Field(0.0, ge=0.0, le=1.0, description="position sensor noise (m)")
+    heading_std: float = Field(0.0, ge=0.0, le=math.pi, description="position sensor heading noise (rad)")
+
+
+class StuckSensor(_Model):
+    """One IR sensor of one robot that reports ``distance`` whatever it faces."""
+
+    robot: Name
+    sensor: int = Field(ge=0, le=7, description="firmware index 0..7")
+    distance: float = Field(0.2, ge=0.0, le=2.0, description="the distance it keeps reporting (m)")
+
+
+class RobotFault(_Model):
+    """Something that happens to one robot at time ``at`` (s): its motors stop, one wheel wears (its speed
+    times ``factor``), it is kidnapped (moved to ``x, y, theta``), or it is repaired (all undone)."""
+
+    robot: Name
+    kind: Literal["stop", "wheel", "kidnap", "repair"]
+    at: float = Field(0.0, ge=0.0, le=86400.0, description="simulated time of the fault (s)")
+    wheel: Literal["left", "right"] = "left"
+    factor: float = Field(0.5, ge=0.0, le=1.0, description="the worn wheel's share of its speed")
+    x: Coordinate = 0.0
+    y: Coordinate = 0.0
+    theta: float = Field(0.0, ge=-2 * math.pi, le=2 * math.pi)
+
+
+class FaultsConfig(_Model):
+    """Faults, all seeded and off by default (a run with every one off is the run without faults).
+
+    Sensors: ``ir_table_noise`` adds the Webots table's distance-dependent Gaussian noise (std = the
+    table's third column × the reading); ``ir_dropout`` is the chance that a sensor reads nothing in a
+    step; ``stuck_sensors`` keep reporting one distance. Radio (leader ↔ followers, paper §3): each
+    message is lost with ``packet_loss``, arrives ``latency_steps`` control periods late, and none gets
+    through during ``blackout`` (start, end in s); the leader's d_s and each follower's view of the
+    leader's pose are the last message received. A follower silent for ``drop_timeout`` seconds is left
+    out of the leader's d_s (0: never). ``robot_faults`` happen at their times."""
+
+    ir_table_noise: bool = False
+    ir_dropout: float = Field(0.0, ge=0.0, le=1.0)
+    stuck_sensors: tuple[StuckSensor, ...] = Field((), max_length=100)
+    packet_loss: float = Field(0.0, ge=0.0, le=1.0)
+    latency_steps: int = Field(0, ge=0, le=200)
+    blackout: tuple[Seconds, Seconds] | None = None
+    drop_timeout: float = Field(2.0, ge=0.0, le=3600.0, description="s; 0 keeps silent followers in d_s")
+    robot_faults: tuple[RobotFault, ...] = Field((), max_length=100)
+
+    @property
+    def radio(self) -> bool:
+        """Whether any radio fault is on (off: every message arrives at once)."""
+        return self.packet_loss > 0 or self.latency_steps > 0 or self.blackout is not None
+
+    @model_validator(mode="after")
+    def _blackout_in_order(self) -> FaultsConfig:
+        if self.blackout is not None and self.blackout[1] < self.blackout[0]:
+            raise ValueError(f"blackout must be (start, end) with start <= end, got {self.blackout}")
+        return self
+
+
+class RewardWeights(_Model):
+    """Reward weights of SPEC §5: R_f = -w_e e² - w_vd v_d;  R_l = -w_e e² - w_vd v_d - w_ds d_s²."""
+
+    follower_e: Weight = 10.0
+    follower_vd: Weight = 36.0
+    leader_e: Weight = 10.0
+    leader_vd: Weight = 12.0
+    leader_ds: Weight = 10.0
+
+
+class Scenario(_Model):
+    """One experiment, complete: load with :func:`load_scenario`, run with ``Simulation(scenario)``."""
+
+    name: Name
+    description: str = Field("", max_length=4000)
+    arena: Arena = Field(default_factory=Arena)
+    robot: KheperaIV = Field(default_factory=KheperaIV)
+    robots: tuple[RobotConfig, ...] = Field(min_length=1, max_length=MAX_ROBOTS)
+    formation: FormationConfig = Field(default_factory=FormationConfig)
+    target: Target
+    obstacles: tuple[Obstacle, ...] = Field((), max_length=MAX_OBSTACLES)
+    controllers: RoleControllers = Field(default_factory=RoleControllers)
+    avoidance: BraitenbergConfig = Field(default_factory=BraitenbergConfig)
+    sensors: SensorNoise = Field(default_factory=SensorNoise)
+    faults: FaultsConfig = Field(default_factory=FaultsConfig)
+    rewards: RewardWeights = Field(default_factory=RewardWeights)
+    duration: float = Field(60.0, gt=0.0, le=86400.0, description="seconds of simulated time")
+    control_period: float = Field(0.05, ge=0.001, le=1.0, description="Ts (s)")
+    substeps: int = Field(5, ge=1, le=100, description="physics substeps per control period")
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    target_tolerance: float = Field(
+        0.05, gt=0.0, le=10.0, description="leader distance that counts as arrived (m)"
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Scenario:
+        leaders = [r.name for r in self.robots if r.role == "leader"]
+        if len(leaders) != 1:
+            raise ValueError(f"exactly one robot must have role 'leader', found {len(leaders)}")
+        if self.robots[0].role != "leader":
+            raise ValueError("the leader must be the first robot in 'robots'")
+        _unique([r.name for r in self.robots], "robot")
+        _unique([o.name for o in self.obstacles], "obstacle")
+        names = {r.name for r in self.robots}
+        for fault in (*self.faults.stuck_sensors, *self.faults.robot_faults):
+            if fault.robot not in names:
+                raise ValueError(f"faults: no robot named '{fault.robot}'")
+        for fault in self.faults.robot_faults:
+            if fault.kind == "kidnap" and not self.arena.contains(fault.x, fault.y, self.robot.body_radius):
+                raise ValueError(f"faults: kidnap of '{fault.robot}' to ({fault.x}, {fault.y}) is outside the arena")
+        margin = self.robot.body_radius
+        for robot in self.robots:
+            if not self.arena.contains(robot.x, robot.y, margin):
+                raise ValueError(f"robot '{robot.name}' at ({robot.x}, {robot.y}) is outside the arena")
+        if not self.arena.contains(self.target.x, self.target.y):
+            raise ValueError(f"target ({self.target.x}, {self.target.y}) is outside the arena")
+        for obstacle in self.obstacles:
+            if not self.arena.contains(obstacle.x, obstacle.y):
+                raise ValueError(
+                    f"obstacle '{obstacle.name}' at ({obstacle.x}, {obstacle.y}) is outside the arena"
+                )
+            if 2 * obstacle.reach > min(self.arena.width, self.arena.height):
+                raise ValueError(f"obstacle '{obstacle.name}' is larger than the arena")
+        work = self.steps * len(self.robots) * max(1, self.substeps // 5)
+        if work > MAX_ROBOT_STEPS:
+            raise ValueError(
+                f"duration {self.duration:g} s with {len(self.robots)} robots asks for {work} robot-steps, "
+                f"more than {MAX_ROBOT_STEPS}"
+            )
+        followers = len(self.robots) - 1
+        if self.formation.slots is not None and len(self.formation.slots) != followers:
+            raise ValueError(
+                f"formation has {len(self.formation.slots)} explicit slots for {followers} followers"
+            )
+        return self
+
+    @property
+    def steps(self) -> int:
+        """Control steps in the whole run."""
+        return max(1, round(self.duration / self.control_period))
+
+    def controller_for(self, index: int) -> ControllerConfig:
+        """Robot ``index``'s own controller if it has one, else its role's."""
+        robot = self.robots[index]
+        if robot.controller is not None:
+            return robot.controller
+        return self.controllers.leader if robot.role == "leader" else self.controllers.follower
+
+    def controllers_by_robot(self) -> tuple[ControllerConfig, ...]:
+        """Every robot's controller config, in robot order."""
+        return tuple(self.controller_for(i) for i in range(len(self.robots)))
+
+
+def _unique(names: list[str], what: str) -> None:
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            raise ValueError(f"{what} name '{name}' is used twice")
+        seen.add(name)
+
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    folder = resources.files("khepera_lab.model.scenarios")
+    return sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def format_validation_error(source: str, error: ValidationError, what: str = "scenario") -> str:
+    """A pydantic error as one line: ``source: invalid <what>: field.path: problem (got value); ...``.
+
+    At most three problems are listed; locations and values are cut short and kept on one line.
+    """
+    problems = []
+    items = error.errors()
+    for item in items[:3]:
+        parts = [part if isinstance(part, int) else one_line(str(part), 40) for part in item["loc"]]
+        location = ".".join(str(part) for part in parts) or "(top level)"
+        message = one_line(item["msg"].removeprefix("Value error, "), 200)
+        given = item.get("input")
+        value = "" if isinstance(given, dict | list | tuple) or given is None else f" (got {shown(given)})"
+        problems.append(f"{location}: {message}{value}")
+    if len(items) > 3:
+        problems.append(f"and {len(items) - 3} more")
+    return f"{one_line(source, 200)}: invalid {what}: " + "; ".join(problems)
+
+
+class _PlainLoader(yaml.SafeLoader):
+    """PyYAML's safe loader without aliases: an alias can make a small file explode in memory."""
+
+    def compose_node(self, parent, index):  # type: ignore[no-untyped-def]
+        if self.check_event(yaml.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise yaml.YAMLError(f"aliases (*name) are not allowed, at line {mark.line + 1}")
+        return super().compose_node(parent, index)
+
+
+def parse_document(text: str, source: str, *, json_syntax: bool = False) -> object:
+    """YAML (or JSON) text as plain data; any syntax problem, alias, bomb or deep nesting in one line."""
+    try:
+        data = json.loads(text) if json_syntax else yaml.load(text, Loader=_PlainLoader)
+    except json.JSONDecodeError as error:
+        where = f"line {error.lineno}, column {error.colno}"
+        raise ScenarioError(f"{source}: not valid JSON at {where}: {error.msg}") from None
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise ScenarioError(f"{source}: not valid YAML{where}: {one_line(problem, 200)}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: nested too deeply") from None
+    except (ValueError, OverflowError) as error:  # e.g. an integer of thousands of digits
+        raise ScenarioError(f"{source}: a value cannot be read: {one_line(str(error), 120)}") from None
+    try:
+        check_depth(data, source)
+    except InputError as error:
+        raise ScenarioError(str(error)) from None
+    return data
+
+
+def scenario_from_dict(data: object, source: str = "scenario") -> Scenario:
+    """Validate parsed data as a Scenario, raising ScenarioError with the field named."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{source}: a scenario must be a mapping of fields, got {type(data).__name__}")
+    try:
+        check_depth(data, source)
+        return Scenario.model_validate(data)
+    except ValidationError as error:
+        raise ScenarioError(format_validation_error(source, error)) from None
+    except (InputError, RecursionError) as error:
+        raise ScenarioError(one_line(str(error) or f"{source}: nested too deeply")) from None
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A built-in scenario by name, or a YAML/JSON file by path."""
+    text_name = str(name_or_path)
+    if text_name in builtin_names():
+        text = resources.files("khepera_lab.model.scenarios").joinpath(f"{text_name}.yaml").read_text()
+        return scenario_from_dict(yaml.safe_load(text), f"built-in scenario '{text_name}'")
+    path = Path(name_or_path)
+    try:
+        text = read_text_file(path, "scenario")
+    except InputError as error:
+        if not path.exists():
+            raise ScenarioError(
+                f"{shown(text_name)}: no such scenario file, and not a built-in scenario "
+                f"({', '.join(builtin_names())})"
+            ) from None
+        raise ScenarioError(str(error)) from None
+    data = parse_document(text, str(path), json_syntax=path.suffix.lower() == ".json")
+    return scenario_from_dict(data, str(path))
+
+
+def save_scenario(scenario: Scenario, path: str | Path) -> Path:
+    """Write a scenario as YAML (``.yaml``/``.yml``) or JSON (``.json``); it loads back equal."""
+    path = Path(path)
+    data = scenario.model_dump(mode="json")
+    if path.suffix.lower() == ".json":
+        text = json.dumps(data, indent=2) + "\n"
+    elif path.suffix.lower() in (".yaml", ".yml"):
+        text = yaml.safe_dump(data, sort_keys=False)
+    else:
+        raise ScenarioError(f"{path}: scenario files end in .yaml, .yml or .json")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,490 @@
+"""The simulation loop: one object owns the world and advances it one control period per ``step()``.
+
+Per step, for every robot (paper Fig. 3-4): position sensor → errors (d, e) → position controller →
+Braitenberg layer → saturation → motors. Commands (:mod:`khepera_lab.sim.commands`) queued from any thread
+are applied between steps, by the thread that calls ``step()``; nothing else touches the world. Each
+step hands out an immutable :class:`~khepera_lab.sim.frame.Frame`, the only thing readers look at.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+from time import perf_counter
+
+import numpy as np
+
+from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
+from khepera_lab.controllers.base import StoppedController
+from khepera_lab.model.robot import saturate_wheels, wrap_angle
+from khepera_lab.model.scenario import ControllerConfig, FaultsConfig, RobotFault, Scenario, Slot
+from khepera_lab.sim.commands import (
+    AddObstacle,
+    Command,
+    CommandError,
+    InjectFault,
+    MoveObstacle,
+    RemoveObstacle,
+    Reset,
+    SetAvoidance,
+    SetController,
+    SetCooperative,
+    SetFaults,
+    SetFormation,
+    SetTarget,
+    precheck,
+)
+from khepera_lab.sim.cooperation import WaitGuard
+from khepera_lab.sim.faults import Radio, RobotFaults, SensorFaults
+from khepera_lab.sim.formation import formation_errors, formation_slots, shape_slots
+from khepera_lab.sim.frame import Event, FormationState, Frame, PhysicsError, StepProfile, WorldView, frozen
+from khepera_lab.sim.rewards import step_rewards
+from khepera_lab.sim.sensors import IRNoise, IRResponse, PositionSensor
+from khepera_lab.sim.world import World
+
+__all__ = ["CommandError", "Simulation", "StepProfile", "WorldView"]
+
+
+class Simulation:
+    """A running scenario. ``submit()`` is thread-safe; ``step()`` and ``observe()`` belong to one thread."""
+
+    def __init__(self, scenario: Scenario, *, profile: bool = False, strict_physics: bool = False) -> None:
+        """``strict_physics``: a robot the physics guard had to put back raises :class:`PhysicsError`
+        (batch runs stop); otherwise that robot is stopped with an event and the others run on (the lab)."""
+        self.strict_physics = strict_physics
+        self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self._submit_lock = threading.Lock()
+        self.commands_submitted = 0
+        self.commands_applied = 0
+        self.profile: StepProfile | None = StepProfile() if profile else None
+        self._build(scenario)
+
+    # ------------------------------------------------------------------------- construction
+    def _build(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        robot = scenario.robot
+        self.world = World(
+            robot, scenario.arena, scenario.control_period, scenario.substeps, scenario.obstacles
+        )
+        for config in scenario.robots:
+            self.world.add_robot(config.x, config.y, config.theta)
+        self.names = tuple(r.name for r in scenario.robots)
+        self.roles = tuple(r.role for r in scenario.robots)
+        self.followers = len(self.names) - 1
+        self._controller_configs: list[ControllerConfig | None] = list(scenario.controllers_by_robot())
+        self.controllers: list[Controller] = [
+            make_controller(c, robot) for c in scenario.controllers_by_robot()
+        ]
+        self._controller_failures: list[str | None] = [None] * len(self.names)
+        self._formation = FormationState(
+            scenario.formation.shape,
+            scenario.formation.spacing,
+            formation_slots(scenario.formation, self.followers),
+        )
+        self.cooperative = scenario.formation.cooperative
+        self.wait_guard = WaitGuard(scenario.formation, self.followers)
+        self.avoidance_enabled = scenario.avoidance.enabled
+        self.avoidance_layer = BraitenbergLayer(scenario.avoidance, scenario.avoidance.speed_scale)
+        self.goal = (scenario.target.x, scenario.target.y)
+        self.ir_response = IRResponse(robot.ir_max_reading)
+        seeds = np.random.SeedSequence(scenario.seed).spawn(2)
+        self.ir_noise = IRNoise(
+            scenario.sensors.ir_std, int(seeds[0].generate_state(1)[0]), robot.ir_max_reading
+        )
+        self.position_sensor = PositionSensor(
+            scenario.sensors.position_std, scenario.sensors.heading_std, int(seeds[1].generate_state(1)[0])
+        )
+        self._applied_wheels: list[tuple[float, float]] = [(0.0, 0.0)] * len(self.names)
+        self.radio: Radio | None = None
+        self._set_faults(scenario.faults, step=0)
+        self.robot_faults = RobotFaults(scenario.faults, self.names)
+        self._silent: list[bool] = [False] * self.followers
+        self.step_index = 0
+        self.time = 0.0
+        self._previous_d: list[float] | None = None
+        self._events: list[Event] = []
+        self._obstacles_cache: tuple = tuple(self.world.obstacles)
+        self.latest: Frame | None = None
+
+    @property
+    def slots(self) -> tuple[Slot, ...]:
+        return self._formation.slots
+
+    def _set_faults(self, faults: FaultsConfig, step: int) -> None:
+        """Sensor and radio faults from now on (their generators seeded by the scenario seed and ``step``)."""
+        self.faults = faults
+        self.sensor_faults = SensorFaults(faults, self.names, self.ir_response, self.scenario.seed, step)
+        previous = getattr(self, "radio", None)
+        self.radio = Radio(faults, self.followers, self.scenario.seed, step)
+        if previous is not None:  # what each side last heard stays heard
+            self.radio.leader_pose_at_follower = previous.leader_pose_at_follower
+            self.radio.report_at_leader = previous.report_at_leader
+            self.radio.down_heard, self.radio.up_heard = previous.down_heard, previous.up_heard
+            self.radio.sent, self.radio.lost = previous.sent, previous.lost
+
+    def _robot_fault(self, fault: RobotFault) -> None:
+        index, what = self.robot_faults.apply(fault)
+        if fault.kind == "kidnap":
+            self.world.set_robot_pose(index, fault.x, fault.y, fault.theta)
+        name = self.names[index]
+        self._events.append(Event("fault", f"robot '{name}': {what} at t = {self.time:.2f} s", robot=name))
+
+    # ---------------------------------------------------------------------------- commands
+    def submit(self, command: Command) -> None:
+        """Queue a command for the next step; safe from any thread. Obviously bad values raise now."""
+        precheck(command, self.scenario)
+        with self._submit_lock:
+            self.commands_submitted += 1
+            self._commands.put(command)
+
+    def _apply_pending(self) -> None:
+        while True:
+            try:
+                command = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            self.commands_applied += 1
+            try:
+                self._apply(command)
+            except Exception as error:  # a bad command (or a policy that won't load) must not kill the loop
+                name = type(command).__name__
+                self._events.append(Event("rejected", f"{name}: {error}", command=name))
+
+    def _apply(self, command: Command) -> None:
+        if isinstance(command, SetFaults):
+            if tuple(command.faults.robot_faults) or tuple(command.faults.stuck_sensors):
+                names = set(self.names)
+                for fault in (*command.faults.robot_faults, *command.faults.stuck_sensors):
+                    if fault.robot not in names:
+                        raise CommandError(f"no robot named '{fault.robot}'")
+            self._set_faults(command.faults, self.step_index)
+            return
+        if isinstance(command, InjectFault):
+            if command.fault.robot not in self.names:
+                raise CommandError(f"no robot named '{command.fault.robot}'")
+            if command.fault.kind == "kidnap" and not self.scenario.arena.contains(
+                command.fault.x, command.fault.y, self.scenario.robot.body_radius
+            ):
+                raise CommandError(f"({command.fault.x:.2f}, {command.fault.y:.2f}) is outside the arena")
+            self._robot_fault(command.fault)
+            return
+        if isinstance(command, Reset):
+            self._build(command.scenario or self.scenario)
+            self._events.append(Event("reset", f"started scenario '{self.scenario.name}' over"))
+        elif isinstance(command, SetTarget):
+            if not self.scenario.arena.contains(command.x, command.y):
+                raise CommandError(f"target ({command.x:.3f}, {command.y:.3f}) is outside the arena")
+            self.goal = (float(command.x), float(command.y))
+        elif isinstance(command, MoveObstacle):
+            self.world.move_obstacle(command.name, command.x, command.y, command.angle)
+            self._obstacles_cache = tuple(self.world.obstacles)
+        elif isinstance(command, AddObstacle):
+            self.world.add_obstacle(command.obstacle)
+            self._obstacles_cache = tuple(self.world.obstacles)
+        elif isinstance(command, RemoveObstacle):
+            self.world.remove_obstacle(command.name)
+            self._obstacles_cache = tuple(self.world.obstacles)
+        elif isinstance(command, SetController):
+            for index in self._resolve(command.who):
+                controller = make_controller(command.config, self.scenario.robot)
+                self.controllers[index] = controller
+                self._controller_configs[index] = command.config
+                self._controller_failures[index] = None
+        elif isinstance(command, SetCooperative):
+            self.cooperative = bool(command.cooperative)
+        elif isinstance(command, SetAvoidance):
+            self.avoidance_enabled = bool(command.enabled)
+        elif isinstance(command, SetFormation):
+            self._apply_formation(command)
+        else:
+            raise CommandError(f"unknown command {command!r}")
+
+    def _apply_formation(self, command: SetFormation) -> None:
+        current = self._formation
+        if command.slots is not None:
+            if len(command.slots) != self.followers:
+                raise CommandError(f"{len(command.slots)} slots for {self.followers} followers")
+            self._formation = FormationState(None, current.spacing, tuple(command.slots))
+            return
+        shape = command.shape or current.shape or "wedge"
+        spacing = command.spacing if command.spacing is not None else current.spacing
+        self._formation = FormationState(shape, spacing, tuple(shape_slots(shape, spacing, self.followers)))
+
+    def install_controller(self, index: int, controller: Controller) -> None:
+        """Drive robot ``index`` with a controller object, from the thread that steps.
+
+        For environments and tests that set actions themselves (an object whose ``wheel_speeds`` returns
+        the agent's action). Lab users swap controllers with the :class:`SetController` command instead.
+        """
+        if not 0 <= index < len(self.names):
+            raise CommandError(f"no robot with index {index}")
+        self.controllers[index] = controller
+        self._controller_configs[index] = None
+        self._controller_failures[index] = None
+
+    def _resolve(self, who: int | str) -> list[int]:
+        if isinstance(who, int):
+            if not 0 <= who < len(self.names):
+                raise CommandError(f"no robot with index {who}")
+            return [who]
+        if who == "leader":
+            return [0]
+        if who in ("follower", "followers"):
+            return list(range(1, len(self.names)))
+        if who in self.names:
+            return [self.names.index(who)]
+        raise CommandError(f"no robot or role named {who!r}")
+
+    # -------------------------------------------------------------------------------- observing
+    def observe(self, *, ir: bool = False) -> WorldView:
+        """The current true poses and the errors the next step will see (no noise, no side effects).
+
+        Environments read this after ``step()`` to build observations and rewards from the same code
+        path as the Frames (:func:`khepera_lab.sim.formation.formation_errors`).
+        """
+        poses = self.world.poses()
+        errors = formation_errors(poses.tolist(), self.goal, self._formation.slots)
+        d_s_seen = self.wait_guard.d_s_seen(errors.d[1:])
+        return WorldView(poses, errors, d_s_seen, self.world.ir_distances(poses) if ir else None)
+
+    @property
+    def has_pending(self) -> bool:
+        """Whether commands wait to be applied."""
+        return not self._commands.empty()
+
+    def preview(self) -> Frame:
+        """Apply queued commands now and return the world as it is, without stepping (edits made while
+        paused show at once). Sensors read without noise, so a preview draws nothing from the seeded
+        noise generators; the Frame is marked ``preview``."""
+        self._apply_pending()
+        poses = self.world.poses()
+        distances = self.world.ir_distances(poses)
+        targets, d, e, d_s = formation_errors(poses.tolist(), self.goal, self._formation.slots)
+        n = len(self.names)
+        poses[:, 2] = [wrap_angle(t) for t in poses[:, 2].tolist()]
+        frame = self._frame(
+            poses,
+            wheels=np.zeros((n, 2)),
+            raw=self.ir_response.raw(distances),
+            sensed=distances,
+            errors=(targets, d, e),
+            rewards=np.zeros(n),
+            d_s=d_s,
+            d_s_seen=self.wait_guard.d_s_seen(d[1:]),
+            preview=True,
+        )
+        self.latest = frame
+        return frame
+
+    # -------------------------------------------------------------------------------- stepping
+    def step(self) -> Frame:
+        """Apply queued commands, sense, control, and advance the world one control period."""
+        clock = perf_counter if self.profile is not None else None
+        started = clock() if clock else 0.0
+        self._apply_pending()
+        scenario = self.scenario
+        n = len(self.names)
+        true_poses = self.world.poses()
+        measured = self.position_sensor.measure(true_poses)
+        true_distances = self.world.ir_distances(true_poses)
+        for fault in self.robot_faults.due(self.time):
+            self._robot_fault(fault)
+            true_poses = self.world.poses()
+            measured = self.position_sensor.measure(true_poses)
+            true_distances = self.world.ir_distances(true_poses)
+        raw = self.ir_noise.apply(self.ir_response.raw(true_distances))
+        if self.sensor_faults.active:
+            raw = self.sensor_faults.apply(raw, true_distances)
+        clean = self.ir_noise.std == 0 and not self.sensor_faults.active
+        sensed = true_distances if clean else self.ir_response.distance_from_raw(raw)
+        sensed_rows = sensed.tolist()
+        if clock:
+            sensing_done = clock()
+
+        # Errors: the leader to the goal, each follower to its slot in the leader's measured frame.
+        pose_rows = measured.tolist()
+        slots = self._formation.slots
+        targets, d, e, d_s = formation_errors(pose_rows, self.goal, slots)
+        radio = self.radio
+        assert radio is not None
+        own_targets, own_d, own_e, reported_d = radio.exchange(self.step_index, self.time, pose_rows, self.goal,
+                                                               slots, (targets, d, e))
+        silent = radio.silent(self.time)
+        for k, now in radio.changes(silent, self._silent):
+            name = self.names[k + 1]
+            what = "dropped from d_s: not heard" if now else "heard again: back in d_s"
+            kind = "follower_dropped" if now else "follower_back"
+            self._events.append(Event(kind, f"'{name}' {what} at t = {self.time:.2f} s", robot=name))
+        self._silent = silent
+        self.wait_guard.update(self.time, reported_d)
+        d_s_seen = self.wait_guard.d_s_seen(reported_d, exclude=silent)
+        cooperative = self.cooperative
+        rewards = step_rewards(
+            e, d, self._previous_d or d, d_s, cooperative, scenario.rewards, scenario.control_period
+        )
+        self._previous_d = d
+
+        # Control: position controller, then Braitenberg, then saturation.
+        wheels: list[tuple[float, float]] = []
+        limit = scenario.robot.max_wheel_speed
+        for i in range(n):
+            x, y, theta = pose_rows[i]
+            leader_cooperates = cooperative and i == 0
+            observation = Observation(
+                d=own_d[i],
+                e=own_e[i],
+                d_s=d_s_seen if leader_cooperates else 0.0,
+                cooperative=leader_cooperates,
+                role=self.roles[i],
+                x=x,
+                y=y,
+                theta=theta,
+                target_x=own_targets[i][0],
+                target_y=own_targets[i][1],
+                time=self.time,
+                ir_distance=tuple(sensed_rows[i]),
+            )
+            v_left, v_right = self._control(i, observation)
+            if self.avoidance_enabled:
+                v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
+            wheels.append(self.robot_faults.wheels(i, saturate_wheels(v_left, v_right, limit)))
+        if scenario.robot.limit_acceleration:
+            wheels = self._ramp(wheels, scenario.robot.wheel_acceleration * scenario.control_period)
+        if clock:
+            control_done = clock()
+
+        for index in self.world.step(wheels):
+            self._physics_fault(index)
+        if clock:
+            physics_done = clock()
+
+        poses = true_poses
+        poses[:, 2] = [wrap_angle(t) for t in poses[:, 2].tolist()]
+        frame = self._frame(
+            poses,
+            wheels=np.array(wheels),
+            raw=raw,
+            sensed=sensed,
+            errors=(targets, d, e),
+            rewards=np.array(rewards),
+            d_s=d_s,
+            d_s_seen=d_s_seen,
+        )
+        self.step_index += 1
+        self.time = self.step_index * scenario.control_period
+        self.latest = frame
+        if clock:
+            profile = self.profile
+            profile.steps += 1
+            profile.sensing += sensing_done - started
+            profile.control += control_done - sensing_done
+            profile.physics += physics_done - control_done
+            profile.frame += clock() - physics_done
+        return frame
+
+    def _frame(
+        self,
+        poses: np.ndarray,
+        *,
+        wheels: np.ndarray,
+        raw: np.ndarray,
+        sensed: np.ndarray,
+        errors: tuple[list, list, list],
+        rewards: np.ndarray,
+        d_s: float,
+        d_s_seen: float,
+        preview: bool = False,
+    ) -> Frame:
+        """The Frame of the world now, from what this step (or preview) measured; takes the events."""
+        targets, d, e = errors
+        events, self._events = tuple(self._events), []
+        return Frame(
+            step=self.step_index,
+            time=self.time,
+            scenario=self.scenario,
+            names=self.names,
+            roles=self.roles,
+            poses=frozen(poses),
+            wheel_speeds=frozen(wheels),
+            ir_raw=frozen(raw),
+            ir_distance=frozen(sensed),
+            target_points=frozen(np.array(targets)),
+            distance_error=frozen(np.array(d)),
+            heading_error=frozen(np.array(e)),
+            rewards=frozen(rewards),
+            collisions=frozen(np.array(self.world.collisions)),
+            d_s=d_s,
+            d_s_seen=d_s_seen,
+            goal=self.goal,
+            formation=self._formation,
+            cooperative=self.cooperative,
+            avoidance_enabled=self.avoidance_enabled,
+            arrived=d[0] < self.scenario.target_tolerance,
+            controllers=tuple(c.name for c in self.controllers),
+            controller_configs=tuple(self._controller_configs),
+            controller_failures=tuple(self._controller_failures),
+            events=events,
+            obstacles=self._obstacles_cache,
+            preview=preview,
+            **self._fault_fields(),
+            commands_applied=self.commands_applied,
+        )
+
+    def _ramp(self, wheels: list[tuple[float, float]], most: float) -> list[tuple[float, float]]:
+        """Each wheel moved from its last applied speed towards its command by at most ``most`` (m/s)."""
+        ramped = []
+        for (left, right), (last_left, last_right) in zip(wheels, self._applied_wheels, strict=True):
+            ramped.append(
+                (
+                    last_left + min(most, max(-most, left - last_left)),
+                    last_right + min(most, max(-most, right - last_right)),
+                )
+            )
+        self._applied_wheels = ramped
+        return ramped
+
+    def _control(self, index: int, observation: Observation) -> tuple[float, float]:
+        """The controller's wheel speeds; a controller that raises or returns non-finite stops its robot."""
+        try:
+            v_left, v_right = self.controllers[index].wheel_speeds(observation)
+            v_left, v_right = float(v_left), float(v_right)
+        except Exception as error:  # a user's or a policy's bug must not stop the other robots
+            return self._stop_robot(index, f"{type(error).__name__}: {error}")
+        if not (math.isfinite(v_left) and math.isfinite(v_right)):
+            return self._stop_robot(index, f"returned non-finite wheel speeds ({v_left}, {v_right})")
+        return v_left, v_right
+
+    def _stop_robot(self, index: int, why: str) -> tuple[float, float]:
+        name = self.names[index]
+        message = f"robot '{name}' stopped: controller '{self.controllers[index].name}' {why}"
+        self._controller_failures[index] = message
+        self.controllers[index] = StoppedController()
+        self._events.append(Event("robot_stopped", message, robot=name))
+        return 0.0, 0.0
+
+    def _fault_fields(self) -> dict[str, tuple]:
+        radio = self.radio
+        assert radio is not None
+        ages = radio.ages(self.time) if radio.config.radio else [0.0] * self.followers
+        return {
+            "link_age": (0.0, *(round(a, 9) for a in ages)),
+            "dropped": (False, *self._silent),
+            "robot_faults": tuple(self.robot_faults.describe(i) for i in range(len(self.names))),
+            "faults": self.faults,
+        }
+
+    def _physics_fault(self, index: int) -> None:
+        name = self.names[index]
+        why = f"robot '{name}' left the arena or got a non-finite pose at t = {self.time:.2f} s"
+        if self.strict_physics:
+            raise PhysicsError(f"{why}; the run is stopped (scenario '{self.scenario.name}')")
+        message = f"{why}: put back and stopped"
+        self._controller_failures[index] = message
+        self.controllers[index] = StoppedController()
+        self._events.append(Event("robot_stopped", message, robot=name))
+
+    def run(self, steps: int | None = None) -> list[Frame]:
+        """Step ``steps`` times (the scenario's whole duration by default); returns those frames."""
+        count = self.scenario.steps if steps is None else steps
+        return [self.step() for _ in range(count)]
