@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import queue
 import threading
+from dataclasses import dataclass
 from time import perf_counter
 
 import numpy as np
@@ -44,6 +45,27 @@ from khepera_lab.sim.sensors import IRNoise, IRResponse, PositionSensor
 from khepera_lab.sim.world import World
 
 __all__ = ["CommandError", "Simulation", "StepProfile", "WorldView"]
+
+
+@dataclass(frozen=True)
+class _Sensed:
+    """What one step sensed: true poses (the Frame's), measured pose rows, raw IR and sensed distances."""
+
+    true_poses: np.ndarray
+    pose_rows: list[list[float]]
+    raw: np.ndarray
+    distances: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Decided:
+    """What one step decided: wheel speeds per robot, (targets, d, e), rewards, d_s and the d_s seen."""
+
+    wheels: list[tuple[float, float]]
+    errors: tuple[list, list, list]
+    rewards: list[float]
+    d_s: float
+    d_s_seen: float
 
 
 class Simulation:
@@ -152,53 +174,50 @@ class Simulation:
                 self._events.append(Event("rejected", f"{name}: {error}", command=name))
 
     def _apply(self, command: Command) -> None:
-        if isinstance(command, SetFaults):
-            if tuple(command.faults.robot_faults) or tuple(command.faults.stuck_sensors):
+        match command:
+            case SetFaults(faults=faults):
                 names = set(self.names)
-                for fault in (*command.faults.robot_faults, *command.faults.stuck_sensors):
+                for fault in (*faults.robot_faults, *faults.stuck_sensors):
                     if fault.robot not in names:
                         raise CommandError(f"no robot named '{fault.robot}'")
-            self._set_faults(command.faults, self.step_index)
-            return
-        if isinstance(command, InjectFault):
-            if command.fault.robot not in self.names:
-                raise CommandError(f"no robot named '{command.fault.robot}'")
-            if command.fault.kind == "kidnap" and not self.scenario.arena.contains(
-                command.fault.x, command.fault.y, self.scenario.robot.body_radius
-            ):
-                raise CommandError(f"({command.fault.x:.2f}, {command.fault.y:.2f}) is outside the arena")
-            self._robot_fault(command.fault)
-            return
-        if isinstance(command, Reset):
-            self._build(command.scenario or self.scenario)
-            self._events.append(Event("reset", f"started scenario '{self.scenario.name}' over"))
-        elif isinstance(command, SetTarget):
-            if not self.scenario.arena.contains(command.x, command.y):
-                raise CommandError(f"target ({command.x:.3f}, {command.y:.3f}) is outside the arena")
-            self.goal = (float(command.x), float(command.y))
-        elif isinstance(command, MoveObstacle):
-            self.world.move_obstacle(command.name, command.x, command.y, command.angle)
-            self._obstacles_cache = tuple(self.world.obstacles)
-        elif isinstance(command, AddObstacle):
-            self.world.add_obstacle(command.obstacle)
-            self._obstacles_cache = tuple(self.world.obstacles)
-        elif isinstance(command, RemoveObstacle):
-            self.world.remove_obstacle(command.name)
-            self._obstacles_cache = tuple(self.world.obstacles)
-        elif isinstance(command, SetController):
-            for index in self._resolve(command.who):
-                controller = make_controller(command.config, self.scenario.robot)
-                self.controllers[index] = controller
-                self._controller_configs[index] = command.config
-                self._controller_failures[index] = None
-        elif isinstance(command, SetCooperative):
-            self.cooperative = bool(command.cooperative)
-        elif isinstance(command, SetAvoidance):
-            self.avoidance_enabled = bool(command.enabled)
-        elif isinstance(command, SetFormation):
-            self._apply_formation(command)
-        else:
-            raise CommandError(f"unknown command {command!r}")
+                self._set_faults(faults, self.step_index)
+            case InjectFault(fault=fault):
+                if fault.robot not in self.names:
+                    raise CommandError(f"no robot named '{fault.robot}'")
+                if fault.kind == "kidnap" and not self.scenario.arena.contains(
+                    fault.x, fault.y, self.scenario.robot.body_radius
+                ):
+                    raise CommandError(f"({fault.x:.2f}, {fault.y:.2f}) is outside the arena")
+                self._robot_fault(fault)
+            case Reset(scenario=scenario):
+                self._build(scenario or self.scenario)
+                self._events.append(Event("reset", f"started scenario '{self.scenario.name}' over"))
+            case SetTarget(x=x, y=y):
+                if not self.scenario.arena.contains(x, y):
+                    raise CommandError(f"target ({x:.3f}, {y:.3f}) is outside the arena")
+                self.goal = (float(x), float(y))
+            case MoveObstacle(name=name, x=x, y=y, angle=angle):
+                self.world.move_obstacle(name, x, y, angle)
+                self._obstacles_cache = tuple(self.world.obstacles)
+            case AddObstacle(obstacle=obstacle):
+                self.world.add_obstacle(obstacle)
+                self._obstacles_cache = tuple(self.world.obstacles)
+            case RemoveObstacle(name=name):
+                self.world.remove_obstacle(name)
+                self._obstacles_cache = tuple(self.world.obstacles)
+            case SetController(who=who, config=config):
+                for index in self._resolve(who):
+                    self.controllers[index] = make_controller(config, self.scenario.robot)
+                    self._controller_configs[index] = config
+                    self._controller_failures[index] = None
+            case SetCooperative(cooperative=cooperative):
+                self.cooperative = bool(cooperative)
+            case SetAvoidance(enabled=enabled):
+                self.avoidance_enabled = bool(enabled)
+            case SetFormation():
+                self._apply_formation(command)
+            case _:
+                raise CommandError(f"unknown command {command!r}")
 
     def _apply_formation(self, command: SetFormation) -> None:
         current = self._formation
@@ -280,11 +299,34 @@ class Simulation:
     # -------------------------------------------------------------------------------- stepping
     def step(self) -> Frame:
         """Apply queued commands, sense, control, and advance the world one control period."""
-        clock = perf_counter if self.profile is not None else None
-        started = clock() if clock else 0.0
+        if self.profile is not None:
+            return self._profiled_step(self.profile)
         self._apply_pending()
-        scenario = self.scenario
-        n = len(self.names)
+        sensed = self._sense()
+        decided = self._decide(sensed)
+        self._move(decided)
+        return self._finish(sensed, decided)
+
+    def _profiled_step(self, profile: StepProfile) -> Frame:
+        """``step()`` with each stage timed into ``profile`` (``Simulation(profile=True)``)."""
+        started = perf_counter()
+        self._apply_pending()
+        sensed = self._sense()
+        sensing_done = perf_counter()
+        decided = self._decide(sensed)
+        control_done = perf_counter()
+        self._move(decided)
+        physics_done = perf_counter()
+        frame = self._finish(sensed, decided)
+        profile.steps += 1
+        profile.sensing += sensing_done - started
+        profile.control += control_done - sensing_done
+        profile.physics += physics_done - control_done
+        profile.frame += perf_counter() - physics_done
+        return frame
+
+    def _sense(self) -> _Sensed:
+        """Due robot faults, then the position sensor and the IR ring as the controllers will read them."""
         true_poses = self.world.poses()
         measured = self.position_sensor.measure(true_poses)
         true_distances = self.world.ir_distances(true_poses)
@@ -298,12 +340,14 @@ class Simulation:
             raw = self.sensor_faults.apply(raw, true_distances)
         clean = self.ir_noise.std == 0 and not self.sensor_faults.active
         sensed = true_distances if clean else self.ir_response.distance_from_raw(raw)
-        sensed_rows = sensed.tolist()
-        if clock:
-            sensing_done = clock()
+        return _Sensed(true_poses, measured.tolist(), raw, sensed)
 
+    def _decide(self, sensed: _Sensed) -> _Decided:
+        """Errors, the radio exchange, d_s, rewards, then every robot's wheel speeds (paper Fig. 3-4)."""
+        scenario = self.scenario
+        n = len(self.names)
         # Errors: the leader to the goal, each follower to its slot in the leader's measured frame.
-        pose_rows = measured.tolist()
+        pose_rows = sensed.pose_rows
         slots = self._formation.slots
         targets, d, e, d_s = formation_errors(pose_rows, self.goal, slots)
         radio = self.radio
@@ -326,6 +370,7 @@ class Simulation:
         self._previous_d = d
 
         # Control: position controller, then Braitenberg, then saturation.
+        sensed_rows = sensed.distances.tolist()
         wheels: list[tuple[float, float]] = []
         limit = scenario.robot.max_wheel_speed
         for i in range(n):
@@ -351,36 +396,30 @@ class Simulation:
             wheels.append(self.robot_faults.wheels(i, saturate_wheels(v_left, v_right, limit)))
         if scenario.robot.limit_acceleration:
             wheels = self._ramp(wheels, scenario.robot.wheel_acceleration * scenario.control_period)
-        if clock:
-            control_done = clock()
+        return _Decided(wheels, (targets, d, e), rewards, d_s, d_s_seen)
 
-        for index in self.world.step(wheels):
+    def _move(self, decided: _Decided) -> None:
+        """Advance the world one control period with the decided wheel speeds (the physics guard after)."""
+        for index in self.world.step(decided.wheels):
             self._physics_fault(index)
-        if clock:
-            physics_done = clock()
 
-        poses = true_poses
+    def _finish(self, sensed: _Sensed, decided: _Decided) -> Frame:
+        """The Frame of this step (the poses it started from), and the clock moved on."""
+        poses = sensed.true_poses
         poses[:, 2] = [wrap_angle(t) for t in poses[:, 2].tolist()]
         frame = self._frame(
             poses,
-            wheels=np.array(wheels),
-            raw=raw,
-            sensed=sensed,
-            errors=(targets, d, e),
-            rewards=np.array(rewards),
-            d_s=d_s,
-            d_s_seen=d_s_seen,
+            wheels=np.array(decided.wheels),
+            raw=sensed.raw,
+            sensed=sensed.distances,
+            errors=decided.errors,
+            rewards=np.array(decided.rewards),
+            d_s=decided.d_s,
+            d_s_seen=decided.d_s_seen,
         )
         self.step_index += 1
-        self.time = self.step_index * scenario.control_period
+        self.time = self.step_index * self.scenario.control_period
         self.latest = frame
-        if clock:
-            profile = self.profile
-            profile.steps += 1
-            profile.sensing += sensing_done - started
-            profile.control += control_done - sensing_done
-            profile.physics += physics_done - control_done
-            profile.frame += clock() - physics_done
         return frame
 
     def _frame(
