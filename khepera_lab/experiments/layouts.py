@@ -180,8 +180,3 @@ def place_obstacles(
         else:
             return None
     return [spec for spec, _ in placed]
-
-
-def generate_suite(config: SuiteConfig) -> list[Scenario]:
-    """Every layout of the suite, in index order."""
-    return [generate_layout(config.seed, index, config) for index in range(config.layouts)]

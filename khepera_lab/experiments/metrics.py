@@ -111,8 +111,7 @@ class MetricsAccumulator:
             self._settle = None
         elif self._settle is None:
             self._settle = frame.time
-        if frame.link_age:
-            self._max_link_age = max(self._max_link_age, max(frame.link_age))
+        self._max_link_age = max(self._max_link_age, max(frame.link_age))
         for event in frame.events:
             if event.kind == "follower_dropped":
                 self._drops += 1

@@ -60,9 +60,9 @@ def frame_rows(frame: Frame) -> Iterator[list]:
             frame.controllers[i],
             frame.cooperative,
             int(frame.collisions[i]),
-            float(frame.link_age[i]) if frame.link_age else 0.0,
-            bool(frame.dropped[i]) if frame.dropped else False,
-            (frame.robot_faults[i] or "") if frame.robot_faults else "",
+            float(frame.link_age[i]),
+            bool(frame.dropped[i]),
+            frame.robot_faults[i] or "",
         ]
 
 

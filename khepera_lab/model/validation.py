@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +31,6 @@ MAX_SHOWN = 60
 """Characters of a bad value shown in an error message."""
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 """Names of scenarios, robots, obstacles and controller sets: safe as file and scene path parts."""
-_NAME = re.compile(NAME_PATTERN)
 
 
 class InputError(ValueError):
@@ -53,16 +51,6 @@ def one_line(text: str, limit: int = 400) -> str:
     """``text`` with line breaks replaced and cut at ``limit`` characters."""
     text = " ".join(str(text).split())
     return text if len(text) <= limit else text[: limit - 1] + "…"
-
-
-def check_name(value: object, field: str) -> str:
-    """A name that matches :data:`NAME_PATTERN`."""
-    if not isinstance(value, str) or not _NAME.match(value):
-        raise InputError(
-            f"{field} must be 1-64 letters, digits, '_', '.' or '-' (starting with a letter or digit), "
-            f"got {shown(value)}"
-        )
-    return value
 
 
 def finite_number(value: object, field: str, low: float, high: float, *, low_open: bool = False) -> float:

@@ -100,21 +100,20 @@ class Frame:
     """The config each robot's controller was built from (None for one installed as an object)."""
     controller_failures: tuple[str | None, ...]
     """Why each robot's controller was stopped (it raised or returned NaN), None while it runs."""
+    link_age: tuple[float, ...]
+    """Per robot, how old (s) its last radio message is (the older direction; 0 for the leader and with
+    a perfect radio)."""
+    dropped: tuple[bool, ...]
+    """Per robot, whether the leader has dropped it from d_s for silence (False for the leader)."""
+    robot_faults: tuple[str | None, ...]
+    """Per robot, its standing fault (``motors stopped``, a worn wheel), None when sound."""
+    faults: FaultsConfig
+    """The sensor and radio faults in force (the scenario's, changed live by ``SetFaults``)."""
     events: tuple[Event, ...] = ()
     obstacles: tuple[BoxObstacle | CylinderObstacle, ...] = field(default=())
     preview: bool = False
     """A still picture of the world after edits made while paused (:meth:`Simulation.preview`): no time
     passed, nothing moved on its own, wheels and rewards are 0; metrics and histories skip it."""
-    link_age: tuple[float, ...] = ()
-    """Per robot, how old (s) its last radio message is (the older direction; 0 for the leader and with
-    a perfect radio). Empty for frames made before faults existed."""
-    dropped: tuple[bool, ...] = ()
-    """Per robot, whether the leader has dropped it from d_s for silence (False for the leader)."""
-    robot_faults: tuple[str | None, ...] = ()
-    """Per robot, its standing fault (``motors stopped``, a worn wheel), None when sound."""
-    faults: FaultsConfig | None = None
-    """The sensor and radio faults in force (changed live by ``SetFaults``; None for frames made before
-    faults existed)."""
     commands_applied: int = 0
     """How many commands the simulation had taken when it made this frame (a front end compares it with
     :attr:`Simulation.commands_submitted` to tell a frame that predates a user's edit)."""

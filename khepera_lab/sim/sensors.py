@@ -61,11 +61,6 @@ class IRResponse:
         """The reading with nothing in range."""
         return float(self.reading[-1])
 
-    @property
-    def table_range(self) -> float:
-        """The farthest distance the table distinguishes (m)."""
-        return float(self.distance[-1])
-
     def raw(self, distance: np.ndarray) -> np.ndarray:
         """Readings (float, 0..max_reading) for sensed distances in metres."""
         return np.interp(distance, self.distance, self.reading)

@@ -268,9 +268,6 @@ class World:
             self._contacts[index].discard(other)
             self._last_apart[index][other] = self.time
 
-    def in_contact(self, index: int) -> bool:
-        return bool(self._contacts[index])
-
     # ----------------------------------------------------------------- stepping
     def step(self, wheel_speeds: Sequence[tuple[float, float]]) -> list[int]:
         """Advance one control period with each robot's (v_left, v_right), already saturated.
