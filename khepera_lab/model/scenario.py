@@ -183,11 +183,13 @@ class FormationConfig(_Model):
     """The formation's shape, and how a cooperative leader hears about its followers.
 
     With cooperation on, the leader is told d_s (paper eq. 7) over the followers it waits for: a
-    follower within ``slot_tolerance`` of its slot adds only what exceeds it, and one that has not come
-    ``wait_progress`` closer to its slot in the last ``wait_timeout`` seconds (it cannot: a slot behind
-    a wall, an obstacle in the way, a broken robot) is left out until it does, so the leader never waits
-    forever. ``wait_timeout: null`` and ``slot_tolerance: 0`` give eq. 7 exactly. The Frames' ``d_s``
-    is always eq. 7's; what the leader was told is ``d_s_seen``.
+    follower within ``slot_tolerance`` of its slot adds only what exceeds it, and one that cannot move
+    (for ``wait_timeout`` seconds it drove its wheels at ``wait_drive`` m/s or more on average, yet its own
+    pose changed by less than ``wait_progress``: a stopped motor, a robot pinned against a wall) is left
+    out until it moves again, so the leader never waits for what cannot come, and always waits for a
+    follower that is coming, however slowly (see :mod:`khepera_lab.sim.cooperation`).
+    ``wait_timeout: null`` and ``slot_tolerance: 0`` give eq. 7 exactly. The Frames' ``d_s`` is always
+    eq. 7's; what the leader was told is ``d_s_seen``.
     """
 
     shape: FormationShape | None = "wedge"
@@ -196,9 +198,12 @@ class FormationConfig(_Model):
     cooperative: bool = False
     slot_tolerance: float = Field(0.0, ge=0.0, le=1.0, description="m of slot error the leader ignores")
     wait_timeout: float | None = Field(
-        10.0, gt=0.0, le=600.0, description="s a follower may go without progress before it is not waited for"
+        10.0, gt=0.0, le=600.0, description="s a driving follower may go without moving before it is not waited for"
     )
-    wait_progress: float = Field(0.02, gt=0.0, le=1.0, description="m of progress that counts")
+    wait_progress: float = Field(0.02, gt=0.0, le=1.0, description="m a follower must move to count as moving")
+    wait_drive: float = Field(
+        0.005, ge=0.0, le=10.0, description="m/s of mean wheel command that counts as driving its wheels"
+    )
 
     @model_validator(mode="after")
     def _shape_or_slots(self) -> FormationConfig:

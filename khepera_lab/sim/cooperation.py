@@ -5,49 +5,122 @@ of their distance errors. Two guards keep eq. 6's meaning ("slow down for the fo
 letting the leader wait for what cannot come (both in :class:`~khepera_lab.model.scenario.FormationConfig`):
 
 * ``slot_tolerance``: a follower within it of its slot is in formation and adds only the excess;
-* ``wait_timeout``: a follower that has not come ``wait_progress`` closer to its slot during the last
-  ``wait_timeout`` seconds is left out of d_s (it cannot make it: a slot behind a wall, a robot stuck
-  against another) until it does.
+* ``wait_timeout``: a follower that **cannot move** is left out of d_s: during the last ``wait_timeout``
+  seconds its wheel commands would have carried it at least ``wait_drive`` m/s on average (the signed
+  integral of the commanded speed of either wheel: a command that only flips sign carries it nowhere), but
+  its own pose did not change by ``wait_progress`` (position, or heading as wheel travel: Δθ·L/2). A motor
+  that stopped, a robot pinned against a wall or another robot. It comes back once it has moved
+  ``wait_progress`` from where it was left out, on its own.
+
+What the guard judges is the follower's own motion, never its slot's distance: the slot moves with the
+leader, so a follower that lags steadily, or a dead one whose slot swings closer as the leader turns,
+must not be re-judged by it (an earlier guard that looked at the slot distance dropped slowly closing
+followers and re-admitted dead ones). A follower whose controller has stopped it short of its slot is
+not "cannot move": the leader waits for it.
 
 The Frame's ``d_s`` stays eq. 7's plain sum; ``d_s_seen`` is what the leader was told (with a faulty
 radio: from its followers' last reported positions, without the followers it has not heard for
-``faults.drop_timeout``).
+``faults.drop_timeout``). The motion the guard judges is the follower's measured pose and its own wheel
+command, which a real follower would send along with its error (the radio model carries the error only:
+under packet loss the guard still sees the motion; a follower silent past ``drop_timeout`` is dropped by
+the radio rule anyway).
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from khepera_lab.model.scenario import FormationConfig
 
 SAMPLE_PERIOD = 1.0
-"""Seconds between the samples of each follower's error that progress is judged on."""
+"""Seconds between the samples of each follower's pose and wheel command that motion is judged on."""
+
+
+@dataclass(frozen=True)
+class GuardChange:
+    """A follower the guard left out of d_s (``left_out``) or took back, and why, in words."""
+
+    follower: int
+    """Index among the followers (0 = the first follower)."""
+    left_out: bool
+    reason: str
 
 
 class WaitGuard:
-    """Per-follower progress over the last ``wait_timeout`` seconds, and the d_s the leader waits for."""
+    """Per-follower motion over the last ``wait_timeout`` seconds, and the d_s the leader waits for."""
 
-    def __init__(self, formation: FormationConfig, followers: int) -> None:
+    def __init__(self, formation: FormationConfig, followers: int, half_axle: float = 0.0527) -> None:
         self.tolerance = formation.slot_tolerance
         self.timeout = formation.wait_timeout
         self.progress = formation.wait_progress
+        self.drive = formation.wait_drive
+        self.half_axle = half_axle
         samples = 1 + round(self.timeout / SAMPLE_PERIOD) if self.timeout is not None else 1
-        self._history: list[deque[float]] = [deque(maxlen=samples) for _ in range(followers)]
+        self._poses: list[deque[tuple[float, float, float]]] = [deque(maxlen=samples) for _ in range(followers)]
+        self._driving: list[deque[tuple[float, float]]] = [deque(maxlen=samples - 1 or 1) for _ in range(followers)]
+        self._command_sum = [[0.0, 0.0] for _ in range(followers)]
+        self._command_count = [0] * followers
+        self._left_at: list[tuple[float, float, float] | None] = [None] * followers
         self._next_sample = 0.0
         self.waited_for: list[bool] = [True] * followers
 
-    def update(self, time: float, follower_d: Sequence[float]) -> None:
-        """Record the followers' errors at ``time`` (called once per step, in time order)."""
-        if self.timeout is None or time < self._next_sample - 1e-9:
-            return
+    def _moved(self, a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
+        """How far a robot moved from pose ``a`` to ``b``: position, or its wheels' travel in a turn."""
+        turn = abs(math.remainder(b[2] - a[2], math.tau)) * self.half_axle
+        return max(math.hypot(b[0] - a[0], b[1] - a[1]), turn)
+
+    def update(
+        self,
+        time: float,
+        follower_d: Sequence[float],
+        follower_poses: Sequence[Sequence[float]],
+        commanded: Sequence[tuple[float, float]],
+    ) -> list[GuardChange]:
+        """Record the followers at ``time`` (once per step, in time order): their errors, measured poses
+        and the wheel speeds they commanded last step. Returns the followers left out or taken back now."""
+        if self.timeout is None:
+            return []
+        for k, (left, right) in enumerate(commanded):
+            sums = self._command_sum[k]
+            sums[0] += left
+            sums[1] += right
+            self._command_count[k] += 1
+        if time < self._next_sample - 1e-9:
+            return []
         self._next_sample = time + SAMPLE_PERIOD
+        changes: list[GuardChange] = []
         for k, d in enumerate(follower_d):
-            history = self._history[k]
-            history.append(d)
-            full = len(history) == history.maxlen
-            stuck = full and d > self.tolerance and max(history) - d < self.progress
-            self.waited_for[k] = not stuck
+            pose = (float(follower_poses[k][0]), float(follower_poses[k][1]), float(follower_poses[k][2]))
+            poses, driving = self._poses[k], self._driving[k]
+            if poses:  # each wheel's mean signed command over the sample interval that ends now
+                count = max(1, self._command_count[k])
+                driving.append((self._command_sum[k][0] / count, self._command_sum[k][1] / count))
+            self._command_sum[k], self._command_count[k] = [0.0, 0.0], 0
+            poses.append(pose)
+            left_at = self._left_at[k]
+            if left_at is not None:
+                if self._moved(left_at, pose) >= self.progress:
+                    self._left_at[k] = None
+                    self.waited_for[k] = True
+                    changes.append(GuardChange(k, False, f"moving again ({self.progress * 100:.0f} cm on its own)"))
+                continue
+            full = len(poses) == poses.maxlen and len(driving) == driving.maxlen
+            if not full or d <= self.tolerance:
+                continue
+            moved = max(self._moved(old, pose) for old in poses)
+            drove = max(abs(sum(c[0] for c in driving)), abs(sum(c[1] for c in driving))) / len(driving)
+            if moved < self.progress and drove >= self.drive:
+                self._left_at[k] = pose
+                self.waited_for[k] = False
+                reason = (
+                    f"cannot move: {moved * 100:.1f} cm in {self.timeout:.0f} s while driving its wheels "
+                    f"at {drove:.3f} m/s"
+                )
+                changes.append(GuardChange(k, True, reason))
+        return changes
 
     def d_s_seen(self, follower_d: Sequence[float], exclude: Sequence[bool] | None = None) -> float:
         """The d_s the leader waits for: each waited-for follower's error beyond the tolerance, summed;

@@ -105,7 +105,8 @@ class Simulation:
             formation_slots(scenario.formation, self.followers),
         )
         self.cooperative = scenario.formation.cooperative
-        self.wait_guard = WaitGuard(scenario.formation, self.followers)
+        self.wait_guard = WaitGuard(scenario.formation, self.followers, robot.axle_length / 2)
+        self._commanded: list[tuple[float, float]] = [(0.0, 0.0)] * len(scenario.robots)
         self.avoidance_enabled = scenario.avoidance.enabled
         self.avoidance_layer = BraitenbergLayer(scenario.avoidance, scenario.avoidance.speed_scale)
         self.goal = (scenario.target.x, scenario.target.y)
@@ -361,7 +362,12 @@ class Simulation:
             kind = "follower_dropped" if now else "follower_back"
             self._events.append(Event(kind, f"'{name}' {what} at t = {self.time:.2f} s", robot=name))
         self._silent = silent
-        self.wait_guard.update(self.time, reported_d)
+        for change in self.wait_guard.update(self.time, reported_d, pose_rows[1:], self._commanded[1:]):
+            name = self.names[change.follower + 1]
+            what = "left out of d_s" if change.left_out else "back in d_s"
+            kind = "follower_dropped" if change.left_out else "follower_back"
+            message = f"'{name}' {what}: {change.reason} at t = {self.time:.2f} s"
+            self._events.append(Event(kind, message, robot=name))
         d_s_seen = self.wait_guard.d_s_seen(reported_d, exclude=silent)
         cooperative = self.cooperative
         rewards = step_rewards(
@@ -372,6 +378,7 @@ class Simulation:
         # Control: position controller, then Braitenberg, then saturation.
         sensed_rows = sensed.distances.tolist()
         wheels: list[tuple[float, float]] = []
+        commanded: list[tuple[float, float]] = []
         limit = scenario.robot.max_wheel_speed
         for i in range(n):
             x, y, theta = pose_rows[i]
@@ -393,7 +400,9 @@ class Simulation:
             v_left, v_right = self._control(i, observation)
             if self.avoidance_enabled:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
-            wheels.append(self.robot_faults.wheels(i, saturate_wheels(v_left, v_right, limit)))
+            commanded.append(saturate_wheels(v_left, v_right, limit))
+            wheels.append(self.robot_faults.wheels(i, commanded[-1]))
+        self._commanded = commanded
         if scenario.robot.limit_acceleration:
             wheels = self._ramp(wheels, scenario.robot.wheel_acceleration * scenario.control_period)
         return _Decided(wheels, (targets, d, e), rewards, d_s, d_s_seen)
@@ -508,7 +517,7 @@ class Simulation:
         ages = radio.ages(self.time) if radio.config.radio else [0.0] * self.followers
         return {
             "link_age": (0.0, *(round(a, 9) for a in ages)),
-            "dropped": (False, *self._silent),
+            "dropped": (False, *(s or not w for s, w in zip(self._silent, self.wait_guard.waited_for, strict=True))),
             "robot_faults": tuple(self.robot_faults.describe(i) for i in range(len(self.names))),
             "faults": self.faults,
         }
