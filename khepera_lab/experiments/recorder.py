@@ -11,6 +11,7 @@ import csv
 from collections import deque
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -66,6 +67,14 @@ def frame_rows(frame: Frame) -> Iterator[list]:
         ]
 
 
+def write_csv_table(handle: TextIO, rows: Iterable[list]) -> None:
+    """The :data:`COLUMNS` header and ``rows`` as CSV into an open text ``handle`` (a file opened with
+    ``newline=""``, or a StringIO): the one CSV layout of :meth:`Recorder.write_csv` and the lab's download."""
+    writer = csv.writer(handle)
+    writer.writerow(COLUMNS)
+    writer.writerows(rows)
+
+
 def rows_to_columns(rows: list[list]) -> dict[str, np.ndarray]:
     """Column arrays from rows in :data:`COLUMNS` order."""
     return {name: np.array([row[k] for row in rows]) for k, name in enumerate(COLUMNS)}
@@ -95,9 +104,7 @@ class Recorder:
         path = Path(path)
         tmp = path.with_name(path.name + ".tmp")
         with tmp.open("w", newline="") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(COLUMNS)
-            writer.writerows(self.rows())
+            write_csv_table(handle, self.rows())
         tmp.replace(path)
         return path
 
