@@ -1,0 +1,117 @@
+"""The cooperative leader's wait guard: it leaves out only a follower that cannot move, says so, and the
+leader (Villela and DDPG) still ends at its goal with any robot fault on any follower."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from khepera_lab.experiments.runs import run_scenario, with_overrides
+from khepera_lab.model.scenario import FaultsConfig, FormationConfig, RobotFault, load_scenario
+from khepera_lab.sim.cooperation import WaitGuard
+from khepera_lab.sim.simulation import Simulation
+
+TS = 0.05
+
+
+def drive(guard: WaitGuard, seconds: float, d, poses, commands, start: float = 0.0):
+    """Feed the guard ``seconds`` of steps; poses/commands/d are functions of time; returns every change."""
+    changes = []
+    for k in range(round(seconds / TS)):
+        t = start + k * TS
+        changes += guard.update(t, d(t), poses(t), commands(t))
+    return changes
+
+
+def guard() -> WaitGuard:
+    return WaitGuard(FormationConfig(wait_timeout=10.0, wait_progress=0.02, wait_drive=0.005), followers=1)
+
+
+def test_a_follower_that_lags_but_moves_is_always_waited_for() -> None:
+    wait = guard()
+    # Its slot recedes as fast as it drives: its slot distance never falls, yet it moves 1 cm/s.
+    changes = drive(
+        wait, 60, d=lambda t: [1.0], poses=lambda t: [(0.01 * t, 0.0, 0.0)], commands=lambda t: [(0.01, 0.01)]
+    )
+    assert changes == []
+    assert wait.waited_for == [True]
+    assert wait.d_s_seen([1.0]) == pytest.approx(1.0)
+
+
+def test_a_follower_that_drives_but_does_not_move_is_left_out_with_its_reason_and_stays_out() -> None:
+    wait = guard()
+    still = lambda t: [(0.5, 0.5, 1.0)]  # noqa: E731
+    # Its slot swings 30 cm closer and away again (the leader turning at its goal): no return.
+    slot = lambda t: [0.8 - 0.3 * float(np.sin(t / 3.0)) ** 2]  # noqa: E731
+    changes = drive(wait, 40, d=slot, poses=still, commands=lambda t: [(0.08, 0.08)])
+    assert [c.left_out for c in changes] == [True]
+    assert "cannot move" in changes[0].reason and "10 s" in changes[0].reason
+    assert wait.waited_for == [False]
+    assert wait.d_s_seen([0.8]) == 0.0
+    # Moving again on its own brings it back.
+    back = drive(wait, 5, d=slot, poses=lambda t: [(0.5 + 0.02 * (t - 40), 0.5, 1.0)],
+                 commands=lambda t: [(0.02, 0.02)], start=40)
+    assert [c.left_out for c in back] == [False]
+    assert wait.waited_for == [True]
+
+
+def test_a_command_that_only_flips_sign_is_not_driving() -> None:
+    wait = guard()
+    flip = lambda t: [(0.1, 0.1) if round(t / TS) % 2 else (-0.1, -0.1)]  # noqa: E731
+    assert drive(wait, 30, d=lambda t: [0.3], poses=lambda t: [(0.0, 0.0, 0.0)], commands=flip) == []
+    assert wait.waited_for == [True]
+
+
+def test_a_follower_turning_in_place_is_moving() -> None:
+    wait = guard()
+    spin = lambda t: [(0.0, 0.0, 0.5 * t)]  # noqa: E731
+    assert drive(wait, 30, d=lambda t: [0.3], poses=spin, commands=lambda t: [(-0.03, 0.03)]) == []
+
+
+@pytest.mark.parametrize("name", ["formation", "obstacles"])
+@pytest.mark.parametrize("controllers", ["villela", "ddpg"])
+def test_no_follower_is_dropped_in_the_built_in_scenarios(name: str, controllers: str) -> None:
+    scenario = with_overrides(load_scenario(name), cooperative=True, controller_set=controllers)
+    frames = Simulation(scenario).run()
+    assert not [e for f in frames for e in f.events if e.kind in ("follower_dropped", "follower_back")]
+    assert not any(any(f.dropped) for f in frames)
+    # With nobody left out the leader is told every follower's error beyond the tolerance.
+    tolerance = scenario.formation.slot_tolerance
+    for frame in frames[::50]:
+        expected = sum(max(0.0, d - tolerance) for d in frame.distance_error[1:])
+        assert frame.d_s_seen == pytest.approx(expected, abs=1e-9)
+
+
+def test_a_stopped_follower_is_dropped_once_shown_in_the_frame_and_metrics() -> None:
+    faults = FaultsConfig(robot_faults=(RobotFault(robot="follower_1", kind="stop", at=5.0),))
+    scenario = with_overrides(load_scenario("obstacles"), cooperative=True, controller_set="villela", faults=faults)
+    result = run_scenario(scenario)
+    events = [e for f in result.frames for e in f.events if e.kind in ("follower_dropped", "follower_back")]
+    assert [(e.kind, e.robot) for e in events] == [("follower_dropped", "follower_1")]
+    assert "cannot move" in events[0].message
+    dropped_at = next(f.time for f in result.frames if f.dropped[1])
+    assert 14.0 <= dropped_at <= 16.5
+    assert all(f.dropped[1] for f in result.frames if f.time > dropped_at)
+    assert result.metrics.follower_drops == 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controllers", ["villela", "ddpg"])
+@pytest.mark.parametrize("follower", ["follower_1", "follower_2"])
+@pytest.mark.parametrize("kind", ["stop", "wheel", "kidnap"])
+def test_the_cooperative_leader_ends_at_its_goal_and_stays_with_any_robot_fault(
+    controllers: str, follower: str, kind: str
+) -> None:
+    place = {"x": -1.0, "y": 1.0, "theta": 2.0} if kind == "kidnap" else {}
+    faults = FaultsConfig(robot_faults=(RobotFault(robot=follower, kind=kind, at=5.0, **place),))
+    scenario = with_overrides(
+        load_scenario("obstacles"), cooperative=True, controller_set=controllers, faults=faults, duration=120.0
+    )
+    frames = Simulation(scenario).run()
+    d = np.array([f.distance_error[0] for f in frames])
+    tolerance = scenario.target_tolerance
+    arrived = np.flatnonzero(d < tolerance)
+    assert arrived.size, f"the leader never arrived (closest {d.min():.3f} m)"
+    assert (d[arrived[0] :] < tolerance).all(), f"the leader left its goal (up to {d[arrived[0]:].max():.3f} m)"
+    # No reversing away from the goal: its mean wheel speed never goes below a creep.
+    assert min(float(f.wheel_speeds[0].mean()) for f in frames) > -0.02
