@@ -6,8 +6,11 @@ index)`` alone, so the first 50 layouts of a 100-layout suite are the 50 of a 50
 
 Each run lasts ``60 + 3 · distance / 0.05`` seconds (Villela's V_max is 0.05 m/s: room for a leader that
 waits), the same for every controller set, and is summarised as :class:`LayoutRun`: arrival and its
-time, the leader's and the formation's IAE/ISE, each follower's IAE, max and mean d_s, collisions, and
-stalls.
+time, success (arrived with the formation settled: every robot within the target tolerance of its target
+from some time to the end), the leader's and the formation's IAE/ISE, each follower's IAE, the RMS
+formation error, max and mean d_s, collisions split robot–robot / robot–obstacle / robot–wall, stalls by
+role, the longest time a follower was left out of the d_s its leader was told, and chatter (the most
+wheel-sign flips per second of any robot, see :data:`khepera_lab.experiments.metrics.FLIP_SPEED`).
 
 A *stall* is a robot that moves less than 1 cm in 10 s while more than 5 cm from its target point. A
 cooperative leader standing still while its followers close in (d_s falls by more than 2 cm in those
@@ -68,7 +71,20 @@ class LayoutRun:
     stalled: tuple[str, ...] = field(default=())
     """Names of the robots that stalled."""
     follower_drops: int = 0
-    """How often the leader dropped a silent follower from d_s (a faulty radio)."""
+    """How often the leader left a follower out of d_s (a silent radio, or a follower that cannot move)."""
+    success: bool = False
+    """Arrived with the formation settled (every robot within tolerance of its target to the end)."""
+    settle_time: float | None = None
+    rms_formation_error: float = 0.0
+    collisions_robot: int = 0
+    collisions_obstacle: int = 0
+    collisions_wall: int = 0
+    leader_stalls: int = 0
+    follower_stalls: int = 0
+    out_of_d_s_max: float = 0.0
+    """The longest any follower was left out of the leader's d_s (s)."""
+    max_flips_per_s: float = 0.0
+    """The most wheel-sign flips per second of any robot of the run."""
 
 
 def _standstill_windows(frames: Sequence[Frame], robot: int, window_steps: int) -> list[int]:
@@ -139,6 +155,16 @@ def run_layout(
         leader_waits=waits,
         stalled=stalled,
         follower_drops=metrics.follower_drops,
+        success=metrics.leader_arrival_time is not None and metrics.settle_time is not None,
+        settle_time=metrics.settle_time,
+        rms_formation_error=metrics.rms_formation_error,
+        collisions_robot=sum(r.collisions_by_kind["robot"] for r in metrics.robots),
+        collisions_obstacle=sum(r.collisions_by_kind["obstacle"] for r in metrics.robots),
+        collisions_wall=sum(r.collisions_by_kind["wall"] for r in metrics.robots),
+        leader_stalls=int(metrics.robots[0].name in stalled),
+        follower_stalls=sum(1 for r in metrics.robots[1:] if r.name in stalled),
+        out_of_d_s_max=max((r.out_of_d_s for r in metrics.robots[1:]), default=0.0),
+        max_flips_per_s=max(r.wheel_flips_per_s for r in metrics.robots),
     )
 
 
@@ -190,6 +216,21 @@ class SetSummary:
     """Share of layouts whose total IAE is below the baseline set's (the first set), same mode."""
     median_total_iae_ratio: float | None
     """Median over layouts of this set's total IAE over the baseline's."""
+    successes: int = 0
+    median_time_to_goal: float | None = None
+    """Median arrival time over the layouts where the leader arrived (s)."""
+    median_rms_formation_error: float = 0.0
+    collisions_robot: int = 0
+    collisions_obstacle: int = 0
+    collisions_wall: int = 0
+    leader_stalls: int = 0
+    follower_stalls: int = 0
+    out_of_d_s: float = 0.0
+    """Seconds, summed over layouts, of the longest time a follower was left out of d_s."""
+    max_flips_per_s: float = 0.0
+    """The most wheel-sign flips per second of any robot in any layout."""
+    mean_flips_per_s: float = 0.0
+    """Mean over layouts of a run's most-chattering robot's flips per second."""
 
 
 def summarise(runs: Sequence[LayoutRun], baseline: str | None = None) -> list[SetSummary]:
@@ -233,6 +274,17 @@ def summarise(runs: Sequence[LayoutRun], baseline: str | None = None) -> list[Se
                     leader_waits=sum(r.leader_waits for r in own),
                     beats_baseline=beats,
                     median_total_iae_ratio=ratio,
+                    successes=sum(r.success for r in own),
+                    median_time_to_goal=float(np.median(times)) if times else None,
+                    median_rms_formation_error=float(np.median([r.rms_formation_error for r in own])),
+                    collisions_robot=sum(r.collisions_robot for r in own),
+                    collisions_obstacle=sum(r.collisions_obstacle for r in own),
+                    collisions_wall=sum(r.collisions_wall for r in own),
+                    leader_stalls=sum(r.leader_stalls for r in own),
+                    follower_stalls=sum(r.follower_stalls for r in own),
+                    out_of_d_s=float(sum(r.out_of_d_s_max for r in own)),
+                    max_flips_per_s=float(max(r.max_flips_per_s for r in own)),
+                    mean_flips_per_s=float(np.mean([r.max_flips_per_s for r in own])),
                 )
             )
     return summaries
@@ -252,6 +304,12 @@ SUMMARY_HEADER = (
     "leader waits",
     "beats baseline",
     "median IAE ratio",
+    "success",
+    "median RMS formation error",
+    "collisions robot/obstacle/wall",
+    "stalls leader/followers",
+    "out of d_s s",
+    "flips/s max (mean)",
 )
 
 
@@ -274,6 +332,12 @@ def summary_rows(summaries: Iterable[SetSummary]) -> list[list]:
                 s.leader_waits,
                 None if s.beats_baseline is None else f"{s.beats_baseline:.0%}",
                 None if s.median_total_iae_ratio is None else round(s.median_total_iae_ratio, 3),
+                f"{s.successes}/{s.layouts}",
+                round(s.median_rms_formation_error, 3),
+                f"{s.collisions_robot}/{s.collisions_obstacle}/{s.collisions_wall}",
+                f"{s.leader_stalls}/{s.follower_stalls}",
+                round(s.out_of_d_s, 1),
+                f"{s.max_flips_per_s:.2f} ({s.mean_flips_per_s:.2f})",
             ]
         )
     return rows

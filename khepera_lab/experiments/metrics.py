@@ -27,6 +27,13 @@ class RobotMetrics:
     path_length: float
     collisions: int
     final_distance: float
+    collisions_by_kind: dict[str, int] | None = None
+    """Of ``collisions``: with another robot, an obstacle, a wall."""
+    out_of_d_s: float = 0.0
+    """Seconds a follower was left out of the d_s its leader was told (radio silence or cannot move)."""
+    wheel_flips_per_s: float = 0.0
+    """Chatter: steps at which a wheel's command flipped sign, both commands at least
+    :data:`FLIP_SPEED` of the wheel limit, per second of the run."""
 
 
 @dataclass(frozen=True)
@@ -45,7 +52,12 @@ class RunMetrics:
     max_link_age: float = 0.0
     """The oldest any robot's radio news got (s): 0 with a perfect radio."""
     follower_drops: int = 0
-    """How often the leader dropped a silent follower from d_s."""
+    """How often the leader left a follower out of d_s (a silent radio, or a follower that cannot move)."""
+    d_s_gap_mean: float = 0.0
+    """Mean of the true d_s minus the d_s the leader was told (m): what the guards hid from it."""
+    d_s_gap_max: float = 0.0
+    rms_formation_error: float = 0.0
+    """Root mean square of the followers' slot errors over the run and the followers (m)."""
     faults: tuple[str, ...] = ()
     """What happened to robots (motor stops, worn wheels, kidnaps, repairs), in order (at most 100)."""
 
@@ -64,6 +76,11 @@ class RunMetrics:
         tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
         tmp.replace(path)
         return path
+
+
+FLIP_SPEED = 0.1
+"""A wheel-sign flip counts as chatter when both commands are at least this share of the wheel limit
+(a robot dithering at a few mm/s around its slot is not chattering)."""
 
 
 class MetricsAccumulator:
@@ -88,16 +105,35 @@ class MetricsAccumulator:
         self._max_link_age = 0.0
         self._drops = 0
         self._faults: list[str] = []
+        self._out: np.ndarray | None = None
+        self._flips: np.ndarray | None = None
+        self._previous_wheels: np.ndarray | None = None
+        self._gap_sum = 0.0
+        self._gap_max = 0.0
+        self._slot_square_sum = 0.0
 
     def add(self, frame: Frame) -> None:
         """Count one frame (frames in time order, all of one run)."""
         d = frame.distance_error
         xy = frame.poses[:, :2]
+        wheels = frame.wheel_speeds
         if self._iae is None:
             n = frame.robot_count
             self._iae, self._ise, self._path = np.zeros(n), np.zeros(n), np.zeros(n)
+            self._out, self._flips = np.zeros(n), np.zeros(n)
         else:
             self._path += np.linalg.norm(xy - self._previous_xy, axis=1)
+            least = FLIP_SPEED * frame.scenario.robot.max_wheel_speed
+            previous = self._previous_wheels
+            flipped = (wheels * previous < 0) & (np.abs(wheels) >= least) & (np.abs(previous) >= least)
+            self._flips += flipped.any(axis=1)
+        self._previous_wheels = wheels
+        self._out += np.asarray(frame.dropped, dtype=float) * frame.control_period
+        gap = max(0.0, frame.d_s - frame.d_s_seen) if frame.cooperative else 0.0
+        self._gap_sum += gap
+        self._gap_max = max(self._gap_max, gap)
+        if len(d) > 1:
+            self._slot_square_sum += float(np.mean(d[1:] ** 2))
         period = frame.control_period
         self._iae += np.abs(d) * period
         self._ise += d * d * period
@@ -143,6 +179,10 @@ class MetricsAccumulator:
                 path_length=float(self._path[i]),
                 collisions=int(last.collisions[i]),
                 final_distance=float(last.distance_error[i]),
+                collisions_by_kind=dict(zip(("robot", "obstacle", "wall"),
+                                            (int(c) for c in last.collisions_by_kind[i]), strict=True)),
+                out_of_d_s=float(self._out[i]),
+                wheel_flips_per_s=float(self._flips[i]) / (self.frames * last.control_period),
             )
             for i in range(last.robot_count)
         )
@@ -161,6 +201,9 @@ class MetricsAccumulator:
             max_link_age=float(self._max_link_age),
             follower_drops=self._drops,
             faults=tuple(self._faults),
+            d_s_gap_mean=self._gap_sum / self.frames,
+            d_s_gap_max=float(self._gap_max),
+            rms_formation_error=math.sqrt(self._slot_square_sum / self.frames),
         )
 
 

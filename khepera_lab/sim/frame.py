@@ -84,6 +84,7 @@ class Frame:
     heading_error: np.ndarray  # N: e
     rewards: np.ndarray  # N: R_l for the leader, R_f for followers
     collisions: np.ndarray  # N: contacts begun so far
+    collisions_by_kind: np.ndarray  # N×3: of those, with a robot, an obstacle, a wall
     d_s: float
     """The followers' summed distance error (paper eq. 7): the formation error."""
     d_s_seen: float

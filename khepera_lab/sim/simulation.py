@@ -462,6 +462,7 @@ class Simulation:
             heading_error=frozen(np.array(e)),
             rewards=frozen(rewards),
             collisions=frozen(np.array(self.world.collisions)),
+            collisions_by_kind=frozen(np.array(self.world.collision_kinds, dtype=int).reshape(-1, 3)),
             d_s=d_s,
             d_s_seen=d_s_seen,
             goal=self.goal,

@@ -46,6 +46,8 @@ from khepera_lab.sim import _chipmunk
 COLLISION_ROBOT = 1
 COLLISION_OBSTACLE = 2
 COLLISION_WALL = 3
+_COLLISION_KIND = {COLLISION_ROBOT: 0, COLLISION_OBSTACLE: 1, COLLISION_WALL: 2}
+"""Column of a collision in ``World.collision_kinds`` by the other shape's collision type."""
 SLOP = 0.001
 # Heading look-ahead for force control: the velocity set before a substep is integrated into position
 # during the next one, whose mid-point heading lies 1.5 substeps of turning ahead.
@@ -117,6 +119,8 @@ class World:
         self._contacts: list[set[pymunk.Shape]] = []
         self._last_apart: list[dict[pymunk.Shape, float]] = []
         self.collisions: list[int] = []
+        self.collision_kinds: list[list[int]] = []
+        """Per robot: collisions with another robot, an obstacle, a wall (the same counting)."""
         self.time = 0.0
         self._drive_force = DRIVE_TRACTION * robot.mass * GRAVITY
         self._hold_force = HOLD_TRACTION * robot.mass * GRAVITY
@@ -170,6 +174,7 @@ class World:
         self._contacts.append(set())
         self._last_apart.append({})
         self.collisions.append(0)
+        self.collision_kinds.append([0, 0, 0])
         return index
 
     def add_obstacle(self, spec: BoxObstacle | CylinderObstacle) -> None:
@@ -262,6 +267,9 @@ class World:
                 apart_since = self._last_apart[index].get(other)
                 if apart_since is None or self.time - apart_since > COLLISION_GAP:
                     self.collisions[index] += 1
+                    kind = _COLLISION_KIND.get(other.collision_type)
+                    if kind is not None:
+                        self.collision_kinds[index][kind] += 1
 
     def _on_separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
         for index, other in self._robots_in(arbiter):
