@@ -38,6 +38,15 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "--modes", choices=["on", "off", "both"], default="both", help="cooperation modes (default: both)"
     )
     parser.add_argument(
+        "--seeds",
+        nargs="+",
+        type=cli_path("--seeds"),
+        metavar="FOLDER",
+        help="instead of --sets: one trained seed per folder (follower/ and leader/ policy folders, as "
+        "benchmarks/seeds.py writes them), each run against --sets' first set (default villela); reports "
+        "each seed and the mean over seeds with a 95%% bootstrap interval, and names the median seed",
+    )
+    parser.add_argument(
         "--out",
         type=cli_path("--out"),
         default=Path("runs/evaluate"),
@@ -94,6 +103,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     modes = {"on": [True], "off": [False], "both": [False, True]}[args.modes]
     from khepera_lab.model.scenario import FaultsConfig
 
+    if args.seeds:
+        return _evaluate_seeds(args, sets[0], modes, faults_from(args, FaultsConfig()))
+
     config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()))
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
@@ -110,6 +122,40 @@ def _evaluate(args: argparse.Namespace) -> int:
                 stop_ray()
     paths = write_evaluation(runs, config, args.out)
     print(markdown_table(SUMMARY_HEADER, summary_rows(summarise(runs))))
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool], faults: object) -> int:
+    """``evaluate --seeds``: every seed's pair against the baseline; per seed and over seeds."""
+    import json
+    from dataclasses import asdict
+
+    from tqdm import tqdm
+
+    from khepera_lab.experiments.evaluation import SuiteConfig, write_evaluation
+    from khepera_lab.experiments.seeds import seed_report, seed_table
+
+    if args.out.exists() and not args.out.is_dir():
+        raise CliError(f"--out {args.out} exists and is not a folder")
+    config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=faults)
+    total = args.layouts * len(modes) * (1 + len(args.seeds))
+    with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
+        try:
+            report = seed_report(args.seeds, config, modes, baseline, on_run=lambda run: bar.update())
+        except (FileNotFoundError, ValueError) as error:
+            raise CliError(str(error).splitlines()[0]) from None
+    paths = write_evaluation(report.runs, config, args.out)
+    table = seed_table(report)
+    paths["seeds"] = args.out / "seeds.md"
+    paths["seeds"].write_text(table)
+    paths["seeds_json"] = args.out / "seeds.json"
+    per_seed = {name: {mode: asdict(s) for mode, s in by.items()} for name, by in report.per_seed.items()}
+    paths["seeds_json"].write_text(
+        json.dumps({"per_seed": per_seed, "aggregate": report.aggregate, "median_seed": report.median_seed}, indent=2)
+        + "\n"
+    )
+    print(table)
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
 

@@ -1,0 +1,105 @@
+"""Does the default DDPG recipe work for every seed? Train seeds 0..N-1, evaluate each pair on the suite.
+
+For each seed: ``khepera-lab train follower --seed S`` then ``khepera-lab train leader --seed S`` with that
+follower as the leader's followers and warm start (the documented recipe with every other setting at its
+default); then the pair runs the seeded evaluation suite (``khepera-lab evaluate``'s layouts, both
+cooperation modes) beside Villela. Reported per seed and over seeds (mean with a 95 % percentile
+bootstrap interval over seeds, and rliable's interquartile mean when rliable is installed), as Henderson
+et al. (AAAI 2018) and Agarwal et al. (NeurIPS 2021) ask: beats-Villela rate, median total-IAE ratio,
+arrivals, collisions, stalls, wheel-sign flips per second. The seed whose figures sit at the median is
+named, so the shipped policy can be that one rather than the best.
+
+Run: ``.venv/bin/python benchmarks/seeds.py --seeds 0 1 2 3 4 --layouts 20 --out runs/seeds``
+(``--jobs 2`` trainings at once, one torch thread each; about 5 minutes of CPU per seed to train, and the
+evaluation). ``--evaluate-only`` re-evaluates folders trained before. Writes ``OUT/seeds.json`` and
+``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+
+from khepera_lab.experiments.layouts import SuiteConfig
+from khepera_lab.experiments.seeds import seed_report, seed_table
+
+
+def train_pair(seed: int, out: Path, extra: list[str]) -> dict[str, float]:
+    """Train the follower, then the leader on it, for one seed; returns the wall time of each."""
+    folder = out / f"seed{seed}"
+    times = {}
+    follower = folder / "follower"
+    for role, args in (
+        ("follower", []),
+        (
+            "leader",
+            [
+                "--task", f"follower_policy={follower / 'policy.safetensors'}",
+                "--task", f"init_policy={follower / 'policy.safetensors'}",
+            ],
+        ),
+    ):
+        target = folder / role
+        if (target / "policy.safetensors").is_file():
+            continue
+        command = [sys.executable, "-m", "khepera_lab.cli", "train", role, "--seed", str(seed),
+                   "--out", str(target), *args, *extra]
+        started = time.perf_counter()
+        done = subprocess.run(command, capture_output=True, text=True, timeout=3600)
+        if done.returncode != 0:
+            raise RuntimeError(f"seed {seed} {role}: {done.stderr.strip().splitlines()[-1:]}")
+        times[role] = time.perf_counter() - started
+    return times
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--layouts", type=int, default=20)
+    parser.add_argument("--suite-seed", type=int, default=2025)
+    parser.add_argument("--out", type=Path, default=Path("runs/seeds"))
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--evaluate-only", action="store_true")
+    parser.add_argument("--train-only", action="store_true")
+    parser.add_argument("--results", action="store_true", help="also write benchmarks/results/seeds.json")
+    parser.add_argument("train_args", nargs="*", help="extra arguments for both train commands (after --)")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    train_times: dict[int, dict] = {}
+    if not args.evaluate_only:
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            futures = {s: pool.submit(train_pair, s, args.out, args.train_args) for s in args.seeds}
+            for s, future in futures.items():
+                train_times[s] = future.result()
+                print(f"seed {s}: trained {train_times[s]}", flush=True)
+        if args.train_only:
+            return 0
+    suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed)
+    report = seed_report([args.out / f"seed{s}" for s in args.seeds], suite)
+    table = seed_table(report)
+    result = {
+        "seeds": args.seeds,
+        "suite": {"layouts": args.layouts, "seed": args.suite_seed},
+        "per_seed": {name: {mode: asdict(s) for mode, s in modes.items()} for name, modes in report.per_seed.items()},
+        "aggregate": report.aggregate,
+        "median_seed": report.median_seed,
+        "train_seconds": train_times,
+        "machine": {"python": platform.python_version(), "processor": platform.machine()},
+    }
+    (args.out / "seeds.json").write_text(json.dumps(result, indent=2))
+    (args.out / "seeds.md").write_text(table)
+    print(table)
+    if args.results:
+        Path(__file__).with_name("results").joinpath("seeds.json").write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
