@@ -12,9 +12,10 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import viser
-from viser._messages import GuiUpdateMessage
 
 from khepera_lab.sim.frame import Frame
+
+from . import _viser
 
 Client = viser.ClientHandle | None
 """The browser a request comes from (None: the server itself); errors are shown to it."""
@@ -113,6 +114,4 @@ def show_value(handle: viser.GuiInputHandle, value: object) -> None:
     if handle.value != value:
         handle.value = value
     else:
-        handle._impl.gui_api._websock_interface.queue_message(
-            GuiUpdateMessage(handle._impl.uuid, {"value": value})
-        )
+        _viser.resend_value(handle, value)

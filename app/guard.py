@@ -30,9 +30,9 @@ from collections.abc import Callable
 from typing import Any
 
 import viser
-import viser.infra._infra as _infra
-from viser import _gui_handles as gui
-from viser import _messages as messages
+
+from . import _viser
+from ._viser import messages
 
 LOG = logging.getLogger("khepera_lab.guard")
 MAX_UPLOAD_BYTES = 1_000_000
@@ -133,7 +133,7 @@ class Policy:
     # ------------------------------------------------------------------------------------ judging
     def refuse(self, client_id: str | int, message: messages.Message) -> str | None:
         """Why ``message`` from ``client_id`` must not reach viser, or None if it may."""
-        connected = client_id in self.server._connected_clients
+        connected = _viser.is_connected(self.server, client_id)
         wrong = _wrong_field(message)
         if wrong is not None:
             return f"a {type(message).__name__} with a malformed '{wrong}'"
@@ -190,12 +190,7 @@ class Policy:
     def _handle(self, client_id: str | int, uuid: object) -> Any:
         if not isinstance(uuid, str):
             return None
-        handle = self.server.gui._gui_input_handle_from_uuid.get(uuid)
-        if handle is None:
-            client = self.server._connected_clients.get(client_id)
-            if client is not None:
-                handle = client.gui._gui_input_handle_from_uuid.get(uuid)
-        return handle
+        return _viser.gui_input(self.server, client_id, uuid)
 
     def _gui_update(self, client_id: str | int, message: messages.GuiUpdateMessage) -> str | None:
         updates = message.updates
@@ -206,20 +201,20 @@ class Policy:
             return None  # viser ignores elements it does not know
         value = updates["value"]
         label = getattr(handle, "label", "a control")
-        if getattr(handle._impl.props, "disabled", False):
+        if _viser.is_disabled(handle):
             return f"'{label}' cannot be changed here"
-        if isinstance(handle, gui.GuiButtonHandle | gui.GuiButtonGroupHandle) and not handle.visible:
+        if isinstance(handle, viser.GuiButtonHandle | viser.GuiButtonGroupHandle) and not handle.visible:
             return f"'{label}' is not shown here"  # viser cannot disable button groups: they are hidden
-        if isinstance(handle, gui.GuiDropdownHandle | gui.GuiButtonGroupHandle):
+        if isinstance(handle, viser.GuiDropdownHandle | viser.GuiButtonGroupHandle):
             ok = isinstance(value, str) and value in handle.options
-        elif isinstance(handle, gui.GuiSliderHandle):
+        elif isinstance(handle, viser.GuiSliderHandle):
             ok = _finite(value) and handle.min <= value <= handle.max
-        elif isinstance(handle, gui.GuiNumberHandle):
+        elif isinstance(handle, viser.GuiNumberHandle):
             ok = _finite(value) and (handle.min is None or value >= handle.min)
             ok = ok and (handle.max is None or value <= handle.max)
-        elif isinstance(handle, gui.GuiCheckboxHandle | gui.GuiButtonHandle):
+        elif isinstance(handle, viser.GuiCheckboxHandle | viser.GuiButtonHandle):
             ok = isinstance(value, bool)
-        elif isinstance(handle, gui.GuiTextHandle):
+        elif isinstance(handle, viser.GuiTextHandle):
             ok = isinstance(value, str) and len(value) <= MAX_TEXT
         else:
             return f"'{label}' does not take values from a browser"
@@ -253,10 +248,9 @@ _install_lock = threading.Lock()
 
 def _client_of(websocket: object) -> tuple[Policy | None, str | int | None]:
     for policy in list(_POLICIES.values()):
-        connections = policy.server._websock_server._live_connections
-        for client_id, connection in list(connections.items()):
-            if connection is websocket:
-                return policy, client_id
+        client_id = _viser.client_of_connection(policy.server, websocket)
+        if client_id is not None:
+            return policy, client_id
     return None, None
 
 
@@ -295,9 +289,7 @@ def install(server: viser.ViserServer, *, extra: Extra | None = None) -> Policy:
     global _installed
     with _install_lock:
         if not _installed:
-            if not hasattr(_infra, "_message_consumer"):
-                raise RuntimeError("this viser version has no message consumer to guard (needs viser 1.1)")
-            _infra._message_consumer = _guarded_consumer
+            _viser.guard_incoming(_guarded_consumer)
             # One line per dropped frame at most (ours), not a traceback per frame (theirs).
             logging.getLogger("websockets.server").setLevel(logging.CRITICAL)
             _installed = True
