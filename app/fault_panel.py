@@ -8,6 +8,8 @@ old each follower's last message is.
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import viser
 
 from khepera_lab.model.scenario import FaultsConfig
@@ -18,28 +20,46 @@ from .controls import FaultSettings, LabControls, show_value
 ROBOT_FAULTS = ("Stop motors", "Wear wheel", "Kidnap", "Repair")
 LATENCY_MAX = 40
 
+H = TypeVar("H", bound=viser.GuiInputHandle)
+
 
 class FaultPanel:
-    """Builds the Faults folder on ``gui`` and wires it to ``controls``."""
+    """Builds the Faults folder on ``gui`` and wires it to ``controls`` (each control with its callback)."""
 
     def __init__(self, gui: viser.GuiApi, controls: LabControls) -> None:
+        self.controls = controls
         with gui.add_folder("Faults", expand_by_default=False):
             gui.add_markdown("The leader ↔ follower radio (paper §3) and the IR sensors; a robot that fails.")
-            self.packet_loss = gui.add_slider(
-                "Packet loss", min=0.0, max=1.0, step=0.05, initial_value=0.0, hint="chance a message is lost"
+            self.packet_loss = self._setting(
+                gui.add_slider(
+                    "Packet loss", min=0.0, max=1.0, step=0.05, initial_value=0.0, hint="chance a message is lost"
+                )
             )
-            self.latency = gui.add_slider(
-                "Latency (periods)", min=0, max=LATENCY_MAX, step=1, initial_value=0, hint="control periods late"
+            self.latency = self._setting(
+                gui.add_slider(
+                    "Latency (periods)", min=0, max=LATENCY_MAX, step=1, initial_value=0, hint="control periods late"
+                )
             )
-            self.blackout = gui.add_checkbox("Radio blackout", initial_value=False, hint="no message gets through")
-            self.ir_table_noise = gui.add_checkbox(
-                "IR noise (Webots table)", initial_value=False, hint="distance-dependent Gaussian noise"
+            self.blackout = self._setting(
+                gui.add_checkbox("Radio blackout", initial_value=False, hint="no message gets through")
             )
-            self.ir_dropout = gui.add_slider(
-                "IR dropout", min=0.0, max=1.0, step=0.05, initial_value=0.0, hint="chance a sensor reads nothing"
+            self.ir_table_noise = self._setting(
+                gui.add_checkbox(
+                    "IR noise (Webots table)", initial_value=False, hint="distance-dependent Gaussian noise"
+                )
+            )
+            self.ir_dropout = self._setting(
+                gui.add_slider(
+                    "IR dropout", min=0.0, max=1.0, step=0.05, initial_value=0.0, hint="chance a sensor reads nothing"
+                )
             )
             self.fault_robot = gui.add_dropdown("Robot", ("leader",), initial_value="leader")
             self.robot_fault = gui.add_button_group("Make it", ROBOT_FAULTS)
+
+            @self.robot_fault.on_click
+            async def _(event: viser.GuiEvent) -> None:
+                controls.robot_fault(self.fault_robot.value, self.robot_fault.value, event.client)
+
             self.radio_status = gui.add_markdown("")
         self.inputs: tuple[viser.GuiInputHandle, ...] = (
             self.packet_loss,
@@ -49,16 +69,19 @@ class FaultPanel:
             self.ir_dropout,
             self.fault_robot,
         )
-        for handle in self.inputs[:5]:
+        """The inputs a read-only panel disables (the robot buttons, a button group, are hidden)."""
 
-            @handle.on_update
-            async def _(event: viser.GuiEvent) -> None:
-                if event.client is not None:  # a browser's change, not a sync from the server
-                    controls.set_faults(self.settings(), event.client)
+    def _setting(self, handle: H) -> H:
+        """A radio or IR control: a browser's change sends every value the folder shows (a sync from the
+        server, ``event.client`` None, sends nothing)."""
+        controls = self.controls
 
-        @self.robot_fault.on_click
+        @handle.on_update
         async def _(event: viser.GuiEvent) -> None:
-            controls.robot_fault(self.fault_robot.value, self.robot_fault.value, event.client)
+            if event.client is not None:
+                controls.set_faults(self.settings(), event.client)
+
+        return handle
 
     def set_robots(self, names: tuple[str, ...]) -> None:
         """The robots a fault can be given to (the last follower chosen)."""

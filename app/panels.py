@@ -1,18 +1,19 @@
 """The GUI panel of one browser: its world's controls, its plots and metrics, and the classroom tools.
 
 Every control lives on that browser's own GUI (``client.gui``): each browser has a panel of its own,
-showing the world it looks at (the class's shared world, or the student's sandbox). Callbacks run in
-viser's thread pool: they only call the panel's :class:`~app.controls.LabControls` (which submits
-commands or sets plain flags, after checking that this browser may) or write a
-:class:`~app.controls.ViewState`. When the simulation changes a state itself (a reset, a rejected
-controller) ``sync_state`` writes it back; callbacks ignore those server-side writes (``event.client``
-is None), so a sync never turns into a command. A control this browser may not use is disabled (and
-viser's guard drops forged updates to it).
+showing the world it looks at (the class's shared world, or the student's sandbox). Each control is
+written once, its callback below it; the View checkboxes come from one table (:data:`VIEW_TOGGLES`).
+Callbacks only call the panel's :class:`~app.controls.LabControls` (which submits commands or sets plain
+flags, after checking that this browser may) or write a :class:`~app.controls.ViewState`. When the
+simulation changes a state itself (a reset, a rejected controller) ``sync_state`` writes it back;
+callbacks ignore those server-side writes (``event.client`` is None), so a sync never turns into a
+command. A control this browser may not use is disabled (and viser's guard drops forged updates to it).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
 import viser
 
@@ -32,10 +33,33 @@ CHARTS = ("Distance", "Wheels", "Rewards")
 # Notifications go to the lower left, where they hide neither the panel's first controls (viser shows
 # "Software WebGL rendering detected" top left on machines without a GPU) nor the arena.
 NOTIFICATION_STYLE = "<style>.mantine-Notifications-root{top:auto!important;bottom:1em!important}</style>"
+VIEW_TOGGLES: dict[str, tuple[str, str | None]] = {
+    "click_places_target": ("Click floor sets target", "click anywhere on the floor to move the goal"),
+    "trails": ("Trails and time marks", None),
+    "slots": ("Formation slots", None),
+    "links": ("Radio links", None),
+    "ir_rays": ("IR rays", None),
+    "surface": ("Control surface beside arena", None),
+}
+"""The checkboxes that switch a :class:`~app.controls.ViewState` field: field -> (label, hint). Each
+starts at the field's default, writes the field, is synced from it and is read-only where the world is."""
+
+H = TypeVar("H", bound=viser.GuiInputHandle)
+
+
+def from_browser(event: viser.GuiEvent) -> bool:
+    """Whether an update came from a browser (not from the server's own write of the value)."""
+    return event.client is not None
 
 
 class Panels:
-    """Builds one browser's panel, turns its events into LabControls calls, and shows what frames say."""
+    """Builds one browser's panel, turns its events into LabControls calls, and shows what frames say.
+
+    Each control is written once, with its callback right below it. Callbacks are coroutines, so viser
+    runs them on its loop right after it sets the value (a thread-pool callback would read
+    ``handle.value`` after a redraw may have written it back); only the download and the upload, which
+    build or parse files, run on viser's thread pool.
+    """
 
     def __init__(
         self,
@@ -48,28 +72,65 @@ class Panels:
         classroom: bool = False,
         teacher: bool = False,
     ) -> None:
+        self.gui = gui
         self.controls = controls
         self.classroom = classroom
         self.teacher = teacher
         self.editable = True
+        self.view_toggles: dict[str, viser.GuiCheckboxHandle] = {}
+        """The View checkboxes by ViewState field (see :data:`VIEW_TOGGLES`)."""
+        self._world_controls: list[viser.GuiInputHandle] = []
+        self._obstacle_names: tuple[str, ...] = ()
+        self._boxes: dict[str, float] = {}
+        self._names: tuple[str, ...] = ()
+        self._playing: bool | None = None
         gui.set_panel_label("khepera-lab · Khepera IV formation lab")
         gui.add_html(NOTIFICATION_STYLE)
 
         with gui.add_folder("Simulation"):
             self.where = gui.add_markdown("")
-            self.scenario = gui.add_dropdown(
-                "Scenario", tuple(scenario_choices), initial_value=initial_choice
+            self.scenario = self._world_control(
+                gui.add_dropdown("Scenario", tuple(scenario_choices), initial_value=initial_choice)
             )
-            self.play_pause = gui.add_button(
-                "Pause", color="green", hint="the run is playing; click to pause"
+
+            @self.scenario.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                if from_browser(event):
+                    controls.load_scenario(self.scenario.value, event.client)
+
+            self.play_pause = self._world_control(
+                gui.add_button("Pause", color="green", hint="the run is playing; click to pause")
             )
-            self.step_reset = gui.add_button_group("Run", ("Step", "Reset"))
-            self.speed = gui.add_slider(
-                "Speed ×", min=SPEED_RANGE[0], max=SPEED_RANGE[1], step=0.1, initial_value=float(speed)
+
+            @self.play_pause.on_click
+            async def _(event: viser.GuiEvent) -> None:
+                if self._playing:
+                    controls.pause()
+                else:
+                    controls.play()
+
+            self.step_reset = self._world_control(gui.add_button_group("Run", ("Step", "Reset")))
+
+            @self.step_reset.on_click
+            async def _(event: viser.GuiEvent) -> None:
+                if self.step_reset.value == "Step":
+                    controls.request_step()
+                else:
+                    controls.reset()
+
+            self.speed = self._world_control(
+                gui.add_slider(
+                    "Speed ×", min=SPEED_RANGE[0], max=SPEED_RANGE[1], step=0.1, initial_value=float(speed)
+                )
             )
+
+            @self.speed.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                if from_browser(event):
+                    controls.set_speed(float(self.speed.value))
+
             self.status = gui.add_markdown("starting…")
 
-        self.gui = gui
         self.sandbox_button: viser.GuiButtonHandle | None = None
         self.teacher_buttons: viser.GuiButtonGroupHandle | None = None
         self.class_folder: viser.GuiFolderHandle | None = None
@@ -79,204 +140,179 @@ class Panels:
                 if teacher:
                     self._add_teacher_buttons()
                 else:
-                    self.sandbox_button = gui.add_button("My sandbox", color="blue")
+                    self.sandbox_button = button = gui.add_button("My sandbox", color="blue")
+
+                    @button.on_click
+                    async def _(event: viser.GuiEvent) -> None:
+                        controls.toggle_sandbox(event.client)
 
         self.plots_folder = gui.add_folder("Live plots")
         with self.plots_folder:
             gui.add_markdown("Paper Fig. 9-13, 16-17: the last 30 s of simulated time.")
             self.chart_choice = gui.add_button_group("Chart", CHARTS)
 
+            @self.chart_choice.on_click
+            async def _(event: viser.GuiEvent) -> None:
+                controls.show_chart(self.chart_choice.value)
+
         with gui.add_folder("Formation control"):
-            self.cooperative = gui.add_checkbox(
-                "Cooperative", initial_value=False, hint="the leader slows down for the followers (eq. 6)"
-            )
-            self.leader_controller = gui.add_dropdown("Leader", CONTROLLER_LABELS, initial_value="Villela")
-            self.follower_controller = gui.add_dropdown(
-                "Followers", CONTROLLER_LABELS, initial_value="Villela"
-            )
-            self.avoidance = gui.add_checkbox(
-                "Braitenberg", initial_value=True, hint="IR obstacle avoidance after the position controller"
-            )
-            self.formation_shape = gui.add_dropdown("Shape", FORMATION_SHAPES, initial_value="wedge")
-            self.formation_spacing = gui.add_slider(
-                "Spacing (m)", min=SPACING_RANGE[0], max=SPACING_RANGE[1], step=0.05, initial_value=0.5
+            self.cooperative = self._world_control(
+                gui.add_checkbox(
+                    "Cooperative", initial_value=False, hint="the leader slows down for the followers (eq. 6)"
+                )
             )
 
-        with gui.add_folder("Target & obstacles", expand_by_default=False):
-            self.click_places_target = gui.add_checkbox(
-                "Click floor sets target",
-                initial_value=True,
-                hint="click anywhere on the floor to move the goal",
+            @self.cooperative.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                if from_browser(event):
+                    controls.set_cooperative(bool(self.cooperative.value), event.client)
+
+            self.leader_controller = self._world_control(
+                gui.add_dropdown("Leader", CONTROLLER_LABELS, initial_value="Villela")
             )
-            self.add_obstacle = gui.add_button_group("Add obstacle", ("Box", "Cylinder"))
-            self.obstacle_choice = gui.add_dropdown("Obstacle", (NO_OBSTACLE,), initial_value=NO_OBSTACLE)
+
+            @self.leader_controller.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                if from_browser(event):
+                    controls.set_controller("leader", self.leader_controller.value, event.client)
+
+            self.follower_controller = self._world_control(
+                gui.add_dropdown("Followers", CONTROLLER_LABELS, initial_value="Villela")
+            )
+
+            @self.follower_controller.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                if from_browser(event):
+                    controls.set_controller("followers", self.follower_controller.value, event.client)
+
+            self.avoidance = self._world_control(
+                gui.add_checkbox(
+                    "Braitenberg", initial_value=True, hint="IR obstacle avoidance after the position controller"
+                )
+            )
+
+            @self.avoidance.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                if from_browser(event):
+                    controls.set_avoidance(bool(self.avoidance.value), event.client)
+
+            # Shape and spacing are one command: either control sends both values.
+            self.formation_shape = self._world_control(
+                gui.add_dropdown("Shape", FORMATION_SHAPES, initial_value="wedge")
+            )
+            self.formation_spacing = self._world_control(
+                gui.add_slider(
+                    "Spacing (m)", min=SPACING_RANGE[0], max=SPACING_RANGE[1], step=0.05, initial_value=0.5
+                )
+            )
+
+            @self.formation_shape.on_update
+            @self.formation_spacing.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                if from_browser(event):
+                    shape, spacing = self.formation_shape.value, float(self.formation_spacing.value)
+                    controls.set_formation(shape, spacing, event.client)
+
+        with gui.add_folder("Target & obstacles", expand_by_default=False):
+            self._view_toggle("click_places_target")
+            self.add_obstacle = self._world_control(gui.add_button_group("Add obstacle", ("Box", "Cylinder")))
+
+            @self.add_obstacle.on_click
+            async def _(event: viser.GuiEvent) -> None:
+                controls.add_obstacle("box" if self.add_obstacle.value == "Box" else "cylinder", event.client)
+
+            self.obstacle_choice = self._world_control(
+                gui.add_dropdown("Obstacle", (NO_OBSTACLE,), initial_value=NO_OBSTACLE)
+            )
+
+            @self.obstacle_choice.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                self._show_obstacle_choice()
+
+            # Enabled by the obstacle chosen (see _show_obstacle_choice), not by set_place alone.
             self.obstacle_angle = gui.add_slider(
                 "Box angle (°)", min=-180, max=180, step=5, initial_value=0, disabled=True
             )
+
+            @self.obstacle_angle.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                name = self.obstacle_choice.value
+                if from_browser(event) and name in self._boxes:
+                    controls.turn_obstacle(name, float(self.obstacle_angle.value), event.client)
+
             self.remove_obstacle = gui.add_button("Remove obstacle", color="red", disabled=True)
 
+            @self.remove_obstacle.on_click
+            async def _(event: viser.GuiEvent) -> None:
+                if self.obstacle_choice.value != NO_OBSTACLE:
+                    controls.remove_obstacle(self.obstacle_choice.value, event.client)
+
         self.faults = FaultPanel(gui, controls)
+        for handle in (*self.faults.inputs, self.faults.robot_fault):
+            self._world_control(handle)
 
         with gui.add_folder("Metrics"):
             self.metrics = gui.add_markdown("")
 
         with gui.add_folder("View", expand_by_default=False):
-            self.show_trails = gui.add_checkbox("Trails and time marks", initial_value=True)
-            self.clear_trails = gui.add_button("Clear trails")
-            self.show_slots = gui.add_checkbox("Formation slots", initial_value=True)
-            self.show_links = gui.add_checkbox("Radio links", initial_value=True)
-            self.show_ir = gui.add_checkbox("IR rays", initial_value=False)
-            self.show_surface = gui.add_checkbox("Control surface beside arena", initial_value=True)
-            self.surface_robot = gui.add_dropdown("Surface of", ("leader",), initial_value="leader")
+            self._view_toggle("trails")
+            self.clear_trails = self._world_control(gui.add_button("Clear trails"))
+
+            @self.clear_trails.on_click
+            async def _(event: viser.GuiEvent) -> None:
+                controls.view().trail_clears += 1
+
+            for field in ("slots", "links", "ir_rays", "surface"):
+                self._view_toggle(field)
+            self.surface_robot = self._world_control(
+                gui.add_dropdown("Surface of", ("leader",), initial_value="leader")
+            )
+
+            @self.surface_robot.on_update
+            async def _(event: viser.GuiEvent) -> None:
+                controls.view().surface_robot = self.surface_robot.value
+
             self.surface_note = gui.add_markdown("")
 
         with gui.add_folder("Save and load", expand_by_default=False):
             self.downloads = gui.add_button_group("Download", ("Run (CSV + metrics)", "Layout (YAML)"))
-            self.upload = gui.add_upload_button("Load a scenario (YAML)", mime_type=".yaml,.yml,.json")
+
+            @self.downloads.on_click
+            def _(event: viser.GuiEvent) -> None:
+                controls.download("run" if self.downloads.value.startswith("Run") else "layout", event.client)
+
+            self.upload = self._world_control(
+                gui.add_upload_button("Load a scenario (YAML)", mime_type=".yaml,.yml,.json")
+            )
+
+            @self.upload.on_upload
+            def _(event: viser.GuiEvent) -> None:
+                file = self.upload.value
+                controls.upload_scenario(file.name, file.content, event.client)
+
             self.upload_note = gui.add_markdown("")
 
-        self._wire()
-        self._obstacle_names: tuple[str, ...] = ()
-        self._boxes: dict[str, float] = {}
-        self._names: tuple[str, ...] = ()
-        self._playing: bool | None = None
+    # ------------------------------------------------------------------------- building
+    def _world_control(self, handle: H) -> H:
+        """Mark ``handle`` as a control that changes the world: disabled on a read-only panel (a button
+        group, which viser cannot disable, is hidden instead; the guard refuses both)."""
+        self._world_controls.append(handle)
+        return handle
 
-    # ---------------------------------------------------------------------------- callbacks
-    def _wire(self) -> None:
-        """Callbacks are coroutines so viser runs them on its loop right after it sets the value: a
-        thread-pool callback would read ``handle.value`` after a redraw may have written it back.
-        Only the download and upload, which build or parse files, run on viser's thread pool."""
+    def _view_toggle(self, field: str) -> viser.GuiCheckboxHandle:
+        """The checkbox of :data:`VIEW_TOGGLES` ``field``, at its default, writing the world's view."""
+        label, hint = VIEW_TOGGLES[field]
+        handle = self._world_control(
+            self.gui.add_checkbox(label, initial_value=getattr(ViewState(), field), hint=hint)
+        )
+        self.view_toggles[field] = handle
         controls = self.controls
 
-        def from_browser(event: viser.GuiEvent) -> bool:
-            return event.client is not None
-
-        @self.scenario.on_update
+        @handle.on_update
         async def _(event: viser.GuiEvent) -> None:
-            if from_browser(event):
-                controls.load_scenario(self.scenario.value, event.client)
+            setattr(controls.view(), field, bool(handle.value))
 
-        @self.play_pause.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            if self._playing:
-                controls.pause()
-            else:
-                controls.play()
-
-        @self.step_reset.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            if self.step_reset.value == "Step":
-                controls.request_step()
-            else:
-                controls.reset()
-
-        @self.speed.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            if from_browser(event):
-                controls.set_speed(float(self.speed.value))
-
-        if self.sandbox_button is not None:
-            button = self.sandbox_button
-
-            @button.on_click
-            async def _(event: viser.GuiEvent) -> None:
-                controls.toggle_sandbox(event.client)
-
-        @self.chart_choice.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            controls.show_chart(self.chart_choice.value)
-
-        @self.cooperative.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            if from_browser(event):
-                controls.set_cooperative(bool(self.cooperative.value), event.client)
-
-        @self.leader_controller.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            if from_browser(event):
-                controls.set_controller("leader", self.leader_controller.value, event.client)
-
-        @self.follower_controller.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            if from_browser(event):
-                controls.set_controller("followers", self.follower_controller.value, event.client)
-
-        @self.avoidance.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            if from_browser(event):
-                controls.set_avoidance(bool(self.avoidance.value), event.client)
-
-        @self.formation_shape.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            if from_browser(event):
-                shape, spacing = self.formation_shape.value, float(self.formation_spacing.value)
-                controls.set_formation(shape, spacing, event.client)
-
-        @self.formation_spacing.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            if from_browser(event):
-                shape, spacing = self.formation_shape.value, float(self.formation_spacing.value)
-                controls.set_formation(shape, spacing, event.client)
-
-        @self.click_places_target.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            controls.view().click_places_target = bool(self.click_places_target.value)
-
-        @self.add_obstacle.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            controls.add_obstacle("box" if self.add_obstacle.value == "Box" else "cylinder", event.client)
-
-        @self.obstacle_choice.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            self._show_obstacle_choice()
-
-        @self.obstacle_angle.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            name = self.obstacle_choice.value
-            if from_browser(event) and name in self._boxes:
-                controls.turn_obstacle(name, float(self.obstacle_angle.value), event.client)
-
-        @self.remove_obstacle.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            if self.obstacle_choice.value != NO_OBSTACLE:
-                controls.remove_obstacle(self.obstacle_choice.value, event.client)
-
-        @self.show_links.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            controls.view().links = bool(self.show_links.value)
-
-        @self.show_trails.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            controls.view().trails = bool(self.show_trails.value)
-
-        @self.clear_trails.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            controls.view().trail_clears += 1
-
-        @self.show_slots.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            controls.view().slots = bool(self.show_slots.value)
-
-        @self.show_ir.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            controls.view().ir_rays = bool(self.show_ir.value)
-
-        @self.show_surface.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            controls.view().surface = bool(self.show_surface.value)
-
-        @self.surface_robot.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            controls.view().surface_robot = self.surface_robot.value
-
-        @self.downloads.on_click
-        def _(event: viser.GuiEvent) -> None:
-            controls.download("run" if self.downloads.value.startswith("Run") else "layout", event.client)
-
-        @self.upload.on_upload
-        def _(event: viser.GuiEvent) -> None:
-            file = self.upload.value
-            controls.upload_scenario(file.name, file.content, event.client)
+        return handle
 
     def _add_teacher_buttons(self) -> None:
         buttons = self.gui.add_button_group("All sandboxes", ("Push", "Reset all", "Pause all"))
@@ -298,50 +334,23 @@ class Panels:
 
     # ---------------------------------------------------------------- permissions and place
     def set_place(self, markdown: str, *, editable: bool, in_sandbox: bool) -> None:
-        """Say which world this panel shows; enable or disable what changes it."""
+        """Say which world this panel shows; enable or disable what changes it (the view too: it is the
+        world's, drawn for everyone who looks at it)."""
         self.where.content = markdown
         self.editable = editable
-        for handle in (
-            self.scenario,
-            self.play_pause,
-            self.speed,
-            self.cooperative,
-            self.leader_controller,
-            self.follower_controller,
-            self.avoidance,
-            self.formation_shape,
-            self.formation_spacing,
-            self.obstacle_choice,
-            *self.faults.inputs,
-            # The view is the world's, drawn for everyone who looks at it: read-only too.
-            self.click_places_target,
-            self.show_trails,
-            self.clear_trails,
-            self.show_slots,
-            self.show_links,
-            self.show_ir,
-            self.show_surface,
-            self.surface_robot,
-        ):
-            handle.disabled = not editable
-        # viser cannot disable a button group: a read-only panel hides them (the guard refuses them too).
-        for group in (self.step_reset, self.add_obstacle, self.faults.robot_fault):
-            group.visible = editable
-        self.upload.disabled = not editable
+        for handle in self._world_controls:
+            if isinstance(handle, viser.GuiButtonGroupHandle):
+                handle.visible = editable
+            else:
+                handle.disabled = not editable
         self._show_obstacle_choice()
         if self.sandbox_button is not None:
             self.sandbox_button.label = "Back to the class" if in_sandbox else "My sandbox"
 
     def sync_view(self, view: ViewState) -> None:
         """The View checkboxes as the world's view has them (someone else may have changed them)."""
-        for handle, value in (
-            (self.click_places_target, view.click_places_target),
-            (self.show_trails, view.trails),
-            (self.show_slots, view.slots),
-            (self.show_links, view.links),
-            (self.show_ir, view.ir_rays),
-            (self.show_surface, view.surface),
-        ):
+        for field, handle in self.view_toggles.items():
+            value = getattr(view, field)
             if handle.value != value:
                 handle.value = value
         if view.surface_robot in self.surface_robot.options and self.surface_robot.value != view.surface_robot:
