@@ -1,15 +1,16 @@
 """The students' sandboxes: each a private world started from the class world, and the teacher's tools.
 
-A :class:`Classroom` belongs to a :class:`~app.server.Lab`; every method runs on viser's event loop. A
-sandbox is a :class:`~app.world.LabWorld` drawn only into its student's scene (the class's nodes are
-hidden for that browser meanwhile), stepped by one shared :class:`~khepera_lab.sim.runner.RunnerThread`.
+A :class:`Classroom` belongs to a :class:`~app.server.Lab` (what it needs of it: :class:`ClassHost`);
+every method runs on viser's event loop. A sandbox is a :class:`~app.world.LabWorld` drawn only into its
+student's scene (the class's nodes are hidden for that browser meanwhile), stepped by one shared
+:class:`~khepera_lab.sim.runner.RunnerThread`; the lab hears its events and drags through the same hooks
+as the class world's.
 """
 
 from __future__ import annotations
 
 from typing import Protocol
 
-from khepera_lab.model.scenario import Scenario
 from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.interaction import live_scenario
 from khepera_lab.sim.runner import RunnerThread
@@ -35,15 +36,15 @@ class ClassHost(Protocol):
     sandbox_render_hz: float
     plot_hz: float
 
-    @property
-    def latest(self) -> Frame | None: ...
+    def on_world_events(self, world: LabWorld, frame: Frame) -> None:
+        """A world's frame carried events (told to the browsers looking at it)."""
+        ...
 
-    @property
-    def scenario(self) -> Scenario: ...
-
-    def _world_events(self, world: LabWorld, frame: Frame) -> None: ...
-
-    def _drag(self, world: LabWorld, what: str, x: float, y: float, yaw: float | None, client: Client) -> None: ...
+    def on_world_drag(
+        self, world: LabWorld, what: str, x: float, y: float, yaw: float | None, client: Client
+    ) -> None:
+        """A browser dragged a gizmo of ``world`` (applied if that browser may change it)."""
+        ...
 
 
 class Classroom:
@@ -67,8 +68,8 @@ class Classroom:
                 clients=[session.client],
             )
             return
-        frame = lab.latest
-        scenario = live_scenario(frame, robots_at="now") if frame is not None else lab.scenario
+        frame = lab.class_world.latest
+        scenario = live_scenario(frame, robots_at="now") if frame is not None else lab.class_world.scenario
         client = session.client
         world = LabWorld(
             f"sandbox-{client.client_id}",
@@ -76,18 +77,18 @@ class Classroom:
             client.scene,
             lab.loop,
             root=SANDBOX_ROOT,
-            speed=lab.class_world.runner.speed,
+            speed=lab.class_world.speed,
             paused=session.hidden,
             render_hz=lab.sandbox_render_hz,
             plot_hz=lab.plot_hz,
-            on_event=lab._world_events,
+            on_event=lab.on_world_events,
         )
-        world.scene.on_drag = lambda *drag: lab._drag(world, *drag)
+        world.scene.on_drag = lambda *drag: lab.on_world_drag(world, *drag)
         session.class_hidden = client.scene.add_frame(CLASS_ROOT, visible=False, show_axes=False)
         session.sandbox = world
         self.sandboxes[client.client_id] = world
         session.show_world(world)
-        self.thread.add(world.runner)
+        world.run_on(self.thread)
 
     def close(self, session: Session) -> None:
         """Back to the class: the sandbox is closed and its nodes removed."""
@@ -95,20 +96,20 @@ class Classroom:
         if world is None:
             return
         self.sandboxes.pop(session.client.client_id, None)
-        self.thread.remove(world.runner)
+        world.leave(self.thread)
         session.sandbox = None
         session.show_world(self.lab.class_world)
         world.close()
         if session.class_hidden is not None:
             session.class_hidden.visible = True
-        self.lab.class_world.runner.request_redraw()
+        self.lab.class_world.request_redraw()
 
     def forget(self, session: Session) -> None:
         """The student's browser has gone: stop its sandbox (its scene went with it) and, when it was the
         last, hand the lesson's memory back."""
         world = self.sandboxes.pop(session.client.client_id, None)
         if world is not None:
-            self.thread.remove(world.runner)
+            world.leave(self.thread)
             world.detach()
         session.sandbox = None
         if world is not None and not self.sandboxes:
@@ -117,20 +118,20 @@ class Classroom:
     def teacher_action(self, action: str, session: Session) -> None:
         """Push the class world into every sandbox, reset them all, or pause them all."""
         lab = self.lab
-        frame = lab.latest
+        frame = lab.class_world.latest
         worlds = list(self.sandboxes.items())
         if action == "Push" and frame is not None:
             scenario = live_scenario(frame, robots_at="now")
             for _, world in worlds:
-                world.runner.reset(scenario)
+                world.reset(scenario)
             note = "The teacher pushed the class's world into your sandbox."
         elif action == "Reset all":
             for _, world in worlds:
-                world.runner.reset()
+                world.reset()
             note = "The teacher reset every sandbox."
         elif action == "Pause all":
             for _, world in worlds:
-                world.runner.pause()
+                world.pause()
             note = "The teacher paused every sandbox."
         else:
             return

@@ -7,6 +7,8 @@ simulation. Costs were chosen from measurements (see ``benchmarks/lab_frame.py``
   are reassigned per frame: two messages per property whatever the number of robots.
 * Trails are chunked (:mod:`app.trails`), time marks (paper Fig. 8, 14: robot positions every few
   seconds) are small point clouds, both bounded.
+
+:func:`fit_camera` frames this scene (the arena and the control surfaces beside it) in a browser's view.
 """
 
 from __future__ import annotations
@@ -45,6 +47,24 @@ RESYNC_DELAY = 0.25
 """Seconds after a drag ends before the gizmos are put back on the simulation's poses."""
 DragHandler = Callable[[str, float, float, "float | None", "viser.ClientHandle | None"], None]
 """(what: "target" or an obstacle's name, x, y, yaw for a turned box or None, the dragging browser)."""
+
+
+def fit_camera(camera: viser.CameraHandle, arena: Arena) -> None:
+    """Frame the whole arena and the control surfaces beside it in ``camera``'s view, whatever its
+    window's shape (the panel covers the right of the page, so the view leans right)."""
+    width, height = max(1, camera.image_width), max(1, camera.image_height)
+    aspect = width / height
+    x_min, x_max = -arena.width / 2, arena.width / 2 + 1.6  # the surfaces stand on the +x side
+    y_half = arena.height / 2 + 0.2
+    x_half = (x_max - x_min) / 2 * 1.45  # room for the panel on the right, and the near corners
+    tilt = math.radians(35.0)
+    half_fov = camera.fov / 2 if 0.05 < camera.fov < 3.0 else math.radians(37.5)
+    distance = max(y_half / math.tan(half_fov), x_half / (aspect * math.tan(half_fov))) * 1.1
+    look_at = ((x_min + x_max) / 2 + 0.1 * (x_max - x_min), 0.0, 0.0)
+    # Position first: viser moves look_at along with a new position; look_at set after it stays put.
+    camera.position = (look_at[0], -distance * math.sin(tilt), distance * math.cos(tilt))
+    camera.look_at = look_at
+    camera.up_direction = (0.0, 0.0, 1.0)
 
 
 class LabScene:
@@ -429,6 +449,14 @@ class LabScene:
         if self._link_colours is None or not np.array_equal(colours, self._link_colours):
             self._link_colours = colours
             self._links.colors = np.repeat(colours[:, None, :], 2, axis=1)
+
+    @property
+    def link_colours(self) -> np.ndarray | None:
+        """The colour (k×3 uint8) of each leader → follower line as last sent to the browsers; None
+        while no lines are drawn (hidden, or fewer than two robots)."""
+        if self._links is None:
+            return None
+        return np.asarray(self._links.colors)[:, 0, :]
 
     def set_links_visible(self, visible: bool) -> None:
         self.show_links = visible

@@ -9,7 +9,12 @@ A :class:`Lab` composes the parts:
   (the class's nodes are hidden for it meanwhile);
 * the **guard** (:mod:`app.guard`) in front of viser: every frame a browser sends is checked before viser
   acts on it, including who may change the class world (:meth:`Lab._permission`);
-* everything that touches viser runs on viser's event loop (:mod:`app.loop`).
+* everything that touches viser runs on viser's event loop (:mod:`app.loop`); the few viser internals
+  the lab needs are in :mod:`app._viser`.
+
+The lab reads and steers a world only through :class:`~app.world.LabWorld` (``lab.class_world.play()``,
+``lab.class_world.latest``, ...); each world calls back :meth:`Lab.on_world_events` and
+:meth:`Lab.on_world_drag`.
 
 Without ``classroom`` every browser may change the class world (one user on this machine, or a shared
 demo). With ``classroom`` only a browser holding the teacher token may; students watch it read-only and
@@ -25,19 +30,19 @@ import time
 from pathlib import Path
 
 import viser
-from viser import _messages as messages
 
 from khepera_lab.model.scenario import Scenario, ScenarioError, builtin_names, load_scenario
-from khepera_lab.sim.commands import Command, CommandError
 from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.interaction import floor_point
 from khepera_lab.sim.runner import RunnerThread
 
-from . import guard
+from . import _viser, guard
+from ._viser import messages
 from .classroom import CLASS_ROOT, Classroom
 from .controls import Client
 from .loop import ViserLoop
 from .notices import Notifier
+from .scene import fit_camera
 from .session import Session
 from .world import LabWorld
 
@@ -112,7 +117,7 @@ class Lab:
         self.classroom = classroom
         self.teacher_token = teacher_token or secrets.token_urlsafe(9)
         self.max_sandboxes = max_sandboxes
-        self.render_hz, self.plot_hz = render_hz, plot_hz
+        self.plot_hz = plot_hz
         self.sandbox_render_hz = sandbox_render_hz
         self.sessions: dict[int, Session] = {}
         self._last_refusal: dict[int, float] = {}
@@ -139,13 +144,12 @@ class Lab:
             paused=paused or self._wait_for_browser,
             render_hz=render_hz,
             plot_hz=plot_hz,
-            on_event=self._world_events,
+            on_event=self.on_world_events,
         )
-        self.class_world.scene.on_drag = lambda *drag: self._drag(self.class_world, *drag)
+        self.class_world.scene.on_drag = lambda *drag: self.on_world_drag(self.class_world, *drag)
         self._class_thread = RunnerThread("khepera-lab-class")
-        self._class_thread.add(self.class_world.runner)
+        self.class_world.run_on(self._class_thread)
         self.classroom_worlds = Classroom(self)
-        self._sandbox_thread = self.classroom_worlds.thread
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self.server.scene.on_click()(self._click)
@@ -173,49 +177,19 @@ class Lab:
 
     @property
     def latest(self) -> Frame | None:
-        """The class world's newest frame."""
-        return self.class_world.runner.latest
-
-    @property
-    def scenario(self) -> Scenario:
-        frame = self.latest
-        return frame.scenario if frame is not None else self.class_world.runner.simulation.scenario
-
-    @property
-    def paused(self) -> bool:
-        return self.class_world.runner.paused
-
-    @property
-    def settled(self) -> bool:
-        """Paused with no step in flight: the latest frame stays the latest."""
-        runner = self.class_world.runner
-        return runner.paused and runner.settled
-
-    @property
-    def speed(self) -> float:
-        return self.class_world.runner.speed
-
-    @property
-    def achieved_rtf(self) -> float:
-        return self.class_world.runner.achieved_rtf
-
-    @property
-    def frames_rendered(self) -> int:
-        return self.class_world.runner.frames_rendered
-
-    @property
-    def resets(self) -> int:
-        return self.class_world.resets
+        """The class world's newest frame: ``class_world.latest``, kept as a shorthand for scripts that
+        time the lab from outside (benchmarks/lab_frame.py)."""
+        return self.class_world.latest
 
     @property
     def error(self) -> BaseException | None:
         """Why a simulation thread stopped, if one did."""
-        return self._class_thread.error or self._sandbox_thread.error
+        return self._class_thread.error or self.classroom_worlds.thread.error
 
     def start(self, timeout: float = 30.0) -> Lab:
         """Start the simulation threads and wait until the class world's first frame is drawn."""
         self._class_thread.start()
-        self._sandbox_thread.start()
+        self.classroom_worlds.thread.start()
         deadline = time.monotonic() + timeout
         while not self.class_world.ready.wait(0.05):
             if self.error is not None or time.monotonic() > deadline:
@@ -229,7 +203,7 @@ class Lab:
     def stop(self) -> None:
         """Stop the simulation threads (joined) and the server."""
         self._class_thread.stop()
-        self._sandbox_thread.stop()
+        self.classroom_worlds.thread.stop()
         guard.uninstall(self.server)
         self.server.stop()
 
@@ -239,33 +213,7 @@ class Lab:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    # --------------------------------------------------------------------- the class world
-    def submit(self, command: Command, client: Client = None) -> bool:
-        """Queue a command for the class world; a value refused at once is reported to ``client``."""
-        try:
-            self.class_world.submit(command)
-        except CommandError as error:
-            self.notices.notify(
-                str(error), title="Not applied", clients=[client] if client is not None else None
-            )
-            return False
-        return True
-
-    def play(self) -> None:
-        self.class_world.runner.play()
-
-    def pause(self) -> None:
-        self.class_world.runner.pause()
-
-    def request_step(self) -> None:
-        self.class_world.runner.request_step()
-
-    def reset(self, scenario: Scenario | None = None) -> None:
-        self.class_world.runner.reset(scenario)
-
-    def set_speed(self, speed: float) -> None:
-        self.class_world.runner.set_speed(speed)
-
+    # --------------------------------------------------------------------------- scenarios
     def scenario_by_choice(self, name: str, client: viser.ClientHandle | None = None) -> Scenario | None:
         """A scenario of the menu (built-ins and the files ``serve`` was given): nothing else is read."""
         entry = self._menu.get(name)
@@ -289,9 +237,6 @@ class Lab:
             return None
 
     # ---------------------------------------------------------------------------- browsers
-    def session_of(self, client_id: int) -> Session | None:
-        return self.sessions.get(client_id)
-
     def _connect(self, client: viser.ClientHandle) -> None:
         self.loop.post(lambda: self._open_session(client))
 
@@ -317,25 +262,27 @@ class Lab:
         async def _(event: viser.GuiEvent) -> None:
             self._visibility(session, visibility.value == "hidden")
 
-        reporting = _report_script(visibility._impl.uuid, "document.hidden ? 'hidden' : 'visible'")
+        reporting = _report_script(
+            _viser.element_uuid(visibility), "document.hidden ? 'hidden' : 'visible'"
+        )
         if self.classroom:
             reporting += _report_script(
-                token._impl.uuid, "new URLSearchParams(location.search).get('teacher') || ''"
+                _viser.element_uuid(token), "new URLSearchParams(location.search).get('teacher') || ''"
             )
-        client._websock_connection.queue_message(messages.RunJavascriptMessage(source=reporting))
-        self._fit_camera(client)
+        _viser.run_javascript(client, reporting)
+        fit_camera(client.camera, self.class_world.arena)
 
         @client.camera.on_update
         def _(camera: viser.CameraHandle) -> None:
             size = (camera.image_width, camera.image_height)
             if size != session.camera_size:
                 session.camera_size = size
-                self.loop.post(lambda: self._fit_camera(client))
+                self.loop.post(lambda: fit_camera(client.camera, self.class_world.arena))
 
         if self._wait_for_browser:
             self._wait_for_browser = False
-            self.class_world.runner.play()
-        self.class_world.runner.request_redraw()
+            self.class_world.play()
+        self.class_world.request_redraw()
 
     def _make_teacher(self, session: Session) -> None:
         session.become_teacher()
@@ -359,31 +306,12 @@ class Lab:
         world = session.sandbox
         if world is None:
             return
-        if hidden and not world.runner.paused:
+        if hidden and not world.paused:
             session.paused_by_hiding = True
-            world.runner.pause()
+            world.pause()
         elif not hidden and session.paused_by_hiding:
             session.paused_by_hiding = False
-            world.runner.play()
-
-    def _fit_camera(self, client: viser.ClientHandle) -> None:
-        """Frame the whole arena and the control surfaces beside it in ``client``'s view, whatever its
-        window's shape (the panel covers the right of the page, so the view leans right)."""
-        arena = self.scenario.arena
-        camera = client.camera
-        width, height = max(1, camera.image_width), max(1, camera.image_height)
-        aspect = width / height
-        x_min, x_max = -arena.width / 2, arena.width / 2 + 1.6  # the surfaces stand on the +x side
-        y_half = arena.height / 2 + 0.2
-        x_half = (x_max - x_min) / 2 * 1.45  # room for the panel on the right, and the near corners
-        tilt = math.radians(35.0)
-        half_fov = camera.fov / 2 if 0.05 < camera.fov < 3.0 else math.radians(37.5)
-        distance = max(y_half / math.tan(half_fov), x_half / (aspect * math.tan(half_fov))) * 1.1
-        look_at = ((x_min + x_max) / 2 + 0.1 * (x_max - x_min), 0.0, 0.0)
-        # Position first: viser moves look_at along with a new position; look_at set after it stays put.
-        camera.position = (look_at[0], -distance * math.sin(tilt), distance * math.cos(tilt))
-        camera.look_at = look_at
-        camera.up_direction = (0.0, 0.0, 1.0)
+            world.play()
 
     # ---------------------------------------------------------------------------- sandboxes
     @property
@@ -402,10 +330,12 @@ class Lab:
         """Push the class world into every sandbox, reset them all, or pause them all."""
         self.classroom_worlds.teacher_action(action, session)
 
-    # --------------------------------------------------------------------- scene gestures
-    def _drag(
+    # ------------------------------------------------------------- hooks every world calls
+    def on_world_drag(
         self, world: LabWorld, what: str, x: float, y: float, yaw: float | None, client: Client
     ) -> None:
+        """A browser dragged the target or an obstacle of ``world``: applied if that browser looks at
+        ``world`` and may change it (on viser's loop)."""
         session = self.sessions.get(client.client_id) if client is not None else None
         if session is None or session.world is not world or not session.may_edit(world):
             return
@@ -419,7 +349,7 @@ class Lab:
         if session is None or not session.may_edit():
             return
         point = floor_point(tuple(event.ray_origin), tuple(event.ray_direction))
-        if point is None or not session.world.runner.simulation.scenario.arena.contains(*point):
+        if point is None or not session.world.arena.contains(*point):
             return
         if session.place_kidnapped(float(point[0]), float(point[1])):
             return
@@ -452,7 +382,7 @@ class Lab:
         if client is not None:
             self.notices.notify(f"Not applied: {why}.", title="Not applied", clients=[client])
 
-    def _world_events(self, world: LabWorld, frame: Frame) -> None:
+    def on_world_events(self, world: LabWorld, frame: Frame) -> None:
         """A world's events as notifications to the browsers that look at it (on viser's loop)."""
         viewers = [session.client for session in world.viewers]
         if not viewers:

@@ -8,7 +8,6 @@ world; its owner for a sandbox), then submits a command to that world or asks th
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import math
@@ -18,7 +17,7 @@ from typing import Protocol
 import viser
 import yaml
 
-from khepera_lab.experiments.recorder import COLUMNS
+from khepera_lab.experiments.recorder import write_csv_table
 from khepera_lab.model.scenario import Scenario, ScenarioError, parse_document, scenario_from_dict
 from khepera_lab.model.validation import MAX_FILE_BYTES, one_line
 from khepera_lab.sim.commands import (
@@ -86,16 +85,16 @@ class Session:
             client.gui,
             self,
             lab.scenario_choices,
-            world.runner.simulation.scenario.name,
-            speed=world.runner.speed,
+            world.scenario.name,
+            speed=world.speed,
             classroom=lab.classroom,
             teacher=teacher,
         )
         with self.panels.plots_folder:
             self.plots = PlotView(client.gui)
-        if world.latest is not None:  # a browser's first click must change what it sees, not a default
-            self.panels.sync_state(world.latest)
-            self.panels.sync_obstacles(world.latest)
+        if world.shown is not None:  # a browser's first click must change what it sees, not a default
+            self.panels.sync_state(world.shown)
+            self.panels.sync_obstacles(world.shown)
         self._shown_state: tuple | None = None
         self._needs_run = True
 
@@ -136,34 +135,34 @@ class Session:
 
     def play(self) -> None:
         if not self._refuse(None):
-            self.world.runner.play()
+            self.world.play()
 
     def pause(self) -> None:
         if not self._refuse(None):
-            self.world.runner.pause()
+            self.world.pause()
 
     def request_step(self) -> None:
         if not self._refuse(None):
-            self.world.runner.request_step()
+            self.world.request_step()
 
     def reset(self) -> None:
         """Start over from the start poses, keeping what was changed live (cooperation, controllers,
         formation, goal, obstacles)."""
         if self._refuse(None):
             return
-        frame = self.world.latest
-        self.world.runner.reset(live_scenario(frame) if frame is not None else None)
+        frame = self.world.shown
+        self.world.reset(live_scenario(frame) if frame is not None else None)
 
     def set_speed(self, speed: float) -> None:
         if not self._refuse(None):
-            self.world.runner.set_speed(speed)
+            self.world.set_speed(speed)
 
     def load_scenario(self, name: str, client: Client = None) -> None:
         if self._refuse(client):
             return
         scenario = self.lab.scenario_by_choice(name, self.client)
         if scenario is not None:
-            self.world.runner.reset(scenario)
+            self.world.reset(scenario)
 
     def set_cooperative(self, cooperative: bool, client: Client = None) -> None:
         self._submit(SetCooperative(cooperative), client)
@@ -175,12 +174,12 @@ class Session:
         self._submit(SetFormation(shape=shape, spacing=spacing), client)  # type: ignore[arg-type]
 
     def set_controller(self, role: str, label: str, client: Client = None) -> None:
-        frame = self.world.latest
+        frame = self.world.shown
         if frame is not None:
             self._submit(set_role_controller(frame, role, label), client)
 
     def add_obstacle(self, kind: str, client: Client = None) -> None:
-        frame = self.world.latest
+        frame = self.world.shown
         if frame is not None:
             self._submit(new_obstacle(frame, kind), client)
 
@@ -188,7 +187,7 @@ class Session:
         self._submit(RemoveObstacle(name), client)
 
     def set_faults(self, settings: FaultSettings, client: Client = None) -> None:
-        frame = self.world.latest
+        frame = self.world.shown
         if frame is None or self._refuse(client):
             return
         try:
@@ -208,7 +207,7 @@ class Session:
 
     def robot_fault(self, robot: str, action: str, client: Client = None) -> None:
         """A robot fault now; "Kidnap" waits for a click on the floor (where the robot is put)."""
-        frame = self.world.latest
+        frame = self.world.shown
         if frame is None or self._refuse(client):
             return
         if action == "Kidnap":
@@ -229,7 +228,7 @@ class Session:
 
     def place_kidnapped(self, x: float, y: float) -> bool:
         """Put the robot waiting to be kidnapped at (x, y); False when none is waiting."""
-        robot, frame = self.world.view.kidnap_robot, self.world.latest
+        robot, frame = self.world.view.kidnap_robot, self.world.shown
         if robot is None or frame is None:
             return False
         self.world.view.kidnap_robot = None
@@ -240,18 +239,18 @@ class Session:
         return True
 
     def turn_obstacle(self, name: str, degrees: float, client: Client = None) -> None:
-        frame = self.world.latest
+        frame = self.world.shown
         spec = next((o for o in frame.obstacles if o.name == name), None) if frame is not None else None
         if spec is not None:
             self._submit(MoveObstacle(name, spec.x, spec.y, math.radians(degrees)), client)
 
     def move_target(self, x: float, y: float) -> None:
         """A drag of the target gizmo or a click on the floor (already checked: this browser may)."""
-        x, y = clamp_to_arena(self.world.runner.simulation.scenario.arena, x, y)
+        x, y = clamp_to_arena(self.world.arena, x, y)
         self._submit(SetTarget(x, y), None)
 
     def move_obstacle(self, name: str, x: float, y: float, angle: float | None) -> None:
-        x, y = clamp_to_arena(self.world.runner.simulation.scenario.arena, x, y)
+        x, y = clamp_to_arena(self.world.arena, x, y)
         self._submit(MoveObstacle(name, x, y, angle), None)
 
     def show_chart(self, chart: str) -> None:
@@ -268,7 +267,7 @@ class Session:
             self.lab.teacher_action(action, self)
 
     def download(self, what: str, client: Client = None) -> None:
-        frame = self.world.latest
+        frame = self.world.shown
         if frame is None:
             return
         if what == "layout":
@@ -282,11 +281,8 @@ class Session:
     def _run_archive(self, frame: Frame) -> tuple[bytes, str]:
         """The run so far as a zip: trajectory.csv (the recorder's columns) and metrics.json."""
         world = self.world
-        recorder = world.recorder
         text = io.StringIO()
-        writer = csv.writer(text)
-        writer.writerow(COLUMNS)
-        writer.writerows(recorder.rows())
+        write_csv_table(text, world.recorder.rows())
         metrics = (
             world.metrics.result().to_dict() if world.metrics is not None and world.metrics.frames else {}
         )
@@ -315,7 +311,7 @@ class Session:
                 lambda: setattr(self.panels.upload_note, "content", f"**not loaded:** {message}")
             )
             return
-        self.world.runner.reset(scenario)
+        self.world.reset(scenario)
         self.lab.loop.post(lambda: setattr(self.panels.upload_note, "content", f"loaded **{scenario.name}**"))
 
     # --------------------------------------------------------------------- on viser's loop
@@ -324,7 +320,7 @@ class Session:
         self.teacher = True
         self.panels.add_teacher_tools()
         self._needs_run = True
-        self.world.runner.request_redraw()
+        self.world.request_redraw()
 
     def show_world(self, world: LabWorld) -> None:
         """Look at ``world`` from now on (its panel state is refreshed at its next drawing)."""
@@ -347,7 +343,7 @@ class Session:
         viser then swallows the browser's next click as "no change"."""
         panels = self.panels
         state = (frame.cooperative, frame.avoidance_enabled, frame.controllers, frame.faults)
-        current = frame.commands_applied >= self.world.runner.simulation.commands_submitted
+        current = self.world.is_current(frame)
         if new_run or self._needs_run:
             panels.on_new_run(frame, with_state=current)
             panels.sync_view(self.world.view)
@@ -383,7 +379,7 @@ class Session:
     def draw(self, frame: Frame, *, slow: bool) -> None:
         """The panel's share of a drawing: run state always, status, metrics and charts when ``slow``."""
         world = self.world
-        self.panels.show_run_state(not world.runner.paused)
+        self.panels.show_run_state(not world.paused)
         if not slow:
             return
         self.panels.show_status(status_text(frame, **world.status()))  # type: ignore[arg-type]

@@ -9,6 +9,8 @@ and surface at once; the panel can hide them.
 from __future__ import annotations
 
 import math
+import time
+from collections import deque
 
 import numpy as np
 import trimesh
@@ -18,10 +20,15 @@ from khepera_lab.controllers import make_controller
 from khepera_lab.controllers.surface import ControlSurface, control_surface
 from khepera_lab.model.robot import KheperaIV
 from khepera_lab.model.scenario import Arena, ControllerConfig
+from khepera_lab.sim.frame import Frame
 
 SURFACE_WIDTH = 1.2  # metres of scene along e
 SURFACE_DEPTH = 1.0  # metres of scene along d
 SURFACE_HEIGHT = 0.5  # metres of scene from -limit to +limit
+SURFACE_PATH_POINTS = 150
+"""The (e, d) path drawn on the control surface keeps this many points (re-sent whole when it changed)."""
+SURFACE_PATH_PERIOD = 1.0
+"""At most one path redraw per this many seconds of wall time (the path is the biggest message)."""
 
 
 def _colour_map(values: np.ndarray) -> np.ndarray:
@@ -217,3 +224,95 @@ class SurfaceView:
             node.visible = visible
         for path in self._paths.values():
             path.visible = visible
+
+
+class SurfaceTracker:
+    """Which robot's control surface a world shows in its :class:`SurfaceView`, that robot's recent
+    (e, d) path, and when either must be drawn again.
+
+    A :class:`~app.world.LabWorld` feeds it on viser's loop: :meth:`restart` for a new run, :meth:`add`
+    for every stepped frame, :meth:`follow` and :meth:`set_visible` for what the viewers asked, and
+    :meth:`draw` in the slow part of a drawing. The surface is sampled again only when the robot or its
+    controller config changed; the path is re-sent only when it gained points, and at most every
+    ``period`` seconds (it is the biggest message the lab sends).
+    """
+
+    def __init__(
+        self, view: SurfaceView, *, points: int = SURFACE_PATH_POINTS, period: float = SURFACE_PATH_PERIOD
+    ) -> None:
+        self.view = view
+        self.period = period
+        self.robot = 0
+        """The index of the robot whose surface and path are shown."""
+        self._path: deque[tuple[float, float]] = deque(maxlen=points)
+        self._added = 0
+        self._drawn = -1
+        self._drawn_at = -math.inf
+        """Points added to the path, and that count when it was last drawn (none new: nothing is sent)."""
+        self._key: tuple[str, object] | None = None
+        """(robot name, controller config) of the surface shown; another one samples it again."""
+
+    def restart(self) -> None:
+        """A new run: the leader's surface, sampled again, and an empty path."""
+        self.robot = 0
+        self._path.clear()
+        self._drawn = -1
+        self._key = None
+
+    def add(self, frame: Frame) -> None:
+        """Add the robot's (e, d) at a stepped ``frame`` where it moved visibly (a robot at rest adds none)."""
+        if self.robot >= frame.robot_count:
+            return
+        i = self.robot
+        point = (float(frame.heading_error[i]), float(frame.distance_error[i]))
+        last = self._path[-1] if self._path else None
+        if last is None or abs(point[0] - last[0]) > 0.02 or abs(point[1] - last[1]) > 0.005:
+            self._path.append(point)
+            self._added += 1
+
+    def follow(self, frame: Frame, name: str | None) -> None:
+        """Show robot ``name``'s surface from now on (None, or a name not in ``frame``: no change)."""
+        if name is None or name not in frame.names:
+            return
+        index = frame.names.index(name)
+        if index != self.robot:
+            self.robot = index
+            self._path.clear()
+            self._drawn = -1
+            self._key = None
+
+    def set_visible(self, visible: bool) -> None:
+        """Show or hide the surfaces and the path (the path is drawn again at the next chance)."""
+        self.view.set_visible(visible)
+        self._drawn = -1
+
+    def draw(self, frame: Frame) -> None:
+        """Sample the robot's controller if it changed, and draw the path if it grew (when visible)."""
+        view = self.view
+        if not view.visible:
+            return
+        index = self.robot
+        if index >= frame.robot_count:
+            return
+        config = frame.controller_configs[index]
+        key = (frame.names[index], config)
+        if self._key != key:
+            self._key = key
+            self._drawn = -1
+            label = f"· {frame.names[index]} · {frame.controllers[index]}"
+            if config is None:
+                view.note = f"{frame.names[index]}: {frame.controllers[index]} has no config to sample."
+            else:
+                try:
+                    view.show(config, frame.scenario.robot, frame.scenario.arena, label)
+                    view.note = f"{frame.names[index]}: {frame.controllers[index]}, sampled with d_s = 0."
+                except Exception as error:  # a controller that cannot be sampled must not stop the lab
+                    view.note = f"cannot sample {frame.controllers[index]}: {error}"
+        now = time.monotonic()
+        stale = self._drawn != self._added
+        due = self._drawn < 0 or now - self._drawn_at >= self.period
+        if self._path and stale and due:
+            path = np.array(self._path)
+            view.update_path(path[:, 0], path[:, 1])
+            self._drawn = self._added
+            self._drawn_at = now

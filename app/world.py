@@ -1,7 +1,9 @@
 """One world of the lab: a Simulation stepped by a Runner, drawn into one scene, shown by some panels.
 
 The class's shared world is drawn into the server's scene (every browser receives it once); a student's
-sandbox into that student's own scene. Threads:
+sandbox into that student's own scene. A :class:`LabWorld` is the lab's face of a world: the lab, its
+sessions and its classroom play, pause, step, reset and read it through its methods and properties,
+never through its Runner or Simulation. Threads:
 
 * the Runner's thread steps the Simulation and hands each frame to :meth:`LabWorld.on_frame`, which
   only queues it, and asks for a drawing (:meth:`LabWorld.on_render`), which posts one to viser's loop
@@ -12,39 +14,31 @@ sandbox into that student's own scene. Threads:
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 
-import numpy as np
 import viser
 
 from khepera_lab.experiments.metrics import MetricsAccumulator
 from khepera_lab.experiments.recorder import Recorder
-from khepera_lab.model.scenario import Scenario
+from khepera_lab.model.scenario import Arena, Scenario
 from khepera_lab.sim.commands import Command
 from khepera_lab.sim.frame import Frame
-from khepera_lab.sim.runner import Runner
+from khepera_lab.sim.runner import Runner, RunnerThread
 from khepera_lab.sim.simulation import Simulation
 
 from .controls import Viewer, ViewState
 from .loop import ViserLoop
 from .plots import PlotHistory
 from .scene import LabScene
-from .surface_view import SurfaceView
+from .surface_view import SurfaceTracker, SurfaceView
 
 MAX_QUEUED = 2_000
 """Frames kept for the next drawing at most (a loop that falls far behind drops the oldest)."""
 RECORDED_FRAMES = 40_000
 """Frames kept for a download (2000 s at Ts = 0.05 s)."""
-
-
-SURFACE_PATH_POINTS = 150
-"""The (e, d) path drawn on the control surface keeps this many points (re-sent whole when it changed)."""
-SURFACE_PATH_PERIOD = 1.0
-"""At most one path redraw per this many seconds of wall time (the path is the biggest message)."""
 
 
 class LabWorld:
@@ -73,34 +67,115 @@ class LabWorld:
         self.view = ViewState()
         self.scene = LabScene(scene, root=root)
         self.surface = SurfaceView(scene, root=f"{root}/surface")
+        self.surface_tracker = SurfaceTracker(self.surface)
         self.history = PlotHistory()
         self.metrics: MetricsAccumulator | None = None
         self.recorder = Recorder(max_frames=RECORDED_FRAMES)
         self.viewers: list[Viewer] = []
         self.on_event = on_event
         self.resets = 0
-        self.latest: Frame | None = None
-        self._shown = ViewState()
+        self.shown: Frame | None = None
+        """The newest frame booked on viser's loop: what this world's scene and panels show now
+        (:attr:`latest` may be newer)."""
+        self._view_applied = ViewState()
         self._queue: deque[Frame] = deque(maxlen=MAX_QUEUED)
         self._slow_wanted = False
         self._draw_posted = False
         self._lock = threading.Lock()
         self._ready = threading.Event()
-        self._surface_path: deque[tuple[float, float]] = deque(maxlen=SURFACE_PATH_POINTS)
-        self._surface_added = 0
-        self._surface_drawn = -1
-        self._surface_drawn_at = -math.inf
-        """Points added to the path, and that count when it was last drawn (none new: nothing is sent)."""
-        self._surface_robot = 0
-        self._surface_key: tuple[str, object] | None = None
+        self._simulation = Simulation(scenario)
         self.runner = Runner(
-            Simulation(scenario), self, speed=speed, paused=paused, render_hz=render_hz, plot_hz=plot_hz
+            self._simulation, self, speed=speed, paused=paused, render_hz=render_hz, plot_hz=plot_hz
         )
+        """The Runner stepping this world's Simulation. The lab goes through the methods below; this
+        stays public for measurements (benchmarks/lab_frame.py times its Simulation)."""
 
     # ----------------------------------------------------------------- steering (any thread)
     def submit(self, command: Command) -> None:
         """Queue a command (CommandError at once for plainly bad values)."""
         self.runner.submit(command)
+
+    def play(self) -> None:
+        """Run at real time × :attr:`speed`."""
+        self.runner.play()
+
+    def pause(self) -> None:
+        """Stop stepping (:attr:`settled` once no step is in flight any more)."""
+        self.runner.pause()
+
+    def request_step(self) -> None:
+        """Advance one control period (pauses the world if it was running)."""
+        self.runner.request_step()
+
+    def reset(self, scenario: Scenario | None = None) -> None:
+        """Start the current scenario (or ``scenario``) over; while paused the reset state is shown."""
+        self.runner.reset(scenario)
+
+    def set_speed(self, speed: float) -> None:
+        """Simulated seconds per wall-clock second (non-positive or non-finite values are ignored)."""
+        self.runner.set_speed(speed)
+
+    def request_redraw(self) -> None:
+        """Draw the latest frame again soon, slow parts included (a browser joined, a panel changed)."""
+        self.runner.request_redraw()
+
+    def run_on(self, thread: RunnerThread) -> None:
+        """Have ``thread`` step this world (one thread can step many worlds)."""
+        thread.add(self.runner)
+
+    def leave(self, thread: RunnerThread) -> None:
+        """Stop ``thread`` stepping this world."""
+        thread.remove(self.runner)
+
+    # ----------------------------------------------------------------- reading (any thread)
+    @property
+    def latest(self) -> Frame | None:
+        """The newest frame the simulation made (perhaps not drawn yet); None before the first."""
+        return self.runner.latest
+
+    @property
+    def scenario(self) -> Scenario:
+        """The scenario the simulation runs now (after a reset into another one, that one)."""
+        return self._simulation.scenario
+
+    @property
+    def arena(self) -> Arena:
+        """The arena of :attr:`scenario`."""
+        return self.scenario.arena
+
+    @property
+    def paused(self) -> bool:
+        return self.runner.paused
+
+    @property
+    def settled(self) -> bool:
+        """Paused with no step in flight: :attr:`latest` stays the latest."""
+        return self.runner.paused and self.runner.settled
+
+    @property
+    def speed(self) -> float:
+        """The asked simulated seconds per wall-clock second."""
+        return self.runner.speed
+
+    @property
+    def achieved_rtf(self) -> float:
+        """The real-time factor measured over the last steps."""
+        return self.runner.achieved_rtf
+
+    @property
+    def frames_rendered(self) -> int:
+        """How many drawings the runner has asked for (paused worlds are redrawn too)."""
+        return self.runner.frames_rendered
+
+    @property
+    def listener_errors(self) -> int:
+        """How many times this world's frame handling raised (the runner steps on regardless)."""
+        return self.runner.listener_errors
+
+    def is_current(self, frame: Frame) -> bool:
+        """Whether ``frame`` has taken every command submitted to this world so far (an older frame
+        predates some browser's edit and must not be written back onto its controls)."""
+        return frame.commands_applied >= self._simulation.commands_submitted
 
     @property
     def ready(self) -> threading.Event:
@@ -142,20 +217,20 @@ class LabWorld:
             frames.append(self._queue.popleft())
         for frame in frames:
             self._book(frame)
-        frame = self.latest
+        frame = self.shown
         if frame is None:
             return
         self._apply_view(frame)
         self.scene.update(frame)
         if slow:
-            self._slow_parts(frame)
+            self.surface_tracker.draw(frame)
         for viewer in list(self.viewers):
             viewer.draw(frame, slow=slow)
         self._ready.set()
 
     def _book(self, frame: Frame) -> None:
-        previous = self.latest
-        self.latest = frame
+        previous = self.shown
+        self.shown = frame
         new_run = previous is None or any(e.kind == "reset" for e in frame.events)
         if new_run:
             self.resets += 1
@@ -163,24 +238,14 @@ class LabWorld:
             self.history.restart(frame)
             self.metrics = MetricsAccumulator()
             self.recorder.frames.clear()
-            self._surface_robot = 0
-            self._surface_path.clear()
-            self._surface_drawn = -1
-            self._surface_key = None
+            self.surface_tracker.restart()
         if not frame.preview:
             self.scene.add_trail_point(frame)
             self.history.add(frame)
             assert self.metrics is not None
             self.metrics.add(frame)
             self.recorder.append(frame)
-            if self._surface_robot < frame.robot_count:
-                i = self._surface_robot
-                point = (float(frame.heading_error[i]), float(frame.distance_error[i]))
-                last = self._surface_path[-1] if self._surface_path else None
-                # A point only where the robot's (e, d) moved visibly: a robot at rest sends nothing.
-                if last is None or abs(point[0] - last[0]) > 0.02 or abs(point[1] - last[1]) > 0.005:
-                    self._surface_path.append(point)
-                    self._surface_added += 1
+            self.surface_tracker.add(frame)
         for viewer in list(self.viewers):
             viewer.book(frame, previous, new_run=new_run)
         if frame.events and self.on_event is not None:
@@ -188,7 +253,7 @@ class LabWorld:
 
     def _apply_view(self, frame: Frame) -> None:
         """Bring the scene to what the viewers asked for since the last drawing."""
-        view, shown = self.view, self._shown
+        view, shown = self.view, self._view_applied
         if view.trails != shown.trails:
             shown.trails = view.trails
             self.scene.set_trails_visible(view.trails)
@@ -206,49 +271,8 @@ class LabWorld:
             self.scene.set_ir_visible(view.ir_rays)
         if view.surface != shown.surface:
             shown.surface = view.surface
-            self.surface.set_visible(view.surface)
-            self._surface_drawn = -1
-        chosen = view.surface_robot
-        if chosen is not None and chosen in frame.names:
-            index = frame.names.index(chosen)
-            if index != self._surface_robot:
-                self._surface_robot = index
-                self._surface_path.clear()
-                self._surface_drawn = -1
-                self._surface_key = None
-
-    def _slow_parts(self, frame: Frame) -> None:
-        if not self.surface.visible:
-            return
-        index = self._surface_robot
-        if index >= frame.robot_count:
-            return
-        config = frame.controller_configs[index]
-        key = (frame.names[index], config)
-        if self._surface_key != key:
-            self._surface_key = key
-            self._surface_drawn = -1
-            label = f"· {frame.names[index]} · {frame.controllers[index]}"
-            if config is None:
-                self.surface.note = (
-                    f"{frame.names[index]}: {frame.controllers[index]} has no config to sample."
-                )
-            else:
-                try:
-                    self.surface.show(config, frame.scenario.robot, frame.scenario.arena, label)
-                    self.surface.note = (
-                        f"{frame.names[index]}: {frame.controllers[index]}, sampled with d_s = 0."
-                    )
-                except Exception as error:  # a controller that cannot be sampled must not stop the lab
-                    self.surface.note = f"cannot sample {frame.controllers[index]}: {error}"
-        now = time.monotonic()
-        stale = self._surface_drawn != self._surface_added
-        due = self._surface_drawn < 0 or now - self._surface_drawn_at >= SURFACE_PATH_PERIOD
-        if self._surface_path and stale and due:
-            path = np.array(self._surface_path)
-            self.surface.update_path(path[:, 0], path[:, 1])
-            self._surface_drawn = self._surface_added
-            self._surface_drawn_at = now
+            self.surface_tracker.set_visible(view.surface)
+        self.surface_tracker.follow(frame, view.surface_robot)
 
     def status(self) -> dict[str, object]:
         """What a status line needs from the runner."""

@@ -2,7 +2,8 @@
 sandboxes, the teacher's push / reset all / pause all, hidden tabs and disconnects, the sandbox limit.
 
 Each browser is a WireClient speaking viser's wire format; the teacher proves the token the way the
-page does (its hidden token field, which the page fills from ``?teacher=``).
+page does (its hidden token field, which the page fills from ``?teacher=``), found by its label in what
+the client was sent.
 """
 
 from __future__ import annotations
@@ -26,14 +27,9 @@ def lab() -> Iterator[Lab]:
         yield running
 
 
-def hidden_field(client: WireClient, label: str):
-    gui = client.session.client.gui
-    return next(h for h in gui._gui_input_handle_from_uuid.values() if getattr(h, "label", None) == label)
-
-
 def as_teacher(lab: Lab, token: str = TOKEN) -> WireClient:
     wire = connect(lab)
-    gui_set(wire, hidden_field(wire, TOKEN_FIELD), token)
+    gui_set(wire, TOKEN_FIELD, token)
     if token == TOKEN:
         wait_for(lambda: wire.session.teacher, what="the teacher's session")
     return wire
@@ -56,7 +52,8 @@ def test_only_the_token_holder_changes_the_class_world(lab: Lab) -> None:
         assert not impostor.session.teacher and not student.session.teacher
         panels = student.session.panels
         assert panels.cooperative.disabled and panels.scenario.disabled and panels.play_pause.disabled
-        goal, cooperative, dropped, resets = lab.latest.goal, lab.latest.cooperative, lab.policy.dropped, lab.resets
+        world = lab.class_world
+        goal, cooperative, dropped, resets = lab.latest.goal, lab.latest.cooperative, lab.policy.dropped, world.resets
         # Forged: the student's own (disabled) controls, the play button, a gizmo drag, a floor click.
         gui_set(student, panels.cooperative, not cooperative)
         gui_set(student, panels.play_pause, True)
@@ -65,8 +62,8 @@ def test_only_the_token_holder_changes_the_class_world(lab: Lab) -> None:
         wait_for(lambda: lab.policy.dropped >= dropped + 6, what="the student's frames dropped")
         t = lab.latest.time
         wait_for(lambda: lab.latest.time > t + 0.2, what="the class world to run on")
-        assert (lab.latest.goal, lab.latest.cooperative, lab.paused) == (goal, cooperative, False)
-        assert lab.resets == resets
+        assert (lab.latest.goal, lab.latest.cooperative, world.paused) == (goal, cooperative, False)
+        assert world.resets == resets
         assert any("Read-only" in n or "cannot be changed" in n for n in student.notifications())
         # The teacher's own controls do work.
         gui_set(teacher, teacher.session.panels.cooperative, not cooperative)
@@ -124,7 +121,7 @@ def test_push_reset_and_pause_all_reach_every_sandbox(lab: Lab) -> None:
                 lambda s=sandbox: s.latest.goal == (1.4, 1.0) and s.latest.cooperative, what="the push in a sandbox"
             )
         gui_set(teacher, buttons, "Pause all")
-        wait_for(lambda: all(s.runner.paused and s.runner.settled for s in sandboxes), what="every sandbox paused")
+        wait_for(lambda: all(s.settled for s in sandboxes), what="every sandbox paused")
         gui_set(teacher, buttons, "Reset all")
         wait_for(lambda: all(s.latest.time == 0.0 for s in sandboxes), what="every sandbox reset")
         for student in (first, second):
@@ -136,7 +133,7 @@ def test_push_reset_and_pause_all_reach_every_sandbox(lab: Lab) -> None:
                 ),
                 what="the students' notifications",
             )
-        assert not lab.paused  # the class world itself was not paused
+        assert not lab.class_world.paused  # the class world itself was not paused
     finally:
         for wire in (teacher, first, second):
             wire.close()
@@ -150,11 +147,10 @@ def test_hidden_tabs_pause_sandboxes_disconnects_free_them_and_the_limit_is_told
         gui_set(students[2], students[2].session.panels.sandbox_button, True)
         wait_for(lambda: any("No sandbox free" in n for n in students[2].notifications()), what="the limit")
         assert len(lab.sandboxes) == 2 and students[2].client_id not in lab.sandboxes
-        visibility = hidden_field(students[0], VISIBILITY_FIELD)
-        gui_set(students[0], visibility, "hidden")
-        wait_for(lambda: first.runner.paused, what="the hidden tab's sandbox to pause")
-        gui_set(students[0], visibility, "visible")
-        wait_for(lambda: not first.runner.paused, what="it to play again")
+        gui_set(students[0], VISIBILITY_FIELD, "hidden")
+        wait_for(lambda: first.paused, what="the hidden tab's sandbox to pause")
+        gui_set(students[0], VISIBILITY_FIELD, "visible")
+        wait_for(lambda: not first.paused, what="it to play again")
         students[1].close()
         wait_for(lambda: len(lab.sandboxes) == 1, what="the closed tab's sandbox to be freed")
         open_sandbox(lab, students[2])  # a place is free again

@@ -11,8 +11,8 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from viser import _messages
 
+from app._viser import messages
 from app.look import LINK_COLOUR, LINK_DROPPED_COLOUR, link_colours
 from app.server import Lab
 
@@ -33,9 +33,9 @@ def client(lab: Lab) -> Iterator[WireClient]:
 
 
 def _links(lab: Lab) -> np.ndarray:
-    handle = lab.class_world.scene._links
-    assert handle is not None, "no link lines drawn"
-    return np.asarray(handle.colors)[:, 0, :]
+    colours = lab.class_world.scene.link_colours
+    assert colours is not None, "no link lines drawn"
+    return colours
 
 
 def test_link_colours_fade_with_age_and_go_dark_when_dropped() -> None:
@@ -47,7 +47,7 @@ def test_link_colours_fade_with_age_and_go_dark_when_dropped() -> None:
 
 def test_a_blackout_from_the_panel_makes_links_stale_and_drops_the_followers(lab: Lab, client: WireClient) -> None:
     panels = client.session.panels
-    wait_for(lambda: lab.class_world.scene._links is not None, what="link lines")
+    wait_for(lambda: lab.class_world.scene.link_colours is not None, what="link lines")
     assert all(tuple(c) == LINK_COLOUR for c in _links(lab))  # a perfect radio: every link fresh
     gui_set(client, panels.faults.blackout, True)
     wait_for(lambda: lab.latest.faults is not None and lab.latest.faults.blackout is not None, what="the blackout")
@@ -96,7 +96,7 @@ def test_robot_buttons_stop_wear_kidnap_and_repair(lab: Lab, client: WireClient)
     gui_set(client, panels.faults.robot_fault, "Kidnap")
     wait_for(lambda: lab.class_world.view.kidnap_robot == "follower_1", what="the kidnap to wait for a click")
     client.send(
-        _messages.ScenePointerMessage(
+        messages.ScenePointerMessage(
             event_type="click",
             ray_origin=(-0.9, -1.9, 2.0),
             ray_direction=(0.0, 0.5, -1.0),

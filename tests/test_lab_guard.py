@@ -17,10 +17,10 @@ import msgspec
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from viser import _messages
 
 import app.server as server_module
-from app.server import Lab
+from app._viser import messages
+from app.server import VISIBILITY_FIELD, Lab
 from khepera_lab.model.scenario import load_scenario, save_scenario
 
 from .helpers import free_port, wait_for
@@ -49,9 +49,9 @@ def send_raw(client: WireClient, payload: object) -> None:
 def still_alive(lab: Lab, client: WireClient) -> None:
     """The world steps, and a well-formed message from this client still takes effect. (Valid frames
     among random ones may have paused the run or slowed it: an ordinary browser may do that.)"""
-    assert lab.error is None and lab.class_world.runner.listener_errors == 0
-    lab.class_world.runner.set_speed(5.0)
-    lab.play()
+    assert lab.error is None and lab.class_world.listener_errors == 0
+    lab.class_world.set_speed(5.0)
+    lab.class_world.play()
     t = lab.latest.time
     wait_for(lambda: lab.latest.time > t + 0.1, what="the world to step")
     before = lab.latest.cooperative
@@ -74,13 +74,13 @@ def test_a_scenario_value_outside_the_menu_is_dropped_and_no_file_is_read(
         server_module, "load_scenario", lambda source, *a, **k: opened.append(str(source)) or real_load(source, *a, **k)
     )
     dropdown = client.session.panels.scenario
-    before = (dropdown.value, lab.scenario.name, lab.resets)
+    before = (dropdown.value, lab.class_world.scenario.name, lab.class_world.resets)
     dropped = lab.policy.dropped
     for value in (str(planted), str(secret), "/etc/passwd", "../../etc/passwd", 42, None):
         gui_set(client, dropdown, value)
     wait_for(lambda: lab.policy.dropped >= dropped + 6, what="six dropped frames")
     still_alive(lab, client)
-    assert opened == [] and (dropdown.value, lab.scenario.name, lab.resets) == before
+    assert opened == [] and (dropdown.value, lab.class_world.scenario.name, lab.class_world.resets) == before
     notes = " ".join(client.notifications())
     assert "does not take" in notes and "hunter2" not in notes and "password" not in notes
 
@@ -104,13 +104,14 @@ def test_forged_gui_values_never_reach_the_state_other_browsers_see(lab: Lab, cl
         for handle, value in forged:
             gui_set(client, handle, value)
         # Properties other than the value (viser would let a client set any of them) are refused too.
-        client.send(_messages.GuiUpdateMessage(uuid=panels.speed._impl.uuid, updates={"max": 1e9}))
+        client.send(messages.GuiUpdateMessage(uuid=client.uuid_of(panels.speed.label), updates={"max": 1e9}))
         wait_for(lambda: lab.policy.dropped >= dropped + len(forged) + 1, what="every forged frame dropped")
         still_alive(lab, client)
         assert all(handle.value == values[id(handle)] for handle, _ in forged)
-        assert lab.speed == 5.0 and lab.latest.formation.spacing == lab.scenario.formation.spacing
+        world = lab.class_world
+        assert world.speed == 5.0 and lab.latest.formation.spacing == world.scenario.formation.spacing
         # The other browser was sent none of the forged values (viser rebroadcasts what it accepts).
-        forged_uuids = {handle._impl.uuid for handle, _ in forged}
+        forged_uuids = {client.uuid_of(handle.label) for handle, _ in forged}
         echoed = [m for m in other.messages("GuiUpdateMessage") if m.get("uuid") in forged_uuids]
         assert all(m["updates"].get("value") not in (math.inf, 1e308, -1.36, "42", "abc", "yes") for m in echoed)
         assert other.notifications() == [] or not any("does not take" in n for n in other.notifications())
@@ -207,11 +208,6 @@ MESSAGE_FIELDS = {
 }
 
 
-def _known_uuids(lab: Lab) -> list[str]:
-    session = next(iter(lab.sessions.values()))
-    return list(session.client.gui._gui_input_handle_from_uuid)
-
-
 @st.composite
 def hostile_frames(draw: st.DrawFn, uuids: list[str]) -> object:
     kind = draw(st.sampled_from([*MESSAGE_FIELDS, "bytes", "junk"]))
@@ -234,7 +230,9 @@ def hostile_frames(draw: st.DrawFn, uuids: list[str]) -> object:
 
 def _fuzz(lab: Lab, client: WireClient, cases: int, caplog: pytest.LogCaptureFixture) -> None:
     caplog.set_level("WARNING")
-    uuids = _known_uuids(lab)
+    client.uuid_of(VISIBILITY_FIELD)  # the last control a page is sent: the whole panel has arrived
+    uuids = client.control_uuids()  # the controls of its panel, as the client was sent them
+    assert len(uuids) > 20, uuids
     sent = {"count": 0}
 
     @settings(max_examples=cases, deadline=None, database=None, suppress_health_check=list(HealthCheck))
@@ -247,7 +245,7 @@ def _fuzz(lab: Lab, client: WireClient, cases: int, caplog: pytest.LogCaptureFix
     send()
     assert sent["count"] >= min(cases, 100)
     still_alive(lab, client)
-    assert all(math.isfinite(v) for v in lab.latest.poses.ravel()) and math.isfinite(lab.speed)
+    assert all(math.isfinite(v) for v in lab.latest.poses.ravel()) and math.isfinite(lab.class_world.speed)
     # No traceback anywhere: not in viser's handlers, not in asyncio's "exception was never retrieved".
     errors = [r for r in caplog.records if r.levelname in ("ERROR", "CRITICAL") or r.exc_info]
     assert errors == [], [r.getMessage()[:200] for r in errors[:3]]

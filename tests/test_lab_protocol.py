@@ -14,8 +14,8 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from viser import _messages
 
+from app._viser import messages
 from app.server import Lab
 from khepera_lab.sim.commands import SetController
 
@@ -47,7 +47,7 @@ def test_dragging_the_target_moves_the_leaders_goal(lab: Lab, client: WireClient
 
 def test_a_drag_beyond_the_walls_is_clamped_into_the_arena(lab: Lab, client: WireClient) -> None:
     drag(client, TARGET, [(7.5, -9.0)])
-    half_w, half_h = lab.scenario.arena.width / 2, lab.scenario.arena.height / 2
+    half_w, half_h = lab.class_world.scenario.arena.width / 2, lab.class_world.scenario.arena.height / 2
     wait_for(lambda: lab.latest.goal == (half_w, -half_h), what="the clamped target")
     t = lab.latest.time
     wait_for(lambda: lab.latest.time > t + 0.2, what="time to advance")
@@ -91,12 +91,12 @@ def test_gui_toggles_and_run_controls_take_effect(lab: Lab, client: WireClient) 
     wait_for(lambda: lab.latest.avoidance_enabled is False, what="Braitenberg off")
 
     gui_set(client, panels.play_pause, True)  # the button says "Pause" while playing
-    wait_for(lambda: lab.settled, what="pause")
+    wait_for(lambda: lab.class_world.settled, what="pause")
     wait_for(lambda: panels.play_pause.label == "Play", what="the button to offer Play")
     paused_at = lab.latest.time
     # The paused lab keeps redrawing (2 Hz) without stepping: two redraws later time has not moved.
-    rendered = lab.frames_rendered
-    wait_for(lambda: lab.frames_rendered >= rendered + 2, what="two paused redraws")
+    rendered = lab.class_world.frames_rendered
+    wait_for(lambda: lab.class_world.frames_rendered >= rendered + 2, what="two paused redraws")
     assert lab.latest.time == paused_at
     gui_set(client, panels.step_reset, "Step")
     wait_for(lambda: lab.latest.time == pytest.approx(paused_at + 0.05), what="one step")
@@ -109,8 +109,8 @@ def test_gui_toggles_and_run_controls_take_effect(lab: Lab, client: WireClient) 
 
 
 def test_edits_made_while_paused_show_at_once(lab: Lab, client: WireClient) -> None:
-    lab.pause()
-    wait_for(lambda: lab.settled and not lab.latest.preview, what="pause")
+    lab.class_world.pause()
+    wait_for(lambda: lab.class_world.settled and not lab.latest.preview, what="pause")
     paused_at = lab.latest.time
     drag(client, TARGET, [(1.5, -1.0)])
     wait_for(lambda: lab.latest.goal == (1.5, -1.0), what="the moved target, without a step")
@@ -118,7 +118,7 @@ def test_edits_made_while_paused_show_at_once(lab: Lab, client: WireClient) -> N
     assert lab.latest.preview and lab.latest.time == pytest.approx(paused_at + 0.05)
     drag(client, "/class/obstacles/obstacle_2", [(0.2, -0.9)])
     wait_for(lambda: any((o.x, o.y) == (0.2, -0.9) for o in lab.latest.obstacles), what="the moved obstacle")
-    assert lab.latest.time == pytest.approx(paused_at + 0.05) and lab.paused
+    assert lab.latest.time == pytest.approx(paused_at + 0.05) and lab.class_world.paused
 
 
 def test_switching_the_follower_controller(lab: Lab, client: WireClient) -> None:
@@ -130,7 +130,7 @@ def test_switching_the_follower_controller(lab: Lab, client: WireClient) -> None
     assert not any("Controller not changed" in n for n in client.notifications())
     gui_set(client, panels.follower_controller, "Villela")
     wait_for(lambda: lab.latest.controllers[1:] == ("villela", "villela"), what="Villela back")
-    assert lab.latest.controller_configs[1] == lab.scenario.controllers.follower
+    assert lab.latest.controller_configs[1] == lab.class_world.scenario.controllers.follower
 
 
 class _Config:
@@ -149,7 +149,7 @@ def test_a_controller_that_cannot_load_is_refused_and_the_dropdown_reverts(
     wait_for(lambda: client.session.drawn, what="the panel to show the run")
     lab.loop.post(lambda: setattr(panels.follower_controller, "value", "DDPG"))  # as a browser's pick leaves it
     wait_for(lambda: panels.follower_controller.value == "DDPG", what="the pick")
-    lab.submit(SetController("followers", _Config("unloadable_test")))  # type: ignore[arg-type]
+    lab.class_world.submit(SetController("followers", _Config("unloadable_test")))  # type: ignore[arg-type]
     wait_for(
         lambda: any("Controller not changed: no policy for this test" in n for n in client.notifications()),
         what="the refusal in the browser",
@@ -191,8 +191,8 @@ def test_a_controller_error_or_nan_stops_only_that_robot_and_notifies(
 ) -> None:
     registered_controller("exploding_test", lambda config, robot: _Exploding())
     registered_controller("nan_test", lambda config, robot: _NaN())
-    lab.submit(SetController("follower_1", _Config("exploding_test")))  # type: ignore[arg-type]
-    lab.submit(SetController("follower_2", _Config("nan_test")))  # type: ignore[arg-type]
+    lab.class_world.submit(SetController("follower_1", _Config("exploding_test")))  # type: ignore[arg-type]
+    lab.class_world.submit(SetController("follower_2", _Config("nan_test")))  # type: ignore[arg-type]
     wait_for(lambda: None not in lab.latest.controller_failures[1:], what="both followers stopped")
     wait_for(
         lambda: len([n for n in client.notifications() if "Robot stopped" in n]) >= 2, what="notifications"
@@ -210,7 +210,7 @@ def test_a_controller_error_or_nan_stops_only_that_robot_and_notifies(
 def test_a_second_browser_sees_the_first_ones_change(lab: Lab, client: WireClient) -> None:
     other = connect(lab)
     try:
-        uuid = other.session.panels.cooperative._impl.uuid
+        uuid = other.uuid_of("Cooperative")  # the other browser's own checkbox
         gui_set(client, client.session.panels.cooperative, False)
 
         def seen_by_other() -> bool:
@@ -232,7 +232,7 @@ def test_a_second_browser_sees_the_first_ones_change(lab: Lab, client: WireClien
 def test_scene_click_on_the_floor_places_the_target(lab: Lab, client: WireClient) -> None:
     # A ray from above, pointing down at (0.7, -0.2).
     client.send(
-        _messages.ScenePointerMessage(
+        messages.ScenePointerMessage(
             event_type="click",
             ray_origin=(0.7, -1.2, 2.0),
             ray_direction=(0.0, 0.5, -1.0),

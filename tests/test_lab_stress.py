@@ -46,6 +46,7 @@ def _storm(
 ) -> None:
     rng = random.Random(seed)
     panels = client.session.panels
+    speed, follower_controller = client.uuid_of(panels.speed.label), client.uuid_of(panels.follower_controller.label)
     while not stop.wait(rng.uniform(0.0, 2.0 / RATE)):
         choice = rng.random()
         try:
@@ -64,12 +65,12 @@ def _storm(
                             [
                                 {
                                     "type": "GuiUpdateMessage",
-                                    "uuid": panels.speed._impl.uuid,
+                                    "uuid": speed,
                                     "updates": {"value": 1e308},
                                 },
                                 {
                                     "type": "GuiUpdateMessage",
-                                    "uuid": panels.follower_controller._impl.uuid,
+                                    "uuid": follower_controller,
                                     "updates": {"value": "/etc/passwd"},
                                 },
                                 {
@@ -119,8 +120,8 @@ def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switc
         print(f"storm: {counts['valid']} valid and {counts['invalid']} invalid frames from {CLIENTS} clients")
         assert counts["errors"] == 0, reasons[:3]
         assert counts["valid"] > 100 and counts["invalid"] > 100
-        assert lab.error is None and lab.class_world.runner.listener_errors == 0 and lab.loop.failures == 0
-        lab.play()
+        assert lab.error is None and lab.class_world.listener_errors == 0 and lab.loop.failures == 0
+        lab.class_world.play()
         t = lab.latest.time
         wait_for(lambda: lab.latest.time > t + 0.2, what="the world to step after the storm")
         state = lab.latest
@@ -133,7 +134,7 @@ def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switc
                     (panels.cooperative, latest.cooperative),
                     (panels.avoidance, latest.avoidance_enabled),
                 ):
-                    if handle.value != value or client.shown.get(handle._impl.uuid) != value:
+                    if handle.value != value or client.shown.get(client.uuid_of(handle.label)) != value:
                         return False
             return True
 
@@ -147,12 +148,12 @@ def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switc
                     index,
                     latest.cooperative,
                     panels.cooperative.value,
-                    client.shown.get(panels.cooperative._impl.uuid),
+                    client.shown.get(client.uuid_of(panels.cooperative.label)),
                     latest.avoidance_enabled,
                     panels.avoidance.value,
-                    client.shown.get(panels.avoidance._impl.uuid),
+                    client.shown.get(client.uuid_of(panels.avoidance.label)),
                 )
             raise
-        assert lab.speed in (1.0, 2.0, 5.0) and state.goal is not None
+        assert lab.class_world.speed in (1.0, 2.0, 5.0) and state.goal is not None
         for client in clients:
             client.close()

@@ -45,7 +45,8 @@ def pages(browser: Browser, classroom: Lab) -> Iterator[tuple[LabPage, LabPage]]
     teacher_context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
     student_context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
     teacher = LabPage(classroom, teacher_context.new_page(), query=f"?teacher={TOKEN}")
-    wait_for(lambda: classroom.session_of(teacher.client_id).teacher, what="the teacher's token to count")
+    teacher_session = lambda: classroom.sessions.get(teacher.client_id)  # noqa: E731
+    wait_for(lambda: getattr(teacher_session(), "teacher", False), what="the teacher's token to count")
     student = LabPage(classroom, student_context.new_page())
     yield teacher, student
     teacher_context.close()
@@ -86,7 +87,7 @@ def test_a_sandbox_is_drawn_only_for_its_student(
 ) -> None:
     teacher, student = pages
     teacher.page.get_by_role("button", name="Pause", exact=True).click()
-    wait_for(lambda: classroom.settled, what="the class world to pause")
+    wait_for(lambda: classroom.class_world.settled, what="the class world to pause")
     class_leader = tuple(classroom.latest.poses[0, :2])
     student.page.get_by_role("button", name="My sandbox").click()
     sandbox = wait_for(lambda: classroom.sandboxes.get(student.client_id), what="the sandbox")
@@ -148,7 +149,7 @@ def test_the_run_downloads_as_csv_rows_of_the_run_and_its_metrics(
     _, student = pages
     sandbox = classroom.sandboxes[student.client_id]
     student.page.get_by_role("button", name="Pause", exact=True).click()
-    wait_for(lambda: sandbox.runner.paused and sandbox.runner.settled, what="the sandbox to pause")
+    wait_for(lambda: sandbox.settled, what="the sandbox to pause")
     with student.page.expect_download() as download:
         student.page.get_by_role("button", name="Run (CSV + metrics)").click()
     archive = zipfile.ZipFile(io.BytesIO(Path(download.value.path()).read_bytes()))
@@ -166,11 +167,11 @@ def test_the_teachers_buttons_reach_the_sandbox(pages: tuple[LabPage, LabPage], 
     teacher, student = pages
     sandbox = classroom.sandboxes[student.client_id]
     student.page.get_by_role("button", name="Play", exact=True).click()
-    wait_for(lambda: not sandbox.runner.paused, what="the sandbox to play")
+    wait_for(lambda: not sandbox.paused, what="the sandbox to play")
     teacher.page.get_by_role("button", name="Pause all").click()
-    wait_for(lambda: sandbox.runner.paused, what="pause all")
+    wait_for(lambda: sandbox.paused, what="pause all")
     student.page.get_by_text("The teacher paused every sandbox").first.wait_for()
     teacher.page.get_by_role("button", name="Push").click()
-    wait_for(lambda: sandbox.latest.scenario.name == classroom.scenario.name, what="the push")
+    wait_for(lambda: sandbox.latest.scenario.name == classroom.class_world.scenario.name, what="the push")
     student.page.get_by_text("pushed").first.wait_for()
     assert teacher.errors == [] and student.errors == []
