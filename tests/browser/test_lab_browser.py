@@ -78,11 +78,11 @@ def test_switching_a_controller_takes_effect(lab_page: LabPage, lab: Lab) -> Non
 def test_play_pause_step_and_reset(lab_page: LabPage, lab: Lab) -> None:
     page = lab_page.page
     page.get_by_role("button", name="Pause", exact=True).click()
-    wait_for(lambda: lab.settled, what="pause")
+    wait_for(lambda: lab.class_world.settled, what="pause")
     page.get_by_role("button", name="Play", exact=True).wait_for()
     paused_at = lab.latest.time
-    rendered = lab.frames_rendered
-    wait_for(lambda: lab.frames_rendered >= rendered + 2, what="two paused redraws")
+    rendered = lab.class_world.frames_rendered
+    wait_for(lambda: lab.class_world.frames_rendered >= rendered + 2, what="two paused redraws")
     assert lab.latest.time == paused_at
     page.get_by_text("paused").first.wait_for()
     page.get_by_role("button", name="Step", exact=True).click()
@@ -99,11 +99,11 @@ def test_play_pause_step_and_reset(lab_page: LabPage, lab: Lab) -> None:
 def test_dragging_the_target_turns_the_leader(lab_page: LabPage, lab: Lab) -> None:
     """Grab the target gizmo's y arrow with the mouse and pull it to the leader's left."""
     page = lab_page.page
-    resets = lab.resets
+    resets = lab.class_world.resets
     page.get_by_role("button", name="Reset", exact=True).click()
-    wait_for(lambda: lab.resets > resets, what="a fresh run")
-    rendered = lab.frames_rendered
-    wait_for(lambda: lab.frames_rendered > rendered + 5, what="the fresh run to be drawn")
+    wait_for(lambda: lab.class_world.resets > resets, what="a fresh run")
+    rendered = lab.class_world.frames_rendered
+    wait_for(lambda: lab.class_world.frames_rendered > rendered + 5, what="the fresh run to be drawn")
     tx, ty = lab.latest.goal
     arm = 0.3 * 0.75  # along the arrow of a gizmo of scale 0.3
     grab = lab_page.project((tx, ty + arm, 0.0))
@@ -145,12 +145,12 @@ def test_a_failing_controller_shows_a_notification(
     lab_page: LabPage, lab: Lab, registered_controller
 ) -> None:
     registered_controller("failing_browser_test", lambda config, robot: _FailingController())
-    lab.submit(SetController("follower_2", _Config()))  # type: ignore[arg-type]
+    lab.class_world.submit(SetController("follower_2", _Config()))  # type: ignore[arg-type]
     lab_page.page.get_by_text("deliberate failure").first.wait_for(timeout=15_000)
     assert lab.latest.controller_failures[2] is not None and lab.latest.controller_failures[1] is None
     start = lab.latest.time
     wait_for(lambda: lab.latest.time > start + 0.5, what="the others to run on")
-    lab.submit(SetController("follower_2", lab.scenario.controllers.follower))
+    lab.class_world.submit(SetController("follower_2", lab.class_world.scenario.controllers.follower))
     wait_for(lambda: lab.latest.controller_failures[2] is None, what="the robot back")
 
 
@@ -166,5 +166,5 @@ def test_two_browsers_see_the_same_change(lab_page: LabPage, second_page: LabPag
     lab_page.page.get_by_text("paused").first.wait_for(timeout=10_000)
     lab_page.page.get_by_role("button", name="Play", exact=True).wait_for()
     second_page.page.get_by_role("button", name="Play", exact=True).click()
-    wait_for(lambda: not lab.paused, what="play")
+    wait_for(lambda: not lab.class_world.paused, what="play")
     assert lab_page.errors == [] and second_page.errors == []
