@@ -4,9 +4,11 @@ robot meshes, the CLI."""
 from __future__ import annotations
 
 import math
+import queue
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -119,6 +121,39 @@ def test_students_are_shown_only_addresses_they_can_open() -> None:
     assert usable_addresses(lan_addresses()) == lan_addresses()
 
 
+def lines_of(process: subprocess.Popen) -> queue.Queue[str | None]:
+    """The lines ``process`` prints, read on a thread (None once its output ends), so that a test can
+    wait for one with a deadline instead of blocking in ``readline``."""
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def read() -> None:
+        assert process.stdout is not None
+        for line in process.stdout:
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=read, daemon=True).start()
+    return lines
+
+
+def line_with(lines: queue.Queue[str | None], text: str, timeout: float) -> tuple[str | None, list[str]]:
+    """The first line containing ``text`` within ``timeout`` seconds (None if none came), and every
+    line read before it."""
+    deadline = time.monotonic() + timeout
+    seen: list[str] = []
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            line = lines.get(timeout=left)
+        except queue.Empty:
+            break
+        if line is None:  # the process closed its output
+            break
+        if text in line:
+            return line, seen
+        seen.append(line)
+    return None, seen
+
+
 def test_serve_prints_the_port_it_really_bound_and_stops_on_ctrl_c() -> None:
     """With the requested port taken, viser moves on; the printed URL must say where."""
     with socket.socket() as taken:
@@ -133,23 +168,18 @@ def test_serve_prints_the_port_it_really_bound_and_stops_on_ctrl_c() -> None:
             text=True,
         )
         try:
-            deadline = time.monotonic() + 60
-            url_line = ""
-            assert process.stdout is not None
-            while time.monotonic() < deadline:
-                line = process.stdout.readline()
-                if "the lab is running at" in line:
-                    url_line = line
-                    break
-            assert url_line, "serve printed no URL"
+            lines = lines_of(process)
+            url_line, before = line_with(lines, "the lab is running at", timeout=60)
+            assert url_line, f"serve printed no URL in 60 s; it printed: {''.join(before)[-2000:]!r}"
             bound = int(url_line.rsplit(":", 1)[1].strip().strip("/"))
             assert bound != port
             with socket.create_connection(("127.0.0.1", bound), timeout=5):
                 pass
             process.send_signal(2)  # SIGINT, as Ctrl-C
-            out, _ = process.communicate(timeout=20)
+            process.wait(timeout=20)
+            stopped, after = line_with(lines, "stopped", timeout=5)
         finally:
             if process.poll() is None:
                 process.kill()
     assert process.returncode == 0
-    assert "stopped" in out
+    assert stopped, f"serve did not say it stopped; it printed: {''.join(after)[-2000:]!r}"
