@@ -4,11 +4,14 @@ A checkpoint is one safetensors file. Its tensors are the actor's layers, ``laye
 and ``layer_{k}.bias``; its metadata holds ``format`` (:data:`CHECKPOINT_FORMAT`) and ``actor``, a JSON
 object with everything inference needs, so that a checkpoint that does not fit is refused, not misread:
 
-* ``observation_names``: the inputs in order, each one of :data:`INPUTS`: ``e`` and ``d`` (the
-  heading and distance errors), ``d_fine`` (d again, for a finer input scale near the target), ``d_s``
-  (what a cooperative leader is told of its followers), ``ir_0`` .. ``ir_7`` (the IR distances, m);
+* ``observation_names``: the inputs in order, each a feature of
+  :data:`khepera_lab.controllers.features.FEATURES` (the table says what each is and how it is read):
+  ``e`` and ``d`` (the heading and distance errors), ``d_fine`` (d again, for a finer input scale near
+  the target), ``d_s`` (what a cooperative leader is told of its followers), ``ir_0`` .. ``ir_7`` (the
+  IR distances, m);
 * ``observation_low``/``observation_high``: each input is clipped to this range, then divided by
-  ``observation_scale`` (so e/pi, d/d_clip: inputs beyond the trained range act like its edge);
+  ``observation_scale`` (so e/pi, d/d_clip: inputs beyond the trained range act like its edge; a
+  training run takes them from the table's ``clip`` settings);
 * ``hidden_sizes``, ``activation`` (``relu``) and ``wheel_limit``: the output is
   ``wheel_limit · tanh(last layer)`` = (v_L, v_R) in m/s.
 
@@ -29,19 +32,18 @@ from typing import Any
 import numpy as np
 
 from khepera_lab.controllers.base import Observation, register_controller
+from khepera_lab.controllers.features import (
+    FEATURE_NAMES,
+    POSITION_FEATURES,
+    Reading,
+    feature_values,
+)
 from khepera_lab.model.assets import resolve_policy
 from khepera_lab.model.robot import KheperaIV
 from khepera_lab.model.scenario import DDPGControllerConfig
 from khepera_lab.model.validation import nesting_depth, shown
 
 CHECKPOINT_FORMAT = "khepera-lab-ddpg-actor/1"
-POSITION_INPUTS = ("e", "d")
-COOPERATIVE_INPUTS = ("e", "d", "d_s")
-IR_INPUTS = tuple(f"ir_{k}" for k in range(8))
-INPUTS = ("e", "d", "d_fine", "d_s", *IR_INPUTS)
-"""Every input a policy may take, by name."""
-NOTHING_SEEN = 10.0
-"""An IR distance far beyond any sensor's range (m): what an observation without readings reports."""
 MAX_METADATA_BYTES = 200_000
 MAX_HIDDEN = 1024
 MAX_LAYERS = 8
@@ -50,21 +52,11 @@ _ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "tanh": np.tanh}
 
 def input_values(names: Sequence[str], observation: Observation) -> list[float]:
     """The values of the named inputs for one robot's observation. An observation without IR readings
-    (a control surface sampled over (e, d) alone) reads as nothing in range (:data:`NOTHING_SEEN`,
-    which the actor clips to the top of its trained range)."""
-    values = []
-    for name in names:
-        if name == "e":
-            values.append(observation.e)
-        elif name in ("d", "d_fine"):
-            values.append(observation.d)
-        elif name == "d_s":
-            values.append(observation.d_s)
-        else:  # ir_k (checked against INPUTS when the checkpoint was read)
-            index = int(name[3:])
-            ir = observation.ir_distance
-            values.append(ir[index] if index < len(ir) else NOTHING_SEEN)
-    return values
+    (a control surface sampled over (e, d) alone) reads as nothing in range
+    (:data:`~khepera_lab.controllers.features.NOTHING_SEEN`, which the actor clips to the top of its
+    trained range)."""
+    reading = Reading(observation.e, observation.d, observation.d_s, observation.ir_distance)
+    return feature_values(names, reading)
 
 
 class CheckpointError(ValueError):
@@ -127,10 +119,10 @@ class ActorSpec:
         ) as error:
             raise CheckpointError(f"{source}: the actor metadata is malformed ({shown(error)})") from None
         n = len(spec.observation_names)
-        unknown = [name for name in spec.observation_names if name not in INPUTS]
-        if unknown or not 1 <= n <= len(INPUTS):
+        unknown = [name for name in spec.observation_names if name not in FEATURE_NAMES]
+        if unknown or not 1 <= n <= len(FEATURE_NAMES):
             raise CheckpointError(
-                f"{source}: unknown policy inputs {shown(unknown)} (known: {', '.join(INPUTS)})"
+                f"{source}: unknown policy inputs {shown(unknown)} (known: {', '.join(FEATURE_NAMES)})"
             )
         if len(spec.hidden_sizes) > MAX_LAYERS or any(not 1 <= h <= MAX_HIDDEN for h in spec.hidden_sizes):
             raise CheckpointError(f"{source}: hidden sizes {shown(list(spec.hidden_sizes))} are out of range")
@@ -272,7 +264,7 @@ def load_policy(name_or_path: str | Path, expected_inputs: Sequence[str] | None 
 def check_role(actor: NumpyActor, cooperative: bool) -> NumpyActor:
     """A position policy starts with (e, d) and takes no d_s; a cooperative one takes d_s."""
     names = actor.observation_names
-    if names[:2] != POSITION_INPUTS:
+    if names[:2] != POSITION_FEATURES:
         raise CheckpointError(f"{actor.source}: a policy's first inputs must be e, d, got {list(names)}")
     if cooperative and "d_s" not in names:
         raise CheckpointError(
