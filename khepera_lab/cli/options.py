@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from khepera_lab.model.validation import cli_float, cli_int, one_line
+
+if TYPE_CHECKING:
+    from khepera_lab.model.scenario import FaultsConfig
 
 DURATION = cli_float("--duration", 0.0, 86_400.0, low_open=True)
 SEED = cli_int("--seed", 0, 2**63 - 1)
@@ -24,13 +28,15 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def fault_arguments(parser: argparse.ArgumentParser, robots: bool = True) -> None:
+    """Add ``--fault`` (and, with ``robots``, ``--robot-fault``) to a subcommand."""
     parser.add_argument(
         "--fault",
         action="append",
         default=[],
         metavar="FIELD=VALUE",
         help="a sensor or radio fault: packet_loss=0.3, latency_steps=4, blackout=5,20, ir_dropout=0.1, "
-        "ir_table_noise=true, drop_timeout=2 (may be repeated; see FaultsConfig)",
+        "ir_table_noise=true, drop_timeout=2 (VALUE read as YAML, as train's --task; may be repeated; see "
+        "FaultsConfig)",
     )
     if robots:
         parser.add_argument(
@@ -42,9 +48,16 @@ def fault_arguments(parser: argparse.ArgumentParser, robots: bool = True) -> Non
         )
 
 
-def faults_from(args: argparse.Namespace, base):
-    from khepera_lab.sim.faults import fault_options
+def faults_from(args: argparse.Namespace, base: FaultsConfig) -> FaultsConfig | None:
+    """``base`` with the ``--fault FIELD=VALUE`` settings (read by :mod:`khepera_lab.model.overrides`,
+    the reader of ``train --task``) and the ``--robot-fault`` events; None when neither is given."""
+    from khepera_lab.model.overrides import model_settings, parse_assignments, validated_model
+    from khepera_lab.model.scenario import FaultsConfig
+    from khepera_lab.sim.faults import SCALAR_FIELDS, fault_options
 
-    if not args.fault and not getattr(args, "robot_fault", []):
+    robot_faults = getattr(args, "robot_fault", [])
+    if not args.fault and not robot_faults:
         return None
-    return fault_options(base, args.fault, getattr(args, "robot_fault", []))
+    values = parse_assignments(args.fault, model_settings(FaultsConfig, SCALAR_FIELDS), "--fault")
+    faults = validated_model(FaultsConfig, {**base.model_dump(), **values}, "--fault")
+    return fault_options(faults, [], robot_faults)
