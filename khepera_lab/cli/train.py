@@ -74,14 +74,16 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="set a TaskConfig field (e.g. conflict_weight=20); may be repeated",
+        help="set a TaskConfig field (e.g. conflict_weight=20, features=[e, d]); VALUE is read as YAML; "
+        "may be repeated",
     )
     parser.add_argument(
         "--ddpg",
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="set a DDPGConfig field (e.g. total_steps=20000, noise=gaussian); may be repeated",
+        help="set a DDPGConfig field (e.g. total_steps=20000, noise=gaussian, actor_hidden=[32, 32]); "
+        "may be repeated",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_train)

@@ -1,18 +1,27 @@
-"""The settings of a training run, as plain dataclasses that import without torch.
+"""The settings of a training run and of the environments, as plain dataclasses that import without torch.
 
 * :class:`DDPGConfig`: the algorithm's hyperparameters (:mod:`khepera_lab.rl.ddpg` reads them).
 * :class:`TaskConfig`: the environment side: which policy is trained, on what episodes, with what reward.
+* :class:`GoToTargetConfig` and :class:`FormationEnvConfig` (both :class:`EnvConfig`): what an
+  environment is built from; :func:`env_config` cuts one from a task, the one place where a task's
+  names become an environment's.
 
-Both are saved in a run's ``config.json`` and in the checkpoint's metadata, so that a policy says how it
-was made.
+The first two are saved in a run's ``config.json`` and in the checkpoint's metadata, so that a policy
+says how it was made; :func:`apply_overrides` sets their fields from ``FIELD=VALUE`` text.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Self
 
-from khepera_lab.model.scenario import RewardWeights
+from khepera_lab.controllers.features import IR_FEATURES, check_feature_names, with_d_s
+from khepera_lab.model.overrides import check_values, dataclass_settings, parse_assignments
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import Arena, FormationConfig, RewardWeights
+from khepera_lab.sim.rewards import RewardShaping
 
 Role = Literal["follower", "leader"]
 
@@ -64,7 +73,7 @@ class DDPGConfig:
         return asdict(self)
 
 
-POSITION_FEATURES = ("e", "d", "d_fine", *(f"ir_{k}" for k in range(8)))
+POSITION_FEATURES = ("e", "d", "d_fine", *IR_FEATURES)
 """What the shipped position policy sees: its errors, the distance once more on a fine scale, the IR."""
 
 
@@ -174,44 +183,218 @@ def default_task(role: Role) -> TaskConfig:
     )
 
 
-def apply_overrides(target: DDPGConfig | TaskConfig, assignments: list[str], what: str) -> list[str]:
-    """Set ``field=value`` pairs on a config, each value parsed as its field's type; returns them
-    normalised (for the command line a run records). Unknown fields and bad values are refused by name."""
-    import dataclasses
-    import json
-    import math
+UNSETTABLE = ("role", "seed", "rewards")
+"""Fields that ``--task``/``--ddpg`` and sweeps do not set: the role and the seed have their own options,
+the reward weights are the paper's."""
 
-    fields = {f.name: f for f in dataclasses.fields(target)}
-    applied = []
-    for assignment in assignments:
-        name, sep, text = assignment.partition("=")
-        name = name.strip()
-        if not sep or name not in fields or name in ("role", "seed", "rewards"):
-            known = ", ".join(sorted(set(fields) - {"role", "seed", "rewards"}))
-            raise ValueError(f"--{what} {assignment!r}: expected FIELD=VALUE with FIELD one of {known}")
-        current = getattr(target, name)
-        try:
-            if isinstance(current, bool):
-                if text.lower() not in ("true", "false"):
-                    raise ValueError("true or false")
-                value: object = text.lower() == "true"
-            elif isinstance(current, int) and not isinstance(current, bool):
-                value = int(text)
-            elif isinstance(current, float):
-                value = float(text)
-                if not math.isfinite(value):
-                    raise ValueError("a finite number")
-            elif isinstance(current, tuple):
-                parsed = json.loads(text)
-                if not isinstance(parsed, list):
-                    raise ValueError("a JSON list")
-                value = tuple(parsed)
-            elif current is None or isinstance(current, str):
-                value = None if text.lower() == "none" else text
-            else:
-                raise ValueError("a value of a settable type")
-        except (ValueError, json.JSONDecodeError) as error:
-            raise ValueError(f"--{what} {name}: {text!r} is not {error}") from None
+
+def settings_of(target: DDPGConfig | TaskConfig) -> dict[str, Any]:
+    """The fields of a config that ``FIELD=VALUE`` may set, and their types."""
+    return dataclass_settings(type(target), UNSETTABLE)
+
+
+def apply_overrides(target: DDPGConfig | TaskConfig, assignments: Sequence[str], what: str) -> list[str]:
+    """Set ``FIELD=VALUE`` assignments on a config (``what``: ``task`` or ``ddpg``, the option they came
+    with), each VALUE read by :mod:`khepera_lab.model.overrides` as its field's type; returns them
+    normalised (for the command line a run records). Unknown fields and bad values are refused by name."""
+    values = parse_assignments(assignments, settings_of(target), f"--{what}")
+    for name, value in values.items():
         setattr(target, name, value)
-        applied.append(f"{name}={text}")
-    return applied
+    return [f"{name.strip()}={text}" for name, _, text in (a.partition("=") for a in assignments)]
+
+
+def set_values(target: DDPGConfig | TaskConfig, values: Mapping[str, object], section: str) -> None:
+    """Set settings read from a file (a sweep spec's ``task.X``/``ddpg.X``), each checked as an
+    assignment's VALUE is; ``section`` names them in errors."""
+    for name, value in check_values(values, settings_of(target), f"{section}.").items():
+        setattr(target, name, value)
+
+
+# -------------------------------------------------------------------------------- environments
+@dataclass(frozen=True, kw_only=True)
+class EnvConfig:
+    """What both environments are built from: the robot, the arena, the episodes, the observation and
+    the reward. Each environment has its own defaults (:class:`GoToTargetConfig`,
+    :class:`FormationEnvConfig`); an environment's keyword arguments are these fields."""
+
+    robot: KheperaIV = field(default_factory=KheperaIV)
+    """The robot model; its ``max_wheel_speed`` is the action bound."""
+    arena: Arena = field(default_factory=Arena)
+    rewards: RewardWeights = field(default_factory=RewardWeights)
+    """The paper's reward weights (SPEC §5)."""
+    control_period: float = 0.05
+    """Ts (s): one environment step."""
+    substeps: int = 5
+    """Physics substeps per control period."""
+    max_episode_steps: int | None = 300
+    """The environment truncates an episode after this many steps; None: never (``gymnasium.make``
+    leaves truncation to its ``TimeLimit`` wrapper)."""
+    target_distance: tuple[float, float] = (0.1, 1.2)
+    """Range of the start-to-target distance (m), drawn uniformly."""
+    margin: float = 0.3
+    """Starts and targets keep this far from the walls (m)."""
+    features: tuple[str, ...] = ("e", "d")
+    """The observation's features by name (:mod:`khepera_lab.controllers.features`), starting with e, d."""
+    extras: tuple[str, ...] = ()
+    """``("ir",)`` adds the eight IR features."""
+    avoidance: bool = False
+    """Run the simulation's Braitenberg layer after the agent's action, as the lab does."""
+    obstacle_probability: float = 0.0
+    """The share of episodes with obstacles."""
+    max_obstacles: int = 1
+    """The most obstacles in one episode."""
+    distance_weight: float = 0.0
+    heading_fade: float = 0.0
+    arrival_bonus: float = 0.0
+    arrival_radius: float = 0.02
+    conflict_weight: float = 0.0
+    """The added reward terms: see :class:`khepera_lab.sim.rewards.RewardShaping`."""
+    arrival_tolerance: float = 0.05
+    """``info["arrived"]`` when the (leader's) distance is below this (m)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "target_distance", tuple(self.target_distance))
+        object.__setattr__(self, "features", tuple(self.features))
+        object.__setattr__(self, "extras", tuple(self.extras))
+        low_high = self.target_distance
+        if len(low_high) != 2 or not 0.0 <= low_high[0] < low_high[1]:
+            raise ValueError(f"target_distance must be (min, max) with 0 <= min < max, got {self.target_distance}")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be at least 1 or None, got {self.max_episode_steps}")
+        check_feature_names(self.features, self.extras, cooperative=False)
+
+    @property
+    def observation_names(self) -> tuple[str, ...]:
+        """The features observed (a follower's, in a formation): ``features`` plus the extras'."""
+        return check_feature_names(self.features, self.extras, cooperative=False)
+
+    @property
+    def shaping(self) -> RewardShaping:
+        """The reward terms added to the paper's."""
+        return RewardShaping(
+            distance_weight=self.distance_weight,
+            heading_fade=self.heading_fade,
+            arrival_bonus=self.arrival_bonus,
+            arrival_radius=self.arrival_radius,
+            conflict_weight=self.conflict_weight,
+        )
+
+    @classmethod
+    def of(cls, config: EnvConfig | TaskConfig | None = None, **settings: Any) -> Self:
+        """An environment's settings: ``config`` (given a :class:`TaskConfig`, the settings
+        :func:`env_config` cuts from it; given nothing, the defaults) with ``settings`` changed. The one
+        place where an environment's keyword arguments are read."""
+        if isinstance(config, TaskConfig):
+            config = env_config(config)
+        base = cls() if config is None else config
+        if not isinstance(base, cls):
+            raise TypeError(f"expected a {cls.__name__}, got a {type(base).__name__}")
+        return base.replace(**settings) if settings else base
+
+    def replace(self, **settings: Any) -> Self:
+        """A copy with ``settings`` changed; an unknown name is a TypeError naming it."""
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(settings) - known)
+        if unknown:
+            raise TypeError(f"{type(self).__name__} has no setting {unknown[0]!r} (known: {', '.join(sorted(known))})")
+        return dataclasses.replace(self, **settings)
+
+
+RewardKind = Literal["shaped", "paper"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class GoToTargetConfig(EnvConfig):
+    """:class:`~khepera_lab.rl.go_to_target.GoToTargetEnv`'s settings; the defaults are the env's."""
+
+    target_speed: float = 0.0
+    """The fastest a moving target goes (m/s); 0: targets stand still."""
+    moving_probability: float = 1.0
+    """The share of episodes whose target moves (when ``target_speed`` > 0)."""
+    terminate_on_arrival: bool = False
+    """End an episode (terminated) once d < ``arrival_tolerance``."""
+    reward: RewardKind = "shaped"
+    """``shaped``: the paper's follower reward plus the added terms; ``paper``: R_f exactly."""
+    distance_weight: float = 10.0
+    heading_fade: float = 0.05
+    arrival_bonus: float = 2.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.reward not in ("shaped", "paper"):
+            raise ValueError(f"reward must be 'shaped' or 'paper', got {self.reward!r}")
+
+    @property
+    def shaping(self) -> RewardShaping:
+        """The added terms (all zero for ``reward="paper"``)."""
+        if self.reward == "paper":
+            return RewardShaping(arrival_radius=self.arrival_radius)
+        return super().shaping
+
+
+@dataclass(frozen=True, kw_only=True)
+class FormationEnvConfig(EnvConfig):
+    """:class:`~khepera_lab.rl.formation_env.FormationEnv`'s settings (and the cooperative leader's
+    env's); the defaults are the env's: the paper's rewards, no added term."""
+
+    followers: int = 2
+    cooperative: bool = True
+    """The leader observes d_s and its reward has the d_s term (paper §3.2)."""
+    formation: FormationConfig = field(default_factory=lambda: FormationConfig(shape="wedge", spacing=0.5))
+    """The followers' slots (a shape and spacing, or explicit slots)."""
+    follower_offset: float = 0.6
+    """Followers start up to this far from their slots (m)."""
+    min_separation: float = 0.2
+    """No two robots start closer than this (m)."""
+    d_s_weight: float = 0.0
+    """A cooperative leader's added term -d_s_weight·d_s."""
+    arena: Arena = field(default_factory=lambda: Arena(width=5.0, height=4.0))
+    max_episode_steps: int | None = 600
+    target_distance: tuple[float, float] = (0.3, 2.5)
+    max_obstacles: int = 2
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.followers < 1:
+            raise ValueError("a formation needs at least one follower")
+
+    @property
+    def leader_names(self) -> tuple[str, ...]:
+        """The leader's features: the followers', with d_s after e, d when cooperative."""
+        return with_d_s(self.observation_names) if self.cooperative else self.observation_names
+
+    @property
+    def shaping(self) -> RewardShaping:
+        return dataclasses.replace(super().shaping, d_s_weight=self.d_s_weight)
+
+
+def env_config(task: TaskConfig) -> GoToTargetConfig | FormationEnvConfig:
+    """The environment a task trains on, as settings: the go-to-target env for a follower, the
+    cooperative formation for a leader (whose followers' features are set by the follower policy
+    that drives them). The one place where a task's names become an environment's."""
+    shared: dict[str, Any] = {
+        "robot": KheperaIV(max_wheel_speed=task.wheel_limit),
+        "rewards": RewardWeights(**task.rewards),
+        "max_episode_steps": task.episode_steps,
+        "target_distance": task.target_distance,
+        "margin": task.margin,
+        "avoidance": task.avoidance,
+        "obstacle_probability": task.obstacle_probability,
+        "max_obstacles": task.max_obstacles,
+        "distance_weight": task.distance_weight,
+        "heading_fade": task.heading_fade,
+        "arrival_bonus": task.arrival_bonus,
+        "arrival_radius": task.arrival_radius,
+        "conflict_weight": task.conflict_weight,
+    }
+    if task.role != "leader":
+        return GoToTargetConfig(
+            arena=Arena(width=task.arena[0], height=task.arena[1]),
+            features=task.features,
+            target_speed=task.target_speed,
+            moving_probability=task.moving_target_fraction,
+            **shared,
+        )
+    return FormationEnvConfig(
+        cooperative=True, follower_offset=task.follower_offset, d_s_weight=task.d_s_weight, **shared
+    )

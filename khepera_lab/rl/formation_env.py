@@ -17,26 +17,12 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from khepera_lab.experiments.layouts import place_obstacles
-from khepera_lab.model.robot import KheperaIV
-from khepera_lab.model.scenario import (
-    Arena,
-    BraitenbergConfig,
-    FormationConfig,
-    RewardWeights,
-    RobotConfig,
-    Scenario,
-    Target,
-)
-from khepera_lab.rl.common import (
-    ActionController,
-    check_features,
-    feature_bounds,
-    feature_values,
-    wheel_action,
-)
-from khepera_lab.sim.formation import shape_slots, slot_position
-from khepera_lab.sim.rewards import step_rewards
+from khepera_lab.controllers.features import Extent, Reading, feature_values, observation_bounds, uses_ir
+from khepera_lab.model.scenario import RobotConfig
+from khepera_lab.rl.common import ActionController, wheel_action
+from khepera_lab.rl.config import FormationEnvConfig, TaskConfig
+from khepera_lab.rl.episodes import EpisodeSampler, episode_scenario
+from khepera_lab.sim.rewards import shaped_reward, step_rewards
 from khepera_lab.sim.simulation import Simulation
 
 
@@ -57,7 +43,7 @@ class FormationEnv(ParallelEnv):
     Actions outside the box are clipped; a non-finite action raises ``ValueError``.
 
     ## Observation Spaces
-    Named entries (see :class:`~khepera_lab.rl.go_to_target.GoToTargetEnv`): the followers'
+    Named entries (the features of :mod:`khepera_lab.controllers.features`): the followers'
     ``features`` (default ``("e", "d")``, each to its slot), the leader's the same plus ``d_s`` when
     cooperative; ``extras=("ir",)`` adds the eight IR distances to everyone's. Angles in rad, distances
     in m, ``float32``.
@@ -71,90 +57,88 @@ class FormationEnv(ParallelEnv):
     * each minus ``distance_weight·d`` of its own distance and ``conflict_weight`` times the wheel-speed
       change its avoidance layer made, plus ``arrival_bonus`` within ``arrival_radius`` of its target;
       with ``heading_fade`` > 0 the heading term fades within that distance of the target. All added
-      terms are 0 by default: the paper's rewards.
+      terms are 0 by default: the paper's rewards. The shaped reward is
+      :func:`khepera_lab.sim.rewards.shaped_reward`, the go-to-target env's.
 
     ## Starting State
     Leader uniform in the arena shrunk by ``margin``, heading uniform; target at a distance uniform in
     ``target_distance`` inside the margin; each follower at its slot plus a random offset of length up
     to ``follower_offset`` and a uniform heading, resampled until no two robots are closer than
     ``min_separation`` and everyone is inside the margin; obstacles by
-    :func:`khepera_lab.experiments.layouts.place_obstacles`, clear of every start, the target and the final slots.
+    :func:`khepera_lab.experiments.layouts.place_obstacles`, clear of every start, the target and the
+    final slots (:class:`khepera_lab.rl.episodes.EpisodeSampler`).
 
     ## Episode End
-    No termination; every agent is truncated after ``max_episode_steps`` (default 600, 30 s).
+    No termination; every agent is truncated after ``max_episode_steps`` (default 600, 30 s; None:
+    never).
+
+    ## Arguments
+    ``FormationEnv(config=None, **settings)``: ``config`` is a
+    :class:`~khepera_lab.rl.config.FormationEnvConfig` or None (the defaults below); each keyword changes
+    one setting:
+
+    | Argument               | Default              | Meaning                                              |
+    |------------------------|----------------------|------------------------------------------------------|
+    | ``followers``          | 2                    | followers (agents ``follower_1`` ..)                 |
+    | ``cooperative``        | True                 | the leader observes d_s, its reward has the d_s term |
+    | ``formation``          | wedge, 0.5 m         | ``FormationConfig``: shape and spacing, or slots     |
+    | ``robot``              | ``KheperaIV()``      | the robot model; ``max_wheel_speed`` bounds actions  |
+    | ``arena``              | 5 × 4 m              | ``Arena``                                            |
+    | ``rewards``            | paper weights        | ``RewardWeights``                                    |
+    | ``control_period``     | 0.05                 | Ts (s)                                               |
+    | ``substeps``           | 5                    | physics substeps per step                            |
+    | ``max_episode_steps``  | 600                  | truncation; None: never                              |
+    | ``target_distance``    | (0.3, 2.5)           | start-to-target distance range (m)                   |
+    | ``follower_offset``    | 0.6                  | followers start up to this far from their slots (m)  |
+    | ``min_separation``     | 0.2                  | closest two robots start (m)                         |
+    | ``margin``             | 0.3                  | starts and target this far from the walls (m)        |
+    | ``features``           | ("e", "d")           | the followers' feature names                         |
+    | ``extras``             | ()                   | ``("ir",)`` adds the IR features                     |
+    | ``avoidance``          | False                | the Braitenberg layer acts after every agent         |
+    | ``obstacle_probability`` | 0.0                | share of episodes with obstacles                     |
+    | ``max_obstacles``      | 2                    | the most obstacles in an episode                     |
+    | ``distance_weight``    | 0.0                  | added term -distance_weight·d                        |
+    | ``heading_fade``       | 0.0                  | the heading term fades within this distance (m)      |
+    | ``arrival_bonus``      | 0.0                  | added per step within ``arrival_radius``             |
+    | ``arrival_radius``     | 0.02                 | (m)                                                  |
+    | ``conflict_weight``    | 0.0                  | added term -conflict_weight·(avoidance correction)   |
+    | ``d_s_weight``         | 0.0                  | the cooperative leader's added term -d_s_weight·d_s  |
+
+    ## Version History
+    * v0: the paper's rewards by default, the added terms opt-in.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "name": "khepera_formation_v0"}  # noqa: RUF012
 
-    def __init__(
-        self,
-        *,
-        followers: int = 2,
-        cooperative: bool = True,
-        robot: KheperaIV | None = None,
-        arena: Arena | None = None,
-        formation: FormationConfig | None = None,
-        rewards: RewardWeights | None = None,
-        control_period: float = 0.05,
-        substeps: int = 5,
-        max_episode_steps: int = 600,
-        target_distance: tuple[float, float] = (0.3, 2.5),
-        follower_offset: float = 0.6,
-        min_separation: float = 0.2,
-        margin: float = 0.3,
-        features: Sequence[str] = ("e", "d"),
-        extras: Sequence[str] = (),
-        avoidance: bool = False,
-        distance_weight: float = 0.0,
-        d_s_weight: float = 0.0,
-        conflict_weight: float = 0.0,
-        heading_fade: float = 0.0,
-        arrival_bonus: float = 0.0,
-        arrival_radius: float = 0.02,
-        obstacle_probability: float = 0.0,
-        max_obstacles: int = 2,
-    ) -> None:
-        if followers < 1:
-            raise ValueError("a formation needs at least one follower")
-        self.features = check_features(features, extras, cooperative=False)
-        self.leader_features = self.features
-        if cooperative:
-            self.leader_features = (*self.features[:2], "d_s", *self.features[2:])
-        self.followers = followers
-        self.cooperative = cooperative
-        self.robot = robot or KheperaIV()
-        self.arena = arena or Arena(width=5.0, height=4.0)
-        self.formation = formation or FormationConfig(shape="wedge", spacing=0.5)
-        self.reward_weights = rewards or RewardWeights()
-        self.control_period = control_period
-        self.substeps = substeps
-        self.max_episode_steps = max_episode_steps
-        self.target_distance = target_distance
-        self.follower_offset = follower_offset
-        self.min_separation = min_separation
-        self.margin = margin
-        self.avoidance = avoidance
-        self.distance_weight = distance_weight
-        self.d_s_weight = d_s_weight
-        self.conflict_weight = conflict_weight
-        self.heading_fade = heading_fade
-        self.arrival_bonus = arrival_bonus
-        self.arrival_radius = arrival_radius
-        self.obstacle_probability = obstacle_probability
-        self.max_obstacles = max_obstacles
-        self.wheel_limit = self.robot.max_wheel_speed
-        self.possible_agents = ["leader"] + [f"follower_{i}" for i in range(1, followers + 1)]
+    def __init__(self, config: FormationEnvConfig | TaskConfig | None = None, **settings: Any) -> None:
+        self.config = FormationEnvConfig.of(config, **settings)
+        self.sampler = EpisodeSampler(self.config)
+        self.features = self.config.observation_names
+        self.leader_features = self.config.leader_names
+        self.followers = self.config.followers
+        self.cooperative = self.config.cooperative
+        self.wheel_limit = self.config.robot.max_wheel_speed
+        self.possible_agents = ["leader"] + [f"follower_{i}" for i in range(1, self.followers + 1)]
         self.agents: list[str] = []
         self.simulation: Simulation | None = None
         self._controllers = [ActionController() for _ in self.possible_agents]
         self._d = np.zeros(len(self.possible_agents))
         self._steps = 0
         self._rng = np.random.default_rng()
-        if self.formation.slots is not None:
-            self._slots = list(self.formation.slots)
-        else:
-            assert self.formation.shape is not None
-            self._slots = shape_slots(self.formation.shape, self.formation.spacing, followers)
+        self._ir = uses_ir(self.leader_features)
+        self._shaping = self.config.shaping
+        weights = self.config.rewards
+        self._heading_weights = np.array([weights.leader_e] + [weights.follower_e] * self.followers)
+
+    @property
+    def control_period(self) -> float:
+        """Ts (s): the simulated time of one step."""
+        return self.config.control_period
+
+    @property
+    def max_episode_steps(self) -> int | None:
+        """The env's own truncation (None: none)."""
+        return self.config.max_episode_steps
 
     def features_of(self, agent: str) -> tuple[str, ...]:
         """The named entries of ``agent``'s observation."""
@@ -162,71 +146,19 @@ class FormationEnv(ParallelEnv):
 
     @functools.cache  # noqa: B019  (PettingZoo's idiom: one space object per agent)
     def observation_space(self, agent: str) -> spaces.Box:
-        diagonal = math.hypot(self.arena.width, self.arena.height)
-        low, high = feature_bounds(self.features_of(agent), diagonal, self.robot.ir_range)
+        arena = self.config.arena
+        extent = Extent(math.hypot(arena.width, arena.height), self.config.robot.ir_range)
+        low, high = observation_bounds(self.features_of(agent), extent)
         return spaces.Box(low, high, dtype=np.float32)
 
     @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Box:
         return spaces.Box(-self.wheel_limit, self.wheel_limit, shape=(2,), dtype=np.float32)
 
-    def _random_start(self) -> tuple[list[tuple[float, float, float]], tuple[float, float]]:
-        rng = self._rng
-        half_w = self.arena.width / 2 - self.margin
-        half_h = self.arena.height / 2 - self.margin
-        while True:
-            x, y, theta = (
-                rng.uniform(-half_w, half_w),
-                rng.uniform(-half_h, half_h),
-                rng.uniform(-math.pi, math.pi),
-            )
-            distance, bearing = rng.uniform(*self.target_distance), rng.uniform(-math.pi, math.pi)
-            target = (x + distance * math.cos(bearing), y + distance * math.sin(bearing))
-            poses = [(x, y, theta)]
-            for slot in self._slots:
-                sx, sy = slot_position(x, y, theta, slot)
-                radius, angle = (
-                    self.follower_offset * math.sqrt(rng.uniform()),
-                    rng.uniform(-math.pi, math.pi),
-                )
-                poses.append(
-                    (
-                        sx + radius * math.cos(angle),
-                        sy + radius * math.sin(angle),
-                        rng.uniform(-math.pi, math.pi),
-                    )
-                )
-            inside = all(abs(px) <= half_w and abs(py) <= half_h for px, py, _ in poses)
-            inside = inside and abs(target[0]) <= half_w and abs(target[1]) <= half_h
-            apart = all(
-                math.dist(a[:2], b[:2]) >= self.min_separation
-                for k, a in enumerate(poses)
-                for b in poses[k + 1 :]
-            )
-            if inside and apart:
-                return [(float(a), float(b), float(c)) for a, b, c in poses], (
-                    float(target[0]),
-                    float(target[1]),
-                )
-
-    def _obstacles(self, poses: list[tuple[float, float, float]], target: tuple[float, float]) -> list[dict]:
-        if self.obstacle_probability <= 0 or self._rng.uniform() >= self.obstacle_probability:
-            return []
-        heading = math.atan2(target[1] - poses[0][1], target[0] - poses[0][0])
-        finals = [slot_position(target[0], target[1], heading, slot) for slot in self._slots]
-        half_w, half_h = self.arena.width / 2, self.arena.height / 2
-        for _ in range(20):
-            count = int(self._rng.integers(1, self.max_obstacles + 1))
-            placed = place_obstacles(self._rng, count, poses, target, finals, half_w, half_h)
-            if placed is not None:
-                return placed
-        return []
-
     def _errors(self) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, float, float]:
         """(IR distances or None, d, e, d_s, d_s seen by the leader) after the last step."""
         assert self.simulation is not None
-        wants_ir = any(name.startswith("ir_") for name in self.leader_features)
-        view = self.simulation.observe(ir=wants_ir)
+        view = self.simulation.observe(ir=self._ir)
         errors = view.errors
         return view.ir_distance, np.array(errors.d), np.array(errors.e), errors.d_s, view.d_s_seen
 
@@ -236,7 +168,7 @@ class FormationEnv(ParallelEnv):
         observations = {}
         for i, agent in enumerate(self.possible_agents):
             ir = ir_distance[i] if ir_distance is not None else ()
-            values = feature_values(self.features_of(agent), float(e[i]), float(d[i]), d_s_seen, ir)
+            values = feature_values(self.features_of(agent), Reading(float(e[i]), float(d[i]), d_s_seen, ir))
             space = self.observation_space(agent)
             observations[agent] = np.clip(np.asarray(values, dtype=np.float32), space.low, space.high)
         return observations
@@ -254,28 +186,14 @@ class FormationEnv(ParallelEnv):
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        poses, target = self._random_start()
-        robots = [RobotConfig(name="leader", role="leader", x=poses[0][0], y=poses[0][1], theta=poses[0][2])]
-        robots += [
-            RobotConfig(name=name, role="follower", x=x, y=y, theta=theta)
-            for name, (x, y, theta) in zip(self.possible_agents[1:], poses[1:], strict=True)
+        episode = self.sampler.sample(self._rng)
+        roles = ["leader"] + ["follower"] * self.followers
+        robots = [
+            RobotConfig(name=name, role=role, x=x, y=y, theta=theta)
+            for name, role, (x, y, theta) in zip(self.possible_agents, roles, episode.poses, strict=True)
         ]
-        scenario = Scenario(
-            name="formation-training",
-            arena=self.arena,
-            robot=self.robot,
-            robots=robots,
-            formation=self.formation.model_copy(update={"cooperative": self.cooperative}),
-            target=Target(x=target[0], y=target[1]),
-            obstacles=self._obstacles(poses, target),
-            avoidance=BraitenbergConfig(enabled=self.avoidance),
-            rewards=self.reward_weights,
-            control_period=self.control_period,
-            substeps=self.substeps,
-            duration=self.max_episode_steps * self.control_period,
-            seed=int(self._rng.integers(2**31)),
-        )
-        self.simulation = Simulation(scenario)
+        formation = self.config.formation.model_copy(update={"cooperative": self.cooperative})
+        self.simulation = Simulation(episode_scenario(self.config, episode, "formation-training", robots, formation))
         for index, controller in enumerate(self._controllers):
             controller.reset()
             self.simulation.install_controller(index, controller)
@@ -305,20 +223,16 @@ class FormationEnv(ParallelEnv):
         ir_distance, self._d, e, d_s, d_s_seen = self._errors()
         # The leader is rewarded on the d_s it is shown (followers that make no progress drop out of it,
         # see cooperation.WaitGuard): a stuck follower's error is nothing the leader can wait away.
-        paper = step_rewards(
-            e, self._d, previous, d_s_seen, self.cooperative, self.reward_weights, self.control_period
-        )
-        extra = self.distance_weight * self._d + self.conflict_weight * conflict
-        extra -= self.arrival_bonus * (self._d < self.arrival_radius)
-        if self.heading_fade > 0:  # give back the heading term's share that fades near the target
-            weights = self.reward_weights
-            heading = np.array([weights.leader_e] + [weights.follower_e] * self.followers)
-            extra -= heading * (1.0 - np.minimum(1.0, self._d / self.heading_fade)) * e * e
+        weights, period = self.config.rewards, self.config.control_period
+        paper = np.array(step_rewards(e, self._d, previous, d_s_seen, self.cooperative, weights, period))
+        shown_d_s = np.zeros(len(self.possible_agents))
         if self.cooperative:
-            extra[0] += self.d_s_weight * d_s_seen
-        rewards = {agent: float(paper[i] - extra[i]) for i, agent in enumerate(self.possible_agents)}
+            shown_d_s[0] = d_s_seen
+        reward = shaped_reward(paper, e, self._d, conflict, self._shaping, self._heading_weights, shown_d_s)
+        rewards = {agent: float(reward[i]) for i, agent in enumerate(self.possible_agents)}
         observations = self._observations(ir_distance, self._d, e, d_s_seen)
-        truncated = self._steps >= self.max_episode_steps
+        limit = self.config.max_episode_steps
+        truncated = limit is not None and self._steps >= limit
         terminations = {agent: False for agent in self.agents}
         truncations = {agent: truncated for agent in self.agents}
         infos = self._infos(self._d, e, d_s, conflict)
@@ -331,17 +245,19 @@ Policy = Callable[[np.ndarray], np.ndarray]
 """A function from one agent's observation to its action (v_L, v_R)."""
 
 
-def _shipped_follower() -> tuple[Policy, tuple[str, ...]]:
-    """The shipped follower policy, evaluated in numpy, and the inputs it takes."""
-    from khepera_lab.controllers.ddpg import load_policy
+def load_follower_policy(name_or_path: str = "follower") -> tuple[Policy, tuple[str, ...]]:
+    """A trained follower policy (a shipped name or a checkpoint path), evaluated in numpy, and the
+    inputs it takes (the followers' features)."""
+    from khepera_lab.controllers.ddpg import check_role, load_policy
 
-    actor = load_policy("follower")
+    actor = check_role(load_policy(name_or_path), cooperative=False)
     return (lambda observation: actor(observation).astype(np.float32)), actor.observation_names
 
 
 class CooperativeLeaderEnv(gym.Env):
     """The cooperative leader's task: :class:`FormationEnv` seen by the leader alone.
 
+    ## Description
     The followers act with a fixed ``follower_policy`` (by default the shipped follower, evaluated in
     numpy, observing what it was trained on), so the leader learns to go to its target while keeping
     d_s small (paper §3.2).
@@ -357,9 +273,30 @@ class CooperativeLeaderEnv(gym.Env):
     ``R_l = -w_e·e_l² - w_vd·v_dl - w_ds·d_s²`` (SPEC §5; paper weights 10, 12, 10) and the added terms
     of :class:`FormationEnv`.
 
-    ## Starting State, Episode End
-    Those of :class:`FormationEnv` (cooperative); truncation after ``max_episode_steps``.
+    ## Starting State
+    That of :class:`FormationEnv` (cooperative).
+
+    ## Episode End
+    No termination; truncation after ``max_episode_steps`` (default 600). ``gymnasium.make(
+    "KheperaCooperativeLeader-v0")`` leaves it to Gymnasium's ``TimeLimit`` wrapper (600 steps, or
+    ``max_episode_steps=N``): the env itself is made with ``max_episode_steps=None``.
     ``info`` holds the leader's ``d``, ``e``, ``d_s`` and ``arrived`` (d_l < ``arrival_tolerance``).
+
+    ## Arguments
+    ``CooperativeLeaderEnv(follower_policy=None, *, config=None, follower_features=None, **settings)``:
+
+    | Argument              | Default              | Meaning                                                |
+    |-----------------------|----------------------|--------------------------------------------------------|
+    | ``follower_policy``   | the shipped follower | observation -> action of every follower                |
+    | ``follower_features`` | the policy's inputs  | the followers' features (what the policy takes)        |
+    | ``config``            | None                 | a ``FormationEnvConfig``, or a leader's ``TaskConfig`` |
+    |                       |                      | (the env it trains on, its follower policy included)   |
+    | ``arrival_tolerance`` | 0.05                 | d_l below this is ``arrived`` (m)                      |
+    | ``**settings``        |                      | :class:`FormationEnv`'s (``cooperative`` is True)      |
+
+    ## Version History
+    * v0: the leader's view of the cooperative formation; truncation by ``TimeLimit`` (600 steps) when
+      made through ``gymnasium.make``.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
@@ -368,18 +305,18 @@ class CooperativeLeaderEnv(gym.Env):
         self,
         follower_policy: Policy | None = None,
         *,
-        arrival_tolerance: float = 0.05,
+        config: FormationEnvConfig | TaskConfig | None = None,
         follower_features: Sequence[str] | None = None,
-        **formation: Any,
+        **settings: Any,
     ) -> None:
-        formation["cooperative"] = True
         if follower_policy is None:
-            follower_policy, follower_features = _shipped_follower()
+            name = config.follower_policy if isinstance(config, TaskConfig) else "follower"
+            follower_policy, follower_features = load_follower_policy(name)
         if follower_features is not None:
-            formation["features"] = tuple(follower_features)
-        self.formation = FormationEnv(**formation)
+            settings["features"] = tuple(follower_features)
+        self.formation = FormationEnv(config, **{**settings, "cooperative": True})
         self.follower_policy = follower_policy
-        self.arrival_tolerance = arrival_tolerance
+        self.arrival_tolerance = self.formation.config.arrival_tolerance
         self.observation_space = self.formation.observation_space("leader")
         self.action_space = self.formation.action_space("leader")
         self.observation_names = self.formation.leader_features
@@ -412,3 +349,4 @@ class CooperativeLeaderEnv(gym.Env):
             truncations["leader"],
             self._leader_info(infos),
         )
+

@@ -2,6 +2,12 @@
 
 Registered when ``khepera_lab.rl`` is imported; the entry points are strings, so the environments (and
 pettingzoo) are imported only when an environment is made.
+
+As Gymnasium's own environments are, each id is registered with its ``max_episode_steps`` (the envs'
+defaults: 300 and 600), so Gymnasium's ``TimeLimit`` wrapper truncates the episodes and
+``gymnasium.make(id, max_episode_steps=N)`` truncates at N; the environment itself is made with
+``max_episode_steps=None`` (no truncation of its own). Built directly (``GoToTargetEnv()``) or by the
+trainer, an environment truncates by itself, at its ``max_episode_steps``.
 """
 
 from __future__ import annotations
@@ -10,14 +16,24 @@ import gymnasium
 
 GO_TO_TARGET_ID = "KheperaGoToTarget-v0"
 COOPERATIVE_LEADER_ID = "KheperaCooperativeLeader-v0"
+GO_TO_TARGET_STEPS = 300
+COOPERATIVE_LEADER_STEPS = 600
 
 
 def register_environments() -> None:
     """Register the Gymnasium ids (idempotent)."""
     registry = gymnasium.envs.registration.registry
     if GO_TO_TARGET_ID not in registry:
-        gymnasium.register(id=GO_TO_TARGET_ID, entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv")
+        gymnasium.register(
+            id=GO_TO_TARGET_ID,
+            entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
+            max_episode_steps=GO_TO_TARGET_STEPS,
+            kwargs={"max_episode_steps": None},
+        )
     if COOPERATIVE_LEADER_ID not in registry:
         gymnasium.register(
-            id=COOPERATIVE_LEADER_ID, entry_point="khepera_lab.rl.formation_env:CooperativeLeaderEnv"
+            id=COOPERATIVE_LEADER_ID,
+            entry_point="khepera_lab.rl.formation_env:CooperativeLeaderEnv",
+            max_episode_steps=COOPERATIVE_LEADER_STEPS,
+            kwargs={"max_episode_steps": None},
         )

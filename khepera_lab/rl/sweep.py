@@ -180,9 +180,10 @@ def _as_text(value: object) -> str:
 
 
 def train_configs(role: str, values: dict[str, object]) -> tuple[Any, Any, list[str]]:
-    """The (task, ddpg) configs of ``role`` with ``values`` set (``task.X`` / ``ddpg.X``), and the
-    assignments as ``train`` would print them. Unknown names and bad values raise ValueError."""
-    from khepera_lab.rl.config import apply_overrides, default_ddpg, default_task
+    """The (task, ddpg) configs of ``role`` with ``values`` set (``task.X`` / ``ddpg.X``, each checked
+    by the reader of ``train --task/--ddpg``, :mod:`khepera_lab.model.overrides`), and the assignments
+    as ``train`` would print them. Unknown names and bad values raise ValueError naming them."""
+    from khepera_lab.rl.config import default_ddpg, default_task, set_values
 
     task, ddpg = default_task(role), default_ddpg(role)  # type: ignore[arg-type]
     applied = []
@@ -190,10 +191,8 @@ def train_configs(role: str, values: dict[str, object]) -> tuple[Any, Any, list[
         section, _, field = name.partition(".")
         if section not in ("task", "ddpg") or not field:
             raise ValueError(f"parameter {name!r}: name it task.FIELD or ddpg.FIELD (a train setting)")
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ValueError(f"parameter {name!r}: {value} is not a finite number")
-        target = task if section == "task" else ddpg
-        applied += [f"{section}.{a}" for a in apply_overrides(target, [f"{field}={_as_text(value)}"], section)]
+        set_values(task if section == "task" else ddpg, {field: value}, section)
+        applied.append(f"{section}.{field}={_as_text(value)}")
     return task, ddpg, applied
 
 

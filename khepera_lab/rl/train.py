@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import platform
 from dataclasses import asdict
 from pathlib import Path
@@ -26,8 +25,7 @@ from typing import Any
 import numpy as np
 
 from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor, check_role, load_policy, save_actor_checkpoint
-from khepera_lab.model.robot import KheperaIV
-from khepera_lab.model.scenario import Arena, RewardWeights
+from khepera_lab.controllers.features import CLIP_SETTINGS, policy_bounds, with_d_s
 from khepera_lab.rl.config import DDPGConfig, Role, TaskConfig, default_ddpg, default_task
 from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
 
@@ -39,29 +37,19 @@ TrainingEnv = GoToTargetEnv | CooperativeLeaderEnv
 def policy_inputs(task: TaskConfig) -> tuple[str, ...]:
     """The names of the inputs of the policy a task trains (a leader's have d_s after e, d)."""
     names = tuple(task.features)
-    return (*names[:2], "d_s", *names[2:]) if task.role == "leader" else names
+    return with_d_s(names) if task.role == "leader" else names
 
 
 def actor_spec(task: TaskConfig, hidden: tuple[int, ...]) -> ActorSpec:
-    """Input names, clipping and scaling, layer sizes and wheel limit of the policy a task trains."""
+    """Input names, clipping and scaling (the features' clip settings of the task: ``d_clip``, ...),
+    layer sizes and wheel limit of the policy a task trains."""
     names = policy_inputs(task)
-    high = []
-    for name in names:
-        if name == "e":
-            high.append(math.pi)
-        elif name == "d":
-            high.append(task.d_clip)
-        elif name == "d_fine":
-            high.append(task.d_fine_clip)
-        elif name == "d_s":
-            high.append(task.d_s_clip)
-        else:
-            high.append(task.ir_clip)
+    low, high = policy_bounds(names, {setting: getattr(task, setting) for setting in CLIP_SETTINGS})
     return ActorSpec(
         observation_names=names,
-        observation_low=tuple(-math.pi if name == "e" else 0.0 for name in names),
-        observation_high=tuple(high),
-        observation_scale=tuple(high),
+        observation_low=low,
+        observation_high=high,
+        observation_scale=high,
         hidden_sizes=tuple(hidden),
         wheel_limit=task.wheel_limit,
         extra={"role": task.role},
@@ -69,40 +57,9 @@ def actor_spec(task: TaskConfig, hidden: tuple[int, ...]) -> ActorSpec:
 
 
 def make_env(task: TaskConfig) -> TrainingEnv:
-    """The Gymnasium environment a task trains on."""
-    robot = KheperaIV(max_wheel_speed=task.wheel_limit)
-    weights = RewardWeights(**task.rewards)
-    shared = {
-        "robot": robot,
-        "rewards": weights,
-        "max_episode_steps": task.episode_steps,
-        "target_distance": task.target_distance,
-        "avoidance": task.avoidance,
-        "distance_weight": task.distance_weight,
-        "heading_fade": task.heading_fade,
-        "arrival_bonus": task.arrival_bonus,
-        "arrival_radius": task.arrival_radius,
-        "conflict_weight": task.conflict_weight,
-        "obstacle_probability": task.obstacle_probability,
-        "max_obstacles": task.max_obstacles,
-        "margin": task.margin,
-    }
-    if task.role != "leader":
-        return GoToTargetEnv(
-            arena=Arena(width=task.arena[0], height=task.arena[1]),
-            target_speed=task.target_speed,
-            moving_probability=task.moving_target_fraction,
-            features=task.features,
-            **shared,
-        )
-    follower = check_role(load_policy(task.follower_policy), cooperative=False)
-    return CooperativeLeaderEnv(
-        lambda observation: follower(observation).astype(np.float32),
-        follower_features=follower.observation_names,
-        follower_offset=task.follower_offset,
-        d_s_weight=task.d_s_weight,
-        **shared,
-    )
+    """The Gymnasium environment a task trains on (its settings cut from the task by
+    :func:`khepera_lab.rl.config.env_config`); a leader's followers are driven by ``task.follower_policy``."""
+    return CooperativeLeaderEnv(config=task) if task.role == "leader" else GoToTargetEnv(task)
 
 
 def evaluate(env: TrainingEnv, actor: NumpyActor, episodes: int, seed: int) -> dict[str, float]:
