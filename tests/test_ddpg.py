@@ -200,3 +200,22 @@ def test_an_ir_aware_policy_samples_a_control_surface_as_in_free_space() -> None
     assert np.isfinite(surface.v_left).all() and np.abs(surface.v_left).max() <= 0.1
     free = Observation(d=0.5, e=0.3, ir_distance=(0.2,) * 8)
     assert controller.wheel_speeds(Observation(d=0.5, e=0.3)) == pytest.approx(controller.wheel_speeds(free))
+
+
+@pytest.mark.parametrize(
+    ("option", "words"),
+    [
+        (["--task", "distance_weight=many"], "--task distance_weight: 'many' is not a finite number"),
+        (["--ddpg", "noise=pink"], "--ddpg noise: 'pink' is not one of 'gaussian', 'ou'"),
+        (["--task", "speed=1"], "--task 'speed=1': expected FIELD=VALUE"),
+    ],
+)
+def test_train_refuses_a_bad_setting_in_one_line_before_training(
+    option: list[str], words: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from khepera_lab.cli import main
+
+    assert main(["train", "follower", *option, "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert words in error and "\n" not in error
+    assert not (tmp_path / "run").exists()

@@ -11,7 +11,9 @@ from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test
 
 from khepera_lab.model.scenario import RewardWeights
+from khepera_lab.rl.config import FormationEnvConfig, GoToTargetConfig, default_task, env_config
 from khepera_lab.rl.envs import CooperativeLeaderEnv, FormationEnv, GoToTargetEnv
+from khepera_lab.rl.episodes import EpisodeSampler
 from khepera_lab.sim.rewards import follower_reward, leader_reward
 
 
@@ -146,3 +148,182 @@ def test_the_rl_configs_import_without_torch() -> None:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "256"
+
+
+# ------------------------------------------------------------------- registration and truncation
+def _episode_length(env, seed: int = 0) -> int:
+    env.reset(seed=seed)
+    steps, done = 0, False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+        steps, done = steps + 1, terminated or truncated
+    return steps
+
+
+@pytest.mark.parametrize(("env_id", "steps"), [("KheperaGoToTarget-v0", 300), ("KheperaCooperativeLeader-v0", 600)])
+def test_the_ids_are_registered_with_their_episode_length_for_gymnasiums_time_limit(env_id: str, steps: int) -> None:
+    import gymnasium
+    from gymnasium.wrappers import TimeLimit
+
+    import khepera_lab.rl  # noqa: F401  (registers the ids)
+
+    env = gymnasium.make(env_id)
+    assert env.spec.max_episode_steps == steps
+    assert isinstance(env, TimeLimit) and env.unwrapped.max_episode_steps is None  # no truncation of its own
+    env.close()
+
+
+def test_gymnasium_make_truncates_at_the_asked_length_not_the_envs_default() -> None:
+    import gymnasium
+
+    import khepera_lab.rl  # noqa: F401
+
+    assert _episode_length(gymnasium.make("KheperaGoToTarget-v0", max_episode_steps=305)) == 305
+    assert _episode_length(gymnasium.make("KheperaGoToTarget-v0", max_episode_steps=7)) == 7
+    assert _episode_length(gymnasium.make("KheperaCooperativeLeader-v0", max_episode_steps=4)) == 4
+
+
+def test_direct_construction_and_the_trainer_keep_their_own_truncation() -> None:
+    from khepera_lab.rl.train import make_env
+
+    assert GoToTargetEnv().max_episode_steps == 300 and FormationEnv().max_episode_steps == 600
+    assert CooperativeLeaderEnv(lambda o: np.zeros(2, dtype=np.float32)).max_episode_steps == 600
+    assert _episode_length(GoToTargetEnv(max_episode_steps=12)) == 12
+    for role in ("follower", "leader"):
+        task = default_task(role)
+        task.episode_steps = 9
+        assert _episode_length(make_env(task)) == 9
+
+
+def test_gymnasium_make_by_module_path_works_in_a_fresh_interpreter() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium, numpy as np\n"
+        "env = gymnasium.make('khepera_lab.rl:KheperaGoToTarget-v0', max_episode_steps=3)\n"
+        "env.reset(seed=0)\n"
+        "print([env.step(np.zeros(2, dtype=np.float32))[3] for _ in range(3)])\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[False, False, True]"
+
+
+# ----------------------------------------------------------------------- settings, one sampler
+def _rollout(env, seed: int, steps: int) -> list:
+    observation, _ = env.reset(seed=seed)
+    rng, trace = np.random.default_rng(0), [observation.tolist()]
+    for _ in range(steps):
+        observation, reward, *_ = env.step(rng.uniform(-0.1, 0.1, 2))
+        trace.append((observation.tolist(), reward))
+    return trace
+
+
+def test_an_env_is_the_same_from_keywords_from_its_config_and_from_a_task() -> None:
+    from khepera_lab.rl.train import make_env
+
+    keywords = GoToTargetEnv(target_speed=0.04, obstacle_probability=1.0, avoidance=True, max_episode_steps=20)
+    config = GoToTargetConfig(target_speed=0.04, obstacle_probability=1.0, avoidance=True, max_episode_steps=20)
+    assert keywords.config == config
+    assert _rollout(keywords, 3, 20) == _rollout(GoToTargetEnv(config), 3, 20)
+    task = default_task("follower")
+    assert _rollout(GoToTargetEnv(task), 5, 10) == _rollout(make_env(task), 5, 10)
+    settings = env_config(task)
+    assert isinstance(settings, GoToTargetConfig)
+    assert settings.max_episode_steps == task.episode_steps
+    assert settings.moving_probability == task.moving_target_fraction
+    assert settings.robot.max_wheel_speed == task.wheel_limit and settings.features == task.features
+    assert (settings.arena.width, settings.arena.height) == task.arena
+    leader = env_config(default_task("leader"))
+    assert isinstance(leader, FormationEnvConfig) and leader.cooperative and leader.max_episode_steps == 600
+
+
+def test_bad_settings_are_refused_by_name() -> None:
+    with pytest.raises(TypeError, match="no setting 'speed'"):
+        GoToTargetEnv(speed=1.0)
+    with pytest.raises(TypeError, match="expected a GoToTargetConfig, got a FormationEnvConfig"):
+        GoToTargetEnv(default_task("leader"))
+    with pytest.raises(ValueError, match="target_distance"):
+        GoToTargetEnv(target_distance=(1.0, 0.5))
+    with pytest.raises(ValueError, match="at least one follower"):
+        FormationEnv(followers=0)
+    with pytest.raises(ValueError, match="only a cooperative leader observes d_s"):
+        GoToTargetEnv(features=("e", "d", "d_s"))
+
+
+def test_both_envs_draw_their_episodes_from_the_one_sampler() -> None:
+    from gymnasium.utils import seeding
+
+    env = GoToTargetEnv(obstacle_probability=1.0, max_obstacles=3, target_speed=0.05)
+    env.reset(seed=8)
+    episode = EpisodeSampler(env.config).sample(seeding.np_random(8)[0])
+    scenario = env.simulation.scenario
+    assert (scenario.robots[0].x, scenario.robots[0].y, scenario.robots[0].theta) == episode.poses[0]
+    assert (scenario.target.x, scenario.target.y) == episode.target and scenario.seed == episode.seed
+    assert [o.name for o in scenario.obstacles] == [o.name for o in episode.obstacles]
+    formation = FormationEnv(obstacle_probability=1.0, followers=3)
+    formation.reset(seed=8)
+    episode = EpisodeSampler(formation.config).sample(np.random.default_rng(8))
+    assert [(r.x, r.y, r.theta) for r in formation.simulation.scenario.robots] == list(episode.poses)
+    assert formation.simulation.scenario.seed == episode.seed
+
+
+def test_a_lone_robots_episodes_have_obstacles_and_bystanders_clear_of_start_and_target() -> None:
+    config = GoToTargetConfig(obstacle_probability=1.0, max_obstacles=3)
+    sampler, rng, body = EpisodeSampler(config), np.random.default_rng(1), config.robot.body_radius
+    bystanders = 0
+    for _ in range(40):
+        episode = sampler.sample(rng)
+        x, y, _ = episode.poses[0]
+        assert 1 <= len(episode.obstacles) <= 3 and episode.target_velocity == (0.0, 0.0)
+        assert 0.1 <= math.dist((x, y), episode.target) <= 1.2
+        for o in episode.obstacles:
+            assert math.dist((o.x, o.y), (x, y)) >= o.radius + body + 0.02
+            assert math.dist((o.x, o.y), episode.target) >= o.radius + 0.1
+        bystanders += sum(o.radius == body for o in episode.obstacles)
+    assert bystanders > 0
+
+
+def test_a_formations_episodes_keep_the_robots_apart_inside_the_margin() -> None:
+    config = FormationEnvConfig(followers=3, min_separation=0.3, obstacle_probability=0.5)
+    sampler, rng = EpisodeSampler(config), np.random.default_rng(2)
+    half_w, half_h = config.arena.width / 2 - config.margin, config.arena.height / 2 - config.margin
+    for _ in range(20):
+        episode = sampler.sample(rng)
+        assert len(episode.poses) == 4
+        assert all(abs(x) <= half_w and abs(y) <= half_h for x, y, _ in episode.poses)
+        assert all(
+            math.dist(a[:2], b[:2]) >= 0.3 for k, a in enumerate(episode.poses) for b in episode.poses[k + 1 :]
+        )
+
+
+def test_the_formations_shaped_reward_is_the_go_to_targets() -> None:
+    env = FormationEnv(
+        cooperative=False,
+        max_episode_steps=40,
+        target_distance=(0.3, 0.5),
+        follower_offset=0.05,
+        distance_weight=2.0,
+        conflict_weight=4.0,
+        heading_fade=0.3,
+        arrival_bonus=1.0,
+        arrival_radius=0.35,
+        avoidance=True,
+    )
+    _, infos = env.reset(seed=6)
+    previous = {a: infos[a]["d"] for a in env.agents}
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        _, rewards, _, _, infos = env.step({a: rng.uniform(-0.1, 0.1, 2) for a in env.possible_agents})
+        for agent, info in infos.items():
+            d, e = info["d"], info["e"]
+            v_d = (d - previous[agent]) / 0.05
+            if agent == "leader":
+                paper = leader_reward(e, v_d, 0.0, False, RewardWeights())
+            else:
+                paper = follower_reward(e, v_d, RewardWeights())
+            expected = paper + 10.0 * (1.0 - min(1.0, d / 0.3)) * e * e - 2.0 * d - 4.0 * info["conflict"]
+            expected += 1.0 if d < 0.35 else 0.0
+            assert rewards[agent] == pytest.approx(expected)
+            previous[agent] = d

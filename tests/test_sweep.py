@@ -212,3 +212,126 @@ def test_without_ray_sweep_says_how_to_install_it(
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and "pip install 'khepera-lab[sweep]'" in error
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------ FIELD=VALUE: one reader for train, faults, sweeps
+def _task_and_ddpg():
+    from khepera_lab.rl.config import default_ddpg, default_task
+
+    return default_task("follower"), default_ddpg("follower")
+
+
+@pytest.mark.parametrize(
+    ("assignment", "field", "value"),
+    [
+        ("conflict_weight=20", "conflict_weight", 20.0),
+        ("distance_weight=1e-3", "distance_weight", 0.001),
+        ("max_obstacles=010", "max_obstacles", 10),  # YAML 1.2: not octal
+        ("max_obstacles=1_000", "max_obstacles", 1000),  # what int() always took
+        ("avoidance=tRuE", "avoidance", True),
+        ("avoidance=false", "avoidance", False),
+        ("init_policy=none", "init_policy", None),
+        ("init_policy=2024", "init_policy", "2024"),  # a name is taken as written
+        ("features=[\"e\", \"d\", \"d_fine\"]", "features", ("e", "d", "d_fine")),
+        ("features=[e, d]", "features", ("e", "d")),
+        ("target_distance=0.2,1.0", "target_distance", (0.2, 1.0)),
+    ],
+)
+def test_task_settings_are_read_as_yaml_values_of_their_fields_type(assignment: str, field: str, value) -> None:
+    from khepera_lab.rl.config import apply_overrides
+
+    task, _ = _task_and_ddpg()
+    assert apply_overrides(task, [assignment], "task") == [assignment]
+    assert getattr(task, field) == value and type(getattr(task, field)) is type(value)
+
+
+@pytest.mark.parametrize(
+    ("what", "assignment", "words"),
+    [
+        ("task", "distance_weight=many", "--task distance_weight: 'many' is not a finite number"),
+        ("task", "distance_weight=nan", "'nan' is not a finite number"),
+        ("task", "distance_weight=.inf", "'.inf' is not a finite number"),
+        ("task", "max_obstacles=true", "--task max_obstacles: 'true' is not a whole number"),
+        ("task", "max_obstacles=2.5", "'2.5' is not a whole number"),
+        ("task", "avoidance=maybe", "--task avoidance: 'maybe' is not true or false"),
+        ("task", "arena=[4, 3, 2]", "--task arena: '[4, 3, 2]' is not a list of 2 numbers"),
+        ("task", "role=leader", "--task 'role=leader': expected FIELD=VALUE with FIELD one of"),
+        ("task", "no_such_field=1", "'no_such_field=1': expected FIELD=VALUE"),
+        ("task", "conflict_weight", "expected FIELD=VALUE"),
+        ("task", "episode_steps=[1, 2", "--task episode_steps: '[1, 2' is not a YAML value"),
+        ("task", "episode_steps=" + "9" * 5000, "longer than"),
+        ("ddpg", "noise=pink", "--ddpg noise: 'pink' is not one of 'gaussian', 'ou'"),
+        ("ddpg", "actor_hidden=64", "--ddpg actor_hidden: '64' is not a list of whole numbers"),
+        ("ddpg", "seed=3", "--ddpg 'seed=3': expected FIELD=VALUE"),
+    ],
+)
+def test_bad_settings_are_refused_in_one_line_naming_field_and_value(what: str, assignment: str, words: str) -> None:
+    from khepera_lab.model.validation import InputError
+    from khepera_lab.rl.config import apply_overrides
+
+    task, ddpg = _task_and_ddpg()
+    with pytest.raises(InputError) as caught:
+        apply_overrides(task if what == "task" else ddpg, [assignment], what)
+    assert words in str(caught.value) and "\n" not in str(caught.value)
+
+
+@pytest.mark.parametrize(
+    ("assignment", "field", "value"),
+    [
+        ("packet_loss=0.3", "packet_loss", 0.3),
+        ("latency_steps=4", "latency_steps", 4),
+        ("blackout=5,20", "blackout", (5.0, 20.0)),
+        ("blackout=5, 20", "blackout", (5.0, 20.0)),
+        ("blackout=[5, 20]", "blackout", (5.0, 20.0)),
+        ("blackout=none", "blackout", None),
+        ("ir_table_noise=on", "ir_table_noise", True),
+        ("ir_table_noise=1", "ir_table_noise", True),
+        ("ir_table_noise=FALSE", "ir_table_noise", False),
+        ("drop_timeout=2", "drop_timeout", 2.0),
+    ],
+)
+def test_fault_options_are_read_by_the_same_reader(assignment: str, field: str, value) -> None:
+    import argparse
+
+    from khepera_lab.cli.options import faults_from
+    from khepera_lab.model.scenario import FaultsConfig
+
+    faults = faults_from(argparse.Namespace(fault=[assignment], robot_fault=["follower_1:stop@3"]), FaultsConfig())
+    assert getattr(faults, field) == value and faults.robot_faults[0].robot == "follower_1"
+
+
+@pytest.mark.parametrize(
+    ("assignment", "words"),
+    [
+        ("packet_loss=nan", "--fault packet_loss: 'nan' is not a finite number"),
+        ("packet_loss=1.5", "--fault packet_loss: input should be less than or equal to 1, got '1.5'"),
+        ("latency_steps=-1", "--fault latency_steps: input should be greater than or equal to 0"),
+        ("blackout=20,5", "--fault: blackout must be (start, end) with start <= end, got (20.0, 5.0)"),
+        ("ir_table_noise=maybe", "--fault ir_table_noise: 'maybe' is not true or false"),
+        ("radio=broken", "--fault 'radio=broken': expected FIELD=VALUE with FIELD one of blackout"),
+    ],
+)
+def test_bad_fault_options_are_refused_in_one_line(assignment: str, words: str) -> None:
+    import argparse
+
+    from khepera_lab.cli.options import faults_from
+    from khepera_lab.model.scenario import FaultsConfig
+    from khepera_lab.model.validation import InputError
+
+    with pytest.raises(InputError) as caught:
+        faults_from(argparse.Namespace(fault=[assignment], robot_fault=[]), FaultsConfig())
+    assert words in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_a_sweeps_settings_are_checked_as_trains_are() -> None:
+    from khepera_lab.rl.sweep import train_configs
+
+    task, ddpg, applied = train_configs(
+        "follower", {"task.avoidance": False, "task.init_policy": "none", "ddpg.actor_hidden": [32, 32]}
+    )
+    assert task.avoidance is False and task.init_policy is None and ddpg.actor_hidden == (32, 32)
+    assert applied == ["task.avoidance=false", "task.init_policy=none", "ddpg.actor_hidden=[32, 32]"]
+    with pytest.raises(ValueError, match=r"task\.max_obstacles: 'true' is not a whole number"):
+        train_configs("follower", {"task.max_obstacles": True})
+    with pytest.raises(ValueError, match=r"task\.speed: unknown setting"):
+        train_configs("follower", {"task.speed": 1.0})

@@ -253,5 +253,8 @@ def validated_model(cls: type, data: Mapping[str, Any], option: str) -> Any:
         return cls.model_validate(dict(data))  # type: ignore[attr-defined]
     except ValidationError as error:
         first = error.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or cls.__name__
-        raise InputError(f"{option} {where}: {first['msg']} (got {shown(first.get('input'))})") from None
+        message = str(first["msg"]).removeprefix("Value error, ")
+        if not first["loc"]:  # a check across fields: its message names them
+            raise InputError(f"{option}: {message}") from None
+        where = ".".join(str(p) for p in first["loc"])
+        raise InputError(f"{option} {where}: {message} (got {shown(first.get('input'))})") from None
