@@ -146,7 +146,8 @@ def test_commands_from_other_threads_are_all_applied_by_the_stepping_thread() ->
     for thread in threads:
         thread.start()
     for thread in threads:
-        thread.join()
+        thread.join(timeout=30)
+        assert not thread.is_alive(), "a submitting thread did not finish"
     frame = sim.step()
     assert len(frame.obstacles) == 40 and not frame.events
 
