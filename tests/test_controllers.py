@@ -104,7 +104,36 @@ def test_braitenberg_front_weights_when_the_front_sensor_sees_something() -> Non
     seen[3] = 0.1  # front, c = 0.5
     seen[2] = 0.15  # front-left, c = 0.25
     turn = 0.05 * (5 * 0.25 + 3 * 0.5)
-    assert LAYER.apply(0.0, 0.0, seen) == pytest.approx((turn, -turn))
+    assert LAYER.apply(0.05, 0.05, seen) == pytest.approx((0.05 + turn, 0.05 - turn))
+    authors = BraitenbergLayer(BraitenbergConfig(scale_with_speed=False, front_blend=0.0, front_release=0.0), 0.05)
+    assert authors.apply(0.0, 0.0, seen) == pytest.approx((turn, -turn))
+
+
+def test_braitenberg_turn_scales_with_the_forward_speed() -> None:
+    right = list(NOTHING)
+    right[5] = 0.1  # the obstacle on the right side: turn 0.15 to the left at full speed
+    assert LAYER.apply(0.025, 0.025, right) == pytest.approx((0.025 - 0.075, 0.025 + 0.075))
+    # Turning on the spot (or backing off) gets no turn: a round robot cannot hit anything that way,
+    # and the full turn there made a robot flip its wheels every step against its controller.
+    assert LAYER.apply(0.1, -0.1, right) == pytest.approx((0.1, -0.1))
+    assert LAYER.apply(-0.05, -0.05, right) == pytest.approx((-0.05, -0.05))
+
+
+def test_braitenberg_front_law_fades_in_and_lets_go_slowly() -> None:
+    layer = BraitenbergLayer(BraitenbergConfig(), 0.05)
+    edge = list(NOTHING)
+    edge[3] = 0.2 * (1 - 0.05)  # front closeness 0.05: a fifth of the front_blend (0.25)
+    edge[4] = 0.1  # front-right closeness 0.5: the side law turns left, the front law right
+    side = -0.05 * 4 * 0.5
+    front = 0.05 * (3 * 0.05 + 2 * 0.5)
+    v_left, _ = layer.apply(0.05, 0.05, edge, robot=0, time=0.0)
+    assert v_left == pytest.approx(0.05 + 0.2 * front + 0.8 * side)
+    # The front ray loses it: the front law's share falls by Ts / front_release (0.1) a step, not to 0.
+    gone = list(edge)
+    gone[3] = 0.25
+    v_left, _ = layer.apply(0.05, 0.05, gone, robot=0, time=0.05)
+    front_now = 0.05 * 2 * 0.5
+    assert v_left == pytest.approx(0.05 + 0.1 * front_now + 0.9 * side)
 
 
 def test_named_formation_shapes() -> None:

@@ -31,6 +31,8 @@ class BraitenbergLayer:
         self.speed_scale = speed_scale
         self.sensing_range = config.sensing_range
         self._last_seen: dict[int, float] = {}
+        self._front_share: dict[int, tuple[float, float]] = {}
+        """Per robot: (time, share of the front law) at its last call, for the release."""
 
     def closeness(self, distance: float) -> float:
         """0 at or beyond the sensing range, 1 at contact."""
@@ -61,18 +63,27 @@ class BraitenbergLayer:
             v_left = v_right = self.speed_scale
         elif cfg.mode == "add":
             self._last_seen[robot] = time
-        return self._turn_away(v_left, v_right, distances)
+        return self._turn_away(v_left, v_right, distances, robot, time)
 
-    def _turn_away(self, v_left: float, v_right: float, distances) -> tuple[float, float]:
+    def _front_law_share(self, distances, robot: int, time: float) -> float:
+        """How much of the front law applies: it fades in over ``front_blend`` of the front sensor's
+        closeness, and lets go no faster than over ``front_release`` seconds, so an obstacle at the edge
+        of the front ray (or passing from the front ray to a diagonal one) does not flip the turn."""
+        cfg = self.config
+        seen = self.closeness(distances[FRONT])
+        share = (1.0 if seen > 0 else 0.0) if cfg.front_blend <= 0 else min(1.0, seen / cfg.front_blend)
+        last = self._front_share.get(robot)
+        if cfg.front_release > 0 and last is not None and 0 < time - last[0] < 1.0:
+            share = max(share, last[1] - (time - last[0]) / cfg.front_release)
+        self._front_share[robot] = (time, share)
+        return share
+
+    def _turn_away(
+        self, v_left: float, v_right: float, distances, robot: int = 0, time: float = 0.0
+    ) -> tuple[float, float]:
         c = self.closeness
         scale = self.speed_scale
         cfg = self.config
-        if distances[FRONT] < self.sensing_range:
-            w_fl, w_f, w_fr = cfg.front_weights
-            turn = scale * (
-                w_fl * c(distances[FRONT_LEFT]) + w_f * c(distances[FRONT]) + w_fr * c(distances[FRONT_RIGHT])
-            )
-            return v_left + turn, v_right - turn
         floor = cfg.min_side_distance
 
         def term(index: int, weight: float) -> float:
@@ -80,5 +91,26 @@ class BraitenbergLayer:
 
         away_from_left = scale * (term(LEFT, cfg.side_weight) + term(FRONT_LEFT, cfg.diagonal_weight))
         away_from_right = scale * (term(RIGHT, cfg.side_weight) + term(FRONT_RIGHT, cfg.diagonal_weight))
-        turn = away_from_left - away_from_right
-        return v_left + turn, v_right - turn
+        side_turn = away_from_left - away_from_right
+        share = self._front_law_share(distances, robot, time)
+        if share <= 0.0:
+            drive = self._drive_share(v_left, v_right)
+            return v_left + side_turn * drive, v_right - side_turn * drive
+        w_fl, w_f, w_fr = cfg.front_weights
+        front_turn = scale * (
+            w_fl * c(distances[FRONT_LEFT]) + w_f * c(distances[FRONT]) + w_fr * c(distances[FRONT_RIGHT])
+        )
+        # The authors switch from the side law to the front law the moment the front sensor sees anything
+        # (front_blend 0, front_release 0); an obstacle at the edge of the front ray then flips the turn
+        # every step.
+        turn = share * front_turn + (1.0 - share) * side_turn
+        return v_left + turn * self._drive_share(v_left, v_right), v_right - turn * self._drive_share(v_left, v_right)
+
+    def _drive_share(self, v_left: float, v_right: float) -> float:
+        """How much of the turn applies: with ``scale_with_speed`` the forward speed's share of
+        ``speed_scale`` (0 to 1). A round robot turning on the spot cannot hit anything, and the
+        authors' full turn there fights the position controller: it turns away, the obstacle leaves the
+        side sensor for the back one, the controller turns back, every step."""
+        if not self.config.scale_with_speed:
+            return 1.0
+        return min(1.0, max(0.0, 0.5 * (v_left + v_right) / self.speed_scale))
