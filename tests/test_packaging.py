@@ -140,7 +140,6 @@ def test_serve_runs_from_the_unpacked_wheel_alone(wheel: Path, tmp_path: Path) -
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)  # its pip install alone may take up to 900 s (the default limit is 600 s)
 def test_pip_install_into_a_fresh_venv_gives_a_working_serve_and_no_app_package(tmp_path: Path) -> None:
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
