@@ -196,8 +196,27 @@ def save_actor_checkpoint(
     save_file(
         tensors, str(tmp), metadata={**(metadata or {}), "format": CHECKPOINT_FORMAT, "actor": spec.to_json()}
     )
+    _sort_header(tmp)
     tmp.replace(path)
     return path
+
+
+def _sort_header(path: Path) -> None:
+    """Rewrite a safetensors file's JSON header with its keys sorted. safetensors writes the metadata
+    from a hash map, in an order that changes from one write to the next, so the same weights would give
+    different files; sorted, the same actor is the same bytes. The tensor offsets are relative to the
+    data, which is left as it is; the header is padded with spaces to 8 bytes, as safetensors does."""
+    import json
+    import struct
+
+    raw = path.read_bytes()
+    (size,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + size])
+    if "__metadata__" in header:
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(dict(sorted(header.items())), separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(struct.pack("<Q", len(text)) + text + raw[8 + size :])
 
 
 def load_actor_checkpoint(path: str | Path) -> NumpyActor:

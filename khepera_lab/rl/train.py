@@ -16,6 +16,7 @@ line, timings, validations, a final evaluation), ``learning_curve.csv`` and ``le
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import platform
 from dataclasses import asdict
@@ -26,6 +27,7 @@ import numpy as np
 
 from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor, check_role, load_policy, save_actor_checkpoint
 from khepera_lab.controllers.features import CLIP_SETTINGS, policy_bounds, with_d_s
+from khepera_lab.model.assets import resolve_policy
 from khepera_lab.rl.config import DDPGConfig, Role, TaskConfig, default_ddpg, default_task
 from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
 
@@ -203,6 +205,28 @@ def write_curve_png(curve: list, path: Path, title: str) -> Path:
     return path
 
 
+MACHINE_FIELDS = ("command_line", "wall_time_s", "env_steps_per_s_env_only", "updates_per_s", "machine")
+"""Summary fields that depend on the machine or the folder a run wrote to: kept in ``config.json``, left
+out of the weights' file, so that the same training gives the same ``policy.safetensors`` anywhere."""
+
+
+def portable_summary(summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary without :data:`MACHINE_FIELDS`, policy paths in the task replaced by the hash of
+    the file they name (a shipped name stays a name)."""
+    portable = {k: v for k, v in summary.items() if k not in MACHINE_FIELDS}
+    task = dict(portable.get("task", {}))
+    for key in ("follower_policy", "init_policy"):
+        value = task.get(key)
+        if isinstance(value, str) and ("/" in value or "\\" in value):
+            try:
+                digest = hashlib.sha256(resolve_policy(value).read_bytes()).hexdigest()[:16]
+            except OSError:
+                digest = "unreadable"
+            task[key] = f"sha256:{digest}"
+    portable["task"] = task
+    return portable
+
+
 def run_training(
     role: Role,
     out: Path,
@@ -267,7 +291,7 @@ def run_training(
         "evaluation": evaluation,
         "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
     }
-    metadata = {"config": json.dumps(summary, sort_keys=True)}
+    metadata = {"config": json.dumps(portable_summary(summary), sort_keys=True)}
     save_actor_checkpoint(out / "policy.safetensors", spec, actor.layers, metadata)
     (out / "config.json").write_text(json.dumps(summary, indent=2) + "\n")
     if command_line:
