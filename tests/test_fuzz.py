@@ -243,8 +243,8 @@ def test_hostile_command_line_options_are_refused_in_one_line(
 
 # ------------------------------------------------------------------------------- lab commands
 def _command(draw: st.DrawFn, names: list[str]) -> object:
-    from khepera_lab.sim import commands
     from khepera_lab.model.scenario import BoxObstacle, CylinderObstacle, VillelaControllerConfig
+    from khepera_lab.sim import commands
 
     number = draw(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, 1.0, -1.9, 5e300])))
     name = draw(st.one_of(st.sampled_from(names), st.text(max_size=10)))
