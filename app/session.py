@@ -15,11 +15,10 @@ import zipfile
 from typing import Protocol
 
 import viser
-import yaml
 
 from khepera_lab.experiments.recorder import write_csv_table
-from khepera_lab.model.scenario import Scenario, ScenarioError, parse_document, scenario_from_dict
-from khepera_lab.model.validation import MAX_FILE_BYTES, one_line
+from khepera_lab.model.scenario import Scenario, ScenarioError, scenario_from_text, scenario_text
+from khepera_lab.model.validation import one_line
 from khepera_lab.sim.commands import (
     CommandError,
     MoveObstacle,
@@ -271,8 +270,7 @@ class Session:
         if frame is None:
             return
         if what == "layout":
-            data = live_scenario(frame, robots_at="now").model_dump(mode="json")
-            content = yaml.safe_dump(data, sort_keys=False).encode()
+            content = scenario_text(live_scenario(frame, robots_at="now")).encode()
             name = f"{frame.scenario.name}_layout.yaml"
         else:
             content, name = self._run_archive(frame)
@@ -299,13 +297,9 @@ class Session:
             return
         source = one_line(name, 60) or "upload"
         try:
-            if len(content) > MAX_FILE_BYTES:
-                raise ScenarioError(f"{source}: more than {MAX_FILE_BYTES} bytes")
-            text = content.decode("utf-8")
-            data = parse_document(text, source, json_syntax=source.lower().endswith(".json"))
-            scenario = scenario_from_dict(data, source)
-        except (ScenarioError, UnicodeDecodeError) as error:
-            message = str(error) if isinstance(error, ScenarioError) else f"{source}: not UTF-8 text"
+            scenario = scenario_from_text(content, source)
+        except ScenarioError as error:
+            message = str(error)
             self.lab.notices.notify(message, title="Scenario not loaded", clients=[self.client])
             self.lab.loop.post(
                 lambda: setattr(self.panels.upload_note, "content", f"**not loaded:** {message}")

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from khepera_lab.model.robot import KheperaIV
 from khepera_lab.model.validation import (
+    MAX_FILE_BYTES,
     MAX_OBSTACLES,
     MAX_ROBOT_STEPS,
     MAX_ROBOTS,
@@ -458,6 +459,30 @@ def scenario_from_dict(data: object, source: str = "scenario") -> Scenario:
         raise ScenarioError(one_line(str(error) or f"{source}: nested too deeply")) from None
 
 
+def scenario_from_text(content: str | bytes, source: str) -> Scenario:
+    """A scenario from a document's text or bytes (YAML, or JSON when ``source`` ends in ``.json``): size,
+    encoding, syntax, nesting and every field checked, each problem in one line naming ``source``."""
+    if len(content) > MAX_FILE_BYTES:
+        raise ScenarioError(f"{source}: more than {MAX_FILE_BYTES} bytes")
+    if isinstance(content, bytes):
+        try:
+            content = content.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ScenarioError(f"{source}: not UTF-8 text") from None
+    data = parse_document(content, source, json_syntax=source.lower().endswith(".json"))
+    return scenario_from_dict(data, source)
+
+
+def scenario_text(scenario: Scenario, suffix: str = ".yaml") -> str:
+    """A scenario as the text of a ``.yaml``/``.yml`` or ``.json`` document; it loads back equal."""
+    data = scenario.model_dump(mode="json")
+    if suffix.lower() == ".json":
+        return json.dumps(data, indent=2) + "\n"
+    if suffix.lower() in (".yaml", ".yml"):
+        return yaml.safe_dump(data, sort_keys=False)
+    raise ScenarioError(f"scenario files end in .yaml, .yml or .json, not {shown(suffix)}")
+
+
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """A built-in scenario by name, or a YAML/JSON file by path."""
     text_name = str(name_or_path)
@@ -474,20 +499,15 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
                 f"({', '.join(builtin_names())})"
             ) from None
         raise ScenarioError(str(error)) from None
-    data = parse_document(text, str(path), json_syntax=path.suffix.lower() == ".json")
-    return scenario_from_dict(data, str(path))
+    return scenario_from_text(text, str(path))
 
 
 def save_scenario(scenario: Scenario, path: str | Path) -> Path:
     """Write a scenario as YAML (``.yaml``/``.yml``) or JSON (``.json``); it loads back equal."""
     path = Path(path)
-    data = scenario.model_dump(mode="json")
-    if path.suffix.lower() == ".json":
-        text = json.dumps(data, indent=2) + "\n"
-    elif path.suffix.lower() in (".yaml", ".yml"):
-        text = yaml.safe_dump(data, sort_keys=False)
-    else:
+    if path.suffix.lower() not in (".json", ".yaml", ".yml"):
         raise ScenarioError(f"{path}: scenario files end in .yaml, .yml or .json")
+    text = scenario_text(scenario, path.suffix)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     tmp.replace(path)
