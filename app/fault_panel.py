@@ -115,7 +115,7 @@ class FaultPanel:
 def radio_text(frame: Frame, max_rows: int = 12) -> str:
     """The Faults panel's radio line: how old each follower's last message is, who is out of d_s, and
     which robots have failed. Empty for a world without followers or faults."""
-    if frame.faults is None or frame.robot_count < 2 or len(frame.link_age) != frame.robot_count:
+    if frame.robot_count < 2:
         return ""
     faults = frame.faults
     radio = []
@@ -129,8 +129,8 @@ def radio_text(frame: Frame, max_rows: int = 12) -> str:
     for i in range(1, min(frame.robot_count, max_rows + 1)):
         age = frame.link_age[i]
         state = "**out of d_s**" if frame.dropped[i] else ("stale" if age > frame.control_period * 1.5 else "fresh")
-        fault = frame.robot_faults[i] if i < len(frame.robot_faults) else None
+        fault = frame.robot_faults[i]
         lines.append(f"{frame.names[i]}: last heard {age:.1f} s ago ({state})" + (f" · {fault}" if fault else ""))
-    if frame.robot_faults and frame.robot_faults[0]:
+    if frame.robot_faults[0]:
         lines.append(f"{frame.names[0]}: {frame.robot_faults[0]}")
     return "  \n".join(lines)

@@ -395,8 +395,7 @@ class Panels:
             follower = controller_label(frame.controllers[1])
             if follower is not None:
                 show_value(self.follower_controller, follower)
-        if frame.faults is not None:
-            self.faults.sync(frame.faults)
+        self.faults.sync(frame.faults)
 
     def sync_obstacles(self, frame: Frame) -> None:
         self._boxes = {o.name: math.degrees(o.angle) for o in frame.obstacles if o.kind == "box"}

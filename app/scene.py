@@ -431,13 +431,13 @@ class LabScene:
     def _update_links(self, frame: Frame) -> None:
         """A line from the leader to each follower, coloured by how old its last radio message is."""
         count = frame.robot_count
-        if count < 2 or len(frame.link_age) != count:
+        if count < 2:
             return
         segments = np.zeros((count - 1, 2, 3), dtype=np.float32)
         segments[:, 0, :2] = frame.poses[0, :2]
         segments[:, 1, :2] = frame.poses[1:, :2]
         segments[:, :, 2] = LINK_Z
-        timeout = frame.faults.drop_timeout if frame.faults is not None else 0.0
+        timeout = frame.faults.drop_timeout
         colours = link_colours(np.array(frame.link_age[1:]), np.array(frame.dropped[1:]), timeout or 2.0)
         if self._links is None:
             self._link_colours = colours

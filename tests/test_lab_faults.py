@@ -50,7 +50,7 @@ def test_a_blackout_from_the_panel_makes_links_stale_and_drops_the_followers(lab
     wait_for(lambda: lab.class_world.scene.link_colours is not None, what="link lines")
     assert all(tuple(c) == LINK_COLOUR for c in _links(lab))  # a perfect radio: every link fresh
     gui_set(client, panels.faults.blackout, True)
-    wait_for(lambda: lab.latest.faults is not None and lab.latest.faults.blackout is not None, what="the blackout")
+    wait_for(lambda: lab.latest.faults.blackout is not None, what="the blackout")
     start = lab.latest.faults.blackout[0]
     wait_for(lambda: all(lab.latest.dropped[1:]), timeout=30, what="the followers dropped from d_s")
     assert lab.latest.time > start + lab.latest.faults.drop_timeout
@@ -68,7 +68,7 @@ def test_packet_loss_ages_links_and_survives_a_reset(lab: Lab, client: WireClien
     panels = client.session.panels
     gui_set(client, panels.faults.packet_loss, 0.8)
     gui_set(client, panels.faults.latency, 4)
-    wait_for(lambda: lab.latest.faults is not None and lab.latest.faults.latency_steps == 4, what="the faults")
+    wait_for(lambda: lab.latest.faults.latency_steps == 4, what="the faults")
     assert lab.latest.faults.packet_loss == 0.8
     wait_for(lambda: max(lab.latest.link_age[1:]) >= 4 * lab.latest.control_period, what="stale links")
     wait_for(lambda: "loss 80%" in panels.faults.radio_status.content, what="the radio status")
@@ -124,7 +124,7 @@ def test_a_read_only_student_cannot_set_faults() -> None:
             gui_set(student, panels.faults.robot_fault, "Stop motors")
             t = lab.latest.time
             wait_for(lambda: lab.latest.time > t + 0.5, what="time to pass")
-            assert lab.latest.faults is not None and lab.latest.faults.blackout is None
+            assert lab.latest.faults.blackout is None
             assert all(fault is None for fault in lab.latest.robot_faults)
         finally:
             student.close()

@@ -88,7 +88,7 @@ def faults_command(
 ) -> SetFaults:
     """The radio and IR faults a panel asks for, on top of the faults in force (stuck sensors kept); a
     blackout switched on starts now, one already on keeps its start. Bad values raise CommandError."""
-    current = frame.faults or FaultsConfig()
+    current = frame.faults
     window = None
     if blackout:
         window = current.blackout if current.blackout is not None else (min(frame.time, BLACKOUT_END), BLACKOUT_END)
@@ -148,8 +148,8 @@ def live_scenario(frame: Frame, *, robots_at: str = "start") -> Scenario:
     data["target"] = {"x": frame.goal[0], "y": frame.goal[1]}
     data["obstacles"] = [o.model_dump() for o in frame.obstacles]
     data["avoidance"]["enabled"] = frame.avoidance_enabled
-    if frame.faults is not None:  # the live sensor and radio faults; robot faults stay as scheduled
-        data["faults"] = {**frame.faults.model_dump(), "robot_faults": data["faults"]["robot_faults"]}
+    # the live sensor and radio faults; robot faults stay as scheduled
+    data["faults"] = {**frame.faults.model_dump(), "robot_faults": data["faults"]["robot_faults"]}
     formation = frame.formation
     data["formation"].update(
         cooperative=frame.cooperative,

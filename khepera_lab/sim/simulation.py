@@ -512,7 +512,7 @@ class Simulation:
         self._events.append(Event("robot_stopped", message, robot=name))
         return 0.0, 0.0
 
-    def _fault_fields(self) -> dict[str, tuple]:
+    def _fault_fields(self) -> dict[str, object]:
         radio = self.radio
         assert radio is not None
         ages = radio.ages(self.time) if radio.config.radio else [0.0] * self.followers
