@@ -79,6 +79,8 @@ def test_kinematic_conversions_are_inverse_and_ccw_positive() -> None:
 
 NOTHING = [0.25] * 8
 LAYER = BraitenbergLayer(BraitenbergConfig(), speed_scale=0.05)
+SMOOTH = BraitenbergConfig(scale_with_speed=True, front_blend=0.25, front_release=0.5)
+"""The layer's anti-chatter options (off by default: the shipped policies were trained on the authors' law)."""
 
 
 def test_braitenberg_passes_commands_through_when_nothing_is_seen() -> None:
@@ -104,23 +106,25 @@ def test_braitenberg_front_weights_when_the_front_sensor_sees_something() -> Non
     seen[3] = 0.1  # front, c = 0.5
     seen[2] = 0.15  # front-left, c = 0.25
     turn = 0.05 * (5 * 0.25 + 3 * 0.5)
-    assert LAYER.apply(0.05, 0.05, seen) == pytest.approx((0.05 + turn, 0.05 - turn))
-    authors = BraitenbergLayer(BraitenbergConfig(scale_with_speed=False, front_blend=0.0, front_release=0.0), 0.05)
-    assert authors.apply(0.0, 0.0, seen) == pytest.approx((turn, -turn))
+    assert LAYER.apply(0.0, 0.0, seen) == pytest.approx((turn, -turn))
+    smooth = BraitenbergLayer(SMOOTH, 0.05)
+    assert smooth.apply(0.05, 0.05, seen) == pytest.approx((0.05 + turn, 0.05 - turn))
 
 
 def test_braitenberg_turn_scales_with_the_forward_speed() -> None:
     right = list(NOTHING)
     right[5] = 0.1  # the obstacle on the right side: turn 0.15 to the left at full speed
-    assert LAYER.apply(0.025, 0.025, right) == pytest.approx((0.025 - 0.075, 0.025 + 0.075))
+    smooth = BraitenbergLayer(SMOOTH, 0.05)
+    assert smooth.apply(0.025, 0.025, right) == pytest.approx((0.025 - 0.075, 0.025 + 0.075))
     # Turning on the spot (or backing off) gets no turn: a round robot cannot hit anything that way,
     # and the full turn there made a robot flip its wheels every step against its controller.
-    assert LAYER.apply(0.1, -0.1, right) == pytest.approx((0.1, -0.1))
-    assert LAYER.apply(-0.05, -0.05, right) == pytest.approx((-0.05, -0.05))
+    assert smooth.apply(0.1, -0.1, right) == pytest.approx((0.1, -0.1))
+    assert smooth.apply(-0.05, -0.05, right) == pytest.approx((-0.05, -0.05))
+    assert LAYER.apply(0.1, -0.1, right) == pytest.approx((-0.05, 0.05))  # the authors' law
 
 
 def test_braitenberg_front_law_fades_in_and_lets_go_slowly() -> None:
-    layer = BraitenbergLayer(BraitenbergConfig(), 0.05)
+    layer = BraitenbergLayer(SMOOTH, 0.05)
     edge = list(NOTHING)
     edge[3] = 0.2 * (1 - 0.05)  # front closeness 0.05: a fifth of the front_blend (0.25)
     edge[4] = 0.1  # front-right closeness 0.5: the side law turns left, the front law right

@@ -158,12 +158,12 @@ class BraitenbergConfig(_Model):
     diagonal_weight: float = Field(4.0, ge=-100.0, le=100.0)
     min_side_distance: float = Field(0.0, ge=0.0, le=2.0)
     front_blend: float = Field(
-        0.25, ge=0.0, le=1.0, description="closeness of the front sensor over which its law fades in (0: a switch)"
+        0.0, ge=0.0, le=1.0, description="closeness of the front sensor over which its law fades in (0: a switch)"
     )
     front_release: float = Field(
-        0.5, ge=0.0, le=10.0, description="s the front law takes to let go once the front sensor sees less (0: at once)"
+        0.0, ge=0.0, le=10.0, description="s the front law takes to let go once the front sensor sees less (0: at once)"
     )
-    scale_with_speed: bool = Field(True, description="the turn times the forward speed's share of speed_scale")
+    scale_with_speed: bool = Field(False, description="the turn times the forward speed's share of speed_scale")
 
 
 class RobotConfig(_Model):
