@@ -7,12 +7,9 @@ and its output is checked for what its docstring promises.
 from __future__ import annotations
 
 import ast
-import importlib.util
 import re
 import subprocess
 import sys
-
-import pytest
 
 from .helpers import ROOT
 
@@ -56,8 +53,6 @@ def test_02_races_a_registered_controller_against_villela() -> None:
 
 
 def test_03_trains_stable_baselines3_sac_on_the_registered_env() -> None:
-    if importlib.util.find_spec("stable_baselines3") is None:
-        pytest.skip('needs pip install "stable-baselines3>=2.3" (the dev extra)')
     out = run_example("03_sb3_go_to_target.py", "150", timeout=300)
     assert "trained SAC for 150 steps" in out
     assert len(re.findall(r"^episode \d: target \d\.\d\d m away, ended \d\.\d{3} m from it", out, re.M)) == 3
