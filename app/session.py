@@ -295,6 +295,7 @@ class Session:
         class world); a bad file is refused in one line naming the field."""
         if self._refuse(client):
             return
+        target = self.world  # the world this upload was asked for
         source = one_line(name, 60) or "upload"
         try:
             scenario = scenario_from_text(content, source)
@@ -305,7 +306,17 @@ class Session:
                 lambda: setattr(self.panels.upload_note, "content", f"**not loaded:** {message}")
             )
             return
-        self.world.reset(scenario)
+        # Authorised again when it acts: the parse takes time, and meanwhile this browser may have gone
+        # back to the class world (a student must never replace it) or lost its right to edit.
+        if self.world is not target:
+            self.lab.notices.notify(
+                f"{source}: not loaded, you left that world while it was read", title="Scenario not loaded",
+                clients=[self.client],
+            )
+            return
+        if self._refuse(client):
+            return
+        target.reset(scenario)
         self.lab.loop.post(lambda: setattr(self.panels.upload_note, "content", f"loaded **{scenario.name}**"))
 
     # --------------------------------------------------------------------- on viser's loop
