@@ -14,12 +14,13 @@ from khepera_lab.sim.simulation import Simulation
 TS = 0.05
 
 
-def drive(guard: WaitGuard, seconds: float, d, poses, commands, start: float = 0.0):
-    """Feed the guard ``seconds`` of steps; poses/commands/d are functions of time; returns every change."""
+def drive(guard: WaitGuard, seconds: float, d, poses, commands, start: float = 0.0, leader=None):
+    """Feed the guard ``seconds`` of steps; poses/commands/d (and the leader's pose) are functions of
+    time; returns every change."""
     changes = []
     for k in range(round(seconds / TS)):
         t = start + k * TS
-        changes += guard.update(t, d(t), poses(t), commands(t))
+        changes += guard.update(t, d(t), poses(t), commands(t), leader(t) if leader else None)
     return changes
 
 
@@ -53,6 +54,46 @@ def test_a_follower_that_drives_but_does_not_move_is_left_out_with_its_reason_an
                  commands=lambda t: [(0.02, 0.02)], start=40)
     assert [c.left_out for c in back] == [False]
     assert wait.waited_for == [True]
+
+
+def circling(t: float) -> list[tuple[float, float, float]]:
+    """A follower circling its slot at (0, 0) 0.3 m out, at 3 cm/s."""
+    angle = 0.1 * t
+    return [(0.3 * np.cos(angle), 0.3 * np.sin(angle), angle + np.pi / 2)]
+
+
+def test_a_follower_that_circles_a_still_slot_is_left_out_until_it_closes_in() -> None:
+    wait = guard()
+    still_leader = lambda t: (1.0, 0.0, 0.0)  # noqa: E731
+    changes = drive(wait, 45, d=lambda t: [0.3], poses=circling, commands=lambda t: [(0.02, 0.04)],
+                    leader=still_leader)
+    assert [c.left_out for c in changes] == [True]
+    assert "not closing in" in changes[0].reason and "30 s" in changes[0].reason
+    assert wait.d_s_seen([0.3]) == 0.0
+    # Closing in 2 cm below where it was left out brings it back.
+    back = drive(wait, 5, d=lambda t: [0.3 - 0.01 * (t - 45)], poses=circling, commands=lambda t: [(0.02, 0.04)],
+                 start=45, leader=still_leader)
+    assert [c.left_out for c in back] == [False] and "closing in again" in back[0].reason
+
+
+def test_the_closing_rule_waits_for_a_slow_follower_a_moving_leader_and_one_at_its_slot() -> None:
+    still_leader = lambda t: (1.0, 0.0, 0.0)  # noqa: E731
+    # 1 mm/s closer: slow, but closing: waited for.
+    slow = guard()
+    assert drive(slow, 90, d=lambda t: [0.5 - 0.001 * t], poses=circling, commands=lambda t: [(0.02, 0.04)],
+                 leader=still_leader) == []
+    # Not closing, but the leader drives (the slot moves): that is lagging, waited for.
+    lagging = guard()
+    assert drive(lagging, 90, d=lambda t: [0.3], poses=circling, commands=lambda t: [(0.02, 0.04)],
+                 leader=lambda t: (0.01 * t, 0.0, 0.0)) == []
+    # Within 5 cm of its slot it has arrived, even if it comes no closer.
+    parked = guard()
+    assert drive(parked, 90, d=lambda t: [0.03], poses=circling, commands=lambda t: [(0.02, 0.04)],
+                 leader=still_leader) == []
+    # Off: it waits.
+    off = WaitGuard(FormationConfig(closing_timeout=None), followers=1)
+    assert drive(off, 90, d=lambda t: [0.3], poses=circling, commands=lambda t: [(0.02, 0.04)],
+                 leader=still_leader) == []
 
 
 def test_a_command_that_only_flips_sign_is_not_driving() -> None:

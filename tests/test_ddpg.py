@@ -219,3 +219,24 @@ def test_train_refuses_a_bad_setting_in_one_line_before_training(
     error = capsys.readouterr().err.strip()
     assert words in error and "\n" not in error
     assert not (tmp_path / "run").exists()
+
+
+def test_caps_smoothness_penalises_an_actor_whose_actions_jump_and_is_off_by_default() -> None:
+    torch = pytest.importorskip("torch")
+    from khepera_lab.rl.config import DDPGConfig
+    from khepera_lab.rl.ddpg import DDPG
+
+    torch.manual_seed(0)
+    obs = torch.tensor([[-2.5, 0.1], [2.5, 0.9]], dtype=torch.float32)
+    next_obs = torch.flip(obs, dims=(0,))  # the next state of each is the other: a large jump in e
+    plain = DDPG(_spec(), DDPGConfig())
+    assert float(plain._smoothness(obs, next_obs, plain.actor(obs))) == 0.0
+    smooth = DDPG(_spec(), DDPGConfig(smooth_temporal=1.0, smooth_spatial=1.0, smooth_sigma=0.1))
+    with torch.no_grad():  # an actor whose action follows e steeply
+        smooth.actor.net[0].weight.zero_()
+        smooth.actor.net[0].weight[:, 0] = 5.0
+        smooth.actor.net[0].bias.zero_()
+    penalty = float(smooth._smoothness(obs, next_obs, smooth.actor(obs)))
+    action, jumped = smooth.actor(obs), smooth.actor(next_obs)
+    temporal = float(torch.linalg.vector_norm(action - jumped, dim=1).mean())
+    assert temporal > 0.1 and penalty >= temporal  # the temporal term, plus a non-negative spatial one

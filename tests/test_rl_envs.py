@@ -119,7 +119,7 @@ def test_formation_rewards_include_d_s_only_when_cooperative() -> None:
         assert not any(truncations.values())
 
 
-@pytest.mark.parametrize("env_id", ["KheperaGoToTarget-v0", "KheperaCooperativeLeader-v0"])
+@pytest.mark.parametrize("env_id", ["KheperaGoToTarget-v0", "KheperaGoToTarget-v1", "KheperaCooperativeLeader-v0"])
 def test_gymnasium_make_finds_the_environments_by_id(env_id: str) -> None:
     import gymnasium
 
@@ -160,7 +160,10 @@ def _episode_length(env, seed: int = 0) -> int:
     return steps
 
 
-@pytest.mark.parametrize(("env_id", "steps"), [("KheperaGoToTarget-v0", 300), ("KheperaCooperativeLeader-v0", 600)])
+@pytest.mark.parametrize(
+    ("env_id", "steps"),
+    [("KheperaGoToTarget-v0", 300), ("KheperaGoToTarget-v1", 400), ("KheperaCooperativeLeader-v0", 600)],
+)
 def test_the_ids_are_registered_with_their_episode_length_for_gymnasiums_time_limit(env_id: str, steps: int) -> None:
     import gymnasium
     from gymnasium.wrappers import TimeLimit
@@ -327,3 +330,87 @@ def test_the_formations_shaped_reward_is_the_go_to_targets() -> None:
             expected += 1.0 if d < 0.35 else 0.0
             assert rewards[agent] == pytest.approx(expected)
             previous[agent] = d
+
+
+# ------------------------------------------------------------------------------------ v1 and faults
+def _drive_to_target(env, seed: int) -> tuple[list[float], bool, bool, dict]:
+    """Villela-like steering straight at the target; the rewards, and how the episode ended."""
+    observation, _ = env.reset(seed=seed)
+    rewards, terminated, truncated, info = [], False, False, {}
+    while not (terminated or truncated):
+        e, d = float(observation[0]), float(observation[1])
+        forward = 0.1 * max(0.0, math.cos(e)) * min(1.0, d / 0.1)
+        turn = 0.05 * max(-1.0, min(1.0, e))
+        action = np.clip([forward - turn, forward + turn], -0.1, 0.1).astype(np.float32)
+        observation, reward, terminated, truncated, info = env.step(action)
+        rewards.append(reward)
+    return rewards, terminated, truncated, info
+
+
+def test_v1_rewards_progress_and_ends_on_arrival_with_the_goal_bonus() -> None:
+    import gymnasium
+
+    import khepera_lab.rl  # noqa: F401
+
+    env = gymnasium.make("KheperaGoToTarget-v1")
+    _check(env.unwrapped)
+    rewards, terminated, truncated, info = _drive_to_target(env, seed=3)
+    assert terminated and not truncated and info["d"] < 0.05
+    assert 10.0 - 1.0 <= rewards[-1] <= 10.0 + 1.0  # the arriving step: progress (|.| <= 1) plus the bonus
+    assert all(-1.0 - 1e-6 <= r <= 1.0 + 1e-6 for r in rewards[:-1])
+    assert max(rewards[:-1]) > 0.5  # driving straight at the target gains most of a full-speed step
+    standing = gymnasium.make("KheperaGoToTarget-v1")
+    standing.reset(seed=3)
+    _, reward, *_ = standing.step(np.zeros(2, dtype=np.float32))
+    assert reward == pytest.approx(0.0, abs=1e-9)
+
+
+def test_v0_is_unchanged_by_v1() -> None:
+    import gymnasium
+
+    import khepera_lab.rl  # noqa: F401
+
+    made = gymnasium.make("KheperaGoToTarget-v0").unwrapped
+    assert made.config.reward == "shaped" and not made.config.terminate_on_arrival
+    with pytest.raises(ValueError, match="reward must be"):
+        GoToTargetEnv(reward="fast")
+
+
+def test_follower_faults_are_drawn_only_when_asked_and_then_fail_one_follower_early() -> None:
+    plain = EpisodeSampler(FormationEnvConfig())
+    faulty = EpisodeSampler(FormationEnvConfig(follower_fault_probability=1.0))
+    kinds = set()
+    for seed in range(30):
+        a = plain.sample(np.random.default_rng(seed))
+        b = faulty.sample(np.random.default_rng(seed))
+        assert a.faults == () and (a.poses, a.target, a.seed) == (b.poses, b.target, b.seed)
+        (fault,) = b.faults
+        assert fault.robot in ("follower_1", "follower_2") and 0.0 <= fault.at <= 15.0
+        kinds.add(fault.kind)
+        if fault.kind == "wheel":
+            assert fault.factor <= 0.4
+    assert kinds == {"stop", "wheel", "kidnap"}
+    with pytest.raises(ValueError, match="follower_fault_probability"):
+        FormationEnvConfig(follower_fault_probability=1.5)
+
+
+def test_a_stopped_follower_in_a_leader_episode_is_left_out_of_what_the_leader_sees() -> None:
+    env = CooperativeLeaderEnv(follower_fault_probability=1.0)
+    for seed in range(8):
+        env.reset(seed=seed)
+        (fault,) = env.formation.simulation.scenario.faults.robot_faults
+        if fault.kind == "stop" and fault.at < 5.0:
+            break
+    else:
+        pytest.fail("no early stop among 8 seeds")
+    infos = []
+    for _ in range(600):
+        observation, _, _, truncated, info = env.step(np.zeros(2, dtype=np.float32))
+        infos.append((float(observation[2]), info["d_s"]))
+        if truncated:
+            break
+    seen, true = infos[-1]
+    assert true > 0.05 and seen < true  # the dead follower's error no longer reaches the leader
+    task = default_task("leader")
+    assert task.follower_fault_probability > 0
+    assert env_config(task).follower_fault_probability == task.follower_fault_probability

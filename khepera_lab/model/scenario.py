@@ -195,7 +195,9 @@ class FormationConfig(_Model):
     (for ``wait_timeout`` seconds it drove its wheels at ``wait_drive`` m/s or more on average, yet its own
     pose changed by less than ``wait_progress``: a stopped motor, a robot pinned against a wall) is left
     out until it moves again, so the leader never waits for what cannot come, and always waits for a
-    follower that is coming, however slowly (see :mod:`khepera_lab.sim.cooperation`).
+    follower that is coming, however slowly (see :mod:`khepera_lab.sim.cooperation`). One that moves
+    but, for ``closing_timeout`` seconds while the leader stood still, came no ``wait_progress`` closer to
+    its slot (circling it, pushed off it by an obstacle) is left out until it closes in.
     ``wait_timeout: null`` and ``slot_tolerance: 0`` give eq. 7 exactly. The Frames' ``d_s`` is always
     eq. 7's; what the leader was told is ``d_s_seen``.
     """
@@ -211,6 +213,10 @@ class FormationConfig(_Model):
     wait_progress: float = Field(0.02, gt=0.0, le=1.0, description="m a follower must move to count as moving")
     wait_drive: float = Field(
         0.005, ge=0.0, le=10.0, description="m/s of mean wheel command that counts as driving its wheels"
+    )
+    closing_timeout: float | None = Field(
+        30.0, gt=0.0, le=3600.0,
+        description="s a moving follower may come no closer to a slot that stands still before it is not waited for",
     )
 
     @model_validator(mode="after")

@@ -64,6 +64,15 @@ class DDPGConfig:
     """Exploration noise scale, as a fraction of the wheel limit."""
     ou_theta: float = 0.15
     """Mean reversion of the Ornstein-Uhlenbeck noise (per step)."""
+    smooth_temporal: float = 0.0
+    """CAPS temporal smoothness (Mysore et al., ICRA 2021): the actor's loss adds this times the mean
+    distance between its actions at s and at the next state s' (actions in [-1, 1]²), so that a policy
+    does not flip its wheels step to step."""
+    smooth_spatial: float = 0.0
+    """CAPS spatial smoothness: this times the mean distance between the actions at s and at s plus
+    Gaussian noise of ``smooth_sigma`` (in the actor's normalised inputs)."""
+    smooth_sigma: float = 0.05
+    """The spatial term's noise, as a share of each input's scale."""
     reward_scale: float = 0.01
     """Rewards are multiplied by this before they enter the buffer: same optimum, O(1) critic targets."""
     threads: int = 1
@@ -136,6 +145,9 @@ class TaskConfig:
     """Added term -conflict_weight·(the wheel-speed change the avoidance layer made, m/s)."""
     d_s_weight: float = 0.0
     """Leader: added term -d_s_weight·d_s, beside the paper's -w_ds·d_s²."""
+    follower_fault_probability: float = 0.0
+    """Leader: the share of episodes in which one follower fails (stops, wears a wheel, or is
+    kidnapped) at a random time, so the leader learns to go on without it."""
     validate_every: int = 5_000
     """Steps between two validations of the greedy policy; the best one is kept (0: keep the last)."""
     validation_layouts: int = 4
@@ -180,6 +192,7 @@ def default_task(role: Role) -> TaskConfig:
         distance_weight=10.0,
         d_s_weight=0.0,
         init_policy="follower",
+        follower_fault_probability=0.3,
     )
 
 
@@ -300,7 +313,7 @@ class EnvConfig:
         return dataclasses.replace(self, **settings)
 
 
-RewardKind = Literal["shaped", "paper"]
+RewardKind = Literal["shaped", "paper", "progress"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -314,15 +327,19 @@ class GoToTargetConfig(EnvConfig):
     terminate_on_arrival: bool = False
     """End an episode (terminated) once d < ``arrival_tolerance``."""
     reward: RewardKind = "shaped"
-    """``shaped``: the paper's follower reward plus the added terms; ``paper``: R_f exactly."""
+    """``shaped``: the paper's follower reward plus the added terms; ``paper``: R_f exactly;
+    ``progress``: the distance gained per step at full speed's scale, plus ``goal_bonus`` on arrival
+    (the ``-v1`` id's reward, for off-the-shelf learners)."""
     distance_weight: float = 10.0
     heading_fade: float = 0.05
     arrival_bonus: float = 2.0
+    goal_bonus: float = 10.0
+    """``progress``: the reward of the step that arrives (and, with ``terminate_on_arrival``, ends)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.reward not in ("shaped", "paper"):
-            raise ValueError(f"reward must be 'shaped' or 'paper', got {self.reward!r}")
+        if self.reward not in ("shaped", "paper", "progress"):
+            raise ValueError(f"reward must be 'shaped', 'paper' or 'progress', got {self.reward!r}")
 
     @property
     def shaping(self) -> RewardShaping:
@@ -348,6 +365,10 @@ class FormationEnvConfig(EnvConfig):
     """No two robots start closer than this (m)."""
     d_s_weight: float = 0.0
     """A cooperative leader's added term -d_s_weight·d_s."""
+    follower_fault_probability: float = 0.0
+    """The share of episodes in which one follower fails at a random time in the first half of the
+    episode: its motors stop, a wheel wears to 0-40 % of its speed, or it is kidnapped to a random place
+    (one of the three, uniformly; :meth:`khepera_lab.rl.episodes.EpisodeSampler.follower_fault`)."""
     arena: Arena = field(default_factory=lambda: Arena(width=5.0, height=4.0))
     max_episode_steps: int | None = 600
     target_distance: tuple[float, float] = (0.3, 2.5)
@@ -357,6 +378,8 @@ class FormationEnvConfig(EnvConfig):
         super().__post_init__()
         if self.followers < 1:
             raise ValueError("a formation needs at least one follower")
+        if not 0.0 <= self.follower_fault_probability <= 1.0:
+            raise ValueError(f"follower_fault_probability must be in [0, 1], got {self.follower_fault_probability}")
 
     @property
     def leader_names(self) -> tuple[str, ...]:
@@ -396,5 +419,9 @@ def env_config(task: TaskConfig) -> GoToTargetConfig | FormationEnvConfig:
             **shared,
         )
     return FormationEnvConfig(
-        cooperative=True, follower_offset=task.follower_offset, d_s_weight=task.d_s_weight, **shared
+        cooperative=True,
+        follower_offset=task.follower_offset,
+        d_s_weight=task.d_s_weight,
+        follower_fault_probability=task.follower_fault_probability,
+        **shared,
     )

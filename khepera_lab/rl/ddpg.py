@@ -176,7 +176,8 @@ class DDPG:
         actor_loss_value = None
         actor_due = self.updates % self.config.policy_delay == 0
         if actor_due and self.updates > self.config.critic_warmup_updates:
-            actor_loss = -self.critic(obs, self.actor(obs)).mean()
+            action = self.actor(obs)
+            actor_loss = -self.critic(obs, action).mean() + self._smoothness(obs, next_obs, action)
             self.actor_optimizer.zero_grad()
             actor_loss.backward()
             self.actor_optimizer.step()
@@ -186,6 +187,23 @@ class DDPG:
                     for p, p_target in zip(net.parameters(), target_net.parameters(), strict=True):
                         p_target.mul_(1.0 - tau).add_(p, alpha=tau)
         return critic_loss.item(), actor_loss_value
+
+    def _smoothness(self, obs: torch.Tensor, next_obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """CAPS regularisation (Mysore et al., "Regularizing Action Policies for Smooth Control with
+        Reinforcement Learning", ICRA 2021): the temporal term keeps the actions at s and s' close,
+        the spatial one the actions at s and at a nearby state; 0 when both weights are 0."""
+        config = self.config
+        penalty = torch.zeros(())
+        if config.smooth_temporal > 0:
+            penalty = penalty + config.smooth_temporal * torch.linalg.vector_norm(
+                action - self.actor(next_obs), dim=1
+            ).mean()
+        if config.smooth_spatial > 0:
+            nearby = obs + torch.randn_like(obs) * config.smooth_sigma * self.actor.scale
+            penalty = penalty + config.smooth_spatial * torch.linalg.vector_norm(
+                action - self.actor(nearby), dim=1
+            ).mean()
+        return penalty
 
     def numpy_actor(self) -> NumpyActor:
         return NumpyActor(self.spec, self.actor.layers(), "training actor")

@@ -16,7 +16,10 @@ function of the seed alone):
    (:func:`khepera_lab.experiments.layouts.place_obstacles`);
 3. the simulation's seed;
 4. for a lone robot, the target's motion: in a share ``moving_probability`` of the episodes a constant
-   velocity of up to ``target_speed`` in a uniform direction (0: it stands still).
+   velocity of up to ``target_speed`` in a uniform direction (0: it stands still);
+5. for a formation with ``follower_fault_probability`` > 0, in that share of the episodes one follower's
+   failure (:meth:`EpisodeSampler.follower_fault`). Nothing is drawn for it at 0, so the episodes
+   of a config without faults are those drawn before the setting existed.
 
 :func:`episode_scenario` turns an episode into the :class:`~khepera_lab.model.scenario.Scenario` the
 environment runs.
@@ -34,8 +37,10 @@ from khepera_lab.experiments.layouts import place_obstacles
 from khepera_lab.model.scenario import (
     BraitenbergConfig,
     CylinderObstacle,
+    FaultsConfig,
     FormationConfig,
     RobotConfig,
+    RobotFault,
     Scenario,
     Slot,
     Target,
@@ -63,6 +68,8 @@ class Episode:
     """The simulation's seed (its IR noise, faults)."""
     target_velocity: tuple[float, float] = (0.0, 0.0)
     """m/s; a lone robot's target may move (:attr:`GoToTargetConfig.target_speed`)."""
+    faults: tuple[RobotFault, ...] = ()
+    """A formation's follower failures (:attr:`FormationEnvConfig.follower_fault_probability`)."""
 
 
 class EpisodeSampler:
@@ -90,7 +97,34 @@ class EpisodeSampler:
                 obstacles = self.path_obstacles(rng, poses[0], target)
         seed = int(rng.integers(2**31))
         velocity = self.target_motion(rng) if isinstance(self.config, GoToTargetConfig) else (0.0, 0.0)
-        return Episode(tuple(poses), target, tuple(obstacles), seed, velocity)
+        faults: tuple[RobotFault, ...] = ()
+        faulty = isinstance(self.config, FormationEnvConfig) and self.config.follower_fault_probability > 0
+        if faulty and rng.uniform() < self.config.follower_fault_probability:
+            faults = (self.follower_fault(rng),)
+        return Episode(tuple(poses), target, tuple(obstacles), seed, velocity, faults)
+
+    def follower_fault(self, rng: np.random.Generator) -> RobotFault:
+        """One follower's failure at a uniform time in the first half of the episode: its motors stop,
+        one wheel keeps 0-40 % of its speed (a lagging follower), or it is kidnapped to a uniform pose
+        inside the margin; which follower and which failure are uniform."""
+        config = self.config
+        assert isinstance(config, FormationEnvConfig)
+        follower = int(rng.integers(1, len(self.slots) + 1))
+        steps = config.max_episode_steps or 600
+        at = float(rng.uniform(0.0, 0.5 * steps * config.control_period))
+        kind = ("stop", "wheel", "kidnap")[int(rng.integers(3))]
+        name = f"follower_{follower}"
+        if kind == "wheel":
+            side = "left" if rng.uniform() < 0.5 else "right"
+            return RobotFault(robot=name, kind="wheel", at=at, wheel=side, factor=float(rng.uniform(0.0, 0.4)))
+        if kind == "kidnap":
+            half_w = config.arena.width / 2 - config.margin
+            half_h = config.arena.height / 2 - config.margin
+            return RobotFault(
+                robot=name, kind="kidnap", at=at, x=float(rng.uniform(-half_w, half_w)),
+                y=float(rng.uniform(-half_h, half_h)), theta=float(rng.uniform(-math.pi, math.pi)),
+            )
+        return RobotFault(robot=name, kind="stop", at=at)
 
     def start(self, rng: np.random.Generator) -> tuple[list[Pose], tuple[float, float]]:
         """The robots' start poses (the lead robot first) and the target."""
@@ -207,4 +241,5 @@ def episode_scenario(
         substeps=config.substeps,
         duration=steps * config.control_period if steps is not None else OPEN_ENDED_DURATION,
         seed=episode.seed,
+        faults=FaultsConfig(robot_faults=episode.faults),
     )

@@ -25,6 +25,19 @@ from khepera_lab.sim.rewards import follower_reward, shaped_reward
 from khepera_lab.sim.simulation import Simulation
 
 
+def progress_reward(d: float, previous_d: float, full_step: float, config: GoToTargetConfig) -> float:
+    """``reward="progress"``: (d_previous - d) / full_step, the share of a full-speed step gained toward the
+    target (-1 to 1), plus ``goal_bonus`` on the step whose d falls below ``arrival_tolerance``.
+
+    Bounded and of one scale, unlike R_f's -w_e·e² (up to -99 per step) that a learner with default
+    hyperparameters had to fit: with it, SB3 SAC's result at 20k steps depended on the seed (0 % to 100 %).
+    """
+    reward = (previous_d - d) / full_step
+    if d < config.arrival_tolerance:
+        reward += config.goal_bonus
+    return reward
+
+
 class GoToTargetEnv(gym.Env):
     """One Khepera IV drives to a target point: the follower's (and non-cooperative leader's) task.
 
@@ -73,7 +86,9 @@ class GoToTargetEnv(gym.Env):
     paper's reward alone makes a learner stop short, see ``assets/policies/README.md``). The last term
     is the wheel-speed change the Braitenberg layer had to make (m/s, both wheels): a policy learns to
     move so that the layer need not fight it. ``reward="paper"`` is R_f = -w_e·e² - w_vd·v_d exactly
-    (SPEC §5), every added term zero.
+    (SPEC §5), every added term zero. ``reward="progress"`` (the ``-v1`` id's) is the distance gained
+    in the step over a full-speed step's, (d_previous - d)/(limit·Ts) in [-1, 1], plus ``goal_bonus``
+    (10) on arrival (:func:`progress_reward`).
 
     ## Starting State
     Robot position uniform in the arena shrunk by ``margin``, heading uniform in (-pi, pi]; target at a
@@ -112,18 +127,23 @@ class GoToTargetEnv(gym.Env):
     | ``avoidance``          | False           | the Braitenberg layer acts after the agent                  |
     | ``obstacle_probability`` | 0.0           | share of episodes with obstacles                            |
     | ``max_obstacles``      | 1               | the most obstacles in an episode                            |
-    | ``reward``             | "shaped"        | "shaped" or "paper"                                         |
+    | ``reward``             | "shaped"        | "shaped", "paper" or "progress"                             |
     | ``distance_weight``    | 10.0            | shaped: -distance_weight·d                                  |
     | ``heading_fade``       | 0.05            | shaped: the heading term fades within this distance (m)     |
     | ``arrival_bonus``      | 2.0             | shaped: added per step within ``arrival_radius``            |
     | ``arrival_radius``     | 0.02            | (m)                                                         |
     | ``conflict_weight``    | 0.0             | shaped: -conflict_weight·(avoidance correction)             |
+    | ``goal_bonus``         | 10.0            | progress: the reward of the arriving step                   |
     | ``arrival_tolerance``  | 0.05            | d below this is ``arrived`` (m)                             |
     | ``terminate_on_arrival`` | False         | terminate once arrived                                      |
 
     ## Version History
     * v0: the default reward is the shaped one; the paper's reward with ``reward="paper"``. Truncation
       by ``TimeLimit`` (300 steps) when made through ``gymnasium.make``.
+    * v1: ``reward="progress"``, ``terminate_on_arrival=True`` (an episode ends, terminated, when d falls
+      below 5 cm) and a 400-step time limit (20 s: a 1.2 m target behind the robot takes 13.7 s at full
+      speed, too close to v0's 15 s). With v0, SB3 SAC's default hyperparameters reached 0 % to 100 % of
+      the targets at 20k steps depending on the seed; see ``benchmarks/sb3_defaults.py``.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (Gymnasium's convention)
@@ -201,6 +221,8 @@ class GoToTargetEnv(gym.Env):
 
     def shaped_reward(self, e: float, d: float, previous_d: float, conflict: float) -> float:
         """The reward of one step (see the class docstring); the paper's R_f when ``reward="paper"``."""
+        if self.config.reward == "progress":
+            return progress_reward(d, previous_d, self.wheel_limit * self.control_period, self.config)
         weights = self.config.rewards
         paper = follower_reward(e, (d - previous_d) / self.control_period, weights)
         return shaped_reward(paper, e, d, conflict, self._shaping, weights.follower_e)

@@ -16,7 +16,9 @@ import gymnasium
 
 GO_TO_TARGET_ID = "KheperaGoToTarget-v0"
 COOPERATIVE_LEADER_ID = "KheperaCooperativeLeader-v0"
+GO_TO_TARGET_V1_ID = "KheperaGoToTarget-v1"
 GO_TO_TARGET_STEPS = 300
+GO_TO_TARGET_V1_STEPS = 400
 COOPERATIVE_LEADER_STEPS = 600
 
 
@@ -29,6 +31,13 @@ def register_environments() -> None:
             entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
             max_episode_steps=GO_TO_TARGET_STEPS,
             kwargs={"max_episode_steps": None},
+        )
+    if GO_TO_TARGET_V1_ID not in registry:
+        gymnasium.register(
+            id=GO_TO_TARGET_V1_ID,
+            entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
+            max_episode_steps=GO_TO_TARGET_V1_STEPS,
+            kwargs={"max_episode_steps": None, "reward": "progress", "terminate_on_arrival": True},
         )
     if COOPERATIVE_LEADER_ID not in registry:
         gymnasium.register(

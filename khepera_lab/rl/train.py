@@ -133,7 +133,7 @@ def validate_in_formations(
     from khepera_lab.sim.simulation import Simulation
 
     cooperative = task.role == "leader"
-    iae, arrived, stalls, d_s = [], [], [], []
+    iae, arrived, stalls, d_s, collisions, flips = [], [], [], [], [], []
     for index in range(layouts):
         layout = generate_layout(VALIDATION_LAYOUT_SEED, index)
         scenario = with_overrides(
@@ -151,14 +151,27 @@ def validate_in_formations(
         arrived.append(metrics.leader_arrival_time is not None)
         stalls.append(len(count_stalls(frames)[0]))
         d_s.append(metrics.d_s_max)
+        collisions.append(metrics.collisions)
+        flips.append(max(r.wheel_flips_per_s for r in metrics.robots))
     mean_iae, arrivals, stalled = float(np.mean(iae)), float(np.mean(arrived)), float(np.mean(stalls))
+    collided, chatter = float(np.mean(collisions)), float(np.mean(flips))
     return {
         "formation_total_iae": round(mean_iae, 3),
         "formation_arrivals": round(arrivals, 3),
         "formation_stalls": round(stalled, 3),
         "formation_d_s_max": round(float(np.mean(d_s)), 3),
-        "score": round(-mean_iae - 50.0 * (1.0 - arrivals) - 20.0 * stalled, 3),
+        "formation_collisions": round(collided, 3),
+        "formation_flips_per_s": round(chatter, 3),
+        "score": round(validation_score(mean_iae, arrivals, stalled, collided, chatter), 3),
     }
+
+
+def validation_score(iae: float, arrivals: float, stalls: float, collisions: float, flips: float) -> float:
+    """How a validation ranks a snapshot (higher is better): the mean total IAE, with a non-arrival
+    costing 50, a stalled robot 20, a collision 20 and each wheel-sign flip per second beyond one
+    (the busiest robot's, :data:`~khepera_lab.experiments.metrics.FLIP_SPEED`) 5: a snapshot that
+    chatters or bumps is not kept for a lower IAE."""
+    return -iae - 50.0 * (1.0 - arrivals) - 20.0 * stalls - 20.0 * collisions - 5.0 * max(0.0, flips - 1.0)
 
 
 def write_curve_csv(curve: list, path: Path) -> Path:

@@ -362,7 +362,9 @@ class Simulation:
             kind = "follower_dropped" if now else "follower_back"
             self._events.append(Event(kind, f"'{name}' {what} at t = {self.time:.2f} s", robot=name))
         self._silent = silent
-        for change in self.wait_guard.update(self.time, reported_d, pose_rows[1:], self._commanded[1:]):
+        for change in self.wait_guard.update(
+            self.time, reported_d, pose_rows[1:], self._commanded[1:], pose_rows[0]
+        ):
             name = self.names[change.follower + 1]
             what = "left out of d_s" if change.left_out else "back in d_s"
             kind = "follower_dropped" if change.left_out else "follower_back"
