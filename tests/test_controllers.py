@@ -195,3 +195,23 @@ def test_add_mode_without_hold_passes_through_as_soon_as_nothing_is_seen() -> No
     seen[5] = 0.1
     assert LAYER.apply(0.05, 0.05, seen, robot=0, time=1.0) == pytest.approx((-0.1, 0.2))
     assert LAYER.apply(0.031, 0.02, NOTHING, robot=0, time=1.05) == (0.031, 0.02)
+
+
+def test_side_hold_lets_the_back_sensor_continue_a_turn_away_but_never_start_one() -> None:
+    far = 0.25
+    beside_left = [far, 0.08, far, far, far, far, far, far]  # the left sensor sees it
+    behind_left = [0.06, far, far, far, far, far, far, far]  # it passed to the back-left sensor
+    pivot_left = (-0.09, 0.1)
+    plain = BraitenbergLayer(BraitenbergConfig(), 0.05)
+    held = BraitenbergLayer(BraitenbergConfig(side_hold=True), 0.05)
+    for layer in (plain, held):
+        left, right = layer.apply(*pivot_left, beside_left, robot=0, time=0.0)
+        assert left > right  # turned away from the left
+    assert plain.apply(*pivot_left, behind_left, robot=0, time=0.05) == pivot_left  # the authors' law lets go
+    left, right = held.apply(*pivot_left, behind_left, robot=0, time=0.05)
+    assert left - right > pivot_left[0] - pivot_left[1]  # still turning away
+    fresh = BraitenbergLayer(BraitenbergConfig(side_hold=True), 0.05)
+    assert fresh.apply(*pivot_left, behind_left, robot=0, time=0.0) == pivot_left  # it cannot start a turn
+    # Once nothing is seen at all, the hold ends.
+    assert held.apply(*pivot_left, [far] * 8, robot=0, time=0.1) == pivot_left
+    assert held.apply(*pivot_left, behind_left, robot=0, time=0.15) == pivot_left

@@ -12,6 +12,11 @@ by ``speed_scale`` on both wheels plus the turns; with ``hold_time`` > 0 the rob
 straight at ``speed_scale`` that long after its last detection ahead. Something seen only beside the
 robot (a neighbour driving alongside) gets the additive turn and starts no hold: it does not block the
 way, and letting it re-trigger the hold kept a leader driving past its target for tens of seconds.
+
+With ``side_hold`` the side law keeps turning a robot away while the obstacle it turned from has passed
+to the back-diagonal sensor of that side (a hysteresis: that sensor cannot start a turn, only continue
+one), so a robot pivoting towards its target does not flip between "the side sensor sees it" and
+"nothing is seen" every step.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from khepera_lab.model.scenario import BraitenbergConfig
 
 # Sensor order of the firmware (khepera_iv.toml): back-left, left, front-left, front, front-right,
 # right, back-right, back.
-LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT, RIGHT = 1, 2, 3, 4, 5
+BACK_LEFT, LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT, RIGHT, BACK_RIGHT = 0, 1, 2, 3, 4, 5, 6
 
 
 class BraitenbergLayer:
@@ -33,6 +38,9 @@ class BraitenbergLayer:
         self._last_seen: dict[int, float] = {}
         self._front_share: dict[int, tuple[float, float]] = {}
         """Per robot: (time, share of the front law) at its last call, for the release."""
+        self._turning_from: dict[int, int] = {}
+        """Per robot, with ``side_hold``: +1 while the side law turns it away from its left, -1 from its
+        right, 0 otherwise (as of its last call)."""
 
     def closeness(self, distance: float) -> float:
         """0 at or beyond the sensing range, 1 at contact."""
@@ -48,12 +56,23 @@ class BraitenbergLayer:
         limit = self.sensing_range
         return any(distances[k] < limit for k in (FRONT_LEFT, FRONT, FRONT_RIGHT))
 
+    def _held_back(self, distances, robot: int) -> tuple[float, float]:
+        """With ``side_hold``: the closeness the back-diagonal sensors add to the side law (left, right),
+        only on the side the robot was already turning away from."""
+        if not self.config.side_hold:
+            return 0.0, 0.0
+        turning = self._turning_from.get(robot, 0)
+        left = self.closeness(distances[BACK_LEFT]) if turning > 0 else 0.0
+        right = self.closeness(distances[BACK_RIGHT]) if turning < 0 else 0.0
+        return left, right
+
     def apply(
         self, v_left: float, v_right: float, distances, robot: int = 0, time: float = 0.0
     ) -> tuple[float, float]:
         """Wheel speeds after avoidance, from the 8 sensed distances of robot ``robot`` at ``time`` (s)."""
         cfg = self.config
-        if not self.sees_anything(distances):
+        if not self.sees_anything(distances) and not any(self._held_back(distances, robot)):
+            self._turning_from[robot] = 0
             last = self._last_seen.get(robot)
             if cfg.hold_time > 0 and last is not None and time - last < cfg.hold_time - 1e-9:
                 return self.speed_scale, self.speed_scale
@@ -89,9 +108,13 @@ class BraitenbergLayer:
         def term(index: int, weight: float) -> float:
             return weight * c(distances[index]) if distances[index] > floor else 0.0
 
+        held_left, held_right = self._held_back(distances, robot)
         away_from_left = scale * (term(LEFT, cfg.side_weight) + term(FRONT_LEFT, cfg.diagonal_weight))
         away_from_right = scale * (term(RIGHT, cfg.side_weight) + term(FRONT_RIGHT, cfg.diagonal_weight))
+        away_from_left += scale * cfg.diagonal_weight * held_left
+        away_from_right += scale * cfg.diagonal_weight * held_right
         side_turn = away_from_left - away_from_right
+        self._turning_from[robot] = (side_turn > 0) - (side_turn < 0)
         share = self._front_law_share(distances, robot, time)
         if share <= 0.0:
             drive = self._drive_share(v_left, v_right)

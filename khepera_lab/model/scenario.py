@@ -164,6 +164,9 @@ class BraitenbergConfig(_Model):
         0.0, ge=0.0, le=10.0, description="s the front law takes to let go once the front sensor sees less (0: at once)"
     )
     scale_with_speed: bool = Field(False, description="the turn times the forward speed's share of speed_scale")
+    side_hold: bool = Field(
+        False, description="the back-diagonal sensor continues (never starts) a turn away from its side"
+    )
 
 
 class RobotConfig(_Model):
