@@ -74,3 +74,29 @@ def test_scenarios_lists_and_exports(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "obstacles" in capsys.readouterr().out
     assert main(["scenarios", "--export", "single", str(tmp_path / "mine.yaml")]) == 0
     assert main(["run", str(tmp_path / "mine.yaml"), "--duration", "1", "--out", str(tmp_path / "o")]) == 0
+
+
+def test_evaluate_with_a_fault_writes_its_summary_with_the_fault(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    code = main(["evaluate", "--layouts", "1", "--sets", "villela", "--modes", "on", "--fault",
+                 "packet_loss=0.3", "--out", str(out), "--no-progress"])
+    assert code == 0
+    suite = json.loads((out / "summary.json").read_text())["suite"]
+    assert suite["faults"]["packet_loss"] == 0.3 and (out / "summary.md").is_file()
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [(["--robustness", "--fault", "packet_loss=nan"], "--fault"), (["--robustness", "--workers", "2"], "--workers"),
+     (["--robustness", "--address", "127.0.0.1:1"], "--address")],
+)
+def test_evaluate_refuses_what_it_would_ignore_or_overwrite_before_any_work(
+    extra: list[str], named: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert main(["evaluate", *extra, "--out", str(tmp_path / "r")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert named in error and len(error.splitlines()) == 1 and not (tmp_path / "r").exists()
+    taken = tmp_path / "a_file"
+    taken.write_text("mine")
+    assert main(["evaluate", "--layouts", "1", "--out", str(taken)]) == 2
+    assert "is a file" in capsys.readouterr().err and taken.read_text() == "mine"

@@ -91,7 +91,14 @@ def _evaluate(args: argparse.Namespace) -> int:
     names = [s if isinstance(s, str) else s.name for s in sets]
     if len(set(names)) != len(names):
         raise CliError(f"controller set names must be unique, got {names}")
+    if args.out.exists() and not args.out.is_dir():
+        raise CliError(f"--out {args.out} is a file, not a folder")
     if args.robustness:
+        ignored = [name for name, given in (("--fault", args.fault), ("--workers", args.workers is not None),
+                                            ("--address", args.address is not None), ("--seeds", bool(args.seeds)))
+                   if given]
+        if ignored:
+            raise CliError(f"--robustness sweeps its own faults in one process; it takes no {', '.join(ignored)}")
         from khepera_lab.experiments.robustness import run_robustness, write_robustness
 
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:

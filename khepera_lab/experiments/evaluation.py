@@ -352,6 +352,13 @@ def run_row(run: LayoutRun) -> dict:
 
 
 # ---------------------------------------------------------------------------------------- writing
+def suite_record(config: SuiteConfig) -> dict:
+    """The suite's settings as JSON-ready values (its faults as the scenario file would hold them)."""
+    record = asdict(config)
+    record["faults"] = config.faults.model_dump(mode="json") if config.faults is not None else None
+    return record
+
+
 def write_evaluation(
     runs: Sequence[LayoutRun], config: SuiteConfig, out: Path, *, figure: bool = True
 ) -> dict[str, Path]:
@@ -367,7 +374,7 @@ def write_evaluation(
         writer.writerows(rows)
     paths["summary"].write_text(
         json.dumps(
-            {"suite": asdict(config), "summary": [asdict(s) for s in summaries], "runs": rows}, indent=2
+            {"suite": suite_record(config), "summary": [asdict(s) for s in summaries], "runs": rows}, indent=2
         )
         + "\n"
     )
