@@ -100,3 +100,23 @@ def test_evaluate_refuses_what_it_would_ignore_or_overwrite_before_any_work(
     taken.write_text("mine")
     assert main(["evaluate", "--layouts", "1", "--out", str(taken)]) == 2
     assert "is a file" in capsys.readouterr().err and taken.read_text() == "mine"
+
+
+@pytest.mark.parametrize("kind", ["deep", "big", "alias", "fifo", "device"])
+def test_a_hostile_set_file_is_refused_in_one_line(kind: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import os
+
+    path = tmp_path / f"{kind}.yaml"
+    if kind == "deep":
+        path.write_text("name: x\nleader: " + "[" * 1000 + "]" * 1000 + "\n")
+    elif kind == "big":
+        path.write_text("#" * 2_000_000)
+    elif kind == "alias":
+        path.write_text("a: &a [1, 2]\nb: [*a, *a]\n")
+    elif kind == "fifo":
+        os.mkfifo(path)
+    else:
+        path = Path("/dev/zero")
+    assert main(["evaluate", "--layouts", "1", "--set-file", str(path), "--out", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert str(path) in error and len(error.splitlines()) == 1 and "Traceback" not in error

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from khepera_lab.model.scenario import (
@@ -21,7 +20,9 @@ from khepera_lab.model.scenario import (
     ScenarioError,
     VillelaControllerConfig,
     format_validation_error,
+    parse_document,
 )
+from khepera_lab.model.validation import InputError, read_text_file
 
 CONTROLLER_SETS = ("villela", "ddpg")
 """The named sets, the paper's classical law first (ratios are taken against the first)."""
@@ -68,9 +69,10 @@ def load_controller_set(path: str | Path) -> ControllerSet:
     """A controller set from a YAML/JSON file; errors name the file and the field."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
-        raise ScenarioError(f"{path}: cannot read a controller set: {str(error).splitlines()[0]}") from None
+        text = read_text_file(path, "controller set")
+    except InputError as error:
+        raise ScenarioError(str(error)) from None
+    data = parse_document(text, str(path), json_syntax=path.suffix.lower() == ".json")
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: a controller set is a mapping with name, leader and follower")
     try:
