@@ -227,7 +227,7 @@ def _task_and_ddpg():
         ("conflict_weight=20", "conflict_weight", 20.0),
         ("distance_weight=1e-3", "distance_weight", 0.001),
         ("max_obstacles=010", "max_obstacles", 10),  # YAML 1.2: not octal
-        ("max_obstacles=1_000", "max_obstacles", 1000),  # what int() always took
+        ("validate_every=1_000", "validate_every", 1000),  # what int() always took
         ("avoidance=tRuE", "avoidance", True),
         ("avoidance=false", "avoidance", False),
         ("init_policy=none", "init_policy", None),
@@ -335,3 +335,28 @@ def test_a_sweeps_settings_are_checked_as_trains_are() -> None:
         train_configs("follower", {"task.max_obstacles": True})
     with pytest.raises(ValueError, match=r"task\.speed: unknown setting"):
         train_configs("follower", {"task.speed": 1.0})
+
+
+@pytest.mark.parametrize(
+    ("what", "assignment"),
+    [
+        ("ddpg", "actor_hidden=[-1]"), ("ddpg", "actor_hidden=[1000000, 1000000]"), ("ddpg", "buffer_size=10**12"),
+        ("ddpg", "buffer_size=1000000000000"), ("ddpg", "threads=100000"), ("ddpg", "gamma=1e308"),
+        ("ddpg", "noise=brown"), ("ddpg", "batch_size=0"), ("ddpg", "tau=0"), ("ddpg", "actor_lr=-1"),
+        ("ddpg", "total_steps=0"), ("ddpg", "smooth_temporal=-0.1"), ("task", "episode_steps=-1"),
+        ("task", "init_policy=/etc/passwd"), ("task", "follower_policy=../../../x"), ("task", "wheel_limit=5"),
+        ("task", "arena=[0.1, 3]"), ("task", "obstacle_probability=2"), ("task", "max_obstacles=1000"),
+        ("task", "follower_fault_probability=-1"), ("task", "validation_layouts=100000"),
+    ],
+)
+def test_a_train_setting_out_of_its_bounds_is_refused_in_one_line(what: str, assignment: str) -> None:
+    from khepera_lab.model.validation import InputError
+    from khepera_lab.rl.config import DDPGConfig, TaskConfig, apply_overrides
+
+    target = DDPGConfig() if what == "ddpg" else TaskConfig()
+    before = dict(vars(target))
+    with pytest.raises(InputError) as refused:
+        apply_overrides(target, [assignment], what)
+    message = str(refused.value)
+    assert message.startswith(f"--{what} {assignment.partition('=')[0]}") and "\n" not in message
+    assert vars(target) == before

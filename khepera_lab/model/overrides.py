@@ -90,7 +90,7 @@ def read_value(text: str, label: str) -> object:
 # ------------------------------------------------------------------------------------ field types
 def dataclass_settings(cls: type, exclude: Iterable[str] = ()) -> dict[str, Any]:
     """The settable fields of a dataclass and their types (resolved from its annotations)."""
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)  # with their bounds (Annotated)
     skip = set(exclude)
     return {f.name: hints[f.name] for f in dataclasses.fields(cls) if f.name not in skip}
 
@@ -204,7 +204,8 @@ def check_value(value: object, annotation: Any, label: str, text: str | None = N
     except ValidationError as error:
         problem = error.errors()[0]
         if problem["type"] in _CONSTRAINTS:  # a range: the model's own words
-            message = problem["msg"][0].lower() + problem["msg"][1:]
+            message = str(problem["msg"]).removeprefix("Value error, ")
+            message = message[0].lower() + message[1:]
             raise InputError(f"{label}: {message}, got {shown(written)}") from None
         raise InputError(f"{label}: {shown(written)} is not {describe(annotation)}") from None
 

@@ -15,7 +15,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal, Self
+from typing import Annotated, Any, Literal, Self
+
+from pydantic import AfterValidator, Field
 
 from khepera_lab.controllers.features import IR_FEATURES, check_feature_names, with_d_s
 from khepera_lab.model.overrides import check_values, dataclass_settings, parse_assignments
@@ -26,56 +28,81 @@ from khepera_lab.sim.rewards import RewardShaping
 Role = Literal["follower", "leader"]
 
 
+def _policy_reference(text: str) -> str:
+    """A shipped policy's name, or a path to a checkpoint (``.safetensors``) or to a folder holding
+    ``policy.safetensors``; anything else (``/etc/passwd``) is refused when it is set, before training.
+    Whether it exists and loads is checked when it is loaded (with the file's own guards)."""
+    from pathlib import Path
+
+    if "/" not in text and "\\" not in text:
+        return text  # a name (or a checkpoint file name in the current folder)
+    path = Path(text)
+    if path.suffix == ".safetensors" or (path.is_dir() and (path / "policy.safetensors").is_file()):
+        return text
+    raise ValueError("neither a policy name nor a .safetensors checkpoint (or a folder holding policy.safetensors)")
+
+
+PolicyName = Annotated[
+    str, Field(min_length=1, max_length=300, pattern=r"^[^\x00-\x1f]+$"), AfterValidator(_policy_reference)
+]
+"""What a task's policy settings take: a shipped name or a checkpoint path (bounded, no control characters)."""
+Layers = Annotated[tuple[Annotated[int, Field(ge=1, le=2048)], ...], Field(min_length=1, max_length=8)]
+"""Hidden layer sizes: 1 to 8 layers of 1 to 2048 units."""
+Features = Annotated[tuple[Annotated[str, Field(max_length=40)], ...], Field(min_length=2, max_length=64)]
+Distance = Annotated[float, Field(ge=0.0, le=100.0)]
+Side = Annotated[float, Field(ge=0.5, le=50.0)]
+
+
 @dataclass
 class DDPGConfig:
     """Hyperparameters of one DDPG run (Lillicrap et al. 2016, with TD3's delayed actor updates)."""
 
     seed: int = 0
     """Seeds torch, the replay sampling, the exploration noise and the environment's first reset."""
-    total_steps: int = 40_000
+    total_steps: Annotated[int, Field(ge=1, le=10_000_000)] = 40_000
     """Environment steps (one transition each)."""
-    learning_starts: int = 2_000
+    learning_starts: Annotated[int, Field(ge=0, le=10_000_000)] = 2_000
     """Steps before the first update: uniformly random actions, or the warm-start actor plus noise."""
-    critic_warmup_updates: int = 0
+    critic_warmup_updates: Annotated[int, Field(ge=0, le=10_000_000)] = 0
     """With a warm-started actor: critic-only updates first, so an untrained critic cannot undo it."""
-    batch_size: int = 256
+    batch_size: Annotated[int, Field(ge=1, le=65_536)] = 256
     """Transitions per gradient update, sampled uniformly from the replay buffer."""
-    buffer_size: int = 200_000
+    buffer_size: Annotated[int, Field(ge=1, le=5_000_000)] = 200_000
     """Replay buffer capacity (transitions); the oldest are overwritten."""
-    gamma: float = 0.99
+    gamma: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.99
     """Discount factor of the Bellman target."""
-    tau: float = 0.005
+    tau: Annotated[float, Field(gt=0.0, le=1.0)] = 0.005
     """Soft update rate of the target networks."""
-    actor_lr: float = 1e-3
+    actor_lr: Annotated[float, Field(gt=0.0, le=1.0)] = 1e-3
     """Adam learning rate of the actor."""
-    critic_lr: float = 1e-3
+    critic_lr: Annotated[float, Field(gt=0.0, le=1.0)] = 1e-3
     """Adam learning rate of the critic."""
-    actor_hidden: tuple[int, ...] = (64, 64)
+    actor_hidden: Layers = (64, 64)
     """Hidden layer sizes of the actor (ReLU); its output is tanh times the wheel limit."""
-    critic_hidden: tuple[int, ...] = (64, 64)
+    critic_hidden: Layers = (64, 64)
     """Hidden layer sizes of the critic Q(s, a) (ReLU)."""
-    updates_per_step: int = 1
+    updates_per_step: Annotated[int, Field(ge=1, le=64)] = 1
     """Gradient updates of the critic per environment step."""
-    policy_delay: int = 2
+    policy_delay: Annotated[int, Field(ge=1, le=1000)] = 2
     """The actor and the targets are updated every ``policy_delay`` critic updates (CleanRL's default)."""
     noise: Literal["gaussian", "ou"] = "gaussian"
     """Exploration noise: independent Gaussian, or Ornstein-Uhlenbeck (the authors' keras-rl setting)."""
-    noise_sigma: float = 0.2
+    noise_sigma: Annotated[float, Field(ge=0.0, le=10.0)] = 0.2
     """Exploration noise scale, as a fraction of the wheel limit."""
-    ou_theta: float = 0.15
+    ou_theta: Annotated[float, Field(ge=0.0, le=1.0)] = 0.15
     """Mean reversion of the Ornstein-Uhlenbeck noise (per step)."""
-    smooth_temporal: float = 0.0
+    smooth_temporal: Annotated[float, Field(ge=0.0, le=100.0)] = 0.0
     """CAPS temporal smoothness (Mysore et al., ICRA 2021): the actor's loss adds this times the mean
     distance between its actions at s and at the next state s' (actions in [-1, 1]²), so that a policy
     does not flip its wheels step to step."""
-    smooth_spatial: float = 0.0
+    smooth_spatial: Annotated[float, Field(ge=0.0, le=100.0)] = 0.0
     """CAPS spatial smoothness: this times the mean distance between the actions at s and at s plus
     Gaussian noise of ``smooth_sigma`` (in the actor's normalised inputs)."""
-    smooth_sigma: float = 0.05
+    smooth_sigma: Annotated[float, Field(ge=0.0, le=10.0)] = 0.05
     """The spatial term's noise, as a share of each input's scale."""
-    reward_scale: float = 0.01
+    reward_scale: Annotated[float, Field(gt=0.0, le=1000.0)] = 0.01
     """Rewards are multiplied by this before they enter the buffer: same optimum, O(1) critic targets."""
-    threads: int = 1
+    threads: Annotated[int, Field(ge=1, le=64)] = 1
     """torch intra-op threads; 1 is fastest for these small networks and leaves a core free."""
 
     def to_dict(self) -> dict[str, Any]:
@@ -94,63 +121,63 @@ class TaskConfig:
     """``follower``: the position policy on the go-to-target env (it also drives a non-cooperative
     leader); ``leader``: the cooperative leader in formation episodes, its followers driven by a
     trained follower."""
-    wheel_limit: float = 0.1
+    wheel_limit: Annotated[float, Field(gt=0.0, le=1.0)] = 0.1
     """Wheel speed saturation (m/s); the policy's output scale."""
-    features: tuple[str, ...] = POSITION_FEATURES
+    features: Features = POSITION_FEATURES
     """The policy's inputs by name (a leader's get ``d_s`` added after e, d)."""
-    arena: tuple[float, float] = (4.0, 3.0)
+    arena: tuple[Side, Side] = (4.0, 3.0)
     """Follower: arena width and height (m)."""
-    margin: float = 0.3
+    margin: Annotated[float, Field(ge=0.0, le=10.0)] = 0.3
     """Starts and targets keep this far from the walls (m)."""
-    d_clip: float = 1.0
+    d_clip: Annotated[float, Field(gt=0.0, le=100.0)] = 1.0
     """Distances beyond this are fed to the policy as this value (it saturates there anyway)."""
-    d_fine_clip: float = 0.1
+    d_fine_clip: Annotated[float, Field(gt=0.0, le=10.0)] = 0.1
     """``d_fine`` is d clipped to this, so the policy resolves the last centimetres."""
-    d_s_clip: float = 2.0
+    d_s_clip: Annotated[float, Field(gt=0.0, le=100.0)] = 2.0
     """Leader: d_s beyond this is fed as this."""
-    ir_clip: float = 0.2
+    ir_clip: Annotated[float, Field(gt=0.0, le=2.0)] = 0.2
     """IR distances beyond this (the avoidance layer's sensing range) are fed as this."""
-    episode_steps: int = 300
+    episode_steps: Annotated[int, Field(ge=1, le=100_000)] = 300
     """Control steps per episode (Ts = 0.05 s)."""
-    target_distance: tuple[float, float] = (0.1, 1.5)
+    target_distance: tuple[Distance, Distance] = (0.1, 1.5)
     """Range of the start-to-target distance (m), drawn uniformly."""
-    moving_target_fraction: float = 0.5
+    moving_target_fraction: Annotated[float, Field(ge=0.0, le=1.0)] = 0.5
     """Follower: the share of episodes whose target moves (slot-like), at up to ``target_speed``."""
-    target_speed: float = 0.05
+    target_speed: Annotated[float, Field(ge=0.0, le=1.0)] = 0.05
     """Follower: the fastest a moving target goes (m/s)."""
-    follower_policy: str = "follower"
+    follower_policy: PolicyName = "follower"
     """Leader: the follower policy (shipped name or checkpoint path) that drives the followers."""
-    obstacle_probability: float = 0.7
+    obstacle_probability: Annotated[float, Field(ge=0.0, le=1.0)] = 0.7
     """The share of episodes with obstacles: near the path (follower), across the followers' lanes
     (leader); some of the follower's are robot-sized and stand beside its start or target."""
-    max_obstacles: int = 3
+    max_obstacles: Annotated[int, Field(ge=0, le=50)] = 3
     """The most obstacles in one episode."""
     avoidance: bool = True
     """Run the simulation's Braitenberg layer (the authors' additive law) after the policy, as the lab."""
-    follower_offset: float = 0.8
+    follower_offset: Annotated[float, Field(ge=0.0, le=10.0)] = 0.8
     """Leader: followers start up to this far from their slots (large values teach waiting)."""
-    init_policy: str | None = None
+    init_policy: PolicyName | None = None
     """Start the actor from this trained policy (shipped name or path); inputs it lacks (d_s) start
     with zero weights."""
     rewards: dict[str, float] = field(default_factory=lambda: RewardWeights().model_dump())
     """The paper's reward weights (SPEC §5)."""
-    distance_weight: float = 10.0
+    distance_weight: Annotated[float, Field(ge=0.0, le=1e4)] = 10.0
     """Added term -distance_weight·d (the IAE integrand); 0, with the other added terms, is the paper's."""
-    heading_fade: float = 0.05
+    heading_fade: Annotated[float, Field(ge=0.0, le=10.0)] = 0.05
     """Follower: the heading term fades within this distance of the target (m); 0 keeps it whole."""
-    arrival_bonus: float = 2.0
+    arrival_bonus: Annotated[float, Field(ge=0.0, le=1e4)] = 2.0
     """Added reward per step within ``arrival_radius`` of the target."""
-    arrival_radius: float = 0.02
-    conflict_weight: float = 50.0
+    arrival_radius: Annotated[float, Field(ge=0.0, le=10.0)] = 0.02
+    conflict_weight: Annotated[float, Field(ge=0.0, le=1e4)] = 50.0
     """Added term -conflict_weight·(the wheel-speed change the avoidance layer made, m/s)."""
-    d_s_weight: float = 0.0
+    d_s_weight: Annotated[float, Field(ge=0.0, le=1e4)] = 0.0
     """Leader: added term -d_s_weight·d_s, beside the paper's -w_ds·d_s²."""
-    follower_fault_probability: float = 0.0
+    follower_fault_probability: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0
     """Leader: the share of episodes in which one follower fails (stops, wears a wheel, or is
     kidnapped) at a random time, so the leader learns to go on without it."""
-    validate_every: int = 5_000
+    validate_every: Annotated[int, Field(ge=0, le=10_000_000)] = 5_000
     """Steps between two validations of the greedy policy; the best one is kept (0: keep the last)."""
-    validation_layouts: int = 4
+    validation_layouts: Annotated[int, Field(ge=0, le=100)] = 4
     """Formation layouts per validation (of their own seed, not the evaluation suite's): the policy is
     judged as it is used, every robot of a formation driven by it (the leader's followers by the
     follower policy)."""
