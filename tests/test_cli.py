@@ -120,3 +120,18 @@ def test_a_hostile_set_file_is_refused_in_one_line(kind: str, tmp_path: Path, ca
     assert main(["evaluate", "--layouts", "1", "--set-file", str(path), "--out", str(tmp_path / "out")]) == 2
     error = capsys.readouterr().err.strip()
     assert str(path) in error and len(error.splitlines()) == 1 and "Traceback" not in error
+
+
+def test_a_ray_address_where_nothing_listens_is_a_one_line_error_not_a_hang(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    import time
+
+    import ray  # noqa: F401  (in the dev extra: its absence is a failure, not a skip)
+
+    started = time.monotonic()
+    out = str(tmp_path / "o")
+    code = main(["evaluate", "--layouts", "1", "--address", "127.0.0.1:1", "--out", out, "--no-progress"])
+    assert code == 2 and time.monotonic() - started < 30
+    error = capsys.readouterr().err.strip()
+    assert "cannot reach the Ray cluster at '127.0.0.1:1'" in error and len(error.splitlines()) == 1

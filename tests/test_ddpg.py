@@ -222,7 +222,8 @@ def test_train_refuses_a_bad_setting_in_one_line_before_training(
 
 
 def test_caps_smoothness_penalises_an_actor_whose_actions_jump_and_is_off_by_default() -> None:
-    torch = pytest.importorskip("torch")
+    import torch
+
     from khepera_lab.rl.config import DDPGConfig
     from khepera_lab.rl.ddpg import DDPG
 

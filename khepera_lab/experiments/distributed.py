@@ -43,6 +43,28 @@ def import_ray() -> Any:
     return ray
 
 
+LOOPBACK = ("127.0.0.1", "localhost", "::1", "[::1]")
+PROBE_SECONDS = 5.0
+"""How long a cluster address may take to accept a connection before it is refused as unreachable."""
+
+
+def probe_address(address: str, timeout: float = PROBE_SECONDS) -> str:
+    """The host of ``HOST:PORT`` or ``ray://HOST:PORT`` once something accepts a TCP connection there
+    within ``timeout`` seconds; a one-line ValueError otherwise (Ray itself would wait for ever)."""
+    import socket
+
+    where = address.removeprefix("ray://")
+    host, _, port = where.rpartition(":")
+    host = host.strip("[]") if host.startswith("[") else host
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except (OSError, ValueError) as error:
+        reason = getattr(error, "strerror", None) or str(error) or type(error).__name__
+        raise ValueError(f"cannot reach the Ray cluster at {address!r}: {reason}") from None
+    return host
+
+
 def start_ray(address: str | None, workers: int | None) -> Any:
     """Connect to Ray: the cluster at ``address``, or (None) a local Ray on ``workers`` CPUs (default:
     every core). Returns the ``ray`` module. A Ray already running in this process is reused."""
@@ -67,6 +89,10 @@ def start_ray(address: str | None, workers: int | None) -> Any:
     if package_root not in paths:
         os.environ["PYTHONPATH"] = os.pathsep.join([package_root, *paths])
     options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+    if address is not None and address != "auto":
+        host = probe_address(address)
+        if host in LOOPBACK:  # Ray would dial this machine's network address instead of the one given
+            options["_node_ip_address"] = "127.0.0.1"
     try:
         if address is None:
             ray.init(num_cpus=workers or os.cpu_count() or 1, **options)
