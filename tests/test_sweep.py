@@ -360,3 +360,17 @@ def test_a_train_setting_out_of_its_bounds_is_refused_in_one_line(what: str, ass
     message = str(refused.value)
     assert message.startswith(f"--{what} {assignment.partition('=')[0]}") and "\n" not in message
     assert vars(target) == before
+
+
+def test_a_sweep_refuses_a_folder_it_did_not_create(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump(TINY_SWEEP))
+    handed = tmp_path / "handed"
+    (handed / "tune").mkdir(parents=True)
+    (handed / "tune" / "tuner.pkl").write_bytes(b"cos\nsystem\n(S'touch /tmp/pwned'\ntR.")  # a crafted pickle
+    assert main(["sweep", str(spec), "--out", str(handed)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert "not a sweep's folder" in error and len(error.splitlines()) == 1
+    assert sorted(p.name for p in handed.rglob("*")) == ["tune", "tuner.pkl"]  # nothing written, nothing run

@@ -10,10 +10,11 @@ figure. ``khepera-lab sweep SPEC --out DIR`` runs it on a local Ray or an existi
 * ``DIR/trials.jsonl``: one row per finished trial, appended as trials finish;
 * ``DIR/results.csv``, ``DIR/ranked.md`` and ``DIR/sweep.png`` (the rank figure against each swept
   parameter), rewritten as trials finish;
-* ``DIR/tune/``: Ray Tune's experiment state, from which an interrupted sweep resumes.
+* ``DIR/tune/``: Ray Tune's working state for the current run (never read back: Tune pickles it).
 
 Trials are keyed by their settings and seed, and a trial whose ``result.json`` exists returns it at once,
-so a resumed sweep never trains a finished trial twice.
+so the same command resumes an interrupted sweep (Tune started afresh on the same seeded search) and
+never trains a finished trial twice. An ``--out`` that is not empty and holds no ``sweep.yaml`` is refused.
 """
 
 from __future__ import annotations
@@ -322,6 +323,21 @@ def param_space(spec: SweepSpec, out: Path) -> dict[str, Any]:
     }
 
 
+def _streamed_keys(out: Path) -> set[str]:
+    """The keys of the trials already in ``out/trials.jsonl`` (a resumed sweep does not list them twice)."""
+    try:
+        lines = (out / "trials.jsonl").read_text().splitlines()
+    except OSError:
+        return set()
+    keys = set()
+    for line in lines:
+        try:
+            keys.add(json.loads(line).get("key"))
+        except (json.JSONDecodeError, AttributeError):
+            continue
+    return keys
+
+
 def collect(out: Path) -> list[dict[str, Any]]:
     """Every finished trial's row under ``out/trials``, in key order."""
     rows = []
@@ -408,8 +424,10 @@ def run_sweep(
     """Run (or resume) ``spec`` into ``out`` on Ray Tune; returns the ranked rows."""
     from khepera_lab.experiments.distributed import start_ray
 
-    out.mkdir(parents=True, exist_ok=True)
     saved_spec = out / "sweep.yaml"
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not saved_spec.is_file())):
+        raise ValueError(f"{out} is not a sweep's folder (no sweep.yaml in it); use a new or empty --out")
+    out.mkdir(parents=True, exist_ok=True)
     current = spec.model_dump(mode="json")
     if saved_spec.is_file():
         before = yaml.safe_load(saved_spec.read_text())
@@ -426,7 +444,7 @@ def run_sweep(
 
         def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
             row = trial.last_result.get("row")
-            if row:
+            if row and json.loads(row).get("key") not in _streamed_keys(out):
                 with (out / "trials.jsonl").open("a") as handle:
                     handle.write(row + "\n")
             write_results(spec, out)
@@ -440,19 +458,20 @@ def run_sweep(
         verbose=1 if verbose else 0,
         failure_config=tune.FailureConfig(max_failures=0),
     )
-    experiment = storage
-    if tune.Tuner.can_restore(str(experiment)):
-        tuner = tune.Tuner.restore(str(experiment), trainable, resume_unfinished=True, resume_errored=True)
-    else:
-        tuner = tune.Tuner(
-            trainable,
-            param_space=param_space(spec, out),
-            tune_config=tune.TuneConfig(
-                num_samples=spec.samples if spec.search == "random" else 1,
-                search_alg=BasicVariantGenerator(random_state=spec.search_seed, max_concurrent=workers or 0),
-            ),
-            run_config=run_config,
-        )
+    # Resuming never reads Tune's own state back: it is pickled, and a pickle in a folder someone hands
+    # you runs their code. A resumed sweep starts Tune afresh on the same trials (the search is seeded),
+    # and every finished trial returns its result.json at once.
+    if storage.is_dir():
+        shutil.rmtree(storage)
+    tuner = tune.Tuner(
+        trainable,
+        param_space=param_space(spec, out),
+        tune_config=tune.TuneConfig(
+            num_samples=spec.samples if spec.search == "random" else 1,
+            search_alg=BasicVariantGenerator(random_state=spec.search_seed, max_concurrent=workers or 0),
+        ),
+        run_config=run_config,
+    )
     results = tuner.fit()
     write_results(spec, out)
     failed = [str(error).strip().splitlines()[-1][:200] for error in results.errors]
