@@ -374,3 +374,29 @@ def test_a_sweep_refuses_a_folder_it_did_not_create(
     error = capsys.readouterr().err.strip()
     assert "not a sweep's folder" in error and len(error.splitlines()) == 1
     assert sorted(p.name for p in handed.rglob("*")) == ["tune", "tuner.pkl"]  # nothing written, nothing run
+
+
+HOSTILE_SPECS = {
+    "alias bomb": 'a: &a ["x", "x", "x"]\nb: [*a, *a, *a]\n'
+    "name: x\nsteps: 100\nparameters: {task.distance_weight: [1]}\n",
+    "deep": "name: x\nsteps: 100\nparameters: {task.distance_weight: " + "[" * 1000 + "]" * 1000 + "}\n",
+    "digits": "name: x\nsteps: 1" + "0" * 5000 + "\nparameters: {task.distance_weight: [1]}\n",
+    "huge grid": "name: x\nsteps: 100\nparameters:\n"
+    + "".join(f"  {f}: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95]\n"
+              for f in ("task.distance_weight", "task.heading_fade", "task.arrival_bonus", "task.conflict_weight",
+                        "ddpg.tau", "ddpg.gamma")),
+    "tiny rate": "name: x\nsteps: 100\nparameters: {ddpg.actor_lr: [1e-300]}\n",
+    "too many cpus": "name: x\nsteps: 100\ncpus_per_trial: 64\nparameters: {task.distance_weight: [1]}\n",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(HOSTILE_SPECS))
+def test_a_hostile_sweep_spec_is_a_one_line_error_before_any_trial(
+    kind: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(HOSTILE_SPECS[kind])
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--workers", "1"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+    assert not (tmp_path / "out" / "trials").exists()

@@ -71,11 +71,11 @@ class DDPGConfig:
     """Replay buffer capacity (transitions); the oldest are overwritten."""
     gamma: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.99
     """Discount factor of the Bellman target."""
-    tau: Annotated[float, Field(gt=0.0, le=1.0)] = 0.005
+    tau: Annotated[float, Field(ge=1e-6, le=1.0)] = 0.005
     """Soft update rate of the target networks."""
-    actor_lr: Annotated[float, Field(gt=0.0, le=1.0)] = 1e-3
+    actor_lr: Annotated[float, Field(ge=1e-8, le=1.0)] = 1e-3
     """Adam learning rate of the actor."""
-    critic_lr: Annotated[float, Field(gt=0.0, le=1.0)] = 1e-3
+    critic_lr: Annotated[float, Field(ge=1e-8, le=1.0)] = 1e-3
     """Adam learning rate of the critic."""
     actor_hidden: Layers = (64, 64)
     """Hidden layer sizes of the actor (ReLU); its output is tanh times the wheel limit."""

@@ -33,8 +33,8 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from khepera_lab.controllers.sets import ControllerSet
-from khepera_lab.model.scenario import DDPGControllerConfig, ScenarioError, format_validation_error
-from khepera_lab.model.validation import check_depth, read_text_file
+from khepera_lab.model.scenario import DDPGControllerConfig, ScenarioError, format_validation_error, parse_document
+from khepera_lab.model.validation import read_text_file
 
 RANK_FIGURES = {
     "median_total_iae_ratio": "min",
@@ -91,6 +91,10 @@ class SuiteSpec(BaseModel):
         return modes
 
 
+MAX_TRIALS = 10_000
+"""The most trials a sweep may have (configurations times seeds)."""
+
+
 class SweepSpec(BaseModel):
     """One sweep, validated: every field named in errors."""
 
@@ -111,7 +115,7 @@ class SweepSpec(BaseModel):
     rank_mode: Literal["on", "off"] = "on"
     """The cooperation mode whose figure ranks the trials."""
     eval_episodes: int = Field(20, ge=0, le=10_000, description="go-to-target episodes of train's own check")
-    cpus_per_trial: float = Field(1.0, gt=0, le=64)
+    cpus_per_trial: float = Field(1.0, ge=0.01, le=64)
 
     @field_validator("rank_mode", mode="before")
     @classmethod
@@ -142,6 +146,8 @@ class SweepSpec(BaseModel):
             for value in space if isinstance(space, list) else [space.low, space.high]:
                 train_configs(self.role, {name: value})
         train_configs(self.role, dict(self.fixed))
+        if self.trials > MAX_TRIALS:
+            raise ValueError(f"the sweep has {self.trials} trials, more than the {MAX_TRIALS} a sweep may have")
         return self
 
     @property
@@ -159,11 +165,7 @@ def load_sweep_spec(path: str | Path) -> SweepSpec:
     """A sweep spec from a YAML/JSON file; errors are one line, naming the file and the field."""
     path = Path(path)
     text = read_text_file(path, "sweep spec")
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        raise ScenarioError(f"{path}: not valid YAML: {str(error).splitlines()[0]}") from None
-    check_depth(data, str(path))
+    data = parse_document(text, str(path), json_syntax=path.suffix.lower() == ".json")  # aliases, depth, digits
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: a sweep spec is a mapping (name, steps, parameters, ...)")
     try:
@@ -435,7 +437,10 @@ def run_sweep(
             raise ValueError(f"{out} holds a different sweep ({before.get('name')!r}); use another --out")
     else:
         saved_spec.write_text(yaml.safe_dump(current, sort_keys=False))
-    start_ray(address, workers)
+    ray = start_ray(address, workers)
+    cpus = float(ray.cluster_resources().get("CPU", 0.0))
+    if spec.cpus_per_trial > cpus:  # Tune would wait for ever for a trial that cannot be placed
+        raise ValueError(f"cpus_per_trial {spec.cpus_per_trial:g} is more than the {cpus:g} CPUs Ray has")
     from ray import tune
     from ray.tune.search.basic_variant import BasicVariantGenerator
 
