@@ -1,11 +1,13 @@
-"""03 · Train an off-the-shelf learner: Stable-Baselines3 SAC on ``KheperaGoToTarget-v0``.
+"""03 · Train an off-the-shelf learner: Stable-Baselines3 SAC on ``KheperaGoToTarget-v1``.
 
 ``import khepera_lab.rl`` registers the lab's Gymnasium ids, so any Gymnasium-based library can make the
 environment by name: one Khepera IV that must drive to a random target point by setting its two wheel
-speeds (observation: heading error e and distance d). This trains SAC with its default settings for a
-number of environment steps, then drives a few fresh episodes with the learnt policy and prints how close
-each got. Expect nothing useful from a few hundred steps: with its defaults SAC reached 86% of the
-targets after 20,000 steps, about 10 minutes on one CPU core (``benchmarks/sac_default_env.py``).
+speeds (observation: heading error e and distance d; v1 rewards the distance gained each step and ends an
+episode when the robot is within 5 cm). This trains SAC with its default settings for a number of
+environment steps, then drives a few fresh episodes with the learnt policy and prints how close each got.
+Expect nothing useful from a few hundred steps; what 20,000 steps give, over five seeds, is in
+``benchmarks/results/sb3_defaults.json`` (``benchmarks/sb3_defaults.py``; about 7 minutes a seed on one
+CPU core).
 
 Needs Stable-Baselines3 (``pip install "stable-baselines3>=2.3"``, in the ``dev`` and ``bench`` extras).
 Run it from the repository root::
@@ -22,13 +24,13 @@ import gymnasium
 import torch
 from stable_baselines3 import SAC
 
-import khepera_lab.rl  # noqa: F401  (registers KheperaGoToTarget-v0 and KheperaCooperativeLeader-v0)
+import khepera_lab.rl  # noqa: F401  (registers the KheperaGoToTarget and KheperaCooperativeLeader ids)
 
 
 def main(steps: int = 20_000, episodes: int = 3, seed: int = 0) -> None:
     """Train SAC for ``steps`` environment steps, then print the final distance of ``episodes`` runs."""
     torch.set_num_threads(1)  # networks this small train faster on one thread than on several
-    env = gymnasium.make("KheperaGoToTarget-v0")
+    env = gymnasium.make("KheperaGoToTarget-v1")
     model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
     model.learn(total_timesteps=steps)
     print(f"trained SAC for {steps} steps")
@@ -36,7 +38,7 @@ def main(steps: int = 20_000, episodes: int = 3, seed: int = 0) -> None:
     for episode in range(episodes):
         observation, info = env.reset(seed=10_000 + episode)  # targets the agent did not train on
         start, done = info["d"], False
-        while not done:  # an episode is truncated after 300 steps (15 s)
+        while not done:  # an episode ends on arrival, or is truncated after 400 steps (20 s)
             action, _ = model.predict(observation, deterministic=True)
             observation, _reward, terminated, truncated, info = env.step(action)
             done = terminated or truncated
