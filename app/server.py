@@ -47,6 +47,8 @@ from .session import Session
 from .world import LabWorld
 
 TOKEN_FIELD = "__teacher_token"
+MAX_TOKEN_CHARS = 200
+"""A teacher token is compared on at most this many characters (ours are 12)."""
 VISIBILITY_FIELD = "__visibility"
 REFUSAL_EVERY = 5.0
 """Seconds between two 'not applied' notices to the same browser about dropped messages."""
@@ -251,10 +253,11 @@ class Lab:
 
         @token.on_update
         def _(event: viser.GuiEvent) -> None:
+            offered = str(token.value)[:MAX_TOKEN_CHARS].encode("utf-8", "replace")  # any text, compared as bytes
             if (
                 self.classroom
                 and not session.teacher
-                and secrets.compare_digest(token.value, self.teacher_token)
+                and secrets.compare_digest(offered, self.teacher_token.encode("utf-8"))
             ):
                 self.loop.post(lambda: self._make_teacher(session))
 

@@ -157,3 +157,15 @@ def test_hidden_tabs_pause_sandboxes_disconnects_free_them_and_the_limit_is_told
     finally:
         for wire in students:
             wire.close()
+
+
+def test_a_non_ascii_or_huge_token_is_just_wrong(lab: Lab, capfd: pytest.CaptureFixture) -> None:
+    wire = connect(lab)
+    try:
+        for offered in ("tökén-ünïcödé", "🔑" * 50, "x" * 100_000, TOKEN + "é"):
+            gui_set(wire, TOKEN_FIELD, offered)
+        gui_set(wire, TOKEN_FIELD, TOKEN)  # handled after the others: they did not break the session
+        wait_for(lambda: wire.session.teacher, what="the teacher's session after the bad tokens")
+    finally:
+        wire.close()
+    assert "Traceback" not in capfd.readouterr().err
