@@ -135,3 +135,16 @@ def test_a_ray_address_where_nothing_listens_is_a_one_line_error_not_a_hang(
     assert code == 2 and time.monotonic() - started < 30
     error = capsys.readouterr().err.strip()
     assert "cannot reach the Ray cluster at '127.0.0.1:1'" in error and len(error.splitlines()) == 1
+
+
+def test_a_robot_fault_on_no_robot_and_a_report_into_a_file_are_one_line_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert main(["run", "single", "--robot-fault", "follower_1:stop@1", "--out", str(tmp_path / "r")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert "no robot named 'follower_1'" in error and "pydantic" not in error and len(error.splitlines()) == 1
+    taken = tmp_path / "taken"
+    taken.write_text("mine")
+    assert main(["report", "--out", str(taken)]) == 2
+    captured = capsys.readouterr()
+    assert "is a file" in captured.err and "report:" not in captured.err.replace("khepera-lab report:", "")

@@ -205,6 +205,8 @@ def _report(args: argparse.Namespace) -> int:
     scenarios = [load_scenario(name.strip()) for name in args.scenarios.split(",") if name.strip()]
     if not scenarios:
         raise CliError("--scenarios names no scenario")
+    if args.out.exists() and not args.out.is_dir():
+        raise CliError(f"--out {args.out} is a file, not a folder")
     total = sum(len(report_plan(s)) + 1 for s in scenarios)
     with tqdm(total=total, desc="report", unit="step") as bar:
 

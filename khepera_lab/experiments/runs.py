@@ -9,10 +9,12 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from pydantic import ValidationError
+
 from khepera_lab.controllers.sets import CONTROLLER_SETS, ControllerSet, resolve_set
 from khepera_lab.experiments.metrics import MetricsAccumulator, RunMetrics, compute_metrics
 from khepera_lab.experiments.recorder import Recorder
-from khepera_lab.model.scenario import FaultsConfig, Scenario
+from khepera_lab.model.scenario import FaultsConfig, Scenario, ScenarioError, format_validation_error
 from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.simulation import Simulation
 
@@ -52,7 +54,10 @@ def with_overrides(
         data["controllers"] = {"leader": chosen.leader.model_dump(), "follower": chosen.follower.model_dump()}
         for robot in data["robots"]:
             robot["controller"] = None
-    return Scenario.model_validate(data)
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as error:  # an override that does not fit the scenario (a fault on no robot)
+        raise ScenarioError(format_validation_error(scenario.name, error)) from None
 
 
 @dataclass(frozen=True)
