@@ -185,9 +185,12 @@ def _listening() -> set[tuple[str, int]]:
 def test_a_local_ray_listens_on_loopback_only() -> None:
     """A sweep on a classroom laptop must not open Ray's unauthenticated servers to the network."""
     import ipaddress
+    import tempfile
 
+    from khepera_lab.experiments import distributed
     from khepera_lab.experiments.distributed import start_ray, stop_ray
 
+    system_sessions = set(Path(tempfile.gettempdir(), "ray").glob("session_*"))
     before = _listening()
     ray = start_ray(None, 2)
     try:
@@ -195,8 +198,13 @@ def test_a_local_ray_listens_on_loopback_only() -> None:
         opened = _listening() - before
         assert opened, "Ray opened no server?"
         assert all(ipaddress.ip_address(ip).is_loopback for ip, _ in opened), sorted(opened)
+        session = Path(distributed._LOCAL_TEMP)
+        assert session.is_dir() and list(session.glob("session_*"))
     finally:
         stop_ray()
+    # Ray's session went with it, and none was left in the system temp directory.
+    assert not session.exists()
+    assert set(Path(tempfile.gettempdir(), "ray").glob("session_*")) == system_sessions
 
 
 def test_without_ray_sweep_says_how_to_install_it(

@@ -11,6 +11,8 @@ khepera-lab installed (the same version) in the Python that runs Ray.
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -43,6 +45,8 @@ def import_ray() -> Any:
     return ray
 
 
+_LOCAL_TEMP: str | None = None
+"""The session folder of the local Ray this process started (removed by :func:`stop_ray`)."""
 LOOPBACK = ("127.0.0.1", "localhost", "::1", "[::1]")
 PROBE_SECONDS = 5.0
 """How long a cluster address may take to accept a connection before it is refused as unreachable."""
@@ -95,7 +99,11 @@ def start_ray(address: str | None, workers: int | None) -> Any:
             options["_node_ip_address"] = "127.0.0.1"
     try:
         if address is None:
-            ray.init(num_cpus=workers or os.cpu_count() or 1, **options)
+            # A local Ray keeps its session (logs, sockets) in a folder of its own that stop_ray removes,
+            # not in the system temp directory's ray/session_* for ever.
+            global _LOCAL_TEMP
+            _LOCAL_TEMP = tempfile.mkdtemp(prefix="khepera-ray-")
+            ray.init(num_cpus=workers or os.cpu_count() or 1, _temp_dir=_LOCAL_TEMP, **options)
         else:
             ray.init(address=address, **options)
     except (ConnectionError, RuntimeError, ValueError) as error:
@@ -106,9 +114,13 @@ def start_ray(address: str | None, workers: int | None) -> Any:
 
 def stop_ray() -> None:
     """Disconnect from Ray (and stop a local Ray started by :func:`start_ray`)."""
+    global _LOCAL_TEMP
     ray = import_ray()
     if ray.is_initialized():
         ray.shutdown()
+    if _LOCAL_TEMP is not None:
+        shutil.rmtree(_LOCAL_TEMP, ignore_errors=True)
+        _LOCAL_TEMP = None
 
 
 def _layout_runs(
