@@ -140,7 +140,7 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
 
     from tqdm import tqdm
 
-    from khepera_lab.experiments.evaluation import SuiteConfig, write_evaluation
+    from khepera_lab.experiments.evaluation import SuiteConfig, run_suite, write_evaluation
     from khepera_lab.experiments.seeds import seed_report, seed_table
 
     if args.out.exists() and not args.out.is_dir():
@@ -148,10 +148,23 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
     config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=faults)
     total = args.layouts * len(modes) * (1 + len(args.seeds))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
+        on_ray = args.workers is not None or args.address is not None
+        runner = run_suite
+        if on_ray:
+            from functools import partial
+
+            from khepera_lab.experiments.distributed import run_suite_on_ray
+
+            runner = partial(run_suite_on_ray, workers=args.workers, address=args.address)
         try:
-            report = seed_report(args.seeds, config, modes, baseline, on_run=lambda run: bar.update())
+            report = seed_report(args.seeds, config, modes, baseline, on_run=lambda run: bar.update(), run=runner)
         except (FileNotFoundError, ValueError) as error:
             raise CliError(str(error).splitlines()[0]) from None
+        finally:
+            if on_ray:
+                from khepera_lab.experiments.distributed import stop_ray
+
+                stop_ray()
     paths = write_evaluation(report.runs, config, args.out)
     table = seed_table(report)
     paths["seeds"] = args.out / "seeds.md"

@@ -95,13 +95,15 @@ def seed_report(
     modes: Sequence[bool] = (False, True),
     baseline: str | ControllerSet = "villela",
     on_run: Callable[[LayoutRun], None] | None = None,
+    run: Callable[..., list[LayoutRun]] = run_suite,
 ) -> SeedReport:
-    """Run the suite for the baseline and every seed's set; figures per seed and over seeds."""
+    """Run the suite for the baseline and every seed's set (with ``run``: :func:`run_suite` in this
+    process, or a Ray runner with its signature); figures per seed and over seeds."""
     sets = [seed_set(Path(f)) for f in folders]
     names = [s.name for s in sets]
     if len(set(names)) != len(names):
         raise ValueError(f"--seeds: folder names must be unique, got {names}")
-    runs = run_suite(config, [baseline, *sets], modes, on_run=on_run)
+    runs = run(config, [baseline, *sets], modes, on_run=on_run)
     baseline_name = baseline if isinstance(baseline, str) else baseline.name
     summaries = summarise(runs, baseline=baseline_name)
     per_seed: dict[str, dict[str, SetSummary]] = {name: {} for name in names}
