@@ -314,3 +314,35 @@ def test_hostile_lab_commands_are_refused_or_rejected_and_the_world_stays_finite
 @given(batch=command_lists())
 def test_many_more_hostile_lab_commands(batch: list[object]) -> None:
     _command_case(batch)
+
+
+# --------------------------------------------------------------------------- train settings
+def _setting_text() -> st.SearchStrategy[str]:
+    numbers = st.sampled_from(HOSTILE_NUMBERS).map(repr) | st.integers(-(10**20), 10**20).map(str)
+    words = st.sampled_from(["none", "true", "brown", "/etc/passwd", "../../x", "[-1]", "[1e6, 1e6]", "", "é"])
+    lists = st.lists(numbers, max_size=4).map(lambda xs: "[" + ", ".join(xs) + "]")
+    return numbers | words | lists | st.text(max_size=30)
+
+
+@_fuzz(max(50, FUZZ_CASES // 4))
+@given(what=st.sampled_from(["task", "ddpg"]), data=st.data())
+def test_train_settings_are_within_their_bounds_or_refused_in_one_line(what: str, data: st.DataObject) -> None:
+    from khepera_lab.model.validation import InputError
+    from khepera_lab.rl.config import DDPGConfig, TaskConfig, apply_overrides, settings_of
+
+    target = TaskConfig() if what == "task" else DDPGConfig()
+    name = data.draw(st.sampled_from(sorted(settings_of(target))))
+    text = data.draw(_setting_text())
+    try:
+        apply_overrides(target, [f"{name}={text}"], what)
+    except InputError as error:
+        message = str(error)
+        assert "\n" not in message and message.startswith(f"--{what} ") and len(message) < 600
+        return
+    value = getattr(target, name)
+    values = value if isinstance(value, tuple) else (value,)
+    for item in values:
+        if isinstance(item, float):
+            assert math.isfinite(item)
+        if isinstance(item, int | float) and not isinstance(item, bool):
+            assert abs(item) <= 10_000_000, (name, text, value)  # every bound is at most ten million
