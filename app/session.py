@@ -306,18 +306,22 @@ class Session:
                 lambda: setattr(self.panels.upload_note, "content", f"**not loaded:** {message}")
             )
             return
-        # Authorised again when it acts: the parse takes time, and meanwhile this browser may have gone
-        # back to the class world (a student must never replace it) or lost its right to edit.
-        if self.world is not target:
-            self.lab.notices.notify(
-                f"{source}: not loaded, you left that world while it was read", title="Scenario not loaded",
-                clients=[self.client],
-            )
-            return
-        if self._refuse(client):
-            return
-        target.reset(scenario)
-        self.lab.loop.post(lambda: setattr(self.panels.upload_note, "content", f"loaded **{scenario.name}**"))
+        # Authorised again when it acts, on the loop that moves a browser between worlds: the parse takes
+        # time, and meanwhile this browser may have gone back to the class world (a student must never
+        # replace it) or lost its right to edit.
+        def act() -> None:
+            if self.world is not target:
+                self.lab.notices.notify(
+                    f"{source}: not loaded, you left that world while it was read", title="Scenario not loaded",
+                    clients=[self.client],
+                )
+                return
+            if self._refuse(client):
+                return
+            target.reset(scenario)
+            self.panels.upload_note.content = f"loaded **{scenario.name}**"
+
+        self.lab.loop.post(act)
 
     # --------------------------------------------------------------------- on viser's loop
     def become_teacher(self) -> None:

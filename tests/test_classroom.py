@@ -169,3 +169,41 @@ def test_a_non_ascii_or_huge_token_is_just_wrong(lab: Lab, capfd: pytest.Capture
     finally:
         wire.close()
     assert "Traceback" not in capfd.readouterr().err
+
+
+def test_an_upload_whose_student_went_back_to_the_class_while_it_was_read_changes_nothing(
+    lab: Lab, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The race of issue 19: the upload was authorised when it arrived, the student pressed 'Back to the
+    class' during the parse, and the reset landed on the class world. Here the parse itself waits until
+    the student is back in the class, so the race happens every time."""
+    import threading
+
+    import app.session as session_module
+    from khepera_lab.model.scenario import load_scenario, scenario_text
+
+    student = as_student(lab)
+    try:
+        session = student.session
+        open_sandbox(lab, student)
+        wait_for(lambda: session.world is session.sandbox, what="the student in the sandbox")
+        world = lab.class_world
+        name, resets = world.scenario.name, world.resets
+        real_parse = session_module.scenario_from_text
+
+        def slow_parse(content: bytes, source: str):
+            parsed = real_parse(content, source)
+            session.toggle_sandbox()  # 'Back to the class', pressed while the file was read
+            wait_for(lambda: session.world is world, what="the student back in the class")
+            return parsed
+
+        monkeypatch.setattr(session_module, "scenario_from_text", slow_parse)
+        upload = scenario_text(load_scenario("obstacles").model_copy(update={"name": "student-world"})).encode()
+        worker = threading.Thread(target=session.upload_scenario, args=("mine.yaml", upload, session.client))
+        worker.start()
+        worker.join(timeout=30)
+        assert not worker.is_alive()
+        wait_for(lambda: any("left that world" in n for n in student.notifications()), what="the refusal")
+        assert (world.scenario.name, world.resets) == (name, resets)
+    finally:
+        student.close()
