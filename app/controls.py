@@ -72,6 +72,11 @@ class Viewer(Protocol):
 
     client: viser.ClientHandle
 
+    @property
+    def drawn(self) -> bool:
+        """Whether its panel has been set from this world since it started looking at it."""
+        ...
+
     def book(self, frame: Frame, previous: Frame | None, *, new_run: bool) -> None: ...
 
     def draw(self, frame: Frame, *, slow: bool) -> None: ...

@@ -220,6 +220,11 @@ class LabWorld:
         frame = self.shown
         if frame is None:
             return
+        # A browser that started looking at this world while it was paused has had no frame to set its
+        # panel from (its permissions, its place line): it gets the one on screen.
+        for viewer in list(self.viewers):
+            if not viewer.drawn:
+                viewer.book(frame, frame, new_run=False)
         self._apply_view(frame)
         self.scene.update(frame)
         if slow:

@@ -207,3 +207,40 @@ def test_an_upload_whose_student_went_back_to_the_class_while_it_was_read_change
         assert (world.scenario.name, world.resets) == (name, resets)
     finally:
         student.close()
+
+
+def _read_only(session) -> bool:
+    panels = session.panels
+    return (
+        panels.play_pause.disabled and panels.cooperative.disabled and not panels.editable
+        and "read-only" in panels.where.content
+    )
+
+
+def test_a_student_who_joins_while_the_class_is_paused_gets_the_read_only_panel(lab: Lab) -> None:
+    lab.class_world.pause()
+    wait_for(lambda: lab.class_world.paused, what="the class paused")
+    student = connect(lab)
+    try:
+        wait_for(lambda: _read_only(student.session), what="the read-only panel while paused")
+    finally:
+        student.close()
+        lab.class_world.play()
+
+
+def test_back_to_the_class_while_it_is_paused_shows_the_class_read_only(lab: Lab) -> None:
+    student = as_student(lab)
+    try:
+        session = student.session
+        open_sandbox(lab, student)
+        wait_for(lambda: session.world is session.sandbox and session.drawn, what="the sandbox panel")
+        assert session.panels.editable
+        lab.class_world.pause()
+        wait_for(lambda: lab.class_world.paused, what="the class paused")
+        session.toggle_sandbox()
+        wait_for(lambda: session.world is lab.class_world, what="the student back in the class")
+        wait_for(lambda: _read_only(session), what="the read-only panel while paused")
+        assert "Your sandbox" not in session.panels.where.content
+    finally:
+        student.close()
+        lab.class_world.play()
