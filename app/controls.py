@@ -8,6 +8,7 @@ drawing step.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -25,6 +26,8 @@ class LabControls(Protocol):
     """Everything a panel can ask for; each call only queues a command, sets a flag or posts work."""
 
     def view(self) -> ViewState: ...
+
+    def change_view(self, change: Callable[[ViewState], None], client: Client = None) -> None: ...
 
     def toggle_sandbox(self, client: Client = None) -> None: ...
 

@@ -52,6 +52,10 @@ def from_browser(event: viser.GuiEvent) -> bool:
     return event.client is not None
 
 
+def _clear_trails(view: ViewState) -> None:
+    view.trail_clears += 1
+
+
 class Panels:
     """Builds one browser's panel, turns its events into LabControls calls, and shows what frames say.
 
@@ -260,7 +264,7 @@ class Panels:
 
             @self.clear_trails.on_click
             async def _(event: viser.GuiEvent) -> None:
-                controls.view().trail_clears += 1
+                controls.change_view(_clear_trails, event.client)
 
             for field in ("slots", "links", "ir_rays", "surface"):
                 self._view_toggle(field)
@@ -270,7 +274,8 @@ class Panels:
 
             @self.surface_robot.on_update
             async def _(event: viser.GuiEvent) -> None:
-                controls.view().surface_robot = self.surface_robot.value
+                robot = self.surface_robot.value
+                controls.change_view(lambda view: setattr(view, "surface_robot", robot), event.client)
 
             self.surface_note = gui.add_markdown("")
 
@@ -310,7 +315,8 @@ class Panels:
 
         @handle.on_update
         async def _(event: viser.GuiEvent) -> None:
-            setattr(controls.view(), field, bool(handle.value))
+            value = bool(handle.value)
+            controls.change_view(lambda view: setattr(view, field, value), event.client)
 
         return handle
 

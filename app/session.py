@@ -12,6 +12,7 @@ import io
 import json
 import math
 import zipfile
+from collections.abc import Callable
 from typing import Protocol
 
 import viser
@@ -131,6 +132,20 @@ class Session:
     # ------------------------------------------------------------------------- LabControls
     def view(self) -> ViewState:
         return self.world.view
+
+    def change_view(self, change: Callable[[ViewState], None], client: Client = None) -> None:
+        """Change the view of the world this browser looks at, authorised on viser's loop when it is
+        applied (the view is the world's, drawn for everyone looking at it: a student never changes the
+        class's); a refused change puts the world's view back on this panel."""
+
+        def act() -> None:
+            if self._refuse(client):
+                self.panels.sync_view(self.world.view)
+                return
+            change(self.world.view)
+            self.world.request_redraw()
+
+        self.lab.loop.post(act)
 
     def play(self) -> None:
         if not self._refuse(None):

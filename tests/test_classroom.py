@@ -244,3 +244,33 @@ def test_back_to_the_class_while_it_is_paused_shows_the_class_read_only(lab: Lab
     finally:
         student.close()
         lab.class_world.play()
+
+
+def test_view_writes_that_arrive_as_a_student_leaves_the_sandbox_never_change_the_class_view(lab: Lab) -> None:
+    """The race of issue 19: 'Back to the class' and View writes in one burst. The window is the time
+    between the student's return and the server disabling the controls again; here the controls are left
+    enabled through it (as they are in that window) and every View control is written."""
+    student = as_student(lab)
+    try:
+        session = student.session
+        view = lab.class_world.view
+        before = (view.trails, view.slots, view.links, view.ir_rays, view.surface, view.click_places_target,
+                  view.trail_clears, view.surface_robot)
+        for attempt in range(5):
+            open_sandbox(lab, student)
+            wait_for(lambda: session.world is session.sandbox and session.drawn, what="the sandbox panel")
+            session.toggle_sandbox()
+            wait_for(lambda: session.world is lab.class_world, what="the student back in the class")
+            panels = session.panels
+            for handle in (*panels.view_toggles.values(), panels.clear_trails, panels.surface_robot):
+                handle.disabled = False  # the window: not yet disabled again
+            for field, handle in panels.view_toggles.items():
+                gui_set(student, handle, not getattr(view, field))
+            gui_set(student, panels.clear_trails, True)
+            marker = lab.class_world.draws
+            wait_for(lambda marker=marker: lab.class_world.draws > marker + 3, what="the writes to be handled")
+            after = (view.trails, view.slots, view.links, view.ir_rays, view.surface, view.click_places_target,
+                     view.trail_clears, view.surface_robot)
+            assert after == before, f"attempt {attempt}: the class view changed"
+    finally:
+        student.close()
