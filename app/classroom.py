@@ -18,7 +18,7 @@ from khepera_lab.sim.runner import RunnerThread
 from .controls import Client
 from .loop import ViserLoop
 from .notices import Notifier
-from .session import Session
+from .session import Session, counted
 from .world import LabWorld
 
 CLASS_ROOT = "/class"
@@ -138,7 +138,9 @@ class Classroom:
         students = [lab.sessions[cid].client for cid, _ in worlds if cid in lab.sessions]
         if students:
             lab.notices.notify(note, title="From the teacher", clients=students)
-        lab.notices.notify(f"{action}: {len(worlds)} sandbox(es).", title="Classroom", clients=[session.client])
+        lab.notices.notify(
+            f"{action}: {counted(len(worlds), 'sandbox', 'sandboxes')}.", title="Classroom", clients=[session.client]
+        )
 
 
 def release_memory() -> None:

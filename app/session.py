@@ -56,6 +56,7 @@ class LabHost(Protocol):
     scenario_choices: list[str]
     class_world: LabWorld
     sandboxes: dict[int, LabWorld]
+    sessions: dict[int, Session]
     loop: ViserLoop
     notices: Notifier
 
@@ -395,7 +396,11 @@ class Session:
         elif self.lab.classroom and not self.teacher:
             text = "**The class's world** (read-only): the teacher drives it."
         elif self.lab.classroom:
-            text = f"**The class's world** — you are the teacher · {len(self.lab.sandboxes)} sandboxes open"
+            students = sum(1 for other in list(self.lab.sessions.values()) if not other.teacher)
+            text = (
+                f"**The class's world** — you are the teacher · {counted(students, 'student')} connected, "
+                f"{counted(len(self.lab.sandboxes), 'sandbox', 'sandboxes')} open"
+            )
         else:
             text = ""
         self.panels.set_place(text, editable=self.may_edit(), in_sandbox=in_sandbox)
@@ -415,6 +420,11 @@ class Session:
             self.panels.show_surface_note(world.surface.note)
         if self.lab.classroom and self.teacher:
             self._place()
+
+
+def counted(n: int, one: str, many: str | None = None) -> str:
+    """``1 student``, ``2 students``, ``0 sandboxes``."""
+    return f"{n} {one if n == 1 else (many or one + 's')}"
 
 
 def metrics_markdown(world: LabWorld, frame: Frame, max_rows: int = 12) -> str:

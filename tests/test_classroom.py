@@ -274,3 +274,16 @@ def test_view_writes_that_arrive_as_a_student_leaves_the_sandbox_never_change_th
             assert after == before, f"attempt {attempt}: the class view changed"
     finally:
         student.close()
+
+
+def test_the_teacher_sees_how_many_students_are_connected_and_in_sandboxes(lab: Lab) -> None:
+    teacher, first, second = as_teacher(lab), as_student(lab), as_student(lab)
+    try:
+        wait_for(lambda: "2 students connected, 0 sandboxes open" in teacher.session.panels.where.content,
+                 what="the teacher's count")
+        open_sandbox(lab, first)
+        wait_for(lambda: "2 students connected, 1 sandbox open" in teacher.session.panels.where.content,
+                 what="the count with one sandbox")
+    finally:
+        for wire in (teacher, first, second):
+            wire.close()
