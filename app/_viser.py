@@ -78,6 +78,13 @@ def client_of_connection(server: viser.ViserServer, websocket: object) -> int | 
     return None
 
 
+def client_address(server: viser.ViserServer, client_id: int) -> str | None:
+    """The network address (IP, no port) ``client_id`` connects from, or None if it is not connected."""
+    connection = server._websock_server._live_connections.get(client_id)
+    remote = getattr(connection, "remote_address", None) if connection is not None else None
+    return str(remote[0]) if remote else None
+
+
 def is_connected(server: viser.ViserServer, client_id: object) -> bool:
     """Whether ``client_id`` is a connected client of ``server`` (it has reported its camera)."""
     return client_id in server._connected_clients

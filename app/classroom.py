@@ -33,6 +33,7 @@ class ClassHost(Protocol):
     sessions: dict[int, Session]
     class_world: LabWorld
     max_sandboxes: int
+    sandboxes_per_address: int
     sandbox_render_hz: float
     plot_hz: float
 
@@ -64,6 +65,18 @@ class Classroom:
             lab.notices.notify(
                 f"The class has {lab.max_sandboxes} sandboxes open, the most this lab allows; "
                 "ask the teacher, or try again when one closes.",
+                title="No sandbox free",
+                clients=[session.client],
+            )
+            return
+        owners = [lab.sessions.get(cid) for cid in self.sandboxes]
+        mine = [owner for owner in owners if owner is not None and owner.address == session.address]
+        if session.address is not None and len(mine) >= lab.sandboxes_per_address:
+            allowed = lab.sandboxes_per_address
+            lab.notices.notify(
+                f"This computer already has {counted(len(mine), 'sandbox', 'sandboxes')} open, the most one "
+                f"computer may have ({allowed}; the teacher sets it with --sandboxes-per-address); close "
+                "the other tab's sandbox first.",
                 title="No sandbox free",
                 clients=[session.client],
             )

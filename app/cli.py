@@ -54,6 +54,12 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
         help="the most student sandboxes open at once (default: 40)",
     )
     parser.add_argument(
+        "--sandboxes-per-address",
+        type=cli_int("--sandboxes-per-address", 1, 200),
+        default=1,
+        help="the most sandboxes open at once from one computer (network address; default: 1)",
+    )
+    parser.add_argument(
         "--scenario-file",
         action="append",
         default=[],
@@ -157,6 +163,7 @@ def _serve(args: argparse.Namespace) -> int:
         classroom=args.classroom,
         teacher_token=args.teacher_token,
         max_sandboxes=args.max_sandboxes,
+        sandboxes_per_address=args.sandboxes_per_address,
         scenario_files=tuple(args.scenario_file),
     )
     if busy or lab.port != args.port:

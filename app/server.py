@@ -79,6 +79,8 @@ class Lab:
         classroom: teacher and students (see the module docstring).
         teacher_token: the teacher's secret (a random one when not given).
         max_sandboxes: the most sandboxes open at once.
+        sandboxes_per_address: the most sandboxes open at once from one network address (one computer:
+            a browser opening many tabs must not take every sandbox).
         scenario_files: scenario files the Scenario menu may load, besides the built-ins (and nothing else).
         render_hz, plot_hz: the most scene drawings, and plot/metrics/status refreshes, per second.
         sandbox_render_hz: the most drawings per second of each sandbox (each student's own screen;
@@ -97,6 +99,7 @@ class Lab:
         classroom: bool = False,
         teacher_token: str | None = None,
         max_sandboxes: int = 40,
+        sandboxes_per_address: int = 1,
         scenario_files: tuple[str | Path, ...] = (),
         render_hz: float = 30.0,
         sandbox_render_hz: float = 15.0,
@@ -119,6 +122,7 @@ class Lab:
         self.classroom = classroom
         self.teacher_token = teacher_token or secrets.token_urlsafe(9)
         self.max_sandboxes = max_sandboxes
+        self.sandboxes_per_address = sandboxes_per_address
         self.plot_hz = plot_hz
         self.sandbox_render_hz = sandbox_render_hz
         self.sessions: dict[int, Session] = {}
@@ -246,6 +250,7 @@ class Lab:
         if client.client_id in self.sessions:
             return
         session = Session(self, client, self.class_world, teacher=not self.classroom)
+        session.address = _viser.client_address(self.server, client.client_id)
         self.sessions[client.client_id] = session
         session.show_world(self.class_world)
         token = client.gui.add_text(TOKEN_FIELD, initial_value="", visible=False)

@@ -98,6 +98,8 @@ class Session:
             self.panels.sync_obstacles(world.shown)
         self._shown_state: tuple | None = None
         self._needs_run = True
+        self.address: str | None = None
+        """The network address this browser connects from (sandboxes are counted per address)."""
 
     # ------------------------------------------------------------------------------ permissions
     def may_edit(self, world: LabWorld | None = None) -> bool:

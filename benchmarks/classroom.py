@@ -133,7 +133,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=120.0)
     args = parser.parse_args()
 
-    lab = Lab("formation", port=free_port(), speed=1.0, classroom=True, max_sandboxes=args.students).start()
+    lab = Lab("formation", port=free_port(), speed=1.0, classroom=True, max_sandboxes=args.students,
+              sandboxes_per_address=args.students).start()  # every simulated student is on 127.0.0.1
     try:
         gc.collect()
         rss_start = rss_mb()

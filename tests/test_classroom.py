@@ -23,7 +23,8 @@ TOKEN = "classroom-test-token"
 
 @pytest.fixture
 def lab() -> Iterator[Lab]:
-    with Lab("formation", port=free_port(), speed=4.0, classroom=True, teacher_token=TOKEN, max_sandboxes=2) as running:
+    with Lab("formation", port=free_port(), speed=4.0, classroom=True, teacher_token=TOKEN, max_sandboxes=2,
+             sandboxes_per_address=3) as running:  # every test client is on 127.0.0.1
         yield running
 
 
@@ -287,3 +288,19 @@ def test_the_teacher_sees_how_many_students_are_connected_and_in_sandboxes(lab: 
     finally:
         for wire in (teacher, first, second):
             wire.close()
+
+
+def test_one_computer_gets_one_sandbox_however_many_tabs_it_opens() -> None:
+    with Lab("formation", port=free_port(), speed=4.0, classroom=True, teacher_token=TOKEN, max_sandboxes=5) as lab:
+        tabs = [as_student(lab) for _ in range(3)]
+        try:
+            open_sandbox(lab, tabs[0])
+            for tab in tabs[1:]:
+                gui_set(tab, tab.session.panels.sandbox_button, True)
+                wait_for(lambda tab=tab: any("This computer already has 1 sandbox open" in n
+                                             for n in tab.notifications()), what="the refusal")
+            assert len(lab.sandboxes) == 1 and tabs[0].client_id in lab.sandboxes
+            assert all(tab.session.sandbox is None for tab in tabs[1:])
+        finally:
+            for tab in tabs:
+                tab.close()

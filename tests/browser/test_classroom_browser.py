@@ -35,7 +35,8 @@ CORNER = (1.3, 0.95)
 
 @pytest.fixture(scope="module")
 def classroom() -> Iterator[Lab]:
-    with Lab("formation", port=free_port(), speed=2.0, classroom=True, teacher_token=TOKEN) as running:
+    with Lab("formation", port=free_port(), speed=2.0, classroom=True, teacher_token=TOKEN,
+             sandboxes_per_address=5) as running:  # every test browser is on 127.0.0.1
         running.class_world.view.surface = False  # software WebGL and the big surfaces: see conftest
         yield running
 
