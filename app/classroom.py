@@ -150,9 +150,10 @@ class Classroom:
             return
         students = [lab.sessions[cid].client for cid, _ in worlds if cid in lab.sessions]
         if students:
-            lab.notices.notify(note, title="From the teacher", clients=students)
+            lab.notices.notify(note, title="From the teacher", clients=students, info=True)
         lab.notices.notify(
-            f"{action}: {counted(len(worlds), 'sandbox', 'sandboxes')}.", title="Classroom", clients=[session.client]
+            f"{action}: {counted(len(worlds), 'sandbox', 'sandboxes')}.", title="Classroom", clients=[session.client],
+            info=True,
         )
 
 

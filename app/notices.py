@@ -33,8 +33,11 @@ class Notifier:
         self._recent: dict[tuple[str, tuple[int, ...] | None], float] = {}
         self._lock = threading.Lock()
 
-    def notify(self, body: str, *, title: str, clients: list[viser.ClientHandle] | None = None) -> bool:
-        """Show ``body`` under ``title`` in ``clients`` (every browser by default); False if throttled."""
+    def notify(
+        self, body: str, *, title: str, clients: list[viser.ClientHandle] | None = None, info: bool = False
+    ) -> bool:
+        """Show ``body`` under ``title`` in ``clients`` (every browser by default): red for a refusal or a
+        failure, blue when it only informs (``info``); False if throttled."""
         key = (body, None if clients is None else tuple(sorted(c.client_id for c in clients)))
         now = time.monotonic()
         with self._lock:
@@ -44,11 +47,13 @@ class Notifier:
             if len(self._recent) > self.memory:
                 self._recent = {k: v for k, v in self._recent.items() if now - v < self.repeat_after}
 
+        color = "blue" if info else "red"
+
         def send() -> None:
             targets = clients if clients is not None else list(self.server.get_clients().values())
             for client in targets:
                 with contextlib.suppress(Exception):  # a browser that just closed
-                    client.add_notification(title, body, auto_close_seconds=NOTICE_SECONDS, color="red")
+                    client.add_notification(title, body, auto_close_seconds=NOTICE_SECONDS, color=color)
 
         self.loop.post(send)
         return True
@@ -63,6 +68,6 @@ class Notifier:
         elif event.kind == "robot_stopped":
             self.notify(event.message, title="Robot stopped", clients=clients)
         elif event.kind == "fault":
-            self.notify(event.message, title="Fault", clients=clients)
+            self.notify(event.message, title="Fault", clients=clients, info=True)
         elif event.kind in ("follower_dropped", "follower_back"):
-            self.notify(event.message, title="Radio", clients=clients)
+            self.notify(event.message, title="Cooperation", clients=clients, info=True)

@@ -294,7 +294,7 @@ class Lab:
 
     def _make_teacher(self, session: Session) -> None:
         session.become_teacher()
-        self.notices.notify("You drive the class's world.", title="Teacher", clients=[session.client])
+        self.notices.notify("You drive the class's world.", title="Teacher", clients=[session.client], info=True)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         self.loop.post(lambda: self._close_session(client.client_id))
@@ -388,7 +388,7 @@ class Lab:
         self._last_refusal[client_id] = now  # type: ignore[index]
         client = self.server.get_clients().get(client_id)  # type: ignore[arg-type]
         if client is not None:
-            self.notices.notify(f"Not applied: {why}.", title="Not applied", clients=[client])
+            self.notices.notify(f"{why[:1].upper()}{why[1:]}.", title="Not applied", clients=[client])
 
     def on_world_events(self, world: LabWorld, frame: Frame) -> None:
         """A world's events as notifications to the browsers that look at it (on viser's loop)."""
