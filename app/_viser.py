@@ -78,6 +78,15 @@ def client_of_connection(server: viser.ViserServer, websocket: object) -> int | 
     return None
 
 
+def drop_upload(server: viser.ViserServer, client_id: object, transfer_uuid: object) -> None:
+    """Forget an unfinished upload's parts (viser keeps them, in the GUI of the browser's own panel or the
+    server's, until the upload completes or its browser disconnects)."""
+    client = server.get_clients().get(client_id)  # type: ignore[call-overload]
+    for gui in (server.gui, client.gui if client is not None else None):
+        if gui is not None:
+            gui._current_file_upload_states.pop(transfer_uuid, None)
+
+
 def client_address(server: viser.ViserServer, client_id: int) -> str | None:
     """The network address (IP, no port) ``client_id`` connects from, or None if it is not connected."""
     connection = server._websock_server._live_connections.get(client_id)

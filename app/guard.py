@@ -37,6 +37,12 @@ from ._viser import messages
 LOG = logging.getLogger("khepera_lab.guard")
 MAX_UPLOAD_BYTES = 1_000_000
 UPLOAD_PART_BYTES = 512 * 1024
+MAX_UPLOADS_PER_CLIENT = 2
+"""Uploads one browser may have under way at once."""
+MAX_UPLOADS_OPEN = 20
+"""Uploads under way at once over all browsers (at most 20 MB held)."""
+UPLOAD_SECONDS = 60.0
+"""An upload not finished this long after it started is forgotten (its later parts are refused)."""
 MAX_TEXT = 10_000
 LOG_EVERY = 5.0
 """Seconds between two log lines about dropped frames (the rest are counted)."""
@@ -129,6 +135,9 @@ class Policy:
         self._last_log = -math.inf
         self._unlogged = 0
         self._lock = threading.Lock()
+        self._uploads: dict[object, list] = {}
+        """Uploads under way: transfer id -> [client id, declared bytes, part count, bytes so far,
+        parts so far, start time]."""
 
     # ------------------------------------------------------------------------------------ judging
     def refuse(self, client_id: str | int, message: messages.Message) -> str | None:
@@ -163,10 +172,11 @@ class Policy:
         elif isinstance(message, messages.FileTransferStartUpload):
             ok = isinstance(message.size_bytes, int) and 0 <= message.size_bytes <= MAX_UPLOAD_BYTES
             ok = ok and message.part_count == -(-message.size_bytes // UPLOAD_PART_BYTES)
-            reason = None if ok else f"an upload of more than {MAX_UPLOAD_BYTES} bytes"
+            too_big = f"an upload of more than {MAX_UPLOAD_BYTES} bytes"
+            reason = self._start_upload(client_id, message) if ok else too_big
         elif isinstance(message, messages.FileTransferPart):
             ok = isinstance(message.content, bytes) and len(message.content) <= UPLOAD_PART_BYTES
-            reason = None if ok else "an upload part that is too large"
+            reason = self._upload_part(client_id, message) if ok else "an upload part that is too large"
         elif isinstance(message, messages.ShareUrlRequest | messages.ShareUrlDisconnect):
             reason = "share links are not available in the lab"
         elif isinstance(message, PASSED):
@@ -176,6 +186,45 @@ class Policy:
         if reason is None and self.extra is not None:
             reason = self.extra(client_id, message)
         return reason
+
+    def _start_upload(self, client_id: str | int, message: messages.FileTransferStartUpload) -> str | None:
+        """Admit an upload if its browser and the lab have room for it (bounded memory)."""
+        now = time.monotonic()
+        with self._lock:
+            expired = [k for k, u in self._uploads.items() if now - u[5] >= UPLOAD_SECONDS]
+            for key in expired:
+                owner = self._uploads.pop(key)[0]
+                _viser.drop_upload(self.server, owner, key)  # viser would hold its parts until the tab closes
+            if message.transfer_uuid in self._uploads:
+                return "an upload that is already under way"
+            mine = sum(1 for u in self._uploads.values() if u[0] == client_id)
+            if mine >= MAX_UPLOADS_PER_CLIENT:
+                return f"a third upload while {MAX_UPLOADS_PER_CLIENT} are under way; wait for them to finish"
+            if len(self._uploads) >= MAX_UPLOADS_OPEN:
+                return "an upload while the lab receives as many as it may at once; try again in a minute"
+            self._uploads[message.transfer_uuid] = [client_id, message.size_bytes, message.part_count, 0, 0, now]
+        return None
+
+    def _upload_part(self, client_id: str | int, message: messages.FileTransferPart) -> str | None:
+        """A part of an admitted upload of this browser, within what it declared."""
+        with self._lock:
+            upload = self._uploads.get(message.transfer_uuid)
+            if upload is None or upload[0] != client_id:
+                return "a part of no upload under way (it finished, expired or was refused)"
+            sent = upload[3] + len(message.content)
+            if sent > upload[1] or not isinstance(message.part_index, int) or not 0 <= message.part_index < upload[2]:
+                del self._uploads[message.transfer_uuid]
+                _viser.drop_upload(self.server, client_id, message.transfer_uuid)
+                return f"an upload that sends more than the {upload[1]} bytes it declared"
+            upload[3], upload[4] = sent, upload[4] + 1
+            if upload[4] >= upload[2]:
+                del self._uploads[message.transfer_uuid]
+        return None
+
+    def forget_client(self, client_id: str | int) -> None:
+        """A browser left: its uploads under way are dropped."""
+        with self._lock:
+            self._uploads = {k: u for k, u in self._uploads.items() if u[0] != client_id}
 
     def _pointer(self, message: messages.ScenePointerMessage) -> str | None:
         if not (_vector(message.ray_origin, 3) and _vector(message.ray_direction, 3)):

@@ -126,7 +126,7 @@ class Lab:
         self.plot_hz = plot_hz
         self.sandbox_render_hz = sandbox_render_hz
         self.sessions: dict[int, Session] = {}
-        self._last_refusal: dict[int, float] = {}
+        self._last_refusal: dict[tuple[str | int, str], float] = {}
         self._wait_for_browser = wait_for_browser and not paused
 
         self.server = viser.ViserServer(host=host, port=port, label="khepera-lab", verbose=verbose)
@@ -301,7 +301,8 @@ class Lab:
 
     def _close_session(self, client_id: int) -> None:
         session = self.sessions.pop(client_id, None)
-        self._last_refusal.pop(client_id, None)
+        self._last_refusal = {k: t for k, t in self._last_refusal.items() if k[0] != client_id}
+        self.policy.forget_client(client_id)
         if session is None:
             return
         if session in session.world.viewers:
@@ -381,11 +382,14 @@ class Lab:
         return None
 
     def _tell_dropped(self, client_id: str | int, why: str) -> None:
-        """Tell the browser whose message was dropped (at most every few seconds)."""
+        """Tell the browser whose message was dropped (each kind of refusal at most every few seconds)."""
         now = time.monotonic()
-        if now - self._last_refusal.get(client_id, -math.inf) < REFUSAL_EVERY:  # type: ignore[arg-type]
+        key = (client_id, why.split(";")[0][:40])
+        if now - self._last_refusal.get(key, -math.inf) < REFUSAL_EVERY:
             return
-        self._last_refusal[client_id] = now  # type: ignore[index]
+        self._last_refusal[key] = now
+        if len(self._last_refusal) > 10_000:  # a client sending endless kinds: forget the old ones
+            self._last_refusal = {k: t for k, t in self._last_refusal.items() if now - t < REFUSAL_EVERY}
         client = self.server.get_clients().get(client_id)  # type: ignore[arg-type]
         if client is not None:
             self.notices.notify(f"{why[:1].upper()}{why[1:]}.", title="Not applied", clients=[client])

@@ -304,3 +304,32 @@ def test_one_computer_gets_one_sandbox_however_many_tabs_it_opens() -> None:
         finally:
             for tab in tabs:
                 tab.close()
+
+
+def test_uploads_are_bounded_per_browser_and_one_that_sends_more_than_it_declared_is_answered(lab: Lab) -> None:
+    from app._viser import messages
+
+    student = as_student(lab)
+    try:
+        session = student.session
+        open_sandbox(lab, student)
+        wait_for(lambda: session.world is session.sandbox and session.drawn, what="the sandbox panel")
+        button = student.uuid_of("Load a scenario (YAML)")
+        gui = session.client.gui  # the student's own panel holds its uploads
+        # Declares 100 bytes, sends 512 kB: refused, answered, nothing kept.
+        student.send(messages.FileTransferStartUpload(button, "liar", "a.yaml", "text/yaml", 1, 100))
+        student.send(messages.FileTransferPart(button, "liar", 0, b"x" * 512 * 1024))
+        wait_for(lambda: any("more than the 100 bytes it declared" in n for n in student.notifications()),
+                 what="the answer to the liar")
+        wait_for(lambda: "liar" not in gui._current_file_upload_states, what="the liar's parts dropped")
+        # Two unfinished uploads at once, then a third: refused and answered.
+        for k in range(3):
+            student.send(messages.FileTransferStartUpload(button, f"open-{k}", "b.yaml", "text/yaml", 2, 600_000))
+        wait_for(lambda: any("third upload while 2 are under way" in n for n in student.notifications()),
+                 what="the third refused")
+        wait_for(lambda: {"open-0", "open-1"} <= set(gui._current_file_upload_states), what="two under way")
+        assert "open-2" not in gui._current_file_upload_states
+    finally:
+        student.close()
+    wait_for(lambda: not any(k.startswith("open-") for k in gui._current_file_upload_states),
+             what="the uploads dropped with their browser")
