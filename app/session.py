@@ -324,6 +324,15 @@ class Session:
                 lambda: setattr(self.panels.upload_note, "content", f"**not loaded:** {message}")
             )
             return
+        cost = sandbox_cost(scenario)
+        if target is self.sandbox and not self.teacher and cost > SANDBOX_COST:
+            message = (
+                f"{source}: a sandbox may cost {SANDBOX_COST:,} robot-pairs a second, this one "
+                f"{cost:,.0f} ({len(scenario.robots)} robots, {len(scenario.obstacles)} obstacles, "
+                f"Ts {scenario.control_period:g} s, {scenario.substeps} substeps)"
+            )
+            self.lab.notices.notify(message, title="Scenario not loaded", clients=[self.client])
+            return
         # Authorised again when it acts, on the loop that moves a browser between worlds: the parse takes
         # time, and meanwhile this browser may have gone back to the class world (a student must never
         # replace it) or lost its right to edit.
@@ -422,6 +431,18 @@ class Session:
             self.panels.show_surface_note(world.surface.note)
         if self.lab.classroom and self.teacher:
             self._place()
+
+
+SANDBOX_COST = 20_000
+"""The most a student's sandbox may cost to step: robots × (robots + obstacles) × substeps per second of
+simulated time (the built-in ``obstacles``: 1,500; 20 robots among 20 obstacles at Ts 0.05 s: 80,000 is
+refused). One sandbox at this cost steps in real time beside the class world on one core."""
+
+
+def sandbox_cost(scenario: Scenario) -> float:
+    """How much stepping ``scenario`` costs, in the units of :data:`SANDBOX_COST`."""
+    robots = len(scenario.robots)
+    return robots * (robots + len(scenario.obstacles)) * scenario.substeps / scenario.control_period
 
 
 def counted(n: int, one: str, many: str | None = None) -> str:

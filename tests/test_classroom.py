@@ -333,3 +333,25 @@ def test_uploads_are_bounded_per_browser_and_one_that_sends_more_than_it_declare
         student.close()
     wait_for(lambda: not any(k.startswith("open-") for k in gui._current_file_upload_states),
              what="the uploads dropped with their browser")
+
+
+def test_a_sandbox_world_too_costly_to_step_is_refused_in_one_line(lab: Lab) -> None:
+    from khepera_lab.model.scenario import Scenario, load_scenario, scenario_text
+
+    student = as_student(lab)
+    try:
+        session = student.session
+        sandbox = open_sandbox(lab, student)
+        wait_for(lambda: session.world is sandbox and session.drawn, what="the sandbox panel")
+        big = load_scenario("formation").model_dump(mode="json")
+        big["name"] = "costly"
+        big["control_period"] = 0.001
+        big["substeps"] = 20
+        resets = sandbox.resets
+        session.upload_scenario("costly.yaml", scenario_text(Scenario.model_validate(big)).encode(),
+                                session.client)
+        wait_for(lambda: any("a sandbox may cost 20,000 robot-pairs a second" in n for n in student.notifications()),
+                 what="the refusal")
+        assert sandbox.resets == resets and sandbox.scenario.name != "costly"
+    finally:
+        student.close()
