@@ -118,3 +118,15 @@ def test_the_cli_reports_a_bad_file_in_one_line_without_a_traceback(tmp_path: Pa
 def test_saving_to_an_unknown_suffix_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError, match=r"\.yaml, \.yml or \.json"):
         save_scenario(load_scenario("single"), tmp_path / "scenario.txt")
+
+
+def test_a_scenario_with_too_many_obstacles_is_refused_by_count_before_each_is_validated() -> None:
+    import yaml
+
+    from khepera_lab.model.scenario import ScenarioError, load_scenario, scenario_from_text
+
+    data = load_scenario("formation").model_dump(mode="json")
+    cylinder = {"kind": "cylinder", "x": 0.0, "y": 0.0, "radius": 0.05}
+    data["obstacles"] = [{**cylinder, "name": f"o{i}"} for i in range(10_000)]
+    with pytest.raises(ScenarioError, match=r"obstacles: 10000 given, at most 500"):
+        scenario_from_text(yaml.safe_dump(data), "many.yaml")

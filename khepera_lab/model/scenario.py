@@ -432,10 +432,35 @@ class _PlainLoader(yaml.SafeLoader):
         return super().compose_node(parent, index)
 
 
+_OPENING = (yaml.MappingStartEvent, yaml.SequenceStartEvent)
+_CLOSING = (yaml.MappingEndEvent, yaml.SequenceEndEvent)
+MAX_PARSE_DEPTH = 200
+"""Nesting refused while the YAML is still a stream of events (the data's own limit, 16, is checked after)."""
+
+
+def load_yaml(text: str) -> object:
+    """YAML text as plain data, without aliases (they can make a small file explode in memory). With
+    libyaml (PyYAML's C extension) the events are read once in C to refuse aliases and runaway nesting,
+    then the document is built in C: a 640 kB file in a fraction of a second rather than seconds."""
+    if not yaml.__with_libyaml__:
+        return yaml.load(text, Loader=_PlainLoader)
+    depth = 0
+    for event in yaml.parse(text, Loader=yaml.CSafeLoader):
+        if isinstance(event, yaml.AliasEvent):
+            raise yaml.YAMLError(f"aliases (*name) are not allowed, at line {event.start_mark.line + 1}")
+        if isinstance(event, _OPENING):
+            depth += 1
+            if depth > MAX_PARSE_DEPTH:
+                raise RecursionError
+        elif isinstance(event, _CLOSING):
+            depth -= 1
+    return yaml.load(text, Loader=yaml.CSafeLoader)
+
+
 def parse_document(text: str, source: str, *, json_syntax: bool = False) -> object:
     """YAML (or JSON) text as plain data; any syntax problem, alias, bomb or deep nesting in one line."""
     try:
-        data = json.loads(text) if json_syntax else yaml.load(text, Loader=_PlainLoader)
+        data = json.loads(text) if json_syntax else load_yaml(text)
     except json.JSONDecodeError as error:
         where = f"line {error.lineno}, column {error.colno}"
         raise ScenarioError(f"{source}: not valid JSON at {where}: {error.msg}") from None
@@ -459,6 +484,10 @@ def scenario_from_dict(data: object, source: str = "scenario") -> Scenario:
     """Validate parsed data as a Scenario, raising ScenarioError with the field named."""
     if not isinstance(data, dict):
         raise ScenarioError(f"{source}: a scenario must be a mapping of fields, got {type(data).__name__}")
+    for field, limit in (("robots", MAX_ROBOTS), ("obstacles", MAX_OBSTACLES)):
+        items = data.get(field)
+        if isinstance(items, list | tuple) and len(items) > limit:  # before validating every one of them
+            raise ScenarioError(f"{source}: {field}: {len(items)} given, at most {limit}")
     try:
         check_depth(data, source)
         return Scenario.model_validate(data)
