@@ -56,6 +56,12 @@ def test_a_follower_that_drives_but_does_not_move_is_left_out_with_its_reason_an
     assert wait.waited_for == [True]
 
 
+def closing_guard() -> WaitGuard:
+    return WaitGuard(
+        FormationConfig(wait_timeout=10.0, wait_progress=0.02, wait_drive=0.005, closing_timeout=30.0), followers=1
+    )
+
+
 def circling(t: float) -> list[tuple[float, float, float]]:
     """A follower circling its slot at (0, 0) 0.3 m out, at 3 cm/s."""
     angle = 0.1 * t
@@ -63,7 +69,7 @@ def circling(t: float) -> list[tuple[float, float, float]]:
 
 
 def test_a_follower_that_circles_a_still_slot_is_left_out_until_it_closes_in() -> None:
-    wait = guard()
+    wait = closing_guard()
     still_leader = lambda t: (1.0, 0.0, 0.0)  # noqa: E731
     changes = drive(wait, 45, d=lambda t: [0.3], poses=circling, commands=lambda t: [(0.02, 0.04)],
                     leader=still_leader)
@@ -79,15 +85,15 @@ def test_a_follower_that_circles_a_still_slot_is_left_out_until_it_closes_in() -
 def test_the_closing_rule_waits_for_a_slow_follower_a_moving_leader_and_one_at_its_slot() -> None:
     still_leader = lambda t: (1.0, 0.0, 0.0)  # noqa: E731
     # 1 mm/s closer: slow, but closing: waited for.
-    slow = guard()
+    slow = closing_guard()
     assert drive(slow, 90, d=lambda t: [0.5 - 0.001 * t], poses=circling, commands=lambda t: [(0.02, 0.04)],
                  leader=still_leader) == []
     # Not closing, but the leader drives (the slot moves): that is lagging, waited for.
-    lagging = guard()
+    lagging = closing_guard()
     assert drive(lagging, 90, d=lambda t: [0.3], poses=circling, commands=lambda t: [(0.02, 0.04)],
                  leader=lambda t: (0.01 * t, 0.0, 0.0)) == []
     # Within 5 cm of its slot it has arrived, even if it comes no closer.
-    parked = guard()
+    parked = closing_guard()
     assert drive(parked, 90, d=lambda t: [0.03], poses=circling, commands=lambda t: [(0.02, 0.04)],
                  leader=still_leader) == []
     # Off: it waits.

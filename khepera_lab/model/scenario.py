@@ -200,7 +200,9 @@ class FormationConfig(_Model):
     out until it moves again, so the leader never waits for what cannot come, and always waits for a
     follower that is coming, however slowly (see :mod:`khepera_lab.sim.cooperation`). One that moves
     but, for ``closing_timeout`` seconds while the leader stood still, came no ``wait_progress`` closer to
-    its slot (circling it, pushed off it by an obstacle) is left out until it closes in.
+    its slot (circling it, pushed off it by an obstacle) is left out until it closes in, when
+    ``closing_timeout`` is set (off by default: measured on the suite it brought Villela's cooperative
+    arrivals from 25 to 29 of 50, and tripled the shipped DDPG pair's collisions, 5 to 15).
     ``wait_timeout: null`` and ``slot_tolerance: 0`` give eq. 7 exactly. The Frames' ``d_s`` is always
     eq. 7's; what the leader was told is ``d_s_seen``.
     """
@@ -218,7 +220,7 @@ class FormationConfig(_Model):
         0.005, ge=0.0, le=10.0, description="m/s of mean wheel command that counts as driving its wheels"
     )
     closing_timeout: float | None = Field(
-        30.0, gt=0.0, le=3600.0,
+        None, gt=0.0, le=3600.0,
         description="s a moving follower may come no closer to a slot that stands still before it is not waited for",
     )
 
