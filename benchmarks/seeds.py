@@ -52,9 +52,12 @@ def train_pair(seed: int, out: Path, extra: list[str]) -> dict[str, float]:
         command = [sys.executable, "-m", "khepera_lab.cli", "train", role, "--seed", str(seed),
                    "--out", str(target), *args, *extra]
         started = time.perf_counter()
-        done = subprocess.run(command, capture_output=True, text=True, timeout=3600)
+        folder.mkdir(parents=True, exist_ok=True)
+        log = folder / f"{role}.log"  # a file, not a pipe: a training outlives this script if it is killed
+        with log.open("w") as handle:
+            done = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, text=True, timeout=3600)
         if done.returncode != 0:
-            raise RuntimeError(f"seed {seed} {role}: {done.stderr.strip().splitlines()[-1:]}")
+            raise RuntimeError(f"seed {seed} {role}: {log.read_text().strip().splitlines()[-1:]} (see {log})")
         times[role] = time.perf_counter() - started
     return times
 
