@@ -346,3 +346,49 @@ def test_train_settings_are_within_their_bounds_or_refused_in_one_line(what: str
             assert math.isfinite(item)
         if isinstance(item, int | float) and not isinstance(item, bool):
             assert abs(item) <= 10_000_000, (name, text, value)  # every bound is at most ten million
+
+
+# ------------------------------------------------------------------------------- sweep specs
+SWEEP_BASE = {
+    "name": "fuzz",
+    "role": "follower",
+    "steps": 200,
+    "seeds": [0, 1],
+    "parameters": {"task.distance_weight": [5.0, 10.0], "ddpg.actor_lr": [1e-3]},
+    "fixed": {"task.validation_layouts": 1},
+    "evaluation": {"layouts": 2, "seed": 7, "modes": ["on"]},
+    "cpus_per_trial": 1,
+}
+
+
+@st.composite
+def hostile_sweep_spec(draw: st.DrawFn) -> object:
+    """The tiny sweep with 1-3 values replaced by hostile ones (or keys added)."""
+    data = copy.deepcopy(SWEEP_BASE)
+    for _ in range(draw(st.integers(1, 3))):
+        paths = paths_of(data)
+        if draw(st.booleans()) and paths:
+            set_path(data, draw(st.sampled_from(paths)), draw(scalar()))
+        else:
+            data[draw(st.sampled_from(["parameters", "fixed", "extra", "search"]))] = draw(scalar())
+    return data
+
+
+@_fuzz(max(50, FUZZ_CASES // 4))
+@given(data=hostile_sweep_spec())
+def test_a_fuzzed_sweep_spec_loads_within_bounds_or_is_a_one_line_error(data: object, tmp_path_factory) -> None:
+    from khepera_lab.model.scenario import ScenarioError
+    from khepera_lab.rl.sweep import MAX_TRIALS, load_sweep_spec
+
+    path = tmp_path_factory.mktemp("spec") / "spec.yaml"
+    try:
+        path.write_text(yaml.safe_dump(data, allow_unicode=True))
+    except (ValueError, yaml.YAMLError):  # a value YAML itself cannot write
+        return
+    try:
+        spec = load_sweep_spec(path)
+    except ScenarioError as error:
+        message = str(error)
+        assert "\n" not in message and message.startswith(str(path)) and len(message) < 2000
+        return
+    assert 1 <= spec.trials <= MAX_TRIALS and spec.steps <= 10_000_000
