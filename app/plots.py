@@ -107,8 +107,11 @@ class PlotView:
     """One browser's chart of a world's history: one uPlot at a time (the chosen one), created when first
     shown so that it is sized while visible, and sent only when the history changed."""
 
-    def __init__(self, gui: viser.GuiApi) -> None:
+    def __init__(self, gui: viser.GuiApi, folder: viser.GuiFolderHandle) -> None:
         self.gui = gui
+        self.folder = folder
+        """The charts go in here, however late they are made (viser puts an element in the container
+        entered on the thread that makes it: outside this folder, the panel's root, below everything)."""
         self.chosen = "Distance"
         self._charts: dict[tuple[str, tuple[str, ...]], viser.GuiUplotHandle] = {}
         self._names: tuple[str, ...] = ()
@@ -157,14 +160,15 @@ class PlotView:
                 for n, c in zip(names, colours, strict=True)
             ]
         empty = np.zeros(0)
-        handle = self.gui.add_uplot(
-            data=tuple([empty] * (len(series) + 1)),
-            series=(viser.uplot.Series(label="t (s)"), *series),
-            title=CHART_SPECS[chart][0],
-            scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
-            legend=viser.uplot.Legend(show=True, live=False),
-            aspect=1.6,
-        )
+        with self.folder:
+            handle = self.gui.add_uplot(
+                data=tuple([empty] * (len(series) + 1)),
+                series=(viser.uplot.Series(label="t (s)"), *series),
+                title=CHART_SPECS[chart][0],
+                scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
+                legend=viser.uplot.Legend(show=True, live=False),
+                aspect=1.6,
+            )
         self._charts[key] = handle
         return handle
 

@@ -91,8 +91,7 @@ class Session:
             classroom=lab.classroom,
             teacher=teacher,
         )
-        with self.panels.plots_folder:
-            self.plots = PlotView(client.gui)
+        self.plots = PlotView(client.gui, self.panels.plots_folder)
         if world.shown is not None:  # a browser's first click must change what it sees, not a default
             self.panels.sync_state(world.shown)
             self.panels.sync_obstacles(world.shown)

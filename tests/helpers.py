@@ -34,8 +34,11 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def wait_for(condition: Callable[[], T], timeout: float = 15.0, what: str = "condition") -> T:
-    """Poll ``condition`` until it returns something truthy (returned), or fail after ``timeout`` s."""
+def wait_for(condition: Callable[[], T], timeout: float = 30.0, what: str = "condition") -> T:
+    """Poll ``condition`` until it returns something truthy (returned), or fail after ``timeout`` s.
+
+    The deadline is a bound on "never", not an expected time: a loaded 2-core CI machine runs the
+    lab at half the speed this one does, so it is generous."""
     deadline = time.monotonic() + timeout
     while True:
         value = condition()

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from app._viser import messages
+from app.plots import CHART_SPECS
 from app.server import Lab
 from khepera_lab.sim.commands import SetController
 
@@ -260,3 +261,21 @@ def test_add_turn_and_remove_obstacles_from_the_panel(lab: Lab, client: WireClie
     gui_set(client, panels.remove_obstacle, True)
     wait_for(lambda: all(o.name != "obstacle_1" for o in lab.latest.obstacles), what="the removal")
     wait_for(lambda: "obstacle_1" not in lab.class_world.scene.obstacle_gizmos, what="its gizmo gone")
+
+
+def test_the_live_chart_is_drawn_inside_its_folder(lab: Lab, client: WireClient) -> None:
+    """Each chart, whenever it is first shown, goes in "Live plots" (it once landed below the whole panel)."""
+    wait_for(lambda: client.session.drawn, what="the panel")
+    folder = wait_for(
+        lambda: next((m for m in client.messages("GuiFolderMessage") if m["props"]["label"] == "Live plots"), None),
+        what="the Live plots folder",
+    )
+    for chart, (title, _) in CHART_SPECS.items():
+        gui_set(client, "Chart", chart)
+        wait_for(
+            lambda t=title: any(m["props"]["title"] == t for m in client.messages("GuiUplotMessage")),
+            what=f"the {chart} chart",
+        )
+    charts = client.messages("GuiUplotMessage")
+    assert len(charts) == 3
+    assert {m["container_uuid"] for m in charts} == {folder["uuid"]}

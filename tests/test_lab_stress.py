@@ -99,61 +99,77 @@ def _storm(
 
 
 def test_twenty_clients_in_a_storm_leave_the_lab_alive_and_consistent(tiny_switch_interval: None) -> None:
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+    clients: list[WireClient] = []
     with Lab("obstacles", port=free_port(), speed=5.0) as lab:
-        clients = [connect(lab) for _ in range(CLIENTS)]
-        for client in clients:
-            wait_for(lambda c=client: c.session.drawn, what="every panel")
-        stop = threading.Event()
-        counts = {"valid": 0, "invalid": 0, "errors": 0}
-        reasons: list[str] = []
-        threads = [
-            threading.Thread(target=_storm, args=(lab, client, seed, stop, counts, reasons), daemon=True)
-            for seed, client in enumerate(clients)
-        ]
-        for thread in threads:
-            thread.start()
-        stop.wait(SECONDS)
-        stop.set()
-        for thread in threads:
-            thread.join(timeout=30)
-        sys.setswitchinterval(0.005)
-        print(f"storm: {counts['valid']} valid and {counts['invalid']} invalid frames from {CLIENTS} clients")
-        assert counts["errors"] == 0, reasons[:3]
-        assert counts["valid"] > 100 and counts["invalid"] > 100
-        assert lab.error is None and lab.class_world.listener_errors == 0 and lab.loop.failures == 0
-        lab.class_world.play()
-        t = lab.latest.time
-        wait_for(lambda: lab.latest.time > t + 0.2, what="the world to step after the storm")
-        state = lab.latest
-
-        def consistent() -> bool:
-            latest = lab.latest
-            for client in clients:
-                panels = client.session.panels
-                for handle, value in (
-                    (panels.cooperative, latest.cooperative),
-                    (panels.avoidance, latest.avoidance_enabled),
-                ):
-                    if handle.value != value or client.shown.get(client.uuid_of(handle.label)) != value:
-                        return False
-            return True
-
         try:
-            wait_for(consistent, timeout=30, what="every client to show the world's state")
-        except AssertionError:
-            latest = lab.latest
-            for index, client in enumerate(clients):
-                panels = client.session.panels
-                print(
-                    index,
-                    latest.cooperative,
-                    panels.cooperative.value,
-                    client.shown.get(client.uuid_of(panels.cooperative.label)),
-                    latest.avoidance_enabled,
-                    panels.avoidance.value,
-                    client.shown.get(client.uuid_of(panels.avoidance.label)),
-                )
-            raise
-        assert lab.class_world.speed in (1.0, 2.0, 5.0) and state.goal is not None
+            _storm_and_check(lab, clients, threads, stop)
+        finally:
+            # Whatever failed, no client may go on sending once the lab stops: a storm left running sent
+            # into a stopped server, whose tracebacks broke the next module's tests.
+            stop.set()
+            for thread in threads:
+                thread.join(timeout=30)
+            for client in clients:
+                client.close()
+
+
+def _storm_and_check(
+    lab: Lab, clients: list[WireClient], threads: list[threading.Thread], stop: threading.Event
+) -> None:
+    clients.extend(connect(lab, timeout=60) for _ in range(CLIENTS))
+    for client in clients:
+        wait_for(lambda c=client: c.session.drawn, timeout=60, what="every panel")
+    counts = {"valid": 0, "invalid": 0, "errors": 0}
+    reasons: list[str] = []
+    threads.extend(
+        threading.Thread(target=_storm, args=(lab, client, seed, stop, counts, reasons), daemon=True)
+        for seed, client in enumerate(clients)
+    )
+    for thread in threads:
+        thread.start()
+    stop.wait(SECONDS)
+    stop.set()
+    for thread in threads:
+        thread.join(timeout=30)
+    assert not any(thread.is_alive() for thread in threads), "a storm thread did not stop within 30 s"
+    sys.setswitchinterval(0.005)
+    print(f"storm: {counts['valid']} valid and {counts['invalid']} invalid frames from {CLIENTS} clients")
+    assert counts["errors"] == 0, reasons[:3]
+    assert counts["valid"] > 100 and counts["invalid"] > 100
+    assert lab.error is None and lab.class_world.listener_errors == 0 and lab.loop.failures == 0
+    lab.class_world.play()
+    t = lab.latest.time
+    wait_for(lambda: lab.latest.time > t + 0.2, what="the world to step after the storm")
+    state = lab.latest
+
+    def consistent() -> bool:
+        latest = lab.latest
         for client in clients:
-            client.close()
+            panels = client.session.panels
+            for handle, value in (
+                (panels.cooperative, latest.cooperative),
+                (panels.avoidance, latest.avoidance_enabled),
+            ):
+                if handle.value != value or client.shown.get(client.uuid_of(handle.label)) != value:
+                    return False
+        return True
+
+    try:
+        wait_for(consistent, timeout=60, what="every client to show the world's state")
+    except AssertionError:
+        latest = lab.latest
+        for index, client in enumerate(clients):
+            panels = client.session.panels
+            print(
+                index,
+                latest.cooperative,
+                panels.cooperative.value,
+                client.shown.get(client.uuid_of(panels.cooperative.label)),
+                latest.avoidance_enabled,
+                panels.avoidance.value,
+                client.shown.get(client.uuid_of(panels.avoidance.label)),
+            )
+        raise
+    assert lab.class_world.speed in (1.0, 2.0, 5.0) and state.goal is not None

@@ -96,7 +96,7 @@ class WireClient:
             self.labels.pop(uuid, None)
             self.controls.discard(uuid)
 
-    def uuid_of(self, label: str, timeout: float = 15.0) -> str:
+    def uuid_of(self, label: str, timeout: float = 30.0) -> str:
         """The id of the GUI element labelled ``label`` in what this client was sent, once it has been
         sent (AssertionError after ``timeout`` s, or when two elements have that label)."""
         deadline = time.monotonic() + timeout
@@ -159,7 +159,7 @@ def gui_set(client: WireClient, control: viser.GuiInputHandle | str, value: obje
     client.send(messages.GuiUpdateMessage(uuid=client.uuid_of(label), updates={"value": value}))
 
 
-def connect(lab, timeout: float = 15.0) -> WireClient:
+def connect(lab, timeout: float = 30.0) -> WireClient:
     """A WireClient connected to ``lab``, once its session (and panel) exists; ``.session`` is it."""
     from .helpers import wait_for
 

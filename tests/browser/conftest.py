@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from playwright.sync_api import Browser, Page, sync_playwright
+from playwright.sync_api import Browser, BrowserContext, Page, sync_playwright
 
 from app.server import Lab
 from tests.helpers import free_port, wait_for
@@ -29,6 +29,11 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 VIEWPORT = {"width": 1100, "height": 700}
+PAGE_DEADLINE_MS = 120_000
+"""How long a page may take to load and draw its panel. A deadline, not an expectation: here it takes
+15 s (software WebGL on 2 cores), and on a loaded CI machine of the same kind over 30 s."""
+ACTION_DEADLINE_MS = 90_000
+"""Playwright's deadline for every click, fill and wait of a page (its own default is 30 s)."""
 # The viser client itself warns when WebGL runs in software; that is this machine, not the lab.
 IGNORED_CONSOLE = ("GL Driver Message", "THREE.Clock", "Software WebGL")
 
@@ -36,7 +41,7 @@ IGNORED_CONSOLE = ("GL Driver Message", "THREE.Clock", "Software WebGL")
 @pytest.fixture(scope="session")
 def browser() -> Iterator[Browser]:
     with sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, timeout=PAGE_DEADLINE_MS)
         yield chromium
         chromium.close()
 
@@ -61,8 +66,8 @@ class LabPage:
         page.on("pageerror", lambda error: self.errors.append(f"pageerror: {error}"))
         known = set(lab.server.get_clients())
         page.goto(lab.url.rstrip("/") + "/" + query)
-        page.get_by_text("Cooperative").first.wait_for(timeout=30_000)
-        new = wait_for(lambda: set(lab.server.get_clients()) - known, what="the page to connect")
+        page.get_by_text("Cooperative").first.wait_for(timeout=PAGE_DEADLINE_MS)
+        new = wait_for(lambda: set(lab.server.get_clients()) - known, timeout=60, what="the page to connect")
         self.client_id = min(new)  # type: ignore[type-var]
 
     def _console(self, message) -> None:
@@ -96,17 +101,22 @@ class LabPage:
         return path
 
 
+def new_context(browser: Browser, **options) -> BrowserContext:
+    """A fresh browser profile at the tests' viewport, with the tests' deadline on every action."""
+    context = browser.new_context(viewport=VIEWPORT, **options)
+    context.set_default_timeout(ACTION_DEADLINE_MS)
+    return context
+
+
 @pytest.fixture(scope="module")
 def lab_page(browser: Browser, lab: Lab) -> Iterator[LabPage]:
-    context = browser.new_context(viewport=VIEWPORT)
-    page = context.new_page()
-    yield LabPage(lab, page)
+    context = new_context(browser)
+    yield LabPage(lab, context.new_page())
     context.close()
 
 
 @pytest.fixture
 def second_page(browser: Browser, lab: Lab) -> Iterator[LabPage]:
-    context = browser.new_context(viewport=VIEWPORT)
-    page = context.new_page()
-    yield LabPage(lab, page)
+    context = new_context(browser)
+    yield LabPage(lab, context.new_page())
     context.close()

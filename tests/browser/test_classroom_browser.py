@@ -22,7 +22,7 @@ from playwright.sync_api import Browser
 
 from app.server import Lab
 from khepera_lab.experiments.recorder import COLUMNS
-from tests.browser.conftest import VIEWPORT, LabPage
+from tests.browser.conftest import LabPage, new_context
 from tests.browser.test_lab_browser import orange_pixels_near
 from tests.helpers import free_port, wait_for
 
@@ -43,8 +43,8 @@ def classroom() -> Iterator[Lab]:
 
 @pytest.fixture(scope="module")
 def pages(browser: Browser, classroom: Lab) -> Iterator[tuple[LabPage, LabPage]]:
-    teacher_context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
-    student_context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
+    teacher_context = new_context(browser, accept_downloads=True)
+    student_context = new_context(browser, accept_downloads=True)
     teacher = LabPage(classroom, teacher_context.new_page(), query=f"?teacher={TOKEN}")
     teacher_session = lambda: classroom.sessions.get(teacher.client_id)  # noqa: E731
     wait_for(lambda: getattr(teacher_session(), "teacher", False), what="the teacher's token to count")

@@ -51,7 +51,7 @@ def test_packet_loss_makes_the_link_lines_go_stale(lab_page: LabPage, lab: Lab, 
     slide_to_end(lab_page, "Packet loss", "End")
     wait_for(lambda: lab.latest.faults.packet_loss == 1.0, what="the loss")
     wait_for(lambda: all(lab.latest.dropped[1:]), timeout=30, what="the followers dropped from d_s")
-    page.get_by_text("out of d_s", exact=False).first.wait_for(timeout=15_000)
+    page.get_by_text("out of d_s", exact=False).first.wait_for()
     wait_for(
         lambda: link_pixels(lab_page, tmp_path / "links_stale.png") < fresh * 0.2,
         what="the link lines to fade",

@@ -146,7 +146,7 @@ def test_a_failing_controller_shows_a_notification(
 ) -> None:
     registered_controller("failing_browser_test", lambda config, robot: _FailingController())
     lab.class_world.submit(SetController("follower_2", _Config()))  # type: ignore[arg-type]
-    lab_page.page.get_by_text("deliberate failure").first.wait_for(timeout=15_000)
+    lab_page.page.get_by_text("deliberate failure").first.wait_for()
     assert lab.latest.controller_failures[2] is not None and lab.latest.controller_failures[1] is None
     start = lab.latest.time
     wait_for(lambda: lab.latest.time > start + 0.5, what="the others to run on")
@@ -163,7 +163,7 @@ def test_two_browsers_see_the_same_change(lab_page: LabPage, second_page: LabPag
     wait_for(lambda: second.is_checked() == (not before), what="the second browser to show it")
     # And the other way round, for the run controls' status line.
     second_page.page.get_by_role("button", name="Pause", exact=True).click()
-    lab_page.page.get_by_text("paused").first.wait_for(timeout=10_000)
+    lab_page.page.get_by_text("paused").first.wait_for()
     lab_page.page.get_by_role("button", name="Play", exact=True).wait_for()
     second_page.page.get_by_role("button", name="Play", exact=True).click()
     wait_for(lambda: not lab.class_world.paused, what="play")
