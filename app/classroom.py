@@ -23,6 +23,8 @@ from .world import LabWorld
 
 CLASS_ROOT = "/class"
 SANDBOX_ROOT = "/mine"
+PUSHES = {"Push": "start", "Push current": "now"}
+"""The teacher's two pushes: the class's layout with the robots at their start, or as they are now."""
 
 
 class ClassHost(Protocol):
@@ -57,7 +59,9 @@ class Classroom:
         self.thread = RunnerThread("khepera-lab-sandboxes")
 
     def open(self, session: Session) -> None:
-        """A world of the student's own, from the class world as it is now (if the limit allows)."""
+        """A world of the student's own, from the class world's layout with its robots at their start
+        (if the limits allow): a student starts the run, not its end. The teacher's "Push current"
+        copies the class's state as it is now instead."""
         lab = self.lab
         if session.sandbox is not None or session.client.client_id not in lab.sessions:
             return
@@ -82,7 +86,7 @@ class Classroom:
             )
             return
         frame = lab.class_world.latest
-        scenario = live_scenario(frame, robots_at="now") if frame is not None else lab.class_world.scenario
+        scenario = live_scenario(frame, robots_at="start") if frame is not None else lab.class_world.scenario
         client = session.client
         world = LabWorld(
             f"sandbox-{client.client_id}",
@@ -129,15 +133,21 @@ class Classroom:
             release_memory()
 
     def teacher_action(self, action: str, session: Session) -> None:
-        """Push the class world into every sandbox, reset them all, or pause them all."""
+        """Push the class's layout (robots at their start) or its current state into every sandbox,
+        reset them all, or pause them all (``action``: a button of the panel's
+        :data:`~app.panels.TEACHER_ACTIONS`)."""
         lab = self.lab
         frame = lab.class_world.latest
         worlds = list(self.sandboxes.items())
-        if action == "Push" and frame is not None:
-            scenario = live_scenario(frame, robots_at="now")
+        if action in PUSHES and frame is not None:
+            scenario = live_scenario(frame, robots_at=PUSHES[action])
             for _, world in worlds:
                 world.reset(scenario)
-            note = "The teacher pushed the class's world into your sandbox."
+            note = (
+                "The teacher pushed the class's layout into your sandbox (robots at their start)."
+                if PUSHES[action] == "start"
+                else "The teacher pushed the class's world as it is now into your sandbox."
+            )
         elif action == "Reset all":
             for _, world in worlds:
                 world.reset()

@@ -28,6 +28,9 @@ CONTROLLER_LABELS = tuple(CONTROLLER_CHOICES)
 FORMATION_SHAPES: tuple[FormationShape, ...] = ("wedge", "line", "column", "diamond", "circle")
 SPACING_RANGE = (0.2, 1.5)
 SPEED_RANGE = (0.1, 10.0)
+TEACHER_ACTIONS = ("Push", "Push current", "Reset all", "Pause all")
+"""The teacher's buttons for every sandbox: push the class's layout (robots at their start) or its state
+as it is now, reset or pause them all."""
 NO_OBSTACLE = "(none)"
 CHARTS = ("Distance", "Wheels", "Rewards")
 # Notifications go to the lower left, where they hide neither the panel's first controls (viser shows
@@ -159,7 +162,9 @@ class Panels:
             async def _(event: viser.GuiEvent) -> None:
                 controls.show_chart(self.chart_choice.value)
 
-        with gui.add_folder("Formation control"):
+        self.control_folders: list[viser.GuiFolderHandle] = []
+        """Folders that hold only world controls: a read-only panel hides them whole."""
+        with self._control_folder("Formation control"):
             self.cooperative = self._world_control(
                 gui.add_checkbox(
                     "Cooperative", initial_value=False, hint="the leader slows down for the followers (eq. 6)"
@@ -217,7 +222,7 @@ class Panels:
                     shape, spacing = self.formation_shape.value, float(self.formation_spacing.value)
                     controls.set_formation(shape, spacing, event.client)
 
-        with gui.add_folder("Target & obstacles", expand_by_default=False):
+        with self._control_folder("Target & obstacles", expand_by_default=False):
             self._view_toggle("click_places_target")
             self.add_obstacle = self._world_control(gui.add_button_group("Add obstacle", ("Box", "Cylinder")))
 
@@ -258,7 +263,7 @@ class Panels:
         with gui.add_folder("Metrics"):
             self.metrics = gui.add_markdown("")
 
-        with gui.add_folder("View", expand_by_default=False):
+        with self._control_folder("View", expand_by_default=False):
             self._view_toggle("trails")
             self.clear_trails = self._world_control(gui.add_button("Clear trails"))
 
@@ -299,10 +304,15 @@ class Panels:
 
     # ------------------------------------------------------------------------- building
     def _world_control(self, handle: H) -> H:
-        """Mark ``handle`` as a control that changes the world: disabled on a read-only panel (a button
-        group, which viser cannot disable, is hidden instead; the guard refuses both)."""
+        """Mark ``handle`` as a control that changes the world: a read-only panel hides it (and disables
+        it where viser can, so that the guard refuses a forged update before the action's own check)."""
         self._world_controls.append(handle)
         return handle
+
+    def _control_folder(self, label: str, *, expand_by_default: bool = True) -> viser.GuiFolderHandle:
+        folder = self.gui.add_folder(label, expand_by_default=expand_by_default)
+        self.control_folders.append(folder)
+        return folder
 
     def _view_toggle(self, field: str) -> viser.GuiCheckboxHandle:
         """The checkbox of :data:`VIEW_TOGGLES` ``field``, at its default, writing the world's view."""
@@ -321,7 +331,7 @@ class Panels:
         return handle
 
     def _add_teacher_buttons(self) -> None:
-        buttons = self.gui.add_button_group("All sandboxes", ("Push", "Reset all", "Pause all"))
+        buttons = self.gui.add_button_group("All sandboxes", TEACHER_ACTIONS)
         self.teacher_buttons = buttons
         controls = self.controls
 
@@ -344,11 +354,13 @@ class Panels:
         world's, drawn for everyone who looks at it)."""
         self.where.content = markdown
         self.editable = editable
+        # A student sees what a student can use: the world's controls are hidden, not greyed out.
         for handle in self._world_controls:
-            if isinstance(handle, viser.GuiButtonGroupHandle):
-                handle.visible = editable
-            else:
+            if not isinstance(handle, viser.GuiButtonGroupHandle):  # viser cannot disable a button group
                 handle.disabled = not editable
+            handle.visible = editable
+        for folder in self.control_folders:
+            folder.visible = editable
         self._show_obstacle_choice()
         if self.sandbox_button is not None:
             self.sandbox_button.label = "Back to the class" if in_sandbox else "My sandbox"
@@ -433,13 +445,17 @@ class Panels:
         self.surface_note.content = text
 
 
-def status_text(frame: Frame, *, paused: bool, achieved_rtf: float, speed: float, behind: bool) -> str:
-    """The panel's status line: time, achieved vs requested speed, arrival, stopped robots."""
+def status_text(
+    frame: Frame, *, paused: bool, achieved_rtf: float, speed: float, behind: bool, editable: bool = True
+) -> str:
+    """The panel's status line: time, achieved vs requested speed, arrival, stopped robots. On a
+    read-only panel (a student watching the class) a pause is the teacher's. No media-control glyphs:
+    Debian's Chromium has no font with "⏸" and drew a missing-glyph box."""
     if paused:
-        pace = "**⏸ paused** (Play to run)"
+        pace = "**paused** (Play to run)" if editable else "**paused by the teacher**"
     else:
         shown = max(0.0, achieved_rtf)
-        pace = f"**▶ playing**, real time × {shown:.2f} (asked × {speed:.1f})"
+        pace = f"**playing**, real time × {shown:.2f} (asked × {speed:.1f})"
         if behind:
             pace += " — **falling behind**"
     arrived = "leader arrived" if frame.arrived else f"leader d = {frame.distance_error[0]:.3f} m"

@@ -336,7 +336,7 @@ class Lab:
         self.loop.post(lambda: self.classroom_worlds.close(session))
 
     def teacher_action(self, action: str, session: Session) -> None:
-        """Push the class world into every sandbox, reset them all, or pause them all."""
+        """Push the class's layout or its current state into every sandbox, reset or pause them all."""
         self.classroom_worlds.teacher_action(action, session)
 
     # ------------------------------------------------------------- hooks every world calls

@@ -421,7 +421,9 @@ class Session:
         self.panels.show_run_state(not world.paused)
         if not slow:
             return
-        self.panels.show_status(status_text(frame, **world.status()))  # type: ignore[arg-type]
+        self.panels.show_status(
+            status_text(frame, **world.status(), editable=self.panels.editable)  # type: ignore[arg-type]
+        )
         if world.metrics is not None and world.metrics.frames:
             self.panels.show_metrics(metrics_markdown(world, frame))
         self.panels.faults.show_radio(radio_text(frame))

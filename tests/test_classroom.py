@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 
 from app.classroom import SANDBOX_ROOT
@@ -53,6 +54,12 @@ def test_only_the_token_holder_changes_the_class_world(lab: Lab) -> None:
         assert not impostor.session.teacher and not student.session.teacher
         panels = student.session.panels
         assert panels.cooperative.disabled and panels.scenario.disabled and panels.play_pause.disabled
+        # ... and hidden: a student is shown what a student can use (the teacher's controls are not).
+        assert not any(handle.visible for handle in (panels.cooperative, panels.play_pause, panels.step_reset))
+        assert not any(folder.visible for folder in panels.control_folders)
+        teachers = teacher.session.panels
+        wait_for(lambda: teachers.editable and teachers.cooperative.visible, what="the teacher's controls")
+        assert all(folder.visible for folder in teachers.control_folders) and not teachers.cooperative.disabled
         world = lab.class_world
         goal, cooperative, dropped, resets = lab.latest.goal, lab.latest.cooperative, lab.policy.dropped, world.resets
         # Forged: the student's own (disabled) controls, the play button, a gizmo drag, a floor click.
@@ -81,11 +88,22 @@ def test_a_sandbox_is_private_and_starts_from_the_class_state(lab: Lab) -> None:
     try:
         drag(teacher, "/class/target", [(1.2, 0.6)])
         wait_for(lambda: lab.latest.goal == (1.2, 0.6), what="the teacher's target")
+        start = _start_poses(lab.class_world.scenario)
+        wait_for(lambda: not np.allclose(lab.latest.poses, start, atol=0.02), what="the class's robots to move")
+        gui_set(student, VISIBILITY_FIELD, "hidden")  # a hidden tab's sandbox opens paused: its first frame stays
+        wait_for(lambda: student.session.hidden, what="the tab hidden")
         sandbox = open_sandbox(lab, student)
-        wait_for(lambda: sandbox.latest is not None, what="the sandbox to run")
-        assert sandbox.latest.goal == (1.2, 0.6)  # started from the class's current state
+        wait_for(lambda: sandbox.latest is not None, what="the sandbox's first frame")
+        # The class's layout as the teacher left it (goal), its robots at their start, not where they are now.
+        assert sandbox.latest.goal == (1.2, 0.6) and sandbox.latest.time == 0.0
+        assert np.allclose(sandbox.latest.poses, start)
+        gui_set(student, VISIBILITY_FIELD, "visible")
         panels = student.session.panels
-        wait_for(lambda: not panels.cooperative.disabled, what="the sandbox's controls to be the student's")
+        wait_for(
+            lambda: not panels.cooperative.disabled and panels.cooperative.visible,
+            what="the sandbox's controls to be the student's",
+        )
+        assert all(folder.visible for folder in panels.control_folders)
         drag(student, f"{SANDBOX_ROOT}/target", [(-1.0, -0.8)], mine=True)
         wait_for(lambda: sandbox.latest.goal == (-1.0, -0.8), what="the student's drag in the sandbox")
         gui_set(student, student.session.panels.cooperative, True)
@@ -135,9 +153,28 @@ def test_push_reset_and_pause_all_reach_every_sandbox(lab: Lab) -> None:
                 what="the students' notifications",
             )
         assert not lab.class_world.paused  # the class world itself was not paused
+        # "Push" gives the class's layout with its robots at their start; "Push current" the class as it is.
+        start = _start_poses(lab.class_world.scenario)
+        wait_for(lambda: not np.allclose(lab.latest.poses, start, atol=0.02), what="the class's robots to move")
+        gui_set(teacher, buttons, "Push")
+        for sandbox in sandboxes:
+            wait_for(lambda s=sandbox: s.latest.time == 0.0 and np.allclose(s.latest.poses, start), what="a push")
+        lab.class_world.pause()
+        wait_for(lambda: lab.class_world.settled, what="the class paused")
+        now = lab.latest.poses.copy()
+        assert not np.allclose(now, start, atol=0.02)
+        gui_set(teacher, buttons, "Push current")
+        for sandbox in sandboxes:
+            wait_for(lambda s=sandbox: s.latest.time == 0.0 and np.allclose(s.latest.poses, now), what="the state")
+        wait_for(lambda: any("as it is now" in n for n in first.notifications()), what="the push's notice")
+        assert any("robots at their start" in n for n in first.notifications())
     finally:
         for wire in (teacher, first, second):
             wire.close()
+
+
+def _start_poses(scenario) -> np.ndarray:
+    return np.array([(robot.x, robot.y, robot.theta) for robot in scenario.robots])
 
 
 def test_hidden_tabs_pause_sandboxes_disconnects_free_them_and_the_limit_is_told(lab: Lab) -> None:

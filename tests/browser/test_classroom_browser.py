@@ -1,6 +1,6 @@
 """The classroom in real browsers: a teacher's page (with the token in its URL) and a student's page.
 
-Checks what a raw websocket client cannot: the student's controls are disabled on screen, the sandbox
+Checks what a raw websocket client cannot: a student is shown none of the teacher's controls, the sandbox
 and the class world are drawn only where they belong (pixels of the leader's orange where each one's
 leader is, none where the other's is), the teacher's buttons reach the student's sandbox, a run
 downloads as a zip whose CSV rows are the run's, and a good and a bad scenario file upload as specified.
@@ -13,6 +13,7 @@ import csv
 import io
 import json
 import os
+import re
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -69,17 +70,30 @@ def open_folder(page, title: str) -> None:
 def test_the_student_watches_and_the_teacher_drives(pages: tuple[LabPage, LabPage], classroom: Lab) -> None:
     teacher, student = pages
     student.page.get_by_role("button", name="My sandbox").wait_for()
-    assert student.page.get_by_label("Cooperative").is_disabled()
-    assert student.page.get_by_role("button", name="Reset", exact=True).count() == 0
-    teacher.page.get_by_role("button", name="Push").wait_for()
+    # A student is shown only what a student can use: none of the teacher's controls, greyed or not.
+    for label in ("Cooperative", "Scenario", "Speed ×", "Leader", "Packet loss"):
+        assert student.page.get_by_label(label, exact=True).count() == 0, label
+    for button in ("Pause", "Play", "Reset", "Step", "Box", "Clear trails"):
+        assert student.page.get_by_role("button", name=button, exact=True).count() == 0, button
+    for folder in ("Formation control", "Target & obstacles", "View"):
+        assert student.page.get_by_text(folder, exact=True).count() == 0, folder
+    student.page.get_by_text("read-only", exact=False).first.wait_for()
+    teacher.page.get_by_role("button", name="Push", exact=True).wait_for()
+    assert teacher.page.get_by_label("Cooperative", exact=True).is_enabled()
     before = classroom.latest.cooperative
-    teacher.page.get_by_label("Cooperative").click()
+    mode = {True: "cooperative ·", False: "non-cooperative ·"}
+    teacher.page.get_by_label("Cooperative", exact=True).click()
     wait_for(lambda: classroom.latest.cooperative is (not before), what="the teacher's click")
-    wait_for(
-        lambda: student.page.get_by_label("Cooperative").is_checked() == (not before), what="the student to see it"
-    )
-    teacher.page.get_by_label("Cooperative").click()
+    # The student reads the class's mode off the status line.
+    student.page.get_by_text(re.compile(rf"(?<![-\w]){mode[not before]}")).first.wait_for()
+    teacher.page.get_by_label("Cooperative", exact=True).click()
     wait_for(lambda: classroom.latest.cooperative is before, what="back")
+    student.page.get_by_text(re.compile(rf"(?<![-\w]){mode[before]}")).first.wait_for()
+    teacher.page.get_by_role("button", name="Pause", exact=True).click()
+    student.page.get_by_text("paused by the teacher", exact=False).first.wait_for()
+    assert teacher.page.get_by_text("paused by the teacher", exact=False).count() == 0
+    teacher.page.get_by_role("button", name="Play", exact=True).click()
+    wait_for(lambda: not classroom.class_world.paused, what="the class to play again")
     assert teacher.errors == [] and student.errors == []
 
 
@@ -172,7 +186,7 @@ def test_the_teachers_buttons_reach_the_sandbox(pages: tuple[LabPage, LabPage], 
     teacher.page.get_by_role("button", name="Pause all").click()
     wait_for(lambda: sandbox.paused, what="pause all")
     student.page.get_by_text("The teacher paused every sandbox").first.wait_for()
-    teacher.page.get_by_role("button", name="Push").click()
+    teacher.page.get_by_role("button", name="Push", exact=True).click()
     wait_for(lambda: sandbox.latest.scenario.name == classroom.class_world.scenario.name, what="the push")
     student.page.get_by_text("pushed").first.wait_for()
     assert teacher.errors == [] and student.errors == []
