@@ -25,6 +25,7 @@ from khepera_lab.model.robot import KheperaIV
 from khepera_lab.model.scenario import Arena, BoxObstacle, CylinderObstacle
 from khepera_lab.sim.frame import Frame
 
+from .framing import frame_view, free_width
 from .look import (
     FAULT_COLOUR,
     LINK_Z,
@@ -39,6 +40,7 @@ from .look import (
     yaw_from_quaternion,
     yaw_quaternions,
 )
+from .surface_view import surface_extent
 from .trails import TimeMarks, TrailChunks
 
 DRAG_TIMEOUT = 3.0
@@ -49,21 +51,28 @@ DragHandler = Callable[[str, float, float, "float | None", "viser.ClientHandle |
 """(what: "target" or an obstacle's name, x, y, yaw for a turned box or None, the dragging browser)."""
 
 
-def fit_camera(camera: viser.CameraHandle, arena: Arena) -> None:
-    """Frame the whole arena and the control surfaces beside it in ``camera``'s view, whatever its
-    window's shape (the panel covers the right of the page, so the view leans right)."""
+def scene_extent(arena: Arena, *, surfaces: bool) -> np.ndarray:
+    """The points a camera must keep in view: the arena's walls, and the control surfaces if shown."""
+    w, h = arena.width / 2 + arena.wall_thickness, arena.height / 2 + arena.wall_thickness
+    corners = [(x, y, z) for x in (-w, w) for y in (-h, h) for z in (0.0, WALL_HEIGHT)]
+    points = np.array(corners)
+    return np.vstack([points, surface_extent(arena)]) if surfaces else points
+
+
+def fit_camera(
+    camera: viser.CameraHandle, arena: Arena, *, surfaces: bool = True, css_width: float | None = None
+) -> None:
+    """Frame the whole arena (and the control surfaces beside it, with ``surfaces``) in ``camera``'s
+    view, centred in the part of the window the panel leaves free (``css_width``: the window's width in
+    CSS pixels, which the panel's size is known in), as large as fits (:func:`app.framing.frame_view`)."""
     width, height = max(1, camera.image_width), max(1, camera.image_height)
-    aspect = width / height
-    x_min, x_max = -arena.width / 2, arena.width / 2 + 1.6  # the surfaces stand on the +x side
-    y_half = arena.height / 2 + 0.2
-    x_half = (x_max - x_min) / 2 * 1.45  # room for the panel on the right, and the near corners
-    tilt = math.radians(35.0)
-    half_fov = camera.fov / 2 if 0.05 < camera.fov < 3.0 else math.radians(37.5)
-    distance = max(y_half / math.tan(half_fov), x_half / (aspect * math.tan(half_fov))) * 1.1
-    look_at = ((x_min + x_max) / 2 + 0.1 * (x_max - x_min), 0.0, 0.0)
+    fov = camera.fov if 0.05 < camera.fov < 3.0 else math.radians(75.0)
+    pose = frame_view(
+        scene_extent(arena, surfaces=surfaces), fov, width, height, free=free_width(width, css_width)
+    )
     # Position first: viser moves look_at along with a new position; look_at set after it stays put.
-    camera.position = (look_at[0], -distance * math.sin(tilt), distance * math.cos(tilt))
-    camera.look_at = look_at
+    camera.position = pose.position
+    camera.look_at = pose.look_at
     camera.up_direction = (0.0, 0.0, 1.0)
 
 

@@ -42,7 +42,6 @@ from .classroom import CLASS_ROOT, Classroom
 from .controls import Client
 from .loop import ViserLoop
 from .notices import Notifier
-from .scene import fit_camera
 from .session import Session
 from .world import LabWorld
 
@@ -50,19 +49,36 @@ TOKEN_FIELD = "__teacher_token"
 MAX_TOKEN_CHARS = 200
 """A teacher token is compared on at most this many characters (ours are 12)."""
 VISIBILITY_FIELD = "__visibility"
+PAGE_WIDTH_FIELD = "__page_width"
+PAGE_WIDTH_RANGE = (100, 20_000)
+"""A page's width as its browser reports it, in CSS pixels; anything else is ignored."""
 REFUSAL_EVERY = 5.0
 """Seconds between two 'not applied' notices to the same browser about dropped messages."""
 
 
-def _report_script(uuid: str, source: str) -> str:
+def _report_script(uuid: str, source: str, event: str = "visibilitychange") -> str:
     """JavaScript that writes ``source`` (an expression) into the hidden text field ``uuid`` now, and
-    again whenever the tab is shown or hidden: how a browser tells its token and its visibility."""
+    again at every ``event`` of the page (by default: the tab shown or hidden): how a browser tells its
+    token, its visibility and its width."""
+    target = "window" if event == "resize" else "document"
     return (
         "(() => { const send = () => { const m = window.__viserMutable;"
         " if (!m || !m.sendMessage) { setTimeout(send, 200); return; }"
         f" m.sendMessage({{type: 'GuiUpdateMessage', uuid: {uuid!r}, updates: {{value: String({source})}}}}); }};"
-        " document.addEventListener('visibilitychange', send); send(); })();"
+        f" {target}.addEventListener({event!r}, send); send(); }})();"
     )
+
+
+UPLOAD_DONE_TEXT = "File uploaded successfully."
+HIDE_UPLOAD_DONE_SCRIPT = (
+    "(() => { const hide = () => { for (const note of document.querySelectorAll('.mantine-Notification-root'))"
+    f" {{ if (note.textContent.includes({UPLOAD_DONE_TEXT!r})) note.style.display = 'none'; }} }};"
+    " new MutationObserver(hide).observe(document.body, {childList: true, subtree: true, characterData: true});"
+    " hide(); })();"
+)
+"""Hides viser's own "File uploaded successfully." once a transfer ends: it means only that the bytes
+arrived, and it stood beside the lab's "Scenario not loaded". The lab answers every upload itself
+(loaded, or refused with the reason); viser's progress bar while the bytes travel stays."""
 
 
 class Lab:
@@ -255,6 +271,7 @@ class Lab:
         session.show_world(self.class_world)
         token = client.gui.add_text(TOKEN_FIELD, initial_value="", visible=False)
         visibility = client.gui.add_text(VISIBILITY_FIELD, initial_value="visible", visible=False)
+        page_width = client.gui.add_text(PAGE_WIDTH_FIELD, initial_value="", visible=False)
 
         @token.on_update
         def _(event: viser.GuiEvent) -> None:
@@ -270,22 +287,33 @@ class Lab:
         async def _(event: viser.GuiEvent) -> None:
             self._visibility(session, visibility.value == "hidden")
 
+        @page_width.on_update
+        async def _(event: viser.GuiEvent) -> None:
+            text = str(page_width.value)
+            if text.isascii() and text.isdigit() and len(text) <= 5:
+                width = int(text)
+                low, high = PAGE_WIDTH_RANGE
+                if low <= width <= high and width != session.css_width:
+                    session.css_width = width
+                    self.loop.post(session.fit_camera)
+
         reporting = _report_script(
             _viser.element_uuid(visibility), "document.hidden ? 'hidden' : 'visible'"
         )
+        reporting += _report_script(_viser.element_uuid(page_width), "Math.round(window.innerWidth)", "resize")
         if self.classroom:
             reporting += _report_script(
                 _viser.element_uuid(token), "new URLSearchParams(location.search).get('teacher') || ''"
             )
-        _viser.run_javascript(client, reporting)
-        fit_camera(client.camera, self.class_world.arena)
+        _viser.run_javascript(client, reporting + HIDE_UPLOAD_DONE_SCRIPT)
+        session.fit_camera()
 
         @client.camera.on_update
         def _(camera: viser.CameraHandle) -> None:
             size = (camera.image_width, camera.image_height)
             if size != session.camera_size:
                 session.camera_size = size
-                self.loop.post(lambda: fit_camera(client.camera, self.class_world.arena))
+                self.loop.post(session.fit_camera)
 
         if self._wait_for_browser:
             self._wait_for_browser = False

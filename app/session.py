@@ -46,6 +46,7 @@ from .loop import ViserLoop
 from .notices import Notifier
 from .panels import Panels, status_text
 from .plots import PlotView
+from .scene import fit_camera
 from .world import LabWorld
 
 
@@ -81,6 +82,8 @@ class Session:
         self.hidden = False
         self.paused_by_hiding = False
         self.camera_size: tuple[int, int] | None = None
+        self.css_width: float | None = None
+        """The page's width in CSS pixels, as the page reports it (the panel's share of the view)."""
         self.class_hidden: viser.FrameHandle | None = None
         self.panels = Panels(
             client.gui,
@@ -144,10 +147,20 @@ class Session:
             if self._refuse(client):
                 self.panels.sync_view(self.world.view)
                 return
+            surface = self.world.view.surface
             change(self.world.view)
+            if self.world.view.surface != surface:  # the scene grew or shrank: frame it again for all
+                for viewer in list(self.world.viewers):
+                    if isinstance(viewer, Session):
+                        viewer.fit_camera()
             self.world.request_redraw()
 
         self.lab.loop.post(act)
+
+    def fit_camera(self) -> None:
+        """Frame this browser's world (with its control surfaces when they are shown) in its window."""
+        world = self.world
+        fit_camera(self.client.camera, world.arena, surfaces=world.view.surface, css_width=self.css_width)
 
     def play(self) -> None:
         if not self._refuse(None):

@@ -25,6 +25,15 @@ from khepera_lab.sim.frame import Frame
 SURFACE_WIDTH = 1.2  # metres of scene along e
 SURFACE_DEPTH = 1.0  # metres of scene along d
 SURFACE_HEIGHT = 0.5  # metres of scene from -limit to +limit
+SURFACE_BASE = 0.3  # metres of scene at zero speed
+SURFACE_GAP = 0.5  # metres of floor between the arena's wall and the surfaces (room for the speed ticks)
+SURFACE_OFFSETS = {"v_L": 0.8, "v_R": -0.8}
+"""Where each wheel's surface stands along y (its centre). The gap between them (0.6 m) is wide enough that,
+seen from the lab's camera tilt (35°), the near one's top never covers the far one's bottom."""
+LABEL_SCALE = 1.0
+"""Screen-space size of the surfaces' labels: they keep their pixel size at every window size, so the
+ticks stay readable on a projector. Not larger: with any other scale viser 1.1's client drew none of
+them for a browser that joined after they were made (seen in Chromium at 1.15)."""
 SURFACE_PATH_POINTS = 150
 """The (e, d) path drawn on the control surface keeps this many points (re-sent whole when it changed)."""
 SURFACE_PATH_PERIOD = 1.0
@@ -55,6 +64,25 @@ def bilinear(surface: ControlSurface, values: np.ndarray, e: np.ndarray, d: np.n
     return top * (1 - td) + bottom * td
 
 
+def surface_origin(arena: Arena) -> np.ndarray:
+    """The scene point the surfaces are laid out around: beside the arena's +x wall, at y = 0."""
+    return np.array([arena.width / 2 + SURFACE_GAP + SURFACE_WIDTH / 2, 0.0, 0.0])
+
+
+def surface_extent(arena: Arena) -> np.ndarray:
+    """The corners of the boxes the two surfaces (with their labels) stand in, n × 3: what a camera
+    must keep in view to show them whole."""
+    origin = surface_origin(arena)
+    top = SURFACE_BASE + SURFACE_HEIGHT / 2 + 0.08  # the title label sits on the top corner
+    corners = []
+    for offset in SURFACE_OFFSETS.values():
+        for x in (-SURFACE_WIDTH / 2 - 0.3, SURFACE_WIDTH / 2 + 0.35):  # the speed and d ticks stand out
+            for y in (-SURFACE_DEPTH / 2 - 0.12, SURFACE_DEPTH / 2):
+                for z in (0.0, top):
+                    corners.append(origin + np.array([x, offset + y, z]))
+    return np.array(corners)
+
+
 class SurfaceView:
     """Both wheel surfaces of one controller, and one robot's (e, d) path on them."""
 
@@ -82,12 +110,10 @@ class SurfaceView:
     def _to_scene(self, e: np.ndarray, d: np.ndarray, v: np.ndarray, offset_y: float) -> np.ndarray:
         x = self._origin[0] + (np.asarray(e) / math.pi) * SURFACE_WIDTH / 2
         y = self._origin[1] + offset_y + (np.asarray(d) / self.d_max - 0.5) * SURFACE_DEPTH
-        z = 0.3 + (np.asarray(v) / self._wheel_limit) * SURFACE_HEIGHT / 2
+        z = SURFACE_BASE + (np.asarray(v) / self._wheel_limit) * SURFACE_HEIGHT / 2
         return np.stack([x, y, z], axis=-1)
 
-    def show(
-        self, config: ControllerConfig, robot: KheperaIV, arena: Arena, label: str, d_s: float = 0.0
-    ) -> None:
+    def show(self, config: ControllerConfig, robot: KheperaIV, arena: Arena, label: str, d_s: float = 0.0) -> None:
         """Sample the controller ``config`` builds and draw its two surfaces beside ``arena``."""
         controller = make_controller(config, robot)
         self._wheel_limit = robot.max_wheel_speed
@@ -98,7 +124,7 @@ class SurfaceView:
             resolution=self.resolution,
             d_s=d_s,
         )
-        self._origin = np.array([arena.width / 2 + 0.25 + SURFACE_WIDTH / 2, 0.0, 0.0])
+        self._origin = surface_origin(arena)
         self.title = label
         self._draw()
 
@@ -125,44 +151,45 @@ class SurfaceView:
         a, b = index[:-1, :-1].ravel(), index[:-1, 1:].ravel()
         c, d = index[1:, :-1].ravel(), index[1:, 1:].ravel()
         faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
-        for wheel, values, offset in (("v_L", surface.v_left, 0.6), ("v_R", surface.v_right, -0.6)):
+        for wheel, values in (("v_L", surface.v_left), ("v_R", surface.v_right)):
+            offset = SURFACE_OFFSETS[wheel]
             vertices = self._to_scene(e_mesh.ravel(), d_mesh.ravel(), values.ravel(), offset)
             mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
             mesh.visual.vertex_colors = _colour_map(values.ravel() / self._wheel_limit)
-            both_sides = trimesh.util.concatenate(
-                [mesh, trimesh.Trimesh(vertices, faces[:, ::-1], process=False)]
-            )
+            both_sides = trimesh.util.concatenate([mesh, trimesh.Trimesh(vertices, faces[:, ::-1], process=False)])
             both_sides.visual.vertex_colors = np.vstack([mesh.visual.vertex_colors] * 2)
             self._nodes.append(
-                self.scene.add_mesh_trimesh(
-                    f"{self.root}/{wheel}", both_sides, visible=self.visible, cast_shadow=False
-                )
+                self.scene.add_mesh_trimesh(f"{self.root}/{wheel}", both_sides, visible=self.visible, cast_shadow=False)
             )
-            corner = self._to_scene(
-                np.array(-math.pi), np.array(self.d_max), np.array(self._wheel_limit), offset
-            )
+            corner = self._to_scene(np.array(0.0), np.array(self.d_max), np.array(self._wheel_limit), offset)
             self._nodes.append(
                 self.scene.add_label(
                     f"{self.root}/{wheel}_label",
                     f"{wheel}(e, d) {self.title}",
                     position=tuple(float(v) for v in corner),
+                    font_screen_scale=LABEL_SCALE,
+                    anchor="bottom-center",
                     visible=self.visible,
                 )
             )
             self._nodes.append(self._axes(wheel, offset))
 
     def _axes(self, wheel: str, offset: float) -> viser.SceneNodeHandle:
-        """The frame of one surface: e along x, d along y, v up; zero-speed rectangle."""
-        lo = self._to_scene(np.array(-math.pi), np.array(0.0), np.array(0.0), offset)
+        """The frame of one surface: e along x, d along y, v up (on the far left edge, where the speed
+        ticks are); zero-speed rectangle."""
         corners = [
-            lo,
-            self._to_scene(np.array(math.pi), np.array(0.0), np.array(0.0), offset),
-            self._to_scene(np.array(math.pi), np.array(self.d_max), np.array(0.0), offset),
-            self._to_scene(np.array(-math.pi), np.array(self.d_max), np.array(0.0), offset),
+            self._to_scene(np.array(e), np.array(d), np.array(0.0), offset)
+            for e, d in ((-math.pi, 0.0), (math.pi, 0.0), (math.pi, self.d_max), (-math.pi, self.d_max))
         ]
         segments = np.array([[corners[i], corners[(i + 1) % 4]] for i in range(4)], dtype=np.float32)
+        back_left = (np.array(-math.pi), np.array(self.d_max))
         vertical = np.array(
-            [[lo, self._to_scene(np.array(-math.pi), np.array(0.0), np.array(self._wheel_limit), offset)]],
+            [
+                [
+                    self._to_scene(*back_left, np.array(-self._wheel_limit), offset),
+                    self._to_scene(*back_left, np.array(self._wheel_limit), offset),
+                ]
+            ],
             dtype=np.float32,
         )
         self._ticks(wheel, offset)
@@ -175,23 +202,24 @@ class SurfaceView:
         )
 
     def _ticks(self, wheel: str, offset: float) -> None:
-        """Tick labels with units on the three axes: e (rad), d (m), the wheel speed (m/s)."""
+        """Tick labels with units, each axis on its own side so that none covers another: e (rad) along
+        the near edge, d (m) along the right edge, the wheel speed (m/s) up the far left edge."""
         limit = self._wheel_limit
         ticks = [
-            (f"e {value:+.2f} rad" if value else "e 0", (value, 0.0, 0.0))
+            (f"e {value:+.2f} rad" if value else "e 0", (value, 0.0, 0.0), "top-center")
             for value in (-math.pi, 0.0, math.pi)
         ]
-        ticks += [(f"d {value:g} m", (-math.pi, value, 0.0)) for value in (0.5 * self.d_max, self.d_max)]
-        ticks += [(f"{value:+.2f} m/s", (-math.pi, 0.0, value)) for value in (-limit, limit)]
-        for k, (text, (e, d, v)) in enumerate(ticks):
+        ticks += [(f"d {value:g} m", (math.pi, value, 0.0), "center-left") for value in (0.5 * self.d_max, self.d_max)]
+        ticks += [(f"{value:+.2f} m/s", (-math.pi, self.d_max, value), "center-right") for value in (-limit, limit)]
+        for k, (text, (e, d, v), anchor) in enumerate(ticks):
             position = self._to_scene(np.array(e), np.array(d), np.array(v), offset)
             self._nodes.append(
                 self.scene.add_label(
                     f"{self.root}/{wheel}_tick_{k}",
                     text,
                     position=tuple(float(p) for p in position),
-                    font_size_mode="scene",
-                    font_scene_height=0.04,
+                    font_screen_scale=LABEL_SCALE,
+                    anchor=anchor,  # type: ignore[arg-type]
                     visible=self.visible,
                 )
             )
@@ -202,7 +230,8 @@ class SurfaceView:
         if surface is None or len(e) < 2 or not self.visible:
             return
         d = np.clip(d, 0.0, self.d_max)
-        for wheel, values, offset in (("v_L", surface.v_left, 0.6), ("v_R", surface.v_right, -0.6)):
+        for wheel, values in (("v_L", surface.v_left), ("v_R", surface.v_right)):
+            offset = SURFACE_OFFSETS[wheel]
             points = self._to_scene(e, d, bilinear(surface, values, e, d), offset)
             points[:, 2] += 0.01
             segments = np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Browser
 
-from app.server import Lab
+from app.server import UPLOAD_DONE_TEXT, Lab
 from khepera_lab.experiments.recorder import COLUMNS
 from tests.browser.conftest import LabPage, new_context
 from tests.browser.test_lab_browser import orange_pixels_near
@@ -155,6 +155,8 @@ def test_a_bad_scenario_file_is_refused_in_one_line_naming_the_field(
     student.page.get_by_text("not loaded").first.wait_for()
     note = student.page.get_by_text("duration").first.inner_text()
     assert "duration" in note and "\n" not in note.strip()
+    # viser's own "File uploaded successfully." does not stand beside the refusal.
+    assert student.page.get_by_text(UPLOAD_DONE_TEXT).first.is_hidden()
     assert sandbox.latest.scenario.name == "corner"
 
 
