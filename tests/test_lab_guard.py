@@ -8,6 +8,7 @@ every client message type (more with ``make test-all``).
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections.abc import Iterator
@@ -261,3 +262,30 @@ def test_random_frames_of_every_message_type_leave_the_lab_running(
 @pytest.mark.slow
 def test_many_more_random_frames(lab: Lab, client: WireClient, caplog: pytest.LogCaptureFixture) -> None:
     _fuzz(lab, client, FUZZ_CASES_SLOW, caplog)
+
+
+def test_thirty_hostile_browsers_cause_at_most_a_rate_limited_line_in_the_server_log(
+    caplog: pytest.LogCaptureFixture, capfd: pytest.CaptureFixture
+) -> None:
+    """Every line a client can cause in the server's log is rate-limited: thirty browsers that connect,
+    offer a wrong (non-ASCII, over-long) teacher token and a page width that is no number, send garbage and
+    a message for an element that does not exist, then leave, leave at most a line or two, no traceback."""
+    with Lab("obstacles", port=free_port(), speed=2.0, classroom=True) as lab:
+        capfd.readouterr()
+        with caplog.at_level("DEBUG"):
+            for _ in range(30):
+                with connected(lab, drawn=True) as client:
+                    gui_set(client, server_module.TOKEN_FIELD, "é" * 500)
+                    gui_set(client, server_module.PAGE_WIDTH_FIELD, "1e9; alert(1)")
+                    client.socket.send(b"\x00\x01garbage")
+                    send_raw(client, {"type": "GuiUpdateMessage", "uuid": "no-such-element", "updates": {"value": 1}})
+                    wait_for(lambda c=client: c.session.css_width is None and not c.session.teacher, what="a no-op")
+            dropped = lab.policy.dropped
+            wait_for(lambda: not lab.sessions, what="every browser gone")
+        assert dropped >= 30 and lab.loop.failures == 0 and lab.error is None
+        lines = [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert len(lines) <= 2, [r.getMessage() for r in lines]
+        assert not any(r.exc_info for r in caplog.records)
+        printed = capfd.readouterr()
+        assert "Traceback" not in printed.err + printed.out
+        assert len(printed.err.splitlines()) <= 2, printed.err[-2000:]

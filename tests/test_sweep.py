@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -54,13 +55,17 @@ def test_a_sweep_streams_results_resumes_after_an_interruption_and_exports_its_b
     )
     try:
         wait_for(lambda: len(list((out / "trials").glob("*/result.json"))) >= 1, timeout=240, what="a first trial")
+        asked = time.monotonic()
         first.send_signal(signal.SIGINT)
         output, _ = first.communicate(timeout=120)
+        stopped_after = time.monotonic() - asked
     finally:
         if first.poll() is None:
             first.kill()
     finished = list((out / "trials").glob("*/result.json"))
     assert first.returncode == 130, output[-2000:]
+    print(f"the sweep stopped {stopped_after:.1f} s after Ctrl+C")
+    assert stopped_after < 10.0, output[-2000:]  # the bound: stopped within 10 s of being asked
     assert len(finished) == 1, output[-2000:]
     assert "the same command resumes it" in output
     kept = {path: path.read_text() for path in finished}
@@ -382,6 +387,25 @@ def test_a_sweep_refuses_a_folder_it_did_not_create(
     error = capsys.readouterr().err.strip()
     assert "not a sweep's folder" in error and len(error.splitlines()) == 1
     assert sorted(p.name for p in handed.rglob("*")) == ["tune", "tuner.pkl"]  # nothing written, nothing run
+
+
+@pytest.mark.parametrize("kind", ["file", "folder with a config"])
+def test_an_export_destination_that_holds_something_is_refused_before_any_trial(
+    kind: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump(TINY_SWEEP))
+    destination = tmp_path / "best"
+    if kind == "file":
+        destination.write_text("mine")
+    else:
+        destination.mkdir()
+        (destination / "config.json").write_text("{}")
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(spec), "--out", str(out), "--export-best", str(destination)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert "--export-best" in error and str(destination) in error and len(error.splitlines()) == 1
+    assert not out.exists()  # refused before the sweep's folder was made: no trial ran
 
 
 HOSTILE_SPECS = {

@@ -228,9 +228,17 @@ def add_sweep(sub: argparse._SubParsersAction) -> None:
 
 def _sweep(args: argparse.Namespace) -> int:
     from khepera_lab.experiments.distributed import check_ray, stop_ray
-    from khepera_lab.rl.sweep import SweepInterrupted, export_policy, load_sweep_spec, run_sweep
+    from khepera_lab.rl.sweep import (
+        SweepInterrupted,
+        check_export_destination,
+        export_policy,
+        load_sweep_spec,
+        run_sweep,
+    )
 
     spec = load_sweep_spec(args.spec)
+    if args.export_best is not None:
+        check_export_destination(args.export_best)
     check_ray()
     try:
         import torch  # noqa: F401

@@ -397,6 +397,14 @@ def write_results(spec: SweepSpec, out: Path) -> dict[str, Path]:
     return paths
 
 
+def check_export_destination(destination: Path) -> None:
+    """Refuse, before any trial runs, an ``--export-best`` that is a file or a folder with anything in it
+    (its config.json, command.txt and curves would be overwritten when the sweep ends)."""
+    if destination.exists() and (not destination.is_dir() or any(destination.iterdir())):
+        kind = "folder that is not empty" if destination.is_dir() else "file"
+        raise ValueError(f"--export-best: {destination} is a {kind}; give a new or empty folder")
+
+
 def export_policy(spec: SweepSpec, out: Path, destination: Path) -> Path:
     """Copy the best trial's policy folder to ``destination`` (the layout of ``assets/policies/NAME``),
     with its sweep row as ``sweep_result.json``; refuses a destination that already holds a policy."""
@@ -405,8 +413,7 @@ def export_policy(spec: SweepSpec, out: Path, destination: Path) -> Path:
         raise ValueError(f"--export-best: no finished trial in {out}")
     best = rows[0]
     source = out / "trials" / best["key"]
-    if (destination / "policy.safetensors").exists():
-        raise ValueError(f"--export-best: {destination} already holds a policy; choose another folder")
+    check_export_destination(destination)
     destination.mkdir(parents=True, exist_ok=True)
     for name in POLICY_FILES:
         if (source / name).is_file():
