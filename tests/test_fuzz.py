@@ -392,3 +392,70 @@ def test_a_fuzzed_sweep_spec_loads_within_bounds_or_is_a_one_line_error(data: ob
         assert "\n" not in message and message.startswith(str(path)) and len(message) < 2000
         return
     assert 1 <= spec.trials <= MAX_TRIALS and spec.steps <= 10_000_000
+
+
+# ------------------------------------------------------------------------------------ evaluate
+FAULT_FIELDS = ["packet_loss", "latency_steps", "blackout", "ir_dropout", "ir_table_noise", "stuck", "nope", ""]
+EVALUATE_OPTIONS = {
+    "--seed": OPTION_VALUES,
+    "--sets": st.one_of(
+        st.sampled_from(["villela", "ddpg", "villela,villela", ",", " ", "villela,nope", "../../etc/passwd"]),
+        st.text(max_size=20),
+    ),
+    "--modes": st.one_of(st.sampled_from(["on", "off", "both", "ON", ""]), st.text(max_size=6)),
+    "--fault": st.builds(lambda field, value: f"{field}={value}", st.sampled_from(FAULT_FIELDS), OPTION_VALUES),
+    "--workers": st.sampled_from(["0", "-1", "x", "1e9", "3000000", "nan", ""]),
+    "--address": st.sampled_from(["", "nope", "http://x:1", "127.0.0.1:99999", "a" * 300, "ray://", "::"]),
+    "--set-file": st.sampled_from(["/dev/zero", "/etc/passwd", "/nonexistent.yaml", "{tmp}/set.yaml"]),
+    "--robustness": st.just(None),
+}
+SET_FILES = [
+    "name: mine\nleader: {type: villela}\nfollower: {type: villela}\n",
+    "name: mine\nleader: {type: villela, k_v: nan}\nfollower: {type: villela}\n",
+    "name: villela\nleader: {type: villela}\nfollower: {type: villela}\n",
+    "a: &a [1, 2]\nb: [*a, *a]\n",
+    "name: mine\nleader: " + "[" * 500 + "]" * 500 + "\n",
+    "name: mine\nleader: {type: ddpg, policy: /etc/passwd}\nfollower: {type: villela}\n",
+]
+
+
+@pytest.mark.slow
+@_fuzz(60)
+@given(
+    options=st.lists(st.sampled_from(sorted(EVALUATE_OPTIONS)), min_size=1, max_size=3, unique=True),
+    data=st.data(),
+    set_file=st.sampled_from(SET_FILES),
+)
+def test_hostile_evaluate_options_end_in_a_one_line_error_or_a_finite_table(
+    options: list[str], data: st.DataObject, set_file: str, tmp_path_factory: pytest.TempPathFactory,
+    capsys: pytest.CaptureFixture,
+) -> None:
+    """``evaluate`` with up to three hostile options (one layout, one mode unless they say otherwise): a
+    one-line error naming what is wrong, or a suite whose summary holds only finite numbers."""
+    tmp = tmp_path_factory.mktemp("evaluate")
+    (tmp / "set.yaml").write_text(set_file)
+    out = tmp / "out"
+    argv = ["evaluate", "--no-progress", "--layouts", "1", "--out", str(out)]
+    if "--modes" not in options:
+        argv += ["--modes", "on"]
+    if "--sets" not in options:
+        argv += ["--sets", "villela"]
+    for option in options:
+        value = data.draw(EVALUATE_OPTIONS[option], label=option)
+        argv += [option] if value is None else [option, value.replace("{tmp}", str(tmp))]
+    capsys.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as stop:  # argparse's own refusals
+        code = stop.code
+    err = capsys.readouterr().err
+    if code == 2:
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert len(lines) == 1 and "Traceback" not in err, err
+        OUTCOMES["evaluate: one-line error"] += 1
+        return
+    assert code == 0, f"exit {code} for {argv}: {err[-2000:]}"
+    summary = out / ("robustness.json" if "--robustness" in options else "summary.json")
+    numbers = _numbers(json.loads(summary.read_text(), parse_constant=_no_constants))
+    assert numbers and all(math.isfinite(v) for v in numbers)
+    OUTCOMES["evaluate: finite table"] += 1
