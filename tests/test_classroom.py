@@ -8,16 +8,21 @@ the client was sent.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
+from app._viser import element_uuid, messages
 from app.classroom import SANDBOX_ROOT
 from app.server import TOKEN_FIELD, VISIBILITY_FIELD, Lab
 
 from .helpers import free_port, wait_for
 from .wire import WireClient, connect, drag, gui_set
+
+RACE_TRIES = int(os.environ.get("KHEPERA_RACE_TRIES", "50"))
+"""Each race of issue 19 is run this many times (the issue's bound: 50 tries, nothing changed)."""
 
 TOKEN = "classroom-test-token"
 
@@ -44,7 +49,10 @@ def as_student(lab: Lab) -> WireClient:
 
 
 def open_sandbox(lab: Lab, student: WireClient):
-    gui_set(student, student.session.panels.sandbox_button, True)
+    """Press the student's sandbox button (found by its id: its label says where it leads, and may be
+    changing as the student comes back from a sandbox)."""
+    button = element_uuid(student.session.panels.sandbox_button)
+    student.send(messages.GuiUpdateMessage(uuid=button, updates={"value": True}))
     return wait_for(lambda: lab.sandboxes.get(student.client_id), what="the sandbox")
 
 
@@ -209,6 +217,7 @@ def test_a_non_ascii_or_huge_token_is_just_wrong(lab: Lab, capfd: pytest.Capture
     assert "Traceback" not in capfd.readouterr().err
 
 
+@pytest.mark.slow
 def test_an_upload_whose_student_went_back_to_the_class_while_it_was_read_changes_nothing(
     lab: Lab, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -223,8 +232,6 @@ def test_an_upload_whose_student_went_back_to_the_class_while_it_was_read_change
     student = as_student(lab)
     try:
         session = student.session
-        open_sandbox(lab, student)
-        wait_for(lambda: session.world is session.sandbox, what="the student in the sandbox")
         world = lab.class_world
         name, resets = world.scenario.name, world.resets
         real_parse = session_module.scenario_from_text
@@ -237,12 +244,19 @@ def test_an_upload_whose_student_went_back_to_the_class_while_it_was_read_change
 
         monkeypatch.setattr(session_module, "scenario_from_text", slow_parse)
         upload = scenario_text(load_scenario("obstacles").model_copy(update={"name": "student-world"})).encode()
-        worker = threading.Thread(target=session.upload_scenario, args=("mine.yaml", upload, session.client))
-        worker.start()
-        worker.join(timeout=30)
-        assert not worker.is_alive()
-        wait_for(lambda: any("left that world" in n for n in student.notifications()), what="the refusal")
-        assert (world.scenario.name, world.resets) == (name, resets)
+        for attempt in range(RACE_TRIES):
+            open_sandbox(lab, student)
+            wait_for(lambda: session.world is session.sandbox, what="the student in the sandbox")
+            worker = threading.Thread(target=session.upload_scenario, args=("mine.yaml", upload, session.client))
+            worker.start()
+            worker.join(timeout=30)
+            assert not worker.is_alive()
+            handled = threading.Event()  # the loop runs its work in order: the upload's last step came first
+            lab.loop.post(handled.set)
+            assert handled.wait(30), "viser's loop did not get to the upload"
+            assert (world.scenario.name, world.resets) == (name, resets), f"attempt {attempt}"
+            # The refusal is told (once: the same notice to the same browser is rate-limited).
+            wait_for(lambda: any("left that world" in n for n in student.notifications()), what="the refusal")
     finally:
         student.close()
 
@@ -284,6 +298,7 @@ def test_back_to_the_class_while_it_is_paused_shows_the_class_read_only(lab: Lab
         lab.class_world.play()
 
 
+@pytest.mark.slow
 def test_view_writes_that_arrive_as_a_student_leaves_the_sandbox_never_change_the_class_view(lab: Lab) -> None:
     """The race of issue 19: 'Back to the class' and View writes in one burst. The window is the time
     between the student's return and the server disabling the controls again; here the controls are left
@@ -294,7 +309,7 @@ def test_view_writes_that_arrive_as_a_student_leaves_the_sandbox_never_change_th
         view = lab.class_world.view
         before = (view.trails, view.slots, view.links, view.ir_rays, view.surface, view.click_places_target,
                   view.trail_clears, view.surface_robot)
-        for attempt in range(5):
+        for attempt in range(RACE_TRIES):
             open_sandbox(lab, student)
             wait_for(lambda: session.world is session.sandbox and session.drawn, what="the sandbox panel")
             session.toggle_sandbox()
