@@ -30,6 +30,13 @@ from tests.helpers import free_port, wait_for
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 TOKEN = "browser-test-token"
+SEEN_UPLOAD_DONE = """text => {
+  window.__uploadDoneSeen = false;
+  new MutationObserver(() => {
+    for (const note of document.querySelectorAll('.mantine-Notification-root'))
+      if (note.textContent.includes(text) && getComputedStyle(note).display !== 'none') window.__uploadDoneSeen = true;
+  }).observe(document.body, {childList: true, subtree: true, characterData: true});
+}"""
 CORNER = (1.3, 0.95)
 """Where the sandbox's own scenario puts its only robot, far from the class's formation."""
 
@@ -149,14 +156,17 @@ def test_a_bad_scenario_file_is_refused_in_one_line_naming_the_field(
     sandbox = classroom.sandboxes[student.client_id]
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: broken\nrobots: [{name: leader, role: leader, x: 0, y: 0}]\nduration: -5\n")
+    # Record whether viser's own "File uploaded successfully." is ever shown (it autocloses in 4 s, so a
+    # look after the refusal could miss it); the page's hiding observer, installed first, runs first.
+    student.page.evaluate(SEEN_UPLOAD_DONE, UPLOAD_DONE_TEXT)
     with student.page.expect_file_chooser() as chooser:
         student.page.get_by_text("Load a scenario (YAML)").click()
     chooser.value.set_files(str(bad))
     student.page.get_by_text("not loaded").first.wait_for()
     note = student.page.get_by_text("duration").first.inner_text()
     assert "duration" in note and "\n" not in note.strip()
-    # viser's own "File uploaded successfully." does not stand beside the refusal.
-    assert student.page.get_by_text(UPLOAD_DONE_TEXT).first.is_hidden()
+    # viser's own "File uploaded successfully." never stood beside the refusal.
+    assert student.page.evaluate("window.__uploadDoneSeen") is False
     assert sandbox.latest.scenario.name == "corner"
 
 
