@@ -3,6 +3,7 @@ clear errors a bad checkpoint gets."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -241,3 +242,19 @@ def test_caps_smoothness_penalises_an_actor_whose_actions_jump_and_is_off_by_def
     action, jumped = smooth.actor(obs), smooth.actor(next_obs)
     temporal = float(torch.linalg.vector_norm(action - jumped, dim=1).mean())
     assert temporal > 0.1 and penalty >= temporal  # the temporal term, plus a non-negative spatial one
+
+
+def test_a_leader_validation_can_weigh_the_leaders_own_iae_less() -> None:
+    """validation_leader_weight 1 scores the total IAE (the default, as before); 0 only the followers',
+    so that a leader that waits for them is not ranked down for its own longer drive."""
+    from khepera_lab.controllers.ddpg import load_policy
+    from khepera_lab.rl.train import validate_in_formations
+
+    leader, follower = load_policy("leader"), load_policy("follower")
+    total = validate_in_formations(leader, default_task("leader"), 1, follower)
+    followers_only = validate_in_formations(
+        leader, dataclasses.replace(default_task("leader"), validation_leader_weight=0.0), 1, follower
+    )
+    assert 0 < followers_only["formation_total_iae"] < total["formation_total_iae"]
+    assert followers_only["score"] > total["score"]
+    assert followers_only["formation_arrivals"] == total["formation_arrivals"]

@@ -181,6 +181,11 @@ class TaskConfig:
     """Formation layouts per validation (of their own seed, not the evaluation suite's): the policy is
     judged as it is used, every robot of a formation driven by it (the leader's followers by the
     follower policy)."""
+    validation_leader_weight: Annotated[float, Field(ge=0.0, le=1.0)] = 1.0
+    """Leader: the weight of the leader's own IAE in a validation's score (1: the total IAE, leader and
+    followers alike). Below 1 the followers' errors count more, so a snapshot whose leader waits for
+    them (more leader IAE, less follower IAE) can be kept: with 1 no snapshot of the recipe ever beat
+    the warm start, which ignores d_s."""
 
 
 def default_ddpg(role: Role) -> DDPGConfig:

@@ -125,7 +125,8 @@ def validate_in_formations(
 ) -> dict[str, float]:
     """The greedy policy on ``layouts`` formation layouts of the validation seed, as it is used: every
     robot driven by it (a follower policy, non-cooperative), or the leader by it and the followers by
-    ``follower`` (a cooperative policy). Reports the mean total IAE, arrivals, stalls and a score."""
+    ``follower`` (a cooperative policy). Reports the mean total IAE (the leader's share weighted by
+    ``task.validation_leader_weight``), arrivals, stalls and a score."""
     from khepera_lab.experiments.evaluation import count_stalls
     from khepera_lab.experiments.layouts import generate_layout
     from khepera_lab.experiments.metrics import compute_metrics
@@ -147,7 +148,8 @@ def validate_in_formations(
             simulation.install_controller(robot, driver)
         frames = simulation.run()
         metrics = compute_metrics(frames)
-        iae.append(metrics.iae_total)
+        leader_iae = metrics.robots[0].iae
+        iae.append(metrics.iae_total - (1.0 - task.validation_leader_weight) * leader_iae)
         arrived.append(metrics.leader_arrival_time is not None)
         stalls.append(len(count_stalls(frames)[0]))
         d_s.append(metrics.d_s_max)
