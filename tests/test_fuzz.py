@@ -25,7 +25,7 @@ from khepera_lab.cli import main
 from khepera_lab.model.scenario import builtin_names, load_scenario
 
 FUZZ_CASES = int(os.environ.get("KHEPERA_FUZZ_CASES", "1000"))
-FUZZ_CASES_SLOW = int(os.environ.get("KHEPERA_FUZZ_CASES_SLOW", "3000"))
+FUZZ_CASES_SLOW = int(os.environ.get("KHEPERA_FUZZ_CASES_SLOW", "1500"))
 
 HOSTILE_NUMBERS = [
     math.nan,

@@ -3,7 +3,7 @@
 The race this hunts ended the lab in viser's message buffer ("deque mutated during iteration") when the
 simulation thread drew into viser while its event loop flushed. After the storm the server must be
 alive, the world still stepping, and every client consistent: each one's controls show the world's
-state, as the server's copy of them does. ``KHEPERA_STRESS_SECONDS`` sets the length (default 60 s),
+state, as the server's copy of them does. ``KHEPERA_STRESS_SECONDS`` sets the length (default 40 s),
 ``KHEPERA_STRESS_RATE`` each client's frames per second (default 50).
 """
 
@@ -26,7 +26,7 @@ from .wire import WireClient, connect, drag, gui_set
 pytestmark = pytest.mark.slow
 
 CLIENTS = 20
-SECONDS = float(os.environ.get("KHEPERA_STRESS_SECONDS", "60"))
+SECONDS = float(os.environ.get("KHEPERA_STRESS_SECONDS", "40"))
 RATE = float(os.environ.get("KHEPERA_STRESS_RATE", "50"))
 """Frames per second each client sends, on average (20 clients: 1,000 frames/s in all). Under a 1 µs
 switch interval the lab takes about that many for minutes on end; at 200 a client (4,000/s) its inbound

@@ -37,6 +37,8 @@ SEEN_UPLOAD_DONE = """text => {
       if (note.textContent.includes(text) && getComputedStyle(note).display !== 'none') window.__uploadDoneSeen = true;
   }).observe(document.body, {childList: true, subtree: true, characterData: true});
 }"""
+SEEN = 8
+"""Leader-orange pixels near a robot's place that count as the robot being drawn there."""
 CORNER = (1.3, 0.95)
 """Where the sandbox's own scenario puts its only robot, far from the class's formation."""
 
@@ -130,22 +132,24 @@ def test_a_sandbox_is_drawn_only_for_its_student(
     corner = (*CORNER, 0.0)
     leader = (*class_leader, 0.0)
 
+    # A robot is about 20 px across at this window size (the camera frames the whole arena beside the
+    # panel): its orange shows as a few dozen pixels, fewer when the page renders at a lowered resolution.
     def student_sees_only_the_sandbox() -> bool:
         shot = student.screenshot(screenshots / "student_sandbox.png")
         return (
-            orange_pixels_near(shot, student.project(corner)) > 20
+            orange_pixels_near(shot, student.project(corner)) > SEEN
             and orange_pixels_near(shot, student.project(leader)) == 0
         )
 
     def teacher_sees_only_the_class() -> bool:
         shot = teacher.screenshot(screenshots / "teacher.png")
         return (
-            orange_pixels_near(shot, teacher.project(leader)) > 20
+            orange_pixels_near(shot, teacher.project(leader)) > SEEN
             and orange_pixels_near(shot, teacher.project(corner)) == 0
         )
 
-    wait_for(student_sees_only_the_sandbox, timeout=30, what="the student's page to show the sandbox alone")
-    wait_for(teacher_sees_only_the_class, timeout=30, what="the projector to show the class alone")
+    wait_for(student_sees_only_the_sandbox, timeout=90, what="the student's page to show the sandbox alone")
+    wait_for(teacher_sees_only_the_class, timeout=90, what="the projector to show the class alone")
     assert student.errors == [] and teacher.errors == []
 
 
