@@ -32,6 +32,10 @@ VIEWPORT = {"width": 1100, "height": 700}
 PAGE_DEADLINE_MS = 120_000
 """How long a page may take to load and draw its panel. A deadline, not an expectation: here it takes
 15 s (software WebGL on 2 cores), and on a loaded CI machine of the same kind over 30 s."""
+RENDER_HZ = 10.0
+"""The labs of the browser tests draw 10 frames a second, not 30: viser's page renders only when told
+something changed, and software WebGL at 30 Hz kept Chromium's main thread so busy that every Playwright
+action waited on it (the browser tests were a third of CI's time)."""
 ACTION_DEADLINE_MS = 90_000
 """Playwright's deadline for every click, fill and wait of a page (its own default is 30 s)."""
 # The viser client itself warns when WebGL runs in software; that is this machine, not the lab.
@@ -48,7 +52,7 @@ def browser() -> Iterator[Browser]:
 
 @pytest.fixture(scope="module")
 def lab() -> Iterator[Lab]:
-    with Lab("formation", port=free_port(), speed=2.0) as running:
+    with Lab("formation", port=free_port(), speed=2.0, render_hz=RENDER_HZ) as running:
         # Software WebGL draws the big control surfaces at a few frames per second, which makes every
         # Playwright action wait; the surface has its own test, the browser tests hide it.
         running.class_world.view.surface = False

@@ -23,7 +23,7 @@ from playwright.sync_api import Browser
 
 from app.server import UPLOAD_DONE_TEXT, Lab
 from khepera_lab.experiments.recorder import COLUMNS
-from tests.browser.conftest import LabPage, new_context
+from tests.browser.conftest import RENDER_HZ, LabPage, new_context
 from tests.browser.test_lab_browser import orange_pixels_near
 from tests.helpers import free_port, wait_for
 
@@ -46,7 +46,8 @@ CORNER = (1.3, 0.95)
 @pytest.fixture(scope="module")
 def classroom() -> Iterator[Lab]:
     with Lab("formation", port=free_port(), speed=2.0, classroom=True, teacher_token=TOKEN,
-             sandboxes_per_address=5) as running:  # every test browser is on 127.0.0.1
+             sandboxes_per_address=5,  # every test browser is on 127.0.0.1
+             render_hz=RENDER_HZ, sandbox_render_hz=RENDER_HZ) as running:
         running.class_world.view.surface = False  # software WebGL and the big surfaces: see conftest
         yield running
 
