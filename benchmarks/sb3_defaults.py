@@ -92,7 +92,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="KheperaGoToTarget-v1")
     parser.add_argument("--algorithms", default=",".join(ALGORITHMS))
-    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--seeds", type=int, default=5, help="how many seeds (default 5)")
+    parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--workers", type=int, default=2)
@@ -102,7 +103,8 @@ def main() -> None:
     for name in algorithms:
         if name not in ALGORITHMS:
             parser.error(f"--algorithms: unknown algorithm {name!r} (known: {', '.join(ALGORITHMS)})")
-    jobs = [(name, seed) for seed in range(args.seeds) for name in algorithms]
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    jobs = [(name, seed) for seed in seeds for name in algorithms]
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
         futures = [pool.submit(train_one, name, seed, args.env, args.steps, args.episodes) for name, seed in jobs]
         rows = [future.result() for future in futures]
