@@ -84,6 +84,10 @@ class Viewer(Protocol):
 
     def draw(self, frame: Frame, *, slow: bool) -> None: ...
 
+    def fit_camera(self) -> None:
+        """Frame the world (and its control surfaces when shown) in this browser's window again."""
+        ...
+
 
 @dataclass(frozen=True)
 class FaultSettings:

@@ -151,8 +151,7 @@ class Session:
             change(self.world.view)
             if self.world.view.surface != surface:  # the scene grew or shrank: frame it again for all
                 for viewer in list(self.world.viewers):
-                    if isinstance(viewer, Session):
-                        viewer.fit_camera()
+                    viewer.fit_camera()
             self.world.request_redraw()
 
         self.lab.loop.post(act)
