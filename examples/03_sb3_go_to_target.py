@@ -1,18 +1,19 @@
-"""03 · Train an off-the-shelf learner: Stable-Baselines3 SAC on ``KheperaGoToTarget-v1``.
+"""03 · Train an off-the-shelf learner: Stable-Baselines3 SAC on ``KheperaGoToTarget-v2``.
 
 ``import khepera_lab.rl`` registers the lab's Gymnasium ids, so any Gymnasium-based library can make the
 environment by name: one Khepera IV that must drive to a random target point by setting its two wheel
-speeds (observation: heading error e and distance d; v1 rewards the distance gained each step and ends an
-episode when the robot is within 5 cm). This trains SAC with its default settings for a number of
-environment steps, then drives a few fresh episodes with the learnt policy and prints how close each got.
+speeds (observation: heading error e and distance d; v2 rewards the distance gained each step, charges
+a quarter of a full-speed step for every step, and ends an episode when the robot is within 5 cm). This
+trains SAC with its default settings for a number of environment steps, then drives a few fresh
+episodes with the learnt policy and prints how close each got.
 Expect nothing useful from a few hundred steps; what 20,000 steps give, over five seeds, is in
-``benchmarks/results/sb3_defaults.json`` (``benchmarks/sb3_defaults.py``; about 7 minutes a seed on one
+``benchmarks/results/sb3_defaults.json`` (``benchmarks/sb3_defaults.py``; about 15 minutes a seed on one
 CPU core).
 
 Needs Stable-Baselines3 (``pip install "stable-baselines3>=2.3"``, in the ``dev`` and ``bench`` extras).
 Run it from the repository root::
 
-    python examples/03_sb3_go_to_target.py          # 20,000 training steps (about 10 minutes)
+    python examples/03_sb3_go_to_target.py          # 20,000 training steps (about 15 minutes)
     python examples/03_sb3_go_to_target.py 500      # a quick smoke run
 """
 
@@ -30,7 +31,7 @@ import khepera_lab.rl  # noqa: F401  (registers the KheperaGoToTarget and Kheper
 def main(steps: int = 20_000, episodes: int = 3, seed: int = 0) -> None:
     """Train SAC for ``steps`` environment steps, then print the final distance of ``episodes`` runs."""
     torch.set_num_threads(1)  # networks this small train faster on one thread than on several
-    env = gymnasium.make("KheperaGoToTarget-v1")
+    env = gymnasium.make("KheperaGoToTarget-v2")
     model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
     model.learn(total_timesteps=steps)
     print(f"trained SAC for {steps} steps")

@@ -119,7 +119,9 @@ def test_formation_rewards_include_d_s_only_when_cooperative() -> None:
         assert not any(truncations.values())
 
 
-@pytest.mark.parametrize("env_id", ["KheperaGoToTarget-v0", "KheperaGoToTarget-v1", "KheperaCooperativeLeader-v0"])
+@pytest.mark.parametrize(
+    "env_id", ["KheperaGoToTarget-v0", "KheperaGoToTarget-v1", "KheperaGoToTarget-v2", "KheperaCooperativeLeader-v0"]
+)
 def test_gymnasium_make_finds_the_environments_by_id(env_id: str) -> None:
     import gymnasium
 
@@ -162,7 +164,12 @@ def _episode_length(env, seed: int = 0) -> int:
 
 @pytest.mark.parametrize(
     ("env_id", "steps"),
-    [("KheperaGoToTarget-v0", 300), ("KheperaGoToTarget-v1", 400), ("KheperaCooperativeLeader-v0", 600)],
+    [
+        ("KheperaGoToTarget-v0", 300),
+        ("KheperaGoToTarget-v1", 400),
+        ("KheperaGoToTarget-v2", 400),
+        ("KheperaCooperativeLeader-v0", 600),
+    ],
 )
 def test_the_ids_are_registered_with_their_episode_length_for_gymnasiums_time_limit(env_id: str, steps: int) -> None:
     import gymnasium
@@ -363,6 +370,31 @@ def test_v1_rewards_progress_and_ends_on_arrival_with_the_goal_bonus() -> None:
     standing.reset(seed=3)
     _, reward, *_ = standing.step(np.zeros(2, dtype=np.float32))
     assert reward == pytest.approx(0.0, abs=1e-9)
+
+
+def test_v2_charges_every_step_so_that_standing_still_costs_and_arriving_still_pays() -> None:
+    import gymnasium
+
+    import khepera_lab.rl  # noqa: F401
+
+    env = gymnasium.make("KheperaGoToTarget-v2")
+    _check(env.unwrapped)
+    rewards, terminated, truncated, info = _drive_to_target(env, seed=3)
+    assert terminated and not truncated and info["d"] < 0.05
+    assert 10.0 - 1.25 <= rewards[-1] <= 10.0 + 0.75
+    assert all(-1.25 - 1e-6 <= r <= 0.75 + 1e-6 for r in rewards[:-1])
+    v1 = gymnasium.make("KheperaGoToTarget-v1")
+    v1_rewards, *_ = _drive_to_target(v1, seed=3)
+    assert len(v1_rewards) == len(rewards)  # the same episode: only the reward differs
+    assert rewards == pytest.approx([r - 0.25 for r in v1_rewards])
+    standing = gymnasium.make("KheperaGoToTarget-v2")
+    standing.reset(seed=3)
+    _, reward, *_ = standing.step(np.zeros(2, dtype=np.float32))
+    assert reward == pytest.approx(-0.25, abs=1e-9)
+    with pytest.raises(ValueError, match="step_cost"):
+        GoToTargetEnv(reward="progress", step_cost=float("nan"))
+    with pytest.raises(ValueError, match="step_cost"):
+        GoToTargetEnv(reward="progress", step_cost=-1.0)
 
 
 def test_v0_is_unchanged_by_v1() -> None:

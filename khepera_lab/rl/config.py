@@ -13,6 +13,7 @@ says how it was made; :func:`apply_overrides` sets their fields from ``FIELD=VAL
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Annotated, Any, Literal, Self
@@ -370,11 +371,16 @@ class GoToTargetConfig(EnvConfig):
     arrival_bonus: float = 2.0
     goal_bonus: float = 10.0
     """``progress``: the reward of the step that arrives (and, with ``terminate_on_arrival``, ends)."""
+    step_cost: float = 0.0
+    """``progress``: subtracted from every step's reward, so that a robot which circles or waits near
+    the target pays for the time (the task becomes minimum-time; the ``-v2`` id's 0.25)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.reward not in ("shaped", "paper", "progress"):
             raise ValueError(f"reward must be 'shaped', 'paper' or 'progress', got {self.reward!r}")
+        if not (math.isfinite(self.step_cost) and self.step_cost >= 0.0):
+            raise ValueError(f"step_cost must be a finite number >= 0, got {self.step_cost}")
 
     @property
     def shaping(self) -> RewardShaping:

@@ -27,12 +27,13 @@ from khepera_lab.sim.simulation import Simulation
 
 def progress_reward(d: float, previous_d: float, full_step: float, config: GoToTargetConfig) -> float:
     """``reward="progress"``: (d_previous - d) / full_step, the share of a full-speed step gained toward the
-    target (-1 to 1), plus ``goal_bonus`` on the step whose d falls below ``arrival_tolerance``.
+    target (-1 to 1), minus ``step_cost``, plus ``goal_bonus`` on the step whose d falls below
+    ``arrival_tolerance``.
 
     Bounded and of one scale, unlike R_f's -w_e·e² (up to -99 per step) that a learner with default
     hyperparameters had to fit: with it, SB3 SAC's result at 20k steps depended on the seed (0 % to 100 %).
     """
-    reward = (previous_d - d) / full_step
+    reward = (previous_d - d) / full_step - config.step_cost
     if d < config.arrival_tolerance:
         reward += config.goal_bonus
     return reward
@@ -88,7 +89,7 @@ class GoToTargetEnv(gym.Env):
     move so that the layer need not fight it. ``reward="paper"`` is R_f = -w_e·e² - w_vd·v_d exactly
     (SPEC §5), every added term zero. ``reward="progress"`` (the ``-v1`` id's) is the distance gained
     in the step over a full-speed step's, (d_previous - d)/(limit·Ts) in [-1, 1], plus ``goal_bonus``
-    (10) on arrival (:func:`progress_reward`).
+    (10) on arrival, minus ``step_cost`` every step (:func:`progress_reward`).
 
     ## Starting State
     Robot position uniform in the arena shrunk by ``margin``, heading uniform in (-pi, pi]; target at a
@@ -134,6 +135,7 @@ class GoToTargetEnv(gym.Env):
     | ``arrival_radius``     | 0.02            | (m)                                                         |
     | ``conflict_weight``    | 0.0             | shaped: -conflict_weight·(avoidance correction)             |
     | ``goal_bonus``         | 10.0            | progress: the reward of the arriving step                   |
+    | ``step_cost``          | 0.0             | progress: subtracted every step (the ``-v2`` id's 0.25)      |
     | ``arrival_tolerance``  | 0.05            | d below this is ``arrived`` (m)                             |
     | ``terminate_on_arrival`` | False         | terminate once arrived                                      |
 
@@ -144,6 +146,11 @@ class GoToTargetEnv(gym.Env):
       below 5 cm) and a 400-step time limit (20 s: a 1.2 m target behind the robot takes 13.7 s at full
       speed, too close to v0's 15 s). With v0, SB3 SAC's default hyperparameters reached 0 % to 100 % of
       the targets at 20k steps depending on the seed; see ``benchmarks/sb3_defaults.py``.
+    * v2: v1 with ``step_cost=0.25``: every step costs a quarter of a full-speed step's progress, so the
+      task is minimum-time. With v1's reward a robot circling or standing 5-7 cm from its target earns
+      0 a step, nearly what finishing is worth to a learnt critic: SB3 SAC seed 0 reached 100 % at 8k-16k
+      steps and fell back to 50 % at 20k, its late policy stopping just outside the 5 cm. Same
+      observation, action, tolerance and time limit as v1.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (Gymnasium's convention)

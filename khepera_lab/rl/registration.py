@@ -19,6 +19,8 @@ COOPERATIVE_LEADER_ID = "KheperaCooperativeLeader-v0"
 GO_TO_TARGET_V1_ID = "KheperaGoToTarget-v1"
 GO_TO_TARGET_STEPS = 300
 GO_TO_TARGET_V1_STEPS = 400
+GO_TO_TARGET_V2_ID = "KheperaGoToTarget-v2"
+GO_TO_TARGET_V2_STEP_COST = 0.25
 COOPERATIVE_LEADER_STEPS = 600
 
 
@@ -38,6 +40,18 @@ def register_environments() -> None:
             entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
             max_episode_steps=GO_TO_TARGET_V1_STEPS,
             kwargs={"max_episode_steps": None, "reward": "progress", "terminate_on_arrival": True},
+        )
+    if GO_TO_TARGET_V2_ID not in registry:
+        gymnasium.register(
+            id=GO_TO_TARGET_V2_ID,
+            entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
+            max_episode_steps=GO_TO_TARGET_V1_STEPS,
+            kwargs={
+                "max_episode_steps": None,
+                "reward": "progress",
+                "terminate_on_arrival": True,
+                "step_cost": GO_TO_TARGET_V2_STEP_COST,
+            },
         )
     if COOPERATIVE_LEADER_ID not in registry:
         gymnasium.register(
