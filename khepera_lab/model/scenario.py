@@ -169,6 +169,24 @@ class BraitenbergConfig(_Model):
     )
 
 
+class SafetyConfig(_Model):
+    """The shield: a last layer after avoidance and saturation that keeps every IR-seen gap open.
+
+    Each sensor i at body angle phi_i that reads a gap g_i bounds the forward speed v so that the gap
+    can shrink by at most ``decay`` of its excess over ``min_gap`` in one control period
+    (v·cos phi_i·Ts <= decay·(g_i - min_gap), a discrete control barrier function); the turn rate is
+    left as commanded, since a round robot turning on the spot cannot touch anything. Off by default;
+    it acts only within a few centimetres of contact, so a run that never comes that close is unchanged.
+    ``min_gap`` is what the nearest ray reads, not the true gap: a robot touching another 22.5° off that
+    ray (half-way between two sensors) reads 1.5 cm, so the default 2.5 cm keeps two robots about 0.7 cm
+    apart at worst.
+    """
+
+    enabled: bool = False
+    min_gap: float = Field(0.025, ge=0.0, le=0.2, description="the ray reading the shield keeps (m)")
+    decay: float = Field(0.3, gt=0.0, le=1.0, description="share of the gap's excess one step may close")
+
+
 class RobotConfig(_Model):
     name: Name
     role: Literal["leader", "follower"]
@@ -321,6 +339,7 @@ class Scenario(_Model):
     obstacles: tuple[Obstacle, ...] = Field((), max_length=MAX_OBSTACLES)
     controllers: RoleControllers = Field(default_factory=RoleControllers)
     avoidance: BraitenbergConfig = Field(default_factory=BraitenbergConfig)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
     sensors: SensorNoise = Field(default_factory=SensorNoise)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
     rewards: RewardWeights = Field(default_factory=RewardWeights)

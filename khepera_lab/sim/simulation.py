@@ -18,6 +18,7 @@ import numpy as np
 
 from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
 from khepera_lab.controllers.base import StoppedController
+from khepera_lab.controllers.shield import shield_wheels
 from khepera_lab.model.robot import saturate_wheels, wrap_angle
 from khepera_lab.model.scenario import ControllerConfig, FaultsConfig, RobotFault, Scenario, Slot
 from khepera_lab.sim.commands import (
@@ -377,11 +378,13 @@ class Simulation:
         )
         self._previous_d = d
 
-        # Control: position controller, then Braitenberg, then saturation.
+        # Control: position controller, then Braitenberg, then saturation, then the shield (when on).
         sensed_rows = sensed.distances.tolist()
         wheels: list[tuple[float, float]] = []
         commanded: list[tuple[float, float]] = []
         limit = scenario.robot.max_wheel_speed
+        shielded = scenario.safety.enabled
+        angles, period = scenario.robot.ir_angles_rad, scenario.control_period
         for i in range(n):
             x, y, theta = pose_rows[i]
             leader_cooperates = cooperative and i == 0
@@ -402,7 +405,12 @@ class Simulation:
             v_left, v_right = self._control(i, observation)
             if self.avoidance_enabled:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
-            commanded.append(saturate_wheels(v_left, v_right, limit))
+            v_left, v_right = saturate_wheels(v_left, v_right, limit)
+            if shielded:
+                v_left, v_right = saturate_wheels(
+                    *shield_wheels(v_left, v_right, sensed_rows[i], angles, period, scenario.safety), limit
+                )
+            commanded.append((v_left, v_right))
             wheels.append(self.robot_faults.wheels(i, commanded[-1]))
         self._commanded = commanded
         if scenario.robot.limit_acceleration:
