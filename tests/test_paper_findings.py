@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from khepera_lab.experiments.runs import RunResult, run_scenario, with_overrides
-from khepera_lab.model.scenario import load_scenario
+from khepera_lab.model.scenario import SafetyConfig, load_scenario
 from khepera_lab.sim.commands import SetAvoidance, SetCooperative
 from khepera_lab.sim.simulation import Simulation
 
@@ -79,11 +79,16 @@ def test_obstacles_every_follower_avoids_its_obstacle_and_the_formation_reforms(
 
 
 def test_obstacles_lie_on_the_followers_paths_without_avoidance() -> None:
-    sim = Simulation(with_overrides(load_scenario("obstacles"), controller_set="villela"))
+    scenario = with_overrides(load_scenario("obstacles"), controller_set="villela")
+    unshielded = scenario.model_copy(update={"safety": SafetyConfig(enabled=False)})
+    sim = Simulation(unshielded)
     sim.submit(SetAvoidance(False))
-    frames = sim.run()
-    collisions = frames[-1].collisions
+    collisions = sim.run()[-1].collisions
     assert collisions[0] == 0 and collisions[1] >= 1 and collisions[2] >= 1
+    assert scenario.safety.enabled  # the built-in scenario's shield, alone, keeps them off the obstacles
+    shielded = Simulation(scenario)
+    shielded.submit(SetAvoidance(False))
+    assert shielded.run()[-1].collisions.tolist() == [0, 0, 0]
 
 
 def test_toggling_cooperation_mid_run_changes_the_leaders_speed_on_the_next_step() -> None:

@@ -139,6 +139,7 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                     "follower": {"type": "villela", "stop_radius": 0.005},
                 },
                 "duration": float(duration),
+                "safety": {"enabled": True},
                 "seed": int(rng.integers(2**31)),
                 **({"faults": config.faults.model_dump()} if config.faults is not None else {}),
             }

@@ -19,3 +19,6 @@ controllers:
 target: {x: 0.3, y: 0.0}
 duration: 60.0
 seed: 0
+# The shield (SafetyConfig): the forward speed bounded so that no IR-seen gap closes below 2.5 cm;
+# it acts only within a few centimetres of contact (this scenario's runs are unchanged by it).
+safety: {enabled: true}

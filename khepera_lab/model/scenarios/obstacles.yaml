@@ -24,3 +24,6 @@ obstacles:
   - {kind: cylinder, name: obstacle_2, x: 0.1, y: -0.40, radius: 0.07}
 duration: 90.0
 seed: 0
+# The shield (SafetyConfig): the forward speed bounded so that no IR-seen gap closes below 2.5 cm;
+# it acts only within a few centimetres of contact (this scenario's runs are unchanged by it).
+safety: {enabled: true}

@@ -10,3 +10,6 @@ formation: {shape: wedge, spacing: 0.5, cooperative: false}
 target: {x: -0.8, y: 0.0}
 duration: 60.0
 seed: 0
+# The shield (SafetyConfig): the forward speed bounded so that no IR-seen gap closes below 2.5 cm;
+# it acts only within a few centimetres of contact (this scenario's runs are unchanged by it).
+safety: {enabled: true}
