@@ -149,8 +149,9 @@ class GoToTargetEnv(gym.Env):
     * v2: v1 with ``step_cost=0.25``: every step costs a quarter of a full-speed step's progress, so the
       task is minimum-time. With v1's reward a robot circling or standing 5-7 cm from its target earns
       0 a step, nearly what finishing is worth to a learnt critic: SB3 SAC seed 0 reached 100 % at 8k-16k
-      steps and fell back to 50 % at 20k, its late policy stopping just outside the 5 cm. Same
-      observation, action, tolerance and time limit as v1.
+      steps and fell back to 50 % at 20k, its late policy stopping 8.1 cm from every target it missed.
+      Same observation, action, tolerance and time limit as v1. With v2, SB3 SAC's defaults reach 100 %
+      of 50 targets at 20k steps for each of seeds 0-4; TD3's 34 % on average (its actor saturates).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (Gymnasium's convention)
