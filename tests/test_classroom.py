@@ -107,11 +107,13 @@ def test_a_sandbox_is_private_and_starts_from_the_class_state(lab: Lab) -> None:
         assert np.allclose(sandbox.latest.poses, start)
         gui_set(student, VISIBILITY_FIELD, "visible")
         panels = student.session.panels
+        # The panel is switched control by control; wait for the last folder, not only the first control.
         wait_for(
-            lambda: not panels.cooperative.disabled and panels.cooperative.visible,
-            what="the sandbox's controls to be the student's",
+            lambda: not panels.cooperative.disabled
+            and panels.cooperative.visible
+            and all(folder.visible for folder in panels.control_folders),
+            what="the sandbox's controls and their folders to be the student's",
         )
-        assert all(folder.visible for folder in panels.control_folders)
         drag(student, f"{SANDBOX_ROOT}/target", [(-1.0, -0.8)], mine=True)
         wait_for(lambda: sandbox.latest.goal == (-1.0, -0.8), what="the student's drag in the sandbox")
         gui_set(student, student.session.panels.cooperative, True)
