@@ -203,6 +203,19 @@ def test_an_ir_aware_policy_samples_a_control_surface_as_in_free_space() -> None
     assert controller.wheel_speeds(Observation(d=0.5, e=0.3)) == pytest.approx(controller.wheel_speeds(free))
 
 
+def test_a_ddpg_robot_stops_inside_its_stop_radius_and_the_actor_decides_outside() -> None:
+    """Like Villela's: inside ``stop_radius`` both wheels are 0 whatever the actor says; outside it,
+    and with a radius of 0, the command is the actor's own."""
+    free = make_controller(DDPGControllerConfig(stop_radius=0.0), KheperaIV())
+    stopping = make_controller(DDPGControllerConfig(stop_radius=0.03), KheperaIV())
+    inside, outside = Observation(d=0.029, e=1.0), Observation(d=0.031, e=1.0)
+    assert free.wheel_speeds(inside) != (0.0, 0.0)
+    assert stopping.wheel_speeds(inside) == (0.0, 0.0)
+    assert stopping.wheel_speeds(outside) == free.wheel_speeds(outside)
+    with pytest.raises(ValueError, match="stop_radius"):
+        DDPGControllerConfig(stop_radius=-0.01)
+
+
 @pytest.mark.parametrize(
     ("option", "words"),
     [

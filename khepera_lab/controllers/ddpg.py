@@ -307,8 +307,11 @@ class DDPGController:
             if config.cooperative_policy is not None
             else None
         )
+        self.stop_radius = config.stop_radius
 
     def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
+        if observation.d < self.stop_radius:
+            return 0.0, 0.0
         actor = self.policy
         if observation.cooperative and self.cooperative_policy is not None:
             actor = self.cooperative_policy

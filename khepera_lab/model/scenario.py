@@ -116,11 +116,15 @@ class DDPGControllerConfig(_Model):
 
     ``policy`` drives the robot from (e, d); a cooperative leader uses ``cooperative_policy`` from
     (e_l, d_l, d_s) instead. Each names a shipped policy in ``assets/policies`` or a checkpoint path.
+    Inside ``stop_radius`` of its target the robot stops, as Villela's does (0: the actor decides).
     """
 
     type: Literal["ddpg"] = "ddpg"
     policy: str = Field("follower", min_length=1, max_length=300, pattern=r"^[^\x00-\x1f]+$")
     cooperative_policy: str | None = Field("leader", min_length=1, max_length=300, pattern=r"^[^\x00-\x1f]+$")
+    stop_radius: float = Field(
+        0.0, ge=0.0, le=10.0, description="inside this distance of its target the robot stops (m)"
+    )
 
 
 ControllerConfig = Annotated[
