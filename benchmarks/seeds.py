@@ -11,7 +11,8 @@ named, so the shipped policy can be that one rather than the best.
 
 Run: ``.venv/bin/python benchmarks/seeds.py --seeds 0 1 2 3 4 --layouts 20 --out runs/seeds``
 (``--jobs 2`` trainings at once, one torch thread each; about 5 minutes of CPU per seed to train, and the
-evaluation). ``--evaluate-only`` re-evaluates folders trained before. Writes ``OUT/seeds.json`` and
+evaluation; ``--workers 2`` evaluates on a local Ray). ``--evaluate-only`` re-evaluates folders
+trained before. Writes ``OUT/seeds.json`` and
 ``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds.json``.
 """
 
@@ -59,7 +60,17 @@ def train_pair(seed: int, out: Path, extra: list[str]) -> dict[str, float]:
         if done.returncode != 0:
             raise RuntimeError(f"seed {seed} {role}: {log.read_text().strip().splitlines()[-1:]} (see {log})")
         times[role] = time.perf_counter() - started
+        # Beside the run, not in it: wall time is this machine's, and the run's folder is the policy's.
+        record = folder / "train_seconds.json"
+        known = json.loads(record.read_text()) if record.is_file() else {}
+        record.write_text(json.dumps({**known, role: round(times[role], 1)}))
     return times
+
+
+def recorded_train_seconds(seed: int, out: Path) -> dict[str, float]:
+    """The wall times a seed's trainings recorded (empty for folders trained before they were)."""
+    record = out / f"seed{seed}" / "train_seconds.json"
+    return json.loads(record.read_text()) if record.is_file() else {}
 
 
 def main() -> int:
@@ -69,6 +80,8 @@ def main() -> int:
     parser.add_argument("--suite-seed", type=int, default=2025)
     parser.add_argument("--out", type=Path, default=Path("runs/seeds"))
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=None,
+                        help="evaluate on a local Ray with this many workers (default: in this process)")
     parser.add_argument("--evaluate-only", action="store_true")
     parser.add_argument("--train-only", action="store_true")
     parser.add_argument("--results", action="store_true", help="also write benchmarks/results/seeds.json")
@@ -84,8 +97,20 @@ def main() -> int:
                 print(f"seed {s}: trained {train_times[s]}", flush=True)
         if args.train_only:
             return 0
+    train_times = {s: train_times.get(s) or recorded_train_seconds(s, args.out) for s in args.seeds}
     suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed)
-    report = seed_report([args.out / f"seed{s}" for s in args.seeds], suite)
+    folders = [args.out / f"seed{s}" for s in args.seeds]
+    if args.workers is None:
+        report = seed_report(folders, suite)
+    else:
+        from functools import partial
+
+        from khepera_lab.experiments.distributed import run_suite_on_ray, stop_ray
+
+        try:
+            report = seed_report(folders, suite, run=partial(run_suite_on_ray, workers=args.workers))
+        finally:
+            stop_ray()
     table = seed_table(report)
     result = {
         "seeds": args.seeds,

@@ -120,7 +120,14 @@ def test_formation_rewards_include_d_s_only_when_cooperative() -> None:
 
 
 @pytest.mark.parametrize(
-    "env_id", ["KheperaGoToTarget-v0", "KheperaGoToTarget-v1", "KheperaGoToTarget-v2", "KheperaCooperativeLeader-v0"]
+    "env_id",
+    [
+        "KheperaGoToTarget-v0",
+        "KheperaGoToTarget-v1",
+        "KheperaGoToTarget-v2",
+        "KheperaGoToTarget-v3",
+        "KheperaCooperativeLeader-v0",
+    ],
 )
 def test_gymnasium_make_finds_the_environments_by_id(env_id: str) -> None:
     import gymnasium
@@ -168,6 +175,7 @@ def _episode_length(env, seed: int = 0) -> int:
         ("KheperaGoToTarget-v0", 300),
         ("KheperaGoToTarget-v1", 400),
         ("KheperaGoToTarget-v2", 400),
+        ("KheperaGoToTarget-v3", 400),
         ("KheperaCooperativeLeader-v0", 600),
     ],
 )
@@ -395,6 +403,39 @@ def test_v2_charges_every_step_so_that_standing_still_costs_and_arriving_still_p
         GoToTargetEnv(reward="progress", step_cost=float("nan"))
     with pytest.raises(ValueError, match="step_cost"):
         GoToTargetEnv(reward="progress", step_cost=-1.0)
+
+
+def test_v3_charges_the_wheel_effort_on_top_of_v2() -> None:
+    """v3 = v2 minus 0.25 times the mean squared wheel command as a share of the limit: the same
+    episode, a full-speed step costs 0.25 more, a standing one nothing more."""
+    import gymnasium
+
+    import khepera_lab.rl  # noqa: F401
+
+    env = gymnasium.make("KheperaGoToTarget-v3")
+    _check(env.unwrapped)
+    actions: list[np.ndarray] = []
+    original_step = env.step
+
+    def recording_step(action):
+        actions.append(np.asarray(action, dtype=float))
+        return original_step(action)
+
+    env.step = recording_step
+    rewards, terminated, truncated, info = _drive_to_target(env, seed=3)
+    assert terminated and not truncated and info["d"] < 0.05
+    v2_rewards, *_ = _drive_to_target(gymnasium.make("KheperaGoToTarget-v2"), seed=3)
+    assert len(v2_rewards) == len(rewards)
+    efforts = [0.5 * float(np.sum((a / 0.1) ** 2)) for a in actions]
+    assert max(efforts) > 0.5  # the episode has fast steps, so the check below can fail
+    assert rewards == pytest.approx([r - 0.25 * u for r, u in zip(v2_rewards, efforts, strict=True)])
+    standing = gymnasium.make("KheperaGoToTarget-v3")
+    standing.reset(seed=3)
+    _, reward, *_ = standing.step(np.zeros(2, dtype=np.float32))
+    assert reward == pytest.approx(-0.25, abs=1e-9)
+    for bad in (float("inf"), -0.5):
+        with pytest.raises(ValueError, match="effort_cost"):
+            GoToTargetEnv(reward="progress", effort_cost=bad)
 
 
 def test_v0_is_unchanged_by_v1() -> None:

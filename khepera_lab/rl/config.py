@@ -374,6 +374,10 @@ class GoToTargetConfig(EnvConfig):
     step_cost: float = 0.0
     """``progress``: subtracted from every step's reward, so that a robot which circles or waits near
     the target pays for the time (the task becomes minimum-time; the ``-v2`` id's 0.25)."""
+    effort_cost: float = 0.0
+    """``progress``: subtracted times the mean of the squared wheel commands as shares of the limit
+    (0 to 1 a step): a control cost, so that the best action of a step is inside the action box rather
+    than at a corner (the ``-v3`` id's 0.25)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -381,6 +385,8 @@ class GoToTargetConfig(EnvConfig):
             raise ValueError(f"reward must be 'shaped', 'paper' or 'progress', got {self.reward!r}")
         if not (math.isfinite(self.step_cost) and self.step_cost >= 0.0):
             raise ValueError(f"step_cost must be a finite number >= 0, got {self.step_cost}")
+        if not (math.isfinite(self.effort_cost) and self.effort_cost >= 0.0):
+            raise ValueError(f"effort_cost must be a finite number >= 0, got {self.effort_cost}")
 
     @property
     def shaping(self) -> RewardShaping:

@@ -25,15 +25,18 @@ from khepera_lab.sim.rewards import follower_reward, shaped_reward
 from khepera_lab.sim.simulation import Simulation
 
 
-def progress_reward(d: float, previous_d: float, full_step: float, config: GoToTargetConfig) -> float:
+def progress_reward(
+    d: float, previous_d: float, full_step: float, config: GoToTargetConfig, effort: float = 0.0
+) -> float:
     """``reward="progress"``: (d_previous - d) / full_step, the share of a full-speed step gained toward the
-    target (-1 to 1), minus ``step_cost``, plus ``goal_bonus`` on the step whose d falls below
+    target (-1 to 1), minus ``step_cost``, minus ``effort_cost`` times ``effort`` (the mean squared wheel
+    command as a share of the limit, 0 to 1), plus ``goal_bonus`` on the step whose d falls below
     ``arrival_tolerance``.
 
     Bounded and of one scale, unlike R_f's -w_e·e² (up to -99 per step) that a learner with default
     hyperparameters had to fit: with it, SB3 SAC's result at 20k steps depended on the seed (0 % to 100 %).
     """
-    reward = (previous_d - d) / full_step - config.step_cost
+    reward = (previous_d - d) / full_step - config.step_cost - config.effort_cost * effort
     if d < config.arrival_tolerance:
         reward += config.goal_bonus
     return reward
@@ -136,6 +139,7 @@ class GoToTargetEnv(gym.Env):
     | ``conflict_weight``    | 0.0             | shaped: -conflict_weight·(avoidance correction)             |
     | ``goal_bonus``         | 10.0            | progress: the reward of the arriving step                   |
     | ``step_cost``          | 0.0             | progress: subtracted every step (the ``-v2`` id's 0.25)      |
+    | ``effort_cost``        | 0.0             | progress: times the mean squared wheel share (``-v3``: 0.25) |
     | ``arrival_tolerance``  | 0.05            | d below this is ``arrived`` (m)                             |
     | ``terminate_on_arrival`` | False         | terminate once arrived                                      |
 
@@ -227,10 +231,13 @@ class GoToTargetEnv(gym.Env):
         self._target = (tx, ty)
         self.simulation.submit(SetTarget(tx, ty))
 
-    def shaped_reward(self, e: float, d: float, previous_d: float, conflict: float) -> float:
-        """The reward of one step (see the class docstring); the paper's R_f when ``reward="paper"``."""
+    def shaped_reward(
+        self, e: float, d: float, previous_d: float, conflict: float, effort: float = 0.0
+    ) -> float:
+        """The reward of one step (see the class docstring); the paper's R_f when ``reward="paper"``.
+        ``effort``: the step's mean squared wheel command as a share of the limit (``progress`` only)."""
         if self.config.reward == "progress":
-            return progress_reward(d, previous_d, self.wheel_limit * self.control_period, self.config)
+            return progress_reward(d, previous_d, self.wheel_limit * self.control_period, self.config, effort)
         weights = self.config.rewards
         paper = follower_reward(e, (d - previous_d) / self.control_period, weights)
         return shaped_reward(paper, e, d, conflict, self._shaping, weights.follower_e)
@@ -247,7 +254,8 @@ class GoToTargetEnv(gym.Env):
         self._steps += 1
         previous = self._d
         observation, self._d, e = self._observe()
-        reward = self.shaped_reward(e, self._d, previous, conflict)
+        effort = 0.5 * ((wheels[0] / self.wheel_limit) ** 2 + (wheels[1] / self.wheel_limit) ** 2)
+        reward = self.shaped_reward(e, self._d, previous, conflict, effort)
         arrived = self._d < self.config.arrival_tolerance
         terminated = self.config.terminate_on_arrival and arrived
         limit = self.config.max_episode_steps

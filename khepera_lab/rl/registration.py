@@ -21,6 +21,8 @@ GO_TO_TARGET_STEPS = 300
 GO_TO_TARGET_V1_STEPS = 400
 GO_TO_TARGET_V2_ID = "KheperaGoToTarget-v2"
 GO_TO_TARGET_V2_STEP_COST = 0.25
+GO_TO_TARGET_V3_ID = "KheperaGoToTarget-v3"
+GO_TO_TARGET_V3_EFFORT_COST = 0.25
 COOPERATIVE_LEADER_STEPS = 600
 
 
@@ -51,6 +53,19 @@ def register_environments() -> None:
                 "reward": "progress",
                 "terminate_on_arrival": True,
                 "step_cost": GO_TO_TARGET_V2_STEP_COST,
+            },
+        )
+    if GO_TO_TARGET_V3_ID not in registry:
+        gymnasium.register(
+            id=GO_TO_TARGET_V3_ID,
+            entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
+            max_episode_steps=GO_TO_TARGET_V1_STEPS,
+            kwargs={
+                "max_episode_steps": None,
+                "reward": "progress",
+                "terminate_on_arrival": True,
+                "step_cost": GO_TO_TARGET_V2_STEP_COST,
+                "effort_cost": GO_TO_TARGET_V3_EFFORT_COST,
             },
         )
     if COOPERATIVE_LEADER_ID not in registry:
