@@ -26,52 +26,32 @@ GO_TO_TARGET_V3_EFFORT_COST = 0.25
 COOPERATIVE_LEADER_STEPS = 600
 
 
+_GO_TO_TARGET = "khepera_lab.rl.go_to_target:GoToTargetEnv"
+_PROGRESS = {"reward": "progress", "terminate_on_arrival": True}
+_ENVIRONMENTS: tuple[tuple[str, str, int, dict], ...] = (
+    (GO_TO_TARGET_ID, _GO_TO_TARGET, GO_TO_TARGET_STEPS, {}),
+    (GO_TO_TARGET_V1_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, _PROGRESS),
+    (GO_TO_TARGET_V2_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, {**_PROGRESS, "step_cost": GO_TO_TARGET_V2_STEP_COST}),
+    (
+        GO_TO_TARGET_V3_ID,
+        _GO_TO_TARGET,
+        GO_TO_TARGET_V1_STEPS,
+        {**_PROGRESS, "step_cost": GO_TO_TARGET_V2_STEP_COST, "effort_cost": GO_TO_TARGET_V3_EFFORT_COST},
+    ),
+    (COOPERATIVE_LEADER_ID, "khepera_lab.rl.formation_env:CooperativeLeaderEnv", COOPERATIVE_LEADER_STEPS, {}),
+)
+"""(id, entry point, the ``TimeLimit`` length, the settings the id fixes); each env itself is made with
+``max_episode_steps=None``, the wrapper truncates."""
+
+
 def register_environments() -> None:
     """Register the Gymnasium ids (idempotent)."""
     registry = gymnasium.envs.registration.registry
-    if GO_TO_TARGET_ID not in registry:
-        gymnasium.register(
-            id=GO_TO_TARGET_ID,
-            entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
-            max_episode_steps=GO_TO_TARGET_STEPS,
-            kwargs={"max_episode_steps": None},
-        )
-    if GO_TO_TARGET_V1_ID not in registry:
-        gymnasium.register(
-            id=GO_TO_TARGET_V1_ID,
-            entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
-            max_episode_steps=GO_TO_TARGET_V1_STEPS,
-            kwargs={"max_episode_steps": None, "reward": "progress", "terminate_on_arrival": True},
-        )
-    if GO_TO_TARGET_V2_ID not in registry:
-        gymnasium.register(
-            id=GO_TO_TARGET_V2_ID,
-            entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
-            max_episode_steps=GO_TO_TARGET_V1_STEPS,
-            kwargs={
-                "max_episode_steps": None,
-                "reward": "progress",
-                "terminate_on_arrival": True,
-                "step_cost": GO_TO_TARGET_V2_STEP_COST,
-            },
-        )
-    if GO_TO_TARGET_V3_ID not in registry:
-        gymnasium.register(
-            id=GO_TO_TARGET_V3_ID,
-            entry_point="khepera_lab.rl.go_to_target:GoToTargetEnv",
-            max_episode_steps=GO_TO_TARGET_V1_STEPS,
-            kwargs={
-                "max_episode_steps": None,
-                "reward": "progress",
-                "terminate_on_arrival": True,
-                "step_cost": GO_TO_TARGET_V2_STEP_COST,
-                "effort_cost": GO_TO_TARGET_V3_EFFORT_COST,
-            },
-        )
-    if COOPERATIVE_LEADER_ID not in registry:
-        gymnasium.register(
-            id=COOPERATIVE_LEADER_ID,
-            entry_point="khepera_lab.rl.formation_env:CooperativeLeaderEnv",
-            max_episode_steps=COOPERATIVE_LEADER_STEPS,
-            kwargs={"max_episode_steps": None},
-        )
+    for env_id, entry_point, steps, settings in _ENVIRONMENTS:
+        if env_id not in registry:
+            gymnasium.register(
+                id=env_id,
+                entry_point=entry_point,
+                max_episode_steps=steps,
+                kwargs={"max_episode_steps": None, **settings},
+            )
