@@ -66,8 +66,14 @@ def test_only_the_token_holder_changes_the_class_world(lab: Lab) -> None:
         assert not any(handle.visible for handle in (panels.cooperative, panels.play_pause, panels.step_reset))
         assert not any(folder.visible for folder in panels.control_folders)
         teachers = teacher.session.panels
-        wait_for(lambda: teachers.editable and teachers.cooperative.visible, what="the teacher's controls")
-        assert all(folder.visible for folder in teachers.control_folders) and not teachers.cooperative.disabled
+        # The panel is switched control by control and folder by folder: wait for all of it.
+        wait_for(
+            lambda: teachers.editable
+            and teachers.cooperative.visible
+            and all(folder.visible for folder in teachers.control_folders),
+            what="the teacher's controls and folders",
+        )
+        assert not teachers.cooperative.disabled
         world = lab.class_world
         goal, cooperative, dropped, resets = lab.latest.goal, lab.latest.cooperative, lab.policy.dropped, world.resets
         # Forged: the student's own (disabled) controls, the play button, a gizmo drag, a floor click.

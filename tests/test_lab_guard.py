@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -269,9 +270,13 @@ def test_thirty_hostile_browsers_cause_at_most_a_rate_limited_line_in_the_server
 ) -> None:
     """Every line a client can cause in the server's log is rate-limited: thirty browsers that connect,
     offer a wrong (non-ASCII, over-long) teacher token and a page width that is no number, send garbage and
-    a message for an element that does not exist, then leave, leave at most a line or two, no traceback."""
+    a message for an element that does not exist, then leave, leave at most a line per ``LOG_EVERY``
+    seconds of it (one or two on an idle machine), no traceback."""
+    from app.guard import LOG_EVERY
+
     with Lab("obstacles", port=free_port(), speed=2.0, classroom=True) as lab:
         capfd.readouterr()
+        started = time.monotonic()
         with caplog.at_level("DEBUG"):
             for _ in range(30):
                 with connected(lab, drawn=True) as client:
@@ -283,9 +288,10 @@ def test_thirty_hostile_browsers_cause_at_most_a_rate_limited_line_in_the_server
             dropped = lab.policy.dropped
             wait_for(lambda: not lab.sessions, what="every browser gone")
         assert dropped >= 30 and lab.loop.failures == 0 and lab.error is None
+        allowed = 1 + math.ceil((time.monotonic() - started) / LOG_EVERY)  # the rate limit, however slow the run
         lines = [r for r in caplog.records if r.levelno >= logging.WARNING]
-        assert len(lines) <= 2, [r.getMessage() for r in lines]
+        assert len(lines) <= allowed, [r.getMessage() for r in lines]
         assert not any(r.exc_info for r in caplog.records)
         printed = capfd.readouterr()
         assert "Traceback" not in printed.err + printed.out
-        assert len(printed.err.splitlines()) <= 2, printed.err[-2000:]
+        assert len(printed.err.splitlines()) <= allowed, printed.err[-2000:]
