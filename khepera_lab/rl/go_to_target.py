@@ -156,6 +156,13 @@ class GoToTargetEnv(gym.Env):
       steps and fell back to 50 % at 20k, its late policy stopping 8.1 cm from every target it missed.
       Same observation, action, tolerance and time limit as v1. With v2, SB3 SAC's defaults reach 100 %
       of 50 targets at 20k steps for each of seeds 0-4; TD3's 34 % on average (its actor saturates).
+    * v3: v2 with ``effort_cost=0.25``: each step also costs 0.25 times the mean squared wheel command
+      as a share of the limit. v2's reward is linear in the action within a step, so a step's best
+      action is a corner of the box; TD3's deterministic actor went there within 1k steps (seed 1:
+      (+0.1, +0.1) m/s for every input), where its tanh saturates and no gradient brings it back. With
+      the control cost the best action of a step is inside the box. Same observation, action,
+      tolerance and time limit as v2. With v3, SB3's defaults at 20k steps over seeds 0-4: SAC
+      100 % of 50 targets on average, TD3 75 % (58, 98, 98, 52, 68 %).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (Gymnasium's convention)
