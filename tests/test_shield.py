@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from khepera_lab.controllers.shield import forward_speed_bounds, shield_wheels
+from khepera_lab.controllers.shield import forward_speed_bounds, map_gaps, shield_wheels
 from khepera_lab.model.robot import KheperaIV
-from khepera_lab.model.scenario import SafetyConfig
+from khepera_lab.model.scenario import BoxObstacle, CylinderObstacle, SafetyConfig
 from khepera_lab.sim.simulation import Simulation
 
 from .helpers import scenario
@@ -88,3 +88,55 @@ def test_the_shield_is_off_unless_a_scenario_asks_for_it() -> None:
     assert not scenario().safety.enabled
     with pytest.raises(ValueError, match="decay"):
         scenario(safety={"enabled": True, "decay": 0.0})
+
+
+def test_map_gaps_are_the_true_gaps_to_a_cylinder_and_to_a_box_corner() -> None:
+    radius = KheperaIV().body_radius
+    cylinder = CylinderObstacle(name="post", x=0.2, y=0.0, radius=0.04)
+    [(gap, angle)] = map_gaps((0.0, 0.0, math.pi / 2), [cylinder], radius)
+    assert gap == pytest.approx(0.2 - 0.04 - radius)
+    assert angle == pytest.approx(-math.pi / 2)  # ahead-right turned to the robot's right side
+    # A square turned 45°: its corner points at the robot, 3 cm from the body.
+    corner = BoxObstacle(name="crate", x=radius + 0.03 + 0.05 * math.sqrt(2), y=0.0, width=0.1, height=0.1,
+                         angle=math.pi / 4)
+    [(gap, angle)] = map_gaps((0.0, 0.0, 0.0), [corner], radius)
+    assert gap == pytest.approx(0.03) and angle == pytest.approx(0.0, abs=1e-9)
+    assert map_gaps((0.0, 0.0, 0.0), [CylinderObstacle(name="far", x=1.0, y=0.0, radius=0.04)], radius) == []
+
+
+def test_a_known_gap_bounds_the_speed_that_no_ray_sees() -> None:
+    _, high = forward_speed_bounds(_gaps(), ANGLES, PERIOD, ON, known=[(0.015, 0.0)])
+    assert high == pytest.approx(0.3 * (0.015 - ON.map_min_gap) / PERIOD)
+
+
+def _drive_past_a_thin_post(safety: dict) -> tuple[int, float]:
+    """A robot driven straight at full speed toward a 4 cm post whose centre is 4.5 cm off its heading
+    line (so between the front and front-left rays), avoidance off: (collisions, the least ray reading
+    in m before the first contact)."""
+    sim = Simulation(
+        scenario(
+            arena={"width": 2.0, "height": 2.0},
+            robots=[{"name": "robot", "role": "leader", "x": -0.5, "y": 0.0, "theta": 0.0}],
+            target={"x": 0.9, "y": 0.9},
+            obstacles=[{"kind": "cylinder", "name": "post", "x": 0.0, "y": 0.045, "radius": 0.04}],
+            controllers={"leader": {"type": "constant", "v_left": 0.1, "v_right": 0.1}},
+            avoidance={"enabled": False},
+            safety=safety,
+            duration=20.0,
+        )
+    )
+    least = math.inf
+    frame = sim.step()
+    for _ in range(200):
+        frame = sim.step()
+        if not frame.collisions[0]:
+            least = min(least, float(frame.ir_distance[0].min()))
+    return int(frame.collisions[0]), least
+
+
+def test_the_map_keeps_a_robot_off_an_obstacle_its_rays_miss() -> None:
+    collisions, least = _drive_past_a_thin_post({"enabled": True, "known_obstacles": False})
+    assert collisions == 1  # the IR shield alone cannot see it ...
+    assert least > 0.2  # ... since no ray reads it before it touches
+    collisions, _ = _drive_past_a_thin_post({"enabled": True})
+    assert collisions == 0

@@ -184,11 +184,23 @@ class SafetyConfig(_Model):
     ``min_gap`` is what the nearest ray reads, not the true gap: a robot touching another 22.5° off that
     ray (half-way between two sensors) reads 1.5 cm, so the default 2.5 cm keeps two robots about 0.7 cm
     apart at worst.
+
+    Eight rays 45° apart leave gaps: a cylinder of radius under 4.3 cm, or a box's corner, can sit
+    between two rays and reach the body unseen (6 of the 120 shielded suite runs of seeds 2-4, three
+    layouts in both modes, touched an obstacle so). With ``known_obstacles`` the shield also bounds v by
+    the true gap to each obstacle of the arena's map (the world's current obstacles, from the robot's
+    *sensed* pose), the same barrier with ``map_min_gap``: what a lab whose obstacles are placed where it
+    knows (or a motion-capture arena) can give a robot. Other robots and walls are left to the rays,
+    which cannot miss them.
     """
 
     enabled: bool = False
     min_gap: float = Field(0.025, ge=0.0, le=0.2, description="the ray reading the shield keeps (m)")
     decay: float = Field(0.3, gt=0.0, le=1.0, description="share of the gap's excess one step may close")
+    known_obstacles: bool = Field(True, description="also keep the mapped obstacles' true gaps open")
+    map_min_gap: float = Field(
+        0.005, ge=0.0, le=0.2, description="the true gap to a mapped obstacle the shield keeps (m)"
+    )
 
 
 class RobotConfig(_Model):

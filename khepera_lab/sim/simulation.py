@@ -18,7 +18,7 @@ import numpy as np
 
 from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
 from khepera_lab.controllers.base import StoppedController
-from khepera_lab.controllers.shield import shield_wheels
+from khepera_lab.controllers.shield import map_gaps, shield_wheels
 from khepera_lab.model.robot import saturate_wheels, wrap_angle
 from khepera_lab.model.scenario import ControllerConfig, FaultsConfig, RobotFault, Scenario, Slot
 from khepera_lab.sim.commands import (
@@ -385,6 +385,8 @@ class Simulation:
         limit = scenario.robot.max_wheel_speed
         shielded = scenario.safety.enabled
         angles, period = scenario.robot.ir_angles_rad, scenario.control_period
+        mapped = self._obstacles_cache if shielded and scenario.safety.known_obstacles else ()
+        radius = scenario.robot.body_radius
         for i in range(n):
             x, y, theta = pose_rows[i]
             leader_cooperates = cooperative and i == 0
@@ -407,8 +409,10 @@ class Simulation:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
             v_left, v_right = saturate_wheels(v_left, v_right, limit)
             if shielded:
+                known = map_gaps(pose_rows[i], mapped, radius) if mapped else ()
                 v_left, v_right = saturate_wheels(
-                    *shield_wheels(v_left, v_right, sensed_rows[i], angles, period, scenario.safety), limit
+                    *shield_wheels(v_left, v_right, sensed_rows[i], angles, period, scenario.safety, known),
+                    limit,
                 )
             commanded.append((v_left, v_right))
             wheels.append(self.robot_faults.wheels(i, commanded[-1]))
