@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test
 
 from khepera_lab.model.scenario import RewardWeights
+from khepera_lab.rl.common import unicycle_action
 from khepera_lab.rl.config import FormationEnvConfig, GoToTargetConfig, default_task, env_config
 from khepera_lab.rl.envs import CooperativeLeaderEnv, FormationEnv, GoToTargetEnv
 from khepera_lab.rl.episodes import EpisodeSampler
@@ -126,6 +127,7 @@ def test_formation_rewards_include_d_s_only_when_cooperative() -> None:
         "KheperaGoToTarget-v1",
         "KheperaGoToTarget-v2",
         "KheperaGoToTarget-v3",
+        "KheperaGoToTarget-v4",
         "KheperaCooperativeLeader-v0",
     ],
 )
@@ -176,6 +178,7 @@ def _episode_length(env, seed: int = 0) -> int:
         ("KheperaGoToTarget-v1", 400),
         ("KheperaGoToTarget-v2", 400),
         ("KheperaGoToTarget-v3", 400),
+        ("KheperaGoToTarget-v4", 400),
         ("KheperaCooperativeLeader-v0", 600),
     ],
 )
@@ -436,6 +439,42 @@ def test_v3_charges_the_wheel_effort_on_top_of_v2() -> None:
     for bad in (float("inf"), -0.5):
         with pytest.raises(ValueError, match="effort_cost"):
             GoToTargetEnv(reward="progress", effort_cost=bad)
+
+
+def test_the_unicycle_action_maps_forward_and_turn_shares_to_wheels_keeping_the_curvature() -> None:
+    assert unicycle_action([1.0, 0.0], 0.1) == (0.1, 0.1)  # full speed ahead: the turn still free
+    assert unicycle_action([0.0, -1.0], 0.1) == (0.1, -0.1)  # pivot right
+    assert unicycle_action([1.0, 1.0], 0.1) == pytest.approx((0.0, 0.1))  # scaled down together
+    assert unicycle_action([0.6, 0.2], 0.1) == pytest.approx((0.04, 0.08))
+    assert unicycle_action([5.0, 0.0], 0.1) == (0.1, 0.1)  # outside the box: clipped
+    with pytest.raises(ValueError, match="finite"):
+        unicycle_action([float("nan"), 0.0], 0.1)
+    with pytest.raises(ValueError, match="shape"):
+        unicycle_action([1.0, 0.0, 0.0], 0.1)
+    with pytest.raises(ValueError, match="action must be"):
+        GoToTargetEnv(action="tank")
+
+
+def test_v4_is_v3_with_forward_and_turn_as_the_action() -> None:
+    """The same episode driven through v3's wheels and v4's (forward, turn): the same rewards."""
+    import gymnasium
+
+    import khepera_lab.rl  # noqa: F401
+
+    v4 = gymnasium.make("KheperaGoToTarget-v4")
+    _check(v4.unwrapped)
+    assert v4.action_space.low.tolist() == [-1.0, -1.0] and v4.action_space.high.tolist() == [1.0, 1.0]
+    original_step = v4.step
+
+    def as_shares(action):  # _drive_to_target's wheels (inside the limit) as (forward, turn) shares
+        left, right = (float(a) / 0.1 for a in action)
+        return original_step(np.array([(left + right) / 2, (right - left) / 2], dtype=np.float32))
+
+    v4.step = as_shares
+    rewards, terminated, truncated, info = _drive_to_target(v4, seed=3)
+    assert terminated and not truncated and info["d"] < 0.05
+    v3_rewards, *_ = _drive_to_target(gymnasium.make("KheperaGoToTarget-v3"), seed=3)
+    assert rewards == pytest.approx(v3_rewards, abs=1e-5)
 
 
 def test_v0_is_unchanged_by_v1() -> None:

@@ -13,7 +13,7 @@ import numpy as np
 from khepera_lab.controllers import Observation
 from khepera_lab.controllers.features import IR_EXTRA
 
-__all__ = ["IR_EXTRA", "ActionController", "wheel_action"]
+__all__ = ["IR_EXTRA", "ActionController", "unicycle_action", "wheel_action"]
 
 
 class ActionController:
@@ -40,3 +40,22 @@ def wheel_action(action: Sequence[float], limit: float) -> tuple[float, float]:
         raise ValueError(f"action must be finite wheel speeds, got {values.tolist()}")
     clipped = np.clip(values, -limit, limit)
     return float(clipped[0]), float(clipped[1])
+
+
+def unicycle_action(action: Sequence[float], limit: float) -> tuple[float, float]:
+    """A (forward, turn) action, each a share of the wheel limit in [-1, 1], as wheel speeds (m/s).
+
+    v_L = limit·(forward - turn), v_R = limit·(forward + turn), both scaled down together when one
+    would pass the limit, so the path's curvature is the one asked for. Full speed straight ahead is
+    (1, 0): one component at its bound, the turn free, unlike (v_L, v_R) = (limit, limit), where a
+    tanh-squashed actor has both outputs saturated and no gradient left to turn with.
+    """
+    values = np.asarray(action, dtype=np.float64).reshape(-1)
+    if values.shape != (2,):
+        raise ValueError(f"an action is (forward, turn), got shape {np.shape(action)}")
+    if not np.all(np.isfinite(values)):
+        raise ValueError(f"action must be finite (forward, turn) shares, got {values.tolist()}")
+    forward, turn = np.clip(values, -1.0, 1.0).tolist()
+    left, right = forward - turn, forward + turn
+    scale = max(1.0, abs(left), abs(right))
+    return limit * left / scale, limit * right / scale

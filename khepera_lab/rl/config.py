@@ -350,6 +350,7 @@ class EnvConfig:
 
 
 RewardKind = Literal["shaped", "paper", "progress"]
+ActionKind = Literal["wheels", "unicycle"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -378,11 +379,16 @@ class GoToTargetConfig(EnvConfig):
     """``progress``: subtracted times the mean of the squared wheel commands as shares of the limit
     (0 to 1 a step): a control cost, so that the best action of a step is inside the action box rather
     than at a corner (the ``-v3`` id's 0.25)."""
+    action: ActionKind = "wheels"
+    """``wheels``: the action is (v_L, v_R) in m/s; ``unicycle``: (forward, turn) as shares of the wheel
+    limit in [-1, 1] (:func:`khepera_lab.rl.common.unicycle_action`; the ``-v4`` id's)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.reward not in ("shaped", "paper", "progress"):
             raise ValueError(f"reward must be 'shaped', 'paper' or 'progress', got {self.reward!r}")
+        if self.action not in ("wheels", "unicycle"):
+            raise ValueError(f"action must be 'wheels' or 'unicycle', got {self.action!r}")
         if not (math.isfinite(self.step_cost) and self.step_cost >= 0.0):
             raise ValueError(f"step_cost must be a finite number >= 0, got {self.step_cost}")
         if not (math.isfinite(self.effort_cost) and self.effort_cost >= 0.0):

@@ -17,7 +17,7 @@ from gymnasium import spaces
 
 from khepera_lab.controllers.features import Extent, Reading, feature_values, observation_bounds, uses_ir
 from khepera_lab.model.scenario import RobotConfig
-from khepera_lab.rl.common import ActionController, wheel_action
+from khepera_lab.rl.common import ActionController, unicycle_action, wheel_action
 from khepera_lab.rl.config import GoToTargetConfig, TaskConfig
 from khepera_lab.rl.episodes import EpisodeSampler, episode_scenario
 from khepera_lab.sim.commands import SetTarget
@@ -62,6 +62,10 @@ class GoToTargetEnv(gym.Env):
     |-----|-------------------------|--------|-------|------|
     | 0   | left wheel speed v_L    | -limit | limit | m/s  |
     | 1   | right wheel speed v_R   | -limit | limit | m/s  |
+
+    With ``action="unicycle"`` (the ``-v4`` id) the action is ``Box(-1, 1, (2,), float32)``: (forward,
+    turn) as shares of the limit, v_L = limit·(forward - turn), v_R = limit·(forward + turn), both
+    scaled down together when one would pass the limit.
 
     Actions outside the box are clipped; a non-finite action raises ``ValueError``.
 
@@ -142,6 +146,7 @@ class GoToTargetEnv(gym.Env):
     | ``effort_cost``        | 0.0             | progress: times the mean squared wheel share (``-v3``: 0.25) |
     | ``arrival_tolerance``  | 0.05            | d below this is ``arrived`` (m)                             |
     | ``terminate_on_arrival`` | False         | terminate once arrived                                      |
+    | ``action``             | "wheels"        | "wheels" (v_L, v_R in m/s) or "unicycle" (forward, turn)    |
 
     ## Version History
     * v0: the default reward is the shaped one; the paper's reward with ``reward="paper"``. Truncation
@@ -163,6 +168,13 @@ class GoToTargetEnv(gym.Env):
       the control cost the best action of a step is inside the box. Same observation, action,
       tolerance and time limit as v2. With v3, SB3's defaults at 20k steps over seeds 0-4: SAC
       100 % of 50 targets on average, TD3 75 % (58, 98, 98, 52, 68 %).
+    * v4: v3 with ``action="unicycle"``: the action is (forward, turn) as shares of the wheel limit,
+      ``Box(-1, 1, (2,))``. On v3 TD3 seed 3 (52 %) missed 24 of 50 targets one way: its actor output
+      (+0.1, +0.1) m/s, full speed straight ahead, for targets behind it (e from -3.13 to -1.57 rad),
+      and drove away into the wall. Full speed ahead is a corner of the wheel box, where both tanh
+      outputs saturate and the difference of the wheels, the turn, has no gradient left; in v4 it is
+      (1, 0), the turn free. Same reward (on the applied wheels), observation, tolerance and time limit
+      as v3. TD3 seed 3 at 20k steps: 100 % (was 52 %).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (Gymnasium's convention)
@@ -172,7 +184,9 @@ class GoToTargetEnv(gym.Env):
         self.sampler = EpisodeSampler(self.config)
         self.observation_names = self.config.observation_names
         self.wheel_limit = self.config.robot.max_wheel_speed
-        self.action_space = spaces.Box(-self.wheel_limit, self.wheel_limit, shape=(2,), dtype=np.float32)
+        self._unicycle = self.config.action == "unicycle"
+        bound = 1.0 if self._unicycle else self.wheel_limit
+        self.action_space = spaces.Box(-bound, bound, shape=(2,), dtype=np.float32)
         arena = self.config.arena
         extent = Extent(math.hypot(arena.width, arena.height), self.config.robot.ir_range)
         low, high = observation_bounds(self.observation_names, extent)
@@ -252,7 +266,7 @@ class GoToTargetEnv(gym.Env):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.simulation is None:
             raise RuntimeError("call reset() before step()")
-        wheels = wheel_action(action, self.wheel_limit)
+        wheels = (unicycle_action if self._unicycle else wheel_action)(action, self.wheel_limit)
         self._agent.action = wheels
         self._move_target()
         frame = self.simulation.step()

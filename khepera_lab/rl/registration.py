@@ -23,6 +23,7 @@ GO_TO_TARGET_V2_ID = "KheperaGoToTarget-v2"
 GO_TO_TARGET_V2_STEP_COST = 0.25
 GO_TO_TARGET_V3_ID = "KheperaGoToTarget-v3"
 GO_TO_TARGET_V3_EFFORT_COST = 0.25
+GO_TO_TARGET_V4_ID = "KheperaGoToTarget-v4"
 COOPERATIVE_LEADER_STEPS = 600
 
 
@@ -37,6 +38,17 @@ _ENVIRONMENTS: tuple[tuple[str, str, int, dict], ...] = (
         _GO_TO_TARGET,
         GO_TO_TARGET_V1_STEPS,
         {**_PROGRESS, "step_cost": GO_TO_TARGET_V2_STEP_COST, "effort_cost": GO_TO_TARGET_V3_EFFORT_COST},
+    ),
+    (
+        GO_TO_TARGET_V4_ID,
+        _GO_TO_TARGET,
+        GO_TO_TARGET_V1_STEPS,
+        {
+            **_PROGRESS,
+            "step_cost": GO_TO_TARGET_V2_STEP_COST,
+            "effort_cost": GO_TO_TARGET_V3_EFFORT_COST,
+            "action": "unicycle",
+        },
     ),
     (COOPERATIVE_LEADER_ID, "khepera_lab.rl.formation_env:CooperativeLeaderEnv", COOPERATIVE_LEADER_STEPS, {}),
 )
