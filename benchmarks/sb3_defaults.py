@@ -1,6 +1,6 @@
 """Defaults that learn, over seeds: Stable-Baselines3 SAC and TD3, default hyperparameters, five seeds.
 
-The yardstick of issue 18: ``gymnasium.make("KheperaGoToTarget-v3")`` exactly as a user makes it (its
+The yardstick of issue 18: ``gymnasium.make("KheperaGoToTarget-v4")`` exactly as a user makes it (its
 registered time limit, no wrapper of ours), ``SAC("MlpPolicy", env, seed=s)`` / ``TD3(...)`` with nothing
 tuned, ``--steps`` environment steps (default 20 000). Each (algorithm, seed) is then evaluated greedily
 on ``--episodes`` seeded targets (default 50; the same targets for every run, drawn by a separate env
@@ -9,7 +9,7 @@ made the same way): an episode counts when it ends *terminated*, i.e. the robot 
 95 % percentile bootstrap interval (:func:`khepera_lab.experiments.seeds.bootstrap_mean`) and rliable's
 interquartile mean when rliable is installed. A learning result is that distribution, not one run.
 
-``--env KheperaGoToTarget-v2`` (or ``-v1``, ``-v0``) measures a previous id the same way, for the before/after
+``--env KheperaGoToTarget-v3`` (or ``-v2``, ``-v1``, ``-v0``) measures a previous id the same way, for the before/after
 (on v0 an episode counts when it *ends* within 5 cm, since v0 does not terminate on arrival).
 
 Run: ``.venv/bin/pip install -e '.[bench]'`` then ``.venv/bin/python benchmarks/sb3_defaults.py``
@@ -90,7 +90,7 @@ def summarise(rows: list[dict]) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="KheperaGoToTarget-v3")
+    parser.add_argument("--env", default="KheperaGoToTarget-v4")
     parser.add_argument("--algorithms", default=",".join(ALGORITHMS))
     parser.add_argument("--seeds", type=int, default=5, help="how many seeds (default 5)")
     parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")

@@ -1,9 +1,10 @@
-"""03 · Train an off-the-shelf learner: Stable-Baselines3 SAC on ``KheperaGoToTarget-v2``.
+"""03 · Train an off-the-shelf learner: Stable-Baselines3 SAC on ``KheperaGoToTarget-v4``.
 
 ``import khepera_lab.rl`` registers the lab's Gymnasium ids, so any Gymnasium-based library can make the
-environment by name: one Khepera IV that must drive to a random target point by setting its two wheel
-speeds (observation: heading error e and distance d; v2 rewards the distance gained each step, charges
-a quarter of a full-speed step for every step, and ends an episode when the robot is within 5 cm). This
+environment by name: one Khepera IV that must drive to a random target point by setting its forward
+speed and turn as shares of the wheel limit (observation: heading error e and distance d; v4 rewards
+the distance gained each step, charges a quarter of a full-speed step for every step and a control
+cost on the wheels, and ends an episode when the robot is within 5 cm). This
 trains SAC with its default settings for a number of environment steps, then drives a few fresh
 episodes with the learnt policy and prints how close each got.
 Expect nothing useful from a few hundred steps; what 20,000 steps give, over five seeds, is in
@@ -31,7 +32,7 @@ import khepera_lab.rl  # noqa: F401  (registers the KheperaGoToTarget and Kheper
 def main(steps: int = 20_000, episodes: int = 3, seed: int = 0) -> None:
     """Train SAC for ``steps`` environment steps, then print the final distance of ``episodes`` runs."""
     torch.set_num_threads(1)  # networks this small train faster on one thread than on several
-    env = gymnasium.make("KheperaGoToTarget-v2")
+    env = gymnasium.make("KheperaGoToTarget-v4")
     model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
     model.learn(total_timesteps=steps)
     print(f"trained SAC for {steps} steps")

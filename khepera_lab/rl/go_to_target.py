@@ -174,7 +174,8 @@ class GoToTargetEnv(gym.Env):
       and drove away into the wall. Full speed ahead is a corner of the wheel box, where both tanh
       outputs saturate and the difference of the wheels, the turn, has no gradient left; in v4 it is
       (1, 0), the turn free. Same reward (on the applied wheels), observation, tolerance and time limit
-      as v3. TD3 seed 3 at 20k steps: 100 % (was 52 %).
+      as v3. With v4, SB3's defaults at 20k steps over seeds 0-4: SAC and TD3 100 % of 50 targets on
+      every seed (TD3 on v3: 58, 98, 98, 52, 68 %).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (Gymnasium's convention)
