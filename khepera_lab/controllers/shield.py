@@ -41,10 +41,11 @@ def map_gaps(
     near = []
     for obstacle in obstacles:
         dx, dy = obstacle.x - x, obstacle.y - y
-        if math.hypot(dx, dy) - obstacle.reach - body_radius > MAP_REACH:
+        centre = math.hypot(dx, dy)
+        if centre - obstacle.reach - body_radius > MAP_REACH:
             continue
         if isinstance(obstacle, CylinderObstacle):
-            gap = math.hypot(dx, dy) - obstacle.radius - body_radius
+            gap = centre - obstacle.radius - body_radius
             angle = math.atan2(dy, dx)
         else:
             # The robot's centre in the box's frame, clamped to the box: the box's nearest point.

@@ -31,14 +31,19 @@ class ActionController:
         self.action = (0.0, 0.0)
 
 
-def wheel_action(action: Sequence[float], limit: float) -> tuple[float, float]:
-    """The action as wheel speeds, clipped to the wheel limit; a NaN action is an error, not a crash later."""
+def _action_pair(action: Sequence[float], shape_name: str, values_name: str) -> np.ndarray:
+    """The action as two finite floats; a wrong shape or a NaN is an error, not a crash later."""
     values = np.asarray(action, dtype=np.float64).reshape(-1)
     if values.shape != (2,):
-        raise ValueError(f"an action is (v_left, v_right), got shape {np.shape(action)}")
+        raise ValueError(f"an action is {shape_name}, got shape {np.shape(action)}")
     if not np.all(np.isfinite(values)):
-        raise ValueError(f"action must be finite wheel speeds, got {values.tolist()}")
-    clipped = np.clip(values, -limit, limit)
+        raise ValueError(f"action must be finite {values_name}, got {values.tolist()}")
+    return values
+
+
+def wheel_action(action: Sequence[float], limit: float) -> tuple[float, float]:
+    """The action as wheel speeds, clipped to the wheel limit; a NaN action is an error, not a crash later."""
+    clipped = np.clip(_action_pair(action, "(v_left, v_right)", "wheel speeds"), -limit, limit)
     return float(clipped[0]), float(clipped[1])
 
 
@@ -50,11 +55,7 @@ def unicycle_action(action: Sequence[float], limit: float) -> tuple[float, float
     (1, 0): one component at its bound, the turn free, unlike (v_L, v_R) = (limit, limit), where a
     tanh-squashed actor has both outputs saturated and no gradient left to turn with.
     """
-    values = np.asarray(action, dtype=np.float64).reshape(-1)
-    if values.shape != (2,):
-        raise ValueError(f"an action is (forward, turn), got shape {np.shape(action)}")
-    if not np.all(np.isfinite(values)):
-        raise ValueError(f"action must be finite (forward, turn) shares, got {values.tolist()}")
+    values = _action_pair(action, "(forward, turn)", "(forward, turn) shares")
     forward, turn = np.clip(values, -1.0, 1.0).tolist()
     left, right = forward - turn, forward + turn
     scale = max(1.0, abs(left), abs(right))

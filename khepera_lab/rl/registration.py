@@ -29,27 +29,15 @@ COOPERATIVE_LEADER_STEPS = 600
 
 _GO_TO_TARGET = "khepera_lab.rl.go_to_target:GoToTargetEnv"
 _PROGRESS = {"reward": "progress", "terminate_on_arrival": True}
+_V2 = {**_PROGRESS, "step_cost": GO_TO_TARGET_V2_STEP_COST}
+_V3 = {**_V2, "effort_cost": GO_TO_TARGET_V3_EFFORT_COST}
+_V4 = {**_V3, "action": "unicycle"}
 _ENVIRONMENTS: tuple[tuple[str, str, int, dict], ...] = (
     (GO_TO_TARGET_ID, _GO_TO_TARGET, GO_TO_TARGET_STEPS, {}),
     (GO_TO_TARGET_V1_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, _PROGRESS),
-    (GO_TO_TARGET_V2_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, {**_PROGRESS, "step_cost": GO_TO_TARGET_V2_STEP_COST}),
-    (
-        GO_TO_TARGET_V3_ID,
-        _GO_TO_TARGET,
-        GO_TO_TARGET_V1_STEPS,
-        {**_PROGRESS, "step_cost": GO_TO_TARGET_V2_STEP_COST, "effort_cost": GO_TO_TARGET_V3_EFFORT_COST},
-    ),
-    (
-        GO_TO_TARGET_V4_ID,
-        _GO_TO_TARGET,
-        GO_TO_TARGET_V1_STEPS,
-        {
-            **_PROGRESS,
-            "step_cost": GO_TO_TARGET_V2_STEP_COST,
-            "effort_cost": GO_TO_TARGET_V3_EFFORT_COST,
-            "action": "unicycle",
-        },
-    ),
+    (GO_TO_TARGET_V2_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, _V2),
+    (GO_TO_TARGET_V3_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, _V3),
+    (GO_TO_TARGET_V4_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, _V4),
     (COOPERATIVE_LEADER_ID, "khepera_lab.rl.formation_env:CooperativeLeaderEnv", COOPERATIVE_LEADER_STEPS, {}),
 )
 """(id, entry point, the ``TimeLimit`` length, the settings the id fixes); each env itself is made with
