@@ -271,3 +271,29 @@ def test_a_leader_validation_can_weigh_the_leaders_own_iae_less() -> None:
     assert 0 < followers_only["formation_total_iae"] < total["formation_total_iae"]
     assert followers_only["score"] > total["score"]
     assert followers_only["formation_arrivals"] == total["formation_arrivals"]
+
+
+def test_a_unicycle_actor_reads_its_outputs_as_forward_and_turn_and_says_so_in_its_file(tmp_path: Path) -> None:
+    from khepera_lab.controllers.ddpg import unicycle_wheels
+
+    # Full speed ahead, a pivot, a curve scaled down together, clipping.
+    np.testing.assert_allclose(unicycle_wheels(np.array([1.0, 0.0])), [1.0, 1.0])
+    np.testing.assert_allclose(unicycle_wheels(np.array([0.0, 1.0])), [-1.0, 1.0])
+    np.testing.assert_allclose(unicycle_wheels(np.array([1.0, 0.5])), [0.5 / 1.5, 1.0])
+    np.testing.assert_allclose(unicycle_wheels(np.array([[5.0, -5.0]])), [[1.0, 0.0]])
+    wheels = save_actor_checkpoint(tmp_path / "wheels.safetensors", _spec(), _layers())
+    unicycle = save_actor_checkpoint(
+        tmp_path / "unicycle.safetensors", dataclasses.replace(_spec(), output="unicycle"), _layers()
+    )
+    plain, turned = load_actor_checkpoint(wheels), load_actor_checkpoint(unicycle)
+    assert plain.spec.output == "wheels" and turned.spec.output == "unicycle"
+    # A wheels actor's file has no "output" entry (the shipped recipe's files are unchanged).
+    assert '"output"' not in json.dumps(plain.spec.to_json()) and '"output"' in turned.spec.to_json()
+    x = np.array([0.3, 0.7])
+    raw = plain(x) / 0.1
+    np.testing.assert_allclose(turned(x), 0.1 * unicycle_wheels(raw))
+    assert np.all(np.abs(turned(x)) <= 0.1 + 1e-12)
+    forged = tmp_path / "forged.safetensors"
+    save_actor_checkpoint(forged, dataclasses.replace(_spec(), output="teleport"), _layers())
+    with pytest.raises(CheckpointError, match="unknown output"):
+        load_actor_checkpoint(forged)

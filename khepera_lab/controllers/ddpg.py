@@ -13,7 +13,10 @@ object with everything inference needs, so that a checkpoint that does not fit i
   ``observation_scale`` (so e/pi, d/d_clip: inputs beyond the trained range act like its edge; a
   training run takes them from the table's ``clip`` settings);
 * ``hidden_sizes``, ``activation`` (``relu``) and ``wheel_limit``: the output is
-  ``wheel_limit · tanh(last layer)`` = (v_L, v_R) in m/s.
+  ``wheel_limit · tanh(last layer)`` = (v_L, v_R) in m/s;
+* ``output`` (absent: ``wheels``, as above): ``unicycle`` reads the two tanh outputs as (forward, turn)
+  shares of the limit, v_L = limit·(f − t), v_R = limit·(f + t), both scaled down together past the
+  limit (:func:`unicycle_wheels`): full speed ahead is (1, 0), where the turn still has a gradient.
 
 The scenario's ``DDPGControllerConfig`` names the policy that drives the robot from (e, d), and the
 one a cooperative leader uses from (e_l, d_l, d_s); names are shipped policies in ``assets/policies``.
@@ -59,6 +62,19 @@ def input_values(names: Sequence[str], observation: Observation) -> list[float]:
     return feature_values(names, reading)
 
 
+OUTPUTS = ("wheels", "unicycle")
+
+
+def unicycle_wheels(raw: np.ndarray) -> np.ndarray:
+    """(forward, turn) shares in [-1, 1] (… × 2) as wheel shares: (f − t, f + t), both divided by the
+    larger of 1 and their largest magnitude, so the curvature asked for is kept at the limit."""
+    raw = np.clip(np.asarray(raw, dtype=np.float64), -1.0, 1.0)
+    forward, turn = raw[..., 0], raw[..., 1]
+    left, right = forward - turn, forward + turn
+    scale = np.maximum(1.0, np.maximum(np.abs(left), np.abs(right)))
+    return np.stack([left / scale, right / scale], axis=-1)
+
+
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and what is wrong with it."""
 
@@ -75,6 +91,12 @@ class ActorSpec:
     wheel_limit: float
     activation: str = "relu"
     extra: dict[str, Any] = field(default_factory=dict)
+    output: str = "wheels"
+    """How the two tanh outputs become wheel speeds: ``wheels`` (each is a wheel) or ``unicycle``."""
+
+    def wheels(self, raw: np.ndarray) -> np.ndarray:
+        """The wheel speeds (m/s) of the network's tanh outputs ``raw`` (… × 2)."""
+        return self.wheel_limit * (unicycle_wheels(raw) if self.output == "unicycle" else np.asarray(raw))
 
     def to_json(self) -> str:
         data = {
@@ -87,6 +109,8 @@ class ActorSpec:
             "activation": self.activation,
             "extra": self.extra,
         }
+        if self.output != "wheels":  # absent for wheels: the files of the shipped recipe stay as they were
+            data["output"] = self.output
         return json.dumps(data, sort_keys=True)
 
     @classmethod
@@ -106,6 +130,7 @@ class ActorSpec:
                 wheel_limit=float(data["wheel_limit"]),
                 activation=str(data.get("activation", "relu")),
                 extra=dict(data.get("extra", {})),
+                output=str(data.get("output", "wheels")),
             )
         except CheckpointError:
             raise
@@ -138,11 +163,14 @@ class ActorSpec:
             raise CheckpointError(f"{source}: observation_scale and wheel_limit must be positive")
         if spec.activation not in _ACTIVATIONS:
             raise CheckpointError(f"{source}: unknown activation {spec.activation!r}")
+        if spec.output not in OUTPUTS:
+            raise CheckpointError(f"{source}: unknown output {shown(spec.output)} (known: {', '.join(OUTPUTS)})")
         return spec
 
 
 class NumpyActor:
-    """The deterministic policy a = wheel_limit · tanh(MLP(normalised observation)), in float64 numpy."""
+    """The deterministic policy (v_L, v_R) = wheels(tanh(MLP(normalised observation))), in float64 numpy
+    (``ActorSpec.wheels``: the limit times the outputs, or their unicycle reading)."""
 
     def __init__(
         self, spec: ActorSpec, layers: Sequence[tuple[np.ndarray, np.ndarray]], source: str = "actor"
@@ -174,7 +202,7 @@ class NumpyActor:
         for k, (weight, bias) in enumerate(self.layers):
             x = x @ weight.T + bias
             x = np.tanh(x) if k == last else self._activation(x)
-        return self.spec.wheel_limit * x
+        return self.spec.wheels(x)
 
 
 def save_actor_checkpoint(

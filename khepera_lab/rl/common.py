@@ -11,6 +11,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from khepera_lab.controllers import Observation
+from khepera_lab.controllers.ddpg import unicycle_wheels
 from khepera_lab.controllers.features import IR_EXTRA
 
 __all__ = ["IR_EXTRA", "ActionController", "unicycle_action", "wheel_action"]
@@ -56,7 +57,5 @@ def unicycle_action(action: Sequence[float], limit: float) -> tuple[float, float
     tanh-squashed actor has both outputs saturated and no gradient left to turn with.
     """
     values = _action_pair(action, "(forward, turn)", "(forward, turn) shares")
-    forward, turn = np.clip(values, -1.0, 1.0).tolist()
-    left, right = forward - turn, forward + turn
-    scale = max(1.0, abs(left), abs(right))
-    return limit * left / scale, limit * right / scale
+    left, right = (limit * unicycle_wheels(values)).tolist()
+    return left, right

@@ -105,6 +105,10 @@ class DDPGConfig:
     """Rewards are multiplied by this before they enter the buffer: same optimum, O(1) critic targets."""
     threads: Annotated[int, Field(ge=1, le=64)] = 1
     """torch intra-op threads; 1 is fastest for these small networks and leaves a core free."""
+    fast_updates: bool = False
+    """Fused Adam steps and one ``foreach`` soft update of each target network: the same algorithm in
+    fewer torch calls (a gradient update is call overhead at these sizes), rounded differently, so
+    off by default: the shipped recipe's commands keep giving its weights. The lab's lessons use it."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -124,6 +128,9 @@ class TaskConfig:
     trained follower."""
     wheel_limit: Annotated[float, Field(gt=0.0, le=1.0)] = 0.1
     """Wheel speed saturation (m/s); the policy's output scale."""
+    action: Literal["wheels", "unicycle"] = "wheels"
+    """The actor's two outputs: the wheels (the paper's), or (forward, turn) shares of the limit
+    (``ActorSpec.output``), where full speed ahead leaves the turn's gradient alive."""
     features: Features = POSITION_FEATURES
     """The policy's inputs by name (a leader's get ``d_s`` added after e, d)."""
     arena: tuple[Side, Side] = (4.0, 3.0)

@@ -7,7 +7,8 @@ Everything is seeded from ``config.seed``.
 
 Inputs are normalised the same way the numpy actor of :mod:`khepera_lab.controllers.ddpg` does it (clip
 to ``observation_low..high``, divide by ``observation_scale``), and actions live in [-1, 1] inside the
-networks and are multiplied by the wheel limit for the environment. Rewards are multiplied by
+networks and become wheel speeds for the environment by ``ActorSpec.wheels`` (times the wheel limit, or
+read as (forward, turn) shares). Rewards are multiplied by
 ``reward_scale`` before they enter the buffer: the optimum is unchanged, the critic's targets stay O(1).
 
 Cost on this machine: a gradient update (batch 256) is hundreds of times an environment step, so the
@@ -47,7 +48,7 @@ def mlp(sizes: tuple[int, ...]) -> nn.Sequential:
 
 
 class Actor(nn.Module):
-    """mu(s) = tanh(MLP(normalised s)) in [-1, 1]^2; times the wheel limit it is (v_L, v_R)."""
+    """mu(s) = tanh(MLP(normalised s)) in [-1, 1]^2; ``ActorSpec.wheels`` makes it (v_L, v_R)."""
 
     def __init__(self, spec: ActorSpec) -> None:
         super().__init__()
@@ -152,8 +153,13 @@ class DDPG:
         self.critic = Critic(spec, config.critic_hidden)
         self.actor_target = copy.deepcopy(self.actor)
         self.critic_target = copy.deepcopy(self.critic)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
+        fused = {"fused": True} if config.fast_updates else {}
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, **fused)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, **fused)
+        self._pairs = [
+            (list(net.parameters()), list(target.parameters()))
+            for net, target in ((self.actor, self.actor_target), (self.critic, self.critic_target))
+        ]
         self.updates = 0
 
     def act(self, observation: np.ndarray) -> np.ndarray:
@@ -183,9 +189,12 @@ class DDPG:
             self.actor_optimizer.step()
             actor_loss_value = actor_loss.item()
             with torch.no_grad():
-                for net, target_net in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-                    for p, p_target in zip(net.parameters(), target_net.parameters(), strict=True):
-                        p_target.mul_(1.0 - tau).add_(p, alpha=tau)
+                for params, targets in self._pairs:
+                    if self.config.fast_updates:
+                        torch._foreach_lerp_(targets, params, tau)
+                    else:
+                        for p, p_target in zip(params, targets, strict=True):
+                            p_target.mul_(1.0 - tau).add_(p, alpha=tau)
         return critic_loss.item(), actor_loss_value
 
     def _smoothness(self, obs: torch.Tensor, next_obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -214,6 +223,8 @@ class DDPG:
         Inputs are matched by name; an input the initial actor lacks (d_s, for a leader started from
         the follower) gets zero weights, so the new actor starts out computing exactly the old one.
         """
+        if initial.spec.output != self.spec.output:
+            raise ValueError(f"cannot warm-start a {self.spec.output} actor from a {initial.spec.output} one")
         if initial.spec.hidden_sizes != self.spec.hidden_sizes:
             raise ValueError(
                 f"cannot warm-start hidden sizes {list(self.spec.hidden_sizes)} from "
@@ -259,6 +270,8 @@ class TrainResult:
     wall_time: float = 0.0
     env_steps_per_second: float = 0.0
     updates_per_second: float = 0.0
+    steps: int = 0
+    """Environment steps taken (fewer than ``total_steps`` when a callback stopped the run)."""
 
 
 EpisodeCallback = Callable[[Episode, DDPG], bool | None]
@@ -290,7 +303,6 @@ def train(
         agent.warm_start(initial_actor)
     buffer = ReplayBuffer(config.buffer_size, len(spec.observation_names), rng)
     noise = ExplorationNoise(config.noise, config.noise_sigma, config.ou_theta, rng)
-    limit = spec.wheel_limit
     result = TrainResult(agent)
 
     bar = None
@@ -309,7 +321,7 @@ def train(
         else:
             action = np.clip(agent.act(observation) + noise(), -1.0, 1.0)
         tick = time.perf_counter()
-        next_observation, reward, terminated, truncated, info = env.step((action * limit).astype(np.float32))
+        next_observation, reward, terminated, truncated, info = env.step(spec.wheels(action).astype(np.float32))
         env_time += time.perf_counter() - tick
         buffer.add(observation, action, reward * config.reward_scale, next_observation, terminated)
         observation = next_observation
@@ -349,6 +361,7 @@ def train(
         bar.close()
     result.wall_time = time.perf_counter() - start
     steps_done = step + 1
+    result.steps = steps_done
     result.env_steps_per_second = steps_done / env_time if env_time > 0 else 0.0
     result.updates_per_second = agent.updates / update_time if update_time > 0 else 0.0
     return result
