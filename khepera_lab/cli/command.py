@@ -8,7 +8,15 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from khepera_lab.cli.options import DURATION, SEED, CliError, OneLineParser, fault_arguments, faults_from
+from khepera_lab.cli.options import (
+    DURATION,
+    SEED,
+    CliError,
+    OneLineParser,
+    fault_arguments,
+    faults_from,
+    policy_controllers,
+)
 from khepera_lab.cli.suite import add_evaluate, add_sweep
 from khepera_lab.model.robot import HARDWARE_MAX_WHEEL_SPEED
 from khepera_lab.model.scenario import ScenarioError, builtin_names, load_scenario, save_scenario
@@ -62,6 +70,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--controllers", choices=["villela", "ddpg"], help="use this controller for every robot"
     )
+    parser.add_argument(
+        "--ddpg",
+        metavar="POLICY",
+        help="drive the robots with this trained policy: a folder 'train' (or the lab's Download) wrote, "
+        "a .safetensors checkpoint or a shipped name (a follower policy drives every robot; a cooperative "
+        "leader policy the cooperative leader)",
+    )
     _cooperative_flag(parser)
     fault_arguments(parser)
     parser.set_defaults(handler=_run)
@@ -73,10 +88,13 @@ def _run(args: argparse.Namespace) -> int:
     from khepera_lab.experiments.runs import stream_scenario, with_overrides
 
     loaded = load_scenario(args.scenario)
+    if args.ddpg is not None and args.controllers is not None:
+        raise CliError("--ddpg and --controllers both choose the controllers: give one")
+    controllers = policy_controllers(args.ddpg) if args.ddpg is not None else args.controllers
     scenario = with_overrides(
         loaded,
         cooperative=args.cooperative,
-        controller_set=args.controllers,
+        controller_set=controllers,
         duration=args.duration,
         seed=args.seed,
         faults=faults_from(args, loaded.faults),

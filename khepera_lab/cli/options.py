@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 from khepera_lab.model.validation import cli_float, cli_int, one_line
 
 if TYPE_CHECKING:
+    from khepera_lab.controllers.sets import ControllerSet
     from khepera_lab.model.scenario import FaultsConfig
 
 DURATION = cli_float("--duration", 0.0, 86_400.0, low_open=True)
@@ -25,6 +26,17 @@ class OneLineParser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # type: ignore[override]
         sys.stderr.write(f"{self.prog}: error: {one_line(message)}\n")
         raise SystemExit(2)
+
+
+def policy_controllers(policy: str) -> ControllerSet:
+    """``--ddpg POLICY``: the DDPG set that runs a trained policy (see
+    :func:`khepera_lab.controllers.sets.policy_set`); a missing or bad checkpoint is one line."""
+    from khepera_lab.controllers.sets import policy_set
+
+    try:
+        return policy_set(policy)
+    except (OSError, ValueError) as error:
+        raise CliError(f"--ddpg {one_line(policy, 80)}: {one_line(str(error), 200)}") from None
 
 
 def fault_arguments(parser: argparse.ArgumentParser, robots: bool = True) -> None:

@@ -7,7 +7,7 @@ import re
 import sys
 from pathlib import Path
 
-from khepera_lab.cli.options import SEED, CliError, fault_arguments, faults_from
+from khepera_lab.cli.options import SEED, CliError, fault_arguments, faults_from, policy_controllers
 from khepera_lab.model.validation import cli_int, cli_path
 
 
@@ -26,6 +26,12 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=SEED, default=2025, help="the suite's seed (default: 2025)")
     parser.add_argument(
         "--sets", default="villela,ddpg", help="comma-separated controller sets (default: villela,ddpg)"
+    )
+    parser.add_argument(
+        "--ddpg",
+        metavar="POLICY",
+        help="the ddpg set runs this trained policy (a folder 'train' or the lab's Download wrote, or a "
+        ".safetensors checkpoint) instead of the shipped pair; added to --sets if it has no ddpg",
     )
     parser.add_argument(
         "--set-file",
@@ -85,6 +91,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     unknown = [s for s in sets if s not in CONTROLLER_SETS]
     if unknown:
         raise CliError(f"unknown controller set(s) {unknown} (known: {', '.join(CONTROLLER_SETS)})")
+    if args.ddpg is not None:
+        trained = policy_controllers(args.ddpg)
+        sets = [trained if s == "ddpg" else s for s in sets] if "ddpg" in sets else [*sets, trained]
     sets += [load_controller_set(path) for path in args.set_file]
     if not sets:
         raise CliError("--sets and --set-file name no controller set")

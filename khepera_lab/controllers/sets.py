@@ -65,6 +65,29 @@ class ControllerSet(BaseModel):
     follower: ControllerConfig
 
 
+def policy_set(policy: str | Path, name: str = "ddpg") -> ControllerSet:
+    """The DDPG set that runs one trained policy (a checkpoint, or the folder ``train`` wrote): a
+    position policy (inputs e, d, ...) drives every robot, the leader too when not cooperative; a
+    cooperative leader policy (it takes d_s) drives the cooperative leader, the shipped follower the
+    rest. The checkpoint is read here, with the loader's checks, so a bad one is refused by name."""
+    from khepera_lab.controllers.ddpg import load_policy
+    from khepera_lab.model.assets import resolve_policy
+
+    path = str(resolve_policy(policy))
+    actor = load_policy(path)
+    if "d_s" in actor.observation_names:
+        return ControllerSet(
+            name=name,
+            leader=DDPGControllerConfig(policy="follower", cooperative_policy=path),
+            follower=DDPGControllerConfig(cooperative_policy=None),
+        )
+    return ControllerSet(
+        name=name,
+        leader=DDPGControllerConfig(policy=path, cooperative_policy=None),
+        follower=DDPGControllerConfig(policy=path, cooperative_policy=None),
+    )
+
+
 def load_controller_set(path: str | Path) -> ControllerSet:
     """A controller set from a YAML/JSON file; errors name the file and the field."""
     path = Path(path)
