@@ -79,7 +79,8 @@ def test_train_command_writes_a_loadable_policy(tmp_path: Path) -> None:
     )
     assert code == 0
     config = json.loads((out / "config.json").read_text())
-    assert config["command_line"] == f"khepera-lab train follower --seed 3 --steps 300 --out {out}"
+    # Everything that makes the folder, the evaluation too (--no-progress changes nothing in it).
+    assert config["command_line"] == f"khepera-lab train follower --seed 3 --steps 300 --out {out} --eval-episodes 1"
     assert (out / "command.txt").read_text().strip() == config["command_line"]
     controller = make_controller(DDPGControllerConfig(policy=str(out), cooperative_policy=None), KheperaIV())
     assert controller.name == "ddpg"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import shlex
 from pathlib import Path
+from typing import Any
 
 from khepera_lab.model.validation import cli_float, cli_int, cli_path
 
@@ -64,6 +65,20 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "reward exactly)",
     )
     parser.add_argument(
+        "--reward",
+        choices=["shaped", "paper"],
+        help="shaped: the paper's reward plus the added terms (the default); paper: R_f (R_l) exactly, "
+        "every added term 0 (--task settings given as well still apply)",
+    )
+    parser.add_argument(
+        "--reward-weight",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set one of the paper's reward weights (follower_e, follower_vd, leader_e, leader_vd, "
+        "leader_ds; SPEC §5); may be repeated",
+    )
+    parser.add_argument(
         "--eval-episodes",
         type=cli_int("--eval-episodes", 0, 10_000),
         default=100,
@@ -85,17 +100,29 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="set a DDPGConfig field (e.g. total_steps=20000, noise=gaussian, actor_hidden=[32, 32]); "
         "may be repeated",
     )
+    parser.add_argument(
+        "--validation-workers",
+        type=cli_int("--validation-workers", 0, 16),
+        default=0,
+        help="validate each snapshot in this many processes (below this one's priority) while training "
+        "goes on, the snapshots written to OUT/snapshots/; the same validations and the same kept actor "
+        "as 0 (default: 0, in line)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_train)
 
 
-def _train(args: argparse.Namespace) -> int:
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        raise ValueError("training needs torch: pip install 'khepera-lab[train]'") from None
+ADDED_REWARD_TERMS = ("distance_weight", "heading_fade", "arrival_bonus", "conflict_weight", "d_s_weight")
+"""The task's terms added to the paper's reward: ``--reward paper`` sets each to 0."""
+
+
+def training_plan(args: argparse.Namespace) -> dict[str, Any]:
+    """What ``train`` runs for parsed arguments: :func:`~khepera_lab.rl.train.run_training`'s keyword
+    arguments, the command line included (normalised, so that running it again gives the same run).
+    The lab's training worker parses its command with this parser and runs this plan, the CLI's path."""
+    from khepera_lab.model.overrides import model_settings, parse_assignments
+    from khepera_lab.model.scenario import RewardWeights
     from khepera_lab.rl.config import apply_overrides, default_ddpg, default_task
-    from khepera_lab.rl.train import run_training
 
     out = args.out or Path("runs/train") / args.role
     task = default_task(args.role)
@@ -109,6 +136,13 @@ def _train(args: argparse.Namespace) -> int:
         task.avoidance = task.avoidance or args.obstacle_probability > 0
     if args.distance_weight is not None:
         task.distance_weight = args.distance_weight
+    if args.reward == "paper":
+        for name in ADDED_REWARD_TERMS:
+            setattr(task, name, 0.0)
+    weights = parse_assignments(
+        args.reward_weight, model_settings(RewardWeights, RewardWeights.model_fields), "--reward-weight"
+    )
+    task.rewards = {**task.rewards, **weights}
     ddpg = default_ddpg(args.role)
     task_settings = apply_overrides(task, args.task, "task")
     ddpg_settings = apply_overrides(ddpg, args.ddpg, "ddpg")
@@ -124,21 +158,42 @@ def _train(args: argparse.Namespace) -> int:
         words += ["--obstacle-probability", f"{args.obstacle_probability:g}"]
     if args.distance_weight is not None:
         words += ["--distance-weight", f"{args.distance_weight:g}"]
+    if args.reward is not None:
+        words += ["--reward", args.reward]
+    for name, value in weights.items():
+        words += ["--reward-weight", f"{name}={value!r}"]
+    if args.eval_episodes != 100:
+        words += ["--eval-episodes", str(args.eval_episodes)]
+    if args.validation_workers:
+        words += ["--validation-workers", str(args.validation_workers)]
     for setting in task_settings:
         words += ["--task", setting]
     for setting in ddpg_settings:
         words += ["--ddpg", setting]
-    summary = run_training(
-        args.role,
-        out,
-        seed=args.seed,
-        steps=args.steps,
-        task=task,
-        ddpg=ddpg,
-        command_line=shlex.join(words),
-        progress=not args.no_progress,
-        eval_episodes=args.eval_episodes,
-    )
+    return {
+        "role": args.role,
+        "out": out,
+        "seed": args.seed,
+        "steps": args.steps,
+        "task": task,
+        "ddpg": ddpg,
+        "command_line": shlex.join(words),
+        "progress": not args.no_progress,
+        "eval_episodes": args.eval_episodes,
+        "validation_workers": args.validation_workers,
+    }
+
+
+def _train(args: argparse.Namespace) -> int:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise ValueError("training needs torch: pip install 'khepera-lab[train]'") from None
+    from khepera_lab.rl.train import run_training
+
+    plan = training_plan(args)
+    out = plan["out"]
+    summary = run_training(**plan)
     evaluation = summary.get("evaluation") or {}
     print(
         f"trained {args.role} in {summary['wall_time_s']:.0f} s ({summary['episodes']} episodes, "

@@ -21,7 +21,7 @@ import json
 import platform
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -34,6 +34,19 @@ from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
 __all__ = ["TaskConfig", "actor_spec", "default_ddpg", "default_task", "evaluate", "make_env", "run_training"]
 
 TrainingEnv = GoToTargetEnv | CooperativeLeaderEnv
+
+
+class TrainingObserver(Protocol):
+    """Who watches a run from outside (the lab's training worker): told of each episode and validation."""
+
+    def episode(self, row: Any) -> bool:
+        """An episode ended (a learning-curve row); True ends the run now (it still writes its folder)."""
+        ...
+
+    def validated(self, step: int, actor: NumpyActor, result: dict[str, Any], kept: bool) -> None:
+        """The greedy actor at ``step`` was validated (``result``: a validation row); ``kept``: it is
+        the best so far, the one the folder will hold if nothing better comes."""
+        ...
 
 
 def policy_inputs(task: TaskConfig) -> tuple[str, ...]:
@@ -55,6 +68,7 @@ def actor_spec(task: TaskConfig, hidden: tuple[int, ...]) -> ActorSpec:
         hidden_sizes=tuple(hidden),
         wheel_limit=task.wheel_limit,
         extra={"role": task.role},
+        output=task.action,
     )
 
 
@@ -134,7 +148,7 @@ def validate_in_formations(
     from khepera_lab.sim.simulation import Simulation
 
     cooperative = task.role == "leader"
-    iae, arrived, stalls, d_s, collisions, flips = [], [], [], [], [], []
+    iae, arrived, stalls, d_s, collisions, flips, totals = [], [], [], [], [], [], []
     for index in range(layouts):
         layout = generate_layout(VALIDATION_LAYOUT_SEED, index)
         scenario = with_overrides(
@@ -150,6 +164,7 @@ def validate_in_formations(
         metrics = compute_metrics(frames)
         leader_iae = metrics.robots[0].iae
         iae.append(metrics.iae_total - (1.0 - task.validation_leader_weight) * leader_iae)
+        totals.append(metrics.iae_total)
         arrived.append(metrics.leader_arrival_time is not None)
         stalls.append(len(count_stalls(frames)[0]))
         d_s.append(metrics.d_s_max)
@@ -165,7 +180,110 @@ def validate_in_formations(
         "formation_collisions": round(collided, 3),
         "formation_flips_per_s": round(chatter, 3),
         "score": round(validation_score(mean_iae, arrivals, stalled, collided, chatter), 3),
+        "layout_total_iae": [round(float(v), 3) for v in totals],
     }
+
+
+def villela_reference(task: TaskConfig, layouts: int) -> list[float]:
+    """Villela's total IAE on each of the ``layouts`` validation layouts of a task, run as a validation
+    runs them (same layouts, cooperation and duration): what a validation's ``layout_total_iae`` is
+    compared with, so that "it beats Villela now" is a number (the lab's live training line)."""
+    from khepera_lab.experiments.layouts import generate_layout
+    from khepera_lab.experiments.runs import run_scenario, with_overrides
+
+    totals = []
+    for index in range(layouts):
+        layout = generate_layout(VALIDATION_LAYOUT_SEED, index)
+        scenario = with_overrides(
+            layout,
+            cooperative=task.role == "leader",
+            controller_set="villela",
+            duration=min(layout.duration, VALIDATION_SECONDS),
+        )
+        totals.append(round(float(run_scenario(scenario).metrics.iae_total), 3))
+    return totals
+
+
+VALIDATION_NICE = 10
+"""Validation processes run this much below their parent's priority: on a machine that also serves the
+lab, the class's world keeps real time and the validations take what is left."""
+
+
+def _validate_checkpoint(path: str, task: TaskConfig) -> dict[str, float]:
+    """A validation in a worker process: the actor read back from its snapshot (exactly the weights and
+    input scaling it was saved with), validated as :func:`validate_in_formations` does."""
+    actor = load_policy(path)
+    follower = check_role(load_policy(task.follower_policy), cooperative=False) if task.role == "leader" else None
+    return validate_in_formations(actor, task, task.validation_layouts, follower)
+
+
+def _lower_priority() -> None:
+    import contextlib
+    import os
+
+    with contextlib.suppress(OSError, AttributeError):
+        os.nice(VALIDATION_NICE)
+
+
+class Validations:
+    """A run's validations in step order, and the best actor so far (a later one wins a tie).
+
+    With ``workers`` = 0 each snapshot is validated when it is taken; with more, it is written to
+    ``out/snapshots/step_N.safetensors`` and validated in a spawned process while training goes on, and
+    the results are taken in the order they were asked for. A validation never feeds back into the
+    training, so both ways give the same validations and keep the same actor."""
+
+    def __init__(self, task: TaskConfig, out: Path, *, workers: int = 0, observer: TrainingObserver | None = None):
+        self.task, self.out, self.workers, self.observer = task, out, workers, observer
+        self.rows: list[dict[str, Any]] = []
+        self.best: dict[str, Any] = {}
+        self.submitted = 0
+        self.last_step: int | None = None
+        self._waiting: list[tuple[int, NumpyActor, Any]] = []
+        self._pool: Any = None
+        self._follower: NumpyActor | None = None
+
+    def submit(self, step: int, actor: NumpyActor) -> None:
+        self.submitted += 1
+        self.last_step = step
+        if self.workers <= 0:
+            if self._follower is None and self.task.role == "leader":
+                self._follower = check_role(load_policy(self.task.follower_policy), cooperative=False)
+            result = validate_in_formations(actor, self.task, self.task.validation_layouts, self._follower)
+            self._record(step, actor, result)
+            return
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        from khepera_lab.controllers.ddpg import save_actor_checkpoint
+
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_lower_priority
+            )
+        folder = self.out / "snapshots"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = save_actor_checkpoint(folder / f"step_{step:07d}.safetensors", actor.spec, actor.layers)
+        self._waiting.append((step, actor, self._pool.submit(_validate_checkpoint, str(path), self.task)))
+
+    def collect(self, wait: bool = False) -> None:
+        """Record the validations that have finished, in order (all of them with ``wait``)."""
+        while self._waiting and (wait or self._waiting[0][2].done()):
+            step, actor, future = self._waiting.pop(0)
+            self._record(step, actor, future.result())
+
+    def _record(self, step: int, actor: NumpyActor, result: dict[str, Any]) -> None:
+        self.rows.append({"step": step, **result})
+        kept = not self.best or result["score"] >= self.best["score"]
+        if kept:
+            self.best.update(score=result["score"], step=step, layers=actor.layers)
+        if self.observer is not None:
+            self.observer.validated(step, actor, self.rows[-1], kept)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 def validation_score(iae: float, arrivals: float, stalls: float, collisions: float, flips: float) -> float:
@@ -253,8 +371,15 @@ def run_training(
     command_line: str = "",
     progress: bool = True,
     eval_episodes: int = 100,
+    observer: TrainingObserver | None = None,
+    validation_workers: int = 0,
 ) -> dict[str, Any]:
-    """Train one policy and write its folder; returns the summary saved in ``config.json``."""
+    """Train one policy and write its folder; returns the summary saved in ``config.json``.
+
+    An ``observer`` (the lab's live training) is told of every episode and every validation, and may
+    end the run early: what it is told, and when, depends only on the run, so it changes nothing of it.
+    ``validation_workers`` > 0 validates in that many processes while training goes on (see
+    :class:`Validations`): the same validations and the same kept actor, sooner."""
     from khepera_lab.rl.ddpg import train
 
     task = task or default_task(role)
@@ -267,29 +392,27 @@ def run_training(
     env = make_env(task)
     spec = actor_spec(task, config.actor_hidden)
     initial = check_role(load_policy(task.init_policy), cooperative=False) if task.init_policy else None
-    validations: list[dict[str, Any]] = []
-    best: dict[str, Any] = {}
     validating = task.validate_every > 0 and task.validation_layouts > 0
-    follower = (
-        check_role(load_policy(task.follower_policy), cooperative=False) if task.role == "leader" else None
-    )
+    runs = Validations(task, out, workers=validation_workers, observer=observer)
 
-    def consider(step: int, actor: NumpyActor) -> None:
-        result = validate_in_formations(actor, task, task.validation_layouts, follower)
-        validations.append({"step": step, **result})
-        if not best or result["score"] >= best["score"]:
-            best.update(score=result["score"], step=step, layers=actor.layers)
+    def validate(row: Any, agent: Any) -> bool:
+        if validating and row.step >= (runs.submitted + 1) * task.validate_every:
+            runs.submit(row.step, agent.numpy_actor())
+        runs.collect()
+        return observer is not None and observer.episode(row)
 
-    def validate(row: Any, agent: Any) -> None:
-        if validating and row.step >= (len(validations) + 1) * task.validate_every:
-            consider(row.step, agent.numpy_actor())
-
-    result = train(env, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
-    out.mkdir(parents=True, exist_ok=True)
-    actor = result.agent.numpy_actor()
-    if validating:
-        consider(config.total_steps, actor)
-        actor = NumpyActor(spec, best["layers"], "best validated actor")
+    try:
+        result = train(env, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
+        out.mkdir(parents=True, exist_ok=True)
+        actor = result.agent.numpy_actor()
+        if validating:
+            if runs.last_step != result.steps:  # the last episode may have ended on the last step
+                runs.submit(result.steps, actor)
+            runs.collect(wait=True)
+            actor = NumpyActor(spec, runs.best["layers"], "best validated actor")
+    finally:
+        runs.close()
+    validations, best = runs.rows, runs.best
     evaluation = evaluate(make_env(task), actor, eval_episodes, seed=10_000) if eval_episodes > 0 else {}
     summary = {
         "role": role,
@@ -301,7 +424,8 @@ def run_training(
         "episodes": len(result.curve),
         "env_steps_per_s_env_only": round(result.env_steps_per_second, 1),
         "updates_per_s": round(result.updates_per_second, 1),
-        "kept_step": best.get("step", config.total_steps),
+        "steps_done": result.steps,
+        "kept_step": best.get("step", result.steps),
         "validations": validations,
         "evaluation": evaluation,
         "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
