@@ -10,7 +10,7 @@ import signal
 import socket
 import threading
 
-from khepera_lab.model.validation import InputError, cli_float, cli_int, shown
+from khepera_lab.model.validation import InputError, cli_float, cli_int, cli_path, shown
 
 
 def add_serve_parser(sub: argparse._SubParsersAction) -> None:
@@ -79,6 +79,18 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
         help="simulated seconds per wall-clock second, up to 10 (default: 1)",
     )
     parser.add_argument("--paused", action="store_true", help="start paused")
+    parser.add_argument(
+        "--training-workers",
+        type=cli_int("--training-workers", 1, 16),
+        default=1,
+        help="live trainings (the Training panel) at once, each in its own process on a core of its own "
+        "(default: 1; a later Start waits)",
+    )
+    parser.add_argument(
+        "--training-dir",
+        type=cli_path("--training-dir"),
+        help="where live trainings write their folders (default: a temporary folder, removed on exit)",
+    )
     parser.set_defaults(handler=_serve)
 
 
@@ -165,6 +177,8 @@ def _serve(args: argparse.Namespace) -> int:
         max_sandboxes=args.max_sandboxes,
         sandboxes_per_address=args.sandboxes_per_address,
         scenario_files=tuple(args.scenario_file),
+        training_workers=args.training_workers,
+        training_dir=args.training_dir,
     )
     if busy or lab.port != args.port:
         print(f"khepera-lab: port {args.port} is busy (another lab?), using {lab.port} instead", flush=True)

@@ -13,6 +13,7 @@ command. A control this browser may not use is disabled (and viser's guard drops
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TypeVar
 
 import viser
@@ -91,6 +92,9 @@ class Panels:
         self._boxes: dict[str, float] = {}
         self._names: tuple[str, ...] = ()
         self._playing: bool | None = None
+        self.config_label: Callable[[object], str | None] = lambda config: None
+        """The dropdown label of a controller config that is not a named set's (a policy kept from a
+        live training), or None."""
         gui.set_panel_label("khepera-lab · Khepera IV formation lab")
         gui.add_html(NOTIFICATION_STYLE)
 
@@ -406,14 +410,28 @@ class Panels:
         browser even where the server's copy already holds them (the browser may show its own click)."""
         show_value(self.cooperative, frame.cooperative)
         show_value(self.avoidance, frame.avoidance_enabled)
-        leader = controller_label(frame.controllers[0])
+        leader = self._controller_label(frame, 0)
         if leader is not None:
             show_value(self.leader_controller, leader)
         if frame.robot_count > 1:
-            follower = controller_label(frame.controllers[1])
+            follower = self._controller_label(frame, 1)
             if follower is not None:
                 show_value(self.follower_controller, follower)
         self.faults.sync(frame.faults)
+
+    def _controller_label(self, frame: Frame, index: int) -> str | None:
+        label = self.config_label(frame.controller_configs[index])
+        return label if label is not None else controller_label(frame.controllers[index])
+
+    def set_extra_controllers(self, labels: tuple[str, ...]) -> None:
+        """Offer these controllers (policies kept from live trainings) after Villela and DDPG."""
+        options = (*CONTROLLER_LABELS, *labels)
+        for dropdown in (self.leader_controller, self.follower_controller):
+            if tuple(dropdown.options) != options:
+                current = dropdown.value
+                dropdown.options = options
+                if current in options and dropdown.value != current:
+                    dropdown.value = current
 
     def sync_obstacles(self, frame: Frame) -> None:
         self._boxes = {o.name: math.degrees(o.angle) for o in frame.obstacles if o.kind == "box"}

@@ -43,6 +43,7 @@ from .controls import Client
 from .loop import ViserLoop
 from .notices import Notifier
 from .session import Session
+from .training import LabTraining
 from .world import LabWorld
 
 TOKEN_FIELD = "__teacher_token"
@@ -101,6 +102,9 @@ class Lab:
         render_hz, plot_hz: the most scene drawings, and plot/metrics/status refreshes, per second.
         sandbox_render_hz: the most drawings per second of each sandbox (each student's own screen;
             40 of them at 30 Hz would take more than this lab's share of a 2-core laptop).
+        training_workers: live trainings (:mod:`app.training`) at once; each takes a core.
+        training_dir: where live trainings write their folders (a temporary folder, removed when the
+            lab stops, if not given).
     """
 
     def __init__(
@@ -121,6 +125,8 @@ class Lab:
         sandbox_render_hz: float = 15.0,
         plot_hz: float = 2.0,
         verbose: bool = False,
+        training_workers: int = 1,
+        training_dir: str | Path | None = None,
     ) -> None:
         if isinstance(scenario, Scenario):
             initial = scenario
@@ -172,6 +178,7 @@ class Lab:
         self._class_thread = RunnerThread("khepera-lab-class")
         self.class_world.run_on(self._class_thread)
         self.classroom_worlds = Classroom(self)
+        self.training = LabTraining(self, Path(training_dir) if training_dir else None, training_workers)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self.server.scene.on_click()(self._click)
@@ -223,7 +230,8 @@ class Lab:
         return self
 
     def stop(self) -> None:
-        """Stop the simulation threads (joined) and the server."""
+        """End the training workers, stop the simulation threads (joined) and the server."""
+        self.training.close()
         self._class_thread.stop()
         self.classroom_worlds.thread.stop()
         guard.uninstall(self.server)

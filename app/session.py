@@ -25,12 +25,14 @@ from khepera_lab.sim.commands import (
     MoveObstacle,
     RemoveObstacle,
     SetAvoidance,
+    SetController,
     SetCooperative,
     SetFormation,
     SetTarget,
 )
 from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.interaction import (
+    CONTROLLER_CHOICES,
     clamp_to_arena,
     faults_command,
     kidnap,
@@ -47,6 +49,7 @@ from .notices import Notifier
 from .panels import Panels, status_text
 from .plots import PlotView
 from .scene import fit_camera
+from .training import LabTraining, TrainingPanel
 from .world import LabWorld
 
 
@@ -54,6 +57,7 @@ class LabHost(Protocol):
     """What a Session asks of the lab that holds it (:class:`~app.server.Lab`)."""
 
     classroom: bool
+    training: LabTraining
     scenario_choices: list[str]
     class_world: LabWorld
     sandboxes: dict[int, LabWorld]
@@ -95,6 +99,11 @@ class Session:
             teacher=teacher,
         )
         self.plots = PlotView(client.gui, self.panels.plots_folder)
+        self.panels.config_label = lab.training.label_of
+        self.panels.set_extra_controllers(lab.training.controller_labels())
+        self.training_panel: TrainingPanel | None = None
+        if lab.training.may_train(self):
+            self.add_training_panel()
         if world.shown is not None:  # a browser's first click must change what it sees, not a default
             self.panels.sync_state(world.shown)
             self.panels.sync_obstacles(world.shown)
@@ -203,8 +212,42 @@ class Session:
 
     def set_controller(self, role: str, label: str, client: Client = None) -> None:
         frame = self.world.shown
-        if frame is not None:
+        if frame is None:
+            return
+        trained = self.lab.training.policy(label)
+        if trained is not None:
+            self._submit(SetController(role, trained.config), client)
+        elif label in CONTROLLER_CHOICES:
             self._submit(set_role_controller(frame, role, label), client)
+
+    # ------------------------------------------------------------------- live training
+    def add_training_panel(self) -> None:
+        """The Training folder, for a browser that may train (the teacher; anyone outside a classroom)."""
+        if self.training_panel is None:
+            self.training_panel = TrainingPanel(self.client.gui, self, self.panels.plots_folder)
+            training = self.lab.training
+            self.training_panel.show(training.current, len(training.pending), training.trying)
+
+    def start_training(self, values: dict) -> None:
+        self.lab.loop.post(lambda: self.lab.training.start(self, values))
+
+    def pause_training(self) -> None:
+        self.lab.loop.post(lambda: self.lab.training.pause(self))
+
+    def stop_training(self) -> None:
+        self.lab.loop.post(lambda: self.lab.training.stop(self))
+
+    def try_training(self, on: bool) -> None:
+        self.lab.loop.post(lambda: self.lab.training.try_it(self, on))
+
+    def use_training(self, name: str) -> None:
+        self.lab.loop.post(lambda: self.lab.training.use(self, name))
+
+    def download_training(self) -> None:
+        self.lab.loop.post(lambda: self.lab.training.download(self))
+
+    def upload_policy(self, name: str, content: bytes) -> None:
+        self.lab.loop.post(lambda: self.lab.training.upload_policy(self, name, content))
 
     def add_obstacle(self, kind: str, client: Client = None) -> None:
         frame = self.world.shown
@@ -366,6 +409,7 @@ class Session:
         """This browser holds the teacher token: it drives the class world and the sandboxes."""
         self.teacher = True
         self.panels.add_teacher_tools()
+        self.add_training_panel()
         self._needs_run = True
         self.world.request_redraw()
 

@@ -280,6 +280,9 @@ class SurfaceTracker:
         """Points added to the path, and that count when it was last drawn (none new: nothing is sent)."""
         self._key: tuple[str, object] | None = None
         """(robot name, controller config) of the surface shown; another one samples it again."""
+        self.override: tuple[str, object] | None = None
+        """(label, controller config) shown instead of the robot's controller: a live training's newest
+        snapshot (:mod:`app.training`), so the class watches the policy's shape form."""
 
     def restart(self) -> None:
         """A new run: the leader's surface, sampled again, and an empty path."""
@@ -324,12 +327,20 @@ class SurfaceTracker:
         if index >= frame.robot_count:
             return
         config = frame.controller_configs[index]
+        label = f"· {frame.names[index]} · {frame.controllers[index]}"
+        if self.override is not None:
+            label, config = self.override
         key = (frame.names[index], config)
         if self._key != key:
             self._key = key
             self._drawn = -1
-            label = f"· {frame.names[index]} · {frame.controllers[index]}"
-            if config is None:
+            if self.override is not None and config is not None:
+                try:
+                    view.show(config, frame.scenario.robot, frame.scenario.arena, label)  # type: ignore[arg-type]
+                    view.note = f"the training's newest snapshot {label[2:]}, sampled with d_s = 0."
+                except Exception as error:  # a snapshot that cannot be sampled must not stop the lab
+                    view.note = f"cannot sample the training snapshot: {error}"
+            elif config is None:
                 view.note = f"{frame.names[index]}: {frame.controllers[index]} has no config to sample."
             else:
                 try:

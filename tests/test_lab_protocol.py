@@ -277,5 +277,7 @@ def test_the_live_chart_is_drawn_inside_its_folder(lab: Lab, client: WireClient)
             what=f"the {chart} chart",
         )
     charts = client.messages("GuiUplotMessage")
-    assert len(charts) == 3
+    # The three charts, and the Training panel's learning curve (a single-user lab: this browser may train).
+    titles = sorted(m["props"]["title"] for m in charts)
+    assert titles == sorted([title for title, _ in CHART_SPECS.values()] + ["Learning curve (training episodes)"])
     assert {m["container_uuid"] for m in charts} == {folder["uuid"]}
