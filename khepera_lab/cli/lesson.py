@@ -14,12 +14,17 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+LESSON_NICE = 5
+"""The worker's niceness: below the lab that spawned it (whose worlds must keep real time), and its
+snapshot validations at the same level as its training (measured: at +10 below a trainer and a
+software-rendered browser on 2 cores they lagged 40 s behind the training)."""
 EPISODE_BATCH_SECONDS = 0.5
 
 
@@ -89,6 +94,8 @@ def worker_main(words: list[str], reference: list[float] | None) -> int:
     in its folder. An error ends it with one ``failed`` line."""
     channel = sys.stdout
     sys.stdout = sys.stderr
+    with contextlib.suppress(OSError, AttributeError):
+        os.nice(LESSON_NICE)  # the lab's worlds first; its validations (spawned from here) inherit it
     try:
         from khepera_lab.cli.command import build_parser
         from khepera_lab.cli.train import training_plan
@@ -107,7 +114,7 @@ def worker_main(words: list[str], reference: list[float] | None) -> int:
         if reference is None or len(reference) != task.validation_layouts:
             reference = villela_reference(task, task.validation_layouts)
         reporter.send("reference", totals=reference)
-        summary = run_training(**plan, observer=reporter)
+        summary = run_training(**plan, observer=reporter, validation_nice=0)
         reporter.flush()
         reporter.send(
             "finished",

@@ -205,8 +205,9 @@ def villela_reference(task: TaskConfig, layouts: int) -> list[float]:
 
 
 VALIDATION_NICE = 10
-"""Validation processes run this much below their parent's priority: on a machine that also serves the
-lab, the class's world keeps real time and the validations take what is left."""
+"""By default validation processes run this much below their parent's priority (``train`` on the
+command line: the training's critical path first). The lab's lessons pass 0: their trainer already
+runs below the lab, and its validations are what the class waits for."""
 
 
 def _validate_checkpoint(path: str, task: TaskConfig) -> dict[str, float]:
@@ -217,12 +218,13 @@ def _validate_checkpoint(path: str, task: TaskConfig) -> dict[str, float]:
     return validate_in_formations(actor, task, task.validation_layouts, follower)
 
 
-def _lower_priority() -> None:
+def _lower_priority(increment: int) -> None:
     import contextlib
     import os
 
-    with contextlib.suppress(OSError, AttributeError):
-        os.nice(VALIDATION_NICE)
+    if increment > 0:
+        with contextlib.suppress(OSError, AttributeError):
+            os.nice(increment)
 
 
 class Validations:
@@ -233,8 +235,16 @@ class Validations:
     the results are taken in the order they were asked for. A validation never feeds back into the
     training, so both ways give the same validations and keep the same actor."""
 
-    def __init__(self, task: TaskConfig, out: Path, *, workers: int = 0, observer: TrainingObserver | None = None):
-        self.task, self.out, self.workers, self.observer = task, out, workers, observer
+    def __init__(
+        self,
+        task: TaskConfig,
+        out: Path,
+        *,
+        workers: int = 0,
+        observer: TrainingObserver | None = None,
+        nice: int = VALIDATION_NICE,
+    ):
+        self.task, self.out, self.workers, self.observer, self.nice = task, out, workers, observer, nice
         self.rows: list[dict[str, Any]] = []
         self.best: dict[str, Any] = {}
         self.submitted = 0
@@ -259,7 +269,10 @@ class Validations:
 
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_lower_priority
+                self.workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_lower_priority,
+                initargs=(self.nice,),
             )
         folder = self.out / "snapshots"
         folder.mkdir(parents=True, exist_ok=True)
@@ -373,13 +386,15 @@ def run_training(
     eval_episodes: int = 100,
     observer: TrainingObserver | None = None,
     validation_workers: int = 0,
+    validation_nice: int = VALIDATION_NICE,
 ) -> dict[str, Any]:
     """Train one policy and write its folder; returns the summary saved in ``config.json``.
 
     An ``observer`` (the lab's live training) is told of every episode and every validation, and may
     end the run early: what it is told, and when, depends only on the run, so it changes nothing of it.
     ``validation_workers`` > 0 validates in that many processes while training goes on (see
-    :class:`Validations`): the same validations and the same kept actor, sooner."""
+    :class:`Validations`, ``validation_nice`` below this process): the same validations and the
+    same kept actor, sooner."""
     from khepera_lab.rl.ddpg import train
 
     task = task or default_task(role)
@@ -393,7 +408,7 @@ def run_training(
     spec = actor_spec(task, config.actor_hidden)
     initial = check_role(load_policy(task.init_policy), cooperative=False) if task.init_policy else None
     validating = task.validate_every > 0 and task.validation_layouts > 0
-    runs = Validations(task, out, workers=validation_workers, observer=observer)
+    runs = Validations(task, out, workers=validation_workers, observer=observer, nice=validation_nice)
 
     def validate(row: Any, agent: Any) -> bool:
         if validating and row.step >= (runs.submitted + 1) * task.validate_every:
