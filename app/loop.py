@@ -49,6 +49,14 @@ class ViserLoop:
             return False
         return True
 
+    def post_later(self, delay: float, work: Callable[[], object]) -> bool:
+        """Run ``work()`` on the loop after ``delay`` seconds; False once the loop has closed."""
+        try:
+            self.loop.call_soon_threadsafe(self.loop.call_later, max(0.0, delay), self._run, work)
+        except RuntimeError:  # the server stopped
+            return False
+        return True
+
     def _run(self, work: Callable[[], object]) -> None:
         try:
             work()

@@ -15,6 +15,8 @@ from collections import deque
 import numpy as np
 import trimesh
 import viser
+from trimesh.visual import TextureVisuals
+from trimesh.visual.material import PBRMaterial
 
 from khepera_lab.controllers import make_controller
 from khepera_lab.controllers.surface import ControlSurface, control_surface
@@ -154,12 +156,13 @@ class SurfaceView:
         for wheel, values in (("v_L", surface.v_left), ("v_R", surface.v_right)):
             offset = SURFACE_OFFSETS[wheel]
             vertices = self._to_scene(e_mesh.ravel(), d_mesh.ravel(), values.ravel(), offset)
-            mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-            mesh.visual.vertex_colors = _colour_map(values.ravel() / self._wheel_limit)
-            both_sides = trimesh.util.concatenate([mesh, trimesh.Trimesh(vertices, faces[:, ::-1], process=False)])
-            both_sides.visual.vertex_colors = np.vstack([mesh.visual.vertex_colors] * 2)
+            # One sheet with a double-sided material and the colour map as vertex colours: half the bytes
+            # of a sheet and its reversed copy, which matters when a live training redraws it often.
+            visual = TextureVisuals(material=PBRMaterial(doubleSided=True, baseColorFactor=[255, 255, 255, 255]))
+            visual.vertex_attributes["color"] = _colour_map(values.ravel() / self._wheel_limit)
+            mesh = trimesh.Trimesh(vertices=vertices, faces=faces, visual=visual, process=False)
             self._nodes.append(
-                self.scene.add_mesh_trimesh(f"{self.root}/{wheel}", both_sides, visible=self.visible, cast_shadow=False)
+                self.scene.add_mesh_trimesh(f"{self.root}/{wheel}", mesh, visible=self.visible, cast_shadow=False)
             )
             corner = self._to_scene(np.array(0.0), np.array(self.d_max), np.array(self._wheel_limit), offset)
             self._nodes.append(
@@ -283,6 +286,9 @@ class SurfaceTracker:
         self.override: tuple[str, object] | None = None
         """(label, controller config) shown instead of the robot's controller: a live training's newest
         snapshot (:mod:`app.training`), so the class watches the policy's shape form."""
+        self.override_until_reset = False
+        """Drop :attr:`override` at the next new run (a training that ended leaves its last surfaces up
+        until the world is reset)."""
 
     def restart(self) -> None:
         """A new run: the leader's surface, sampled again, and an empty path."""
@@ -290,6 +296,8 @@ class SurfaceTracker:
         self._path.clear()
         self._drawn = -1
         self._key = None
+        if self.override_until_reset:
+            self.override, self.override_until_reset = None, False
 
     def add(self, frame: Frame) -> None:
         """Add the robot's (e, d) at a stepped ``frame`` where it moved visibly (a robot at rest adds none)."""
