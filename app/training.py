@@ -18,9 +18,11 @@ writes it, zipped.
 from __future__ import annotations
 
 import io
+import math
 import re
 import shutil
 import tempfile
+import time
 import zipfile
 from collections import deque
 from dataclasses import dataclass
@@ -96,6 +98,13 @@ MAX_PENDING = 4
 """Starts waiting for a free worker at most; a further one is refused."""
 MAX_POLICIES = 20
 """Trained policies a lab keeps in its dropdowns at most."""
+VERSUS_TITLE = "Against Villela (each snapshot, validation layouts; above 1 = lower IAE)"
+"""The chart of the snapshots' greedy result: Villela's median total IAE over the snapshot's. The
+training episodes' returns (the learning curve) are dominated by where each episode starts and by the
+exploration noise; this is the curve that shows the policy learning within a lesson."""
+SURFACE_REDRAW_PERIOD = 6.0
+"""Seconds between two drawings of a training's snapshot surfaces (snapshots come every 3 to 5 s at the
+lesson's pace; drawing each would cost every viewer about 10 kB/s more)."""
 CURVE_POINTS = 400
 """The learning curve sends at most this many episodes (the newest)."""
 ALL_WEIGHTS = tuple(dict.fromkeys([*PAPER_WEIGHTS["follower"], *PAPER_WEIGHTS["leader"], *SHAPED_WEIGHTS["leader"]]))
@@ -181,7 +190,12 @@ def _snapshot_words(snapshot: Snapshot) -> str:
         return head + " (Villela's reference not measured)"
     layouts = len(snapshot.result.get("layout_total_iae", []))
     won = round((snapshot.beats or 0.0) * layouts)
-    verdict = "**beats Villela**" if snapshot.beats_villela else "does not beat Villela"
+    if snapshot.beats_villela:
+        verdict = "**beats Villela**"
+    elif ratio < 1.0:
+        verdict = "does not beat Villela yet (" + "; ".join(snapshot.shortfalls) + ")"
+    else:
+        verdict = "does not beat Villela"
     return (
         f"{head} against Villela's {snapshot.villela_median_total_iae:.1f} (ratio {ratio:.2f}): "
         f"{verdict}; lower on {won} of {layouts} layouts"
@@ -225,6 +239,9 @@ class LabTraining:
         self._tried_before: tuple[str, Any] | None = None
         self._reference: list[float] | None = None
         self._count = 0
+        self._surface_due: tuple[TrainingJob, Snapshot] | None = None
+        self._surface_shown_at = -math.inf
+        self._surface_check_posted = False
         self.closed = False
 
     # ------------------------------------------------------------------------------ queries
@@ -313,7 +330,12 @@ class LabTraining:
         if kind == "reference" and job.reference:
             self._reference = list(job.reference)
         if kind == "snapshot" and job is self.current and job.snapshots:
-            self._show_snapshot(job, job.snapshots[-1])
+            self._surface_due = (job, job.snapshots[-1])
+            if self.trying:
+                self._put_on_robots(job.settings.role, job.snapshots[-1].path)
+        self._show_due_surface(force=job.ended)
+        if job.ended and job is self.current:  # its last surfaces stay up until the world is reset
+            self.lab.class_world.surface_tracker.override_until_reset = True
         if job.ended and kind in ("finished", "failed"):
             self._ended(job)
         self._refresh()
@@ -385,15 +407,32 @@ class LabTraining:
     def _put_on_robots(self, role: str, path: Path) -> None:
         self._submit(SetController("leader" if role == "leader" else "followers", snapshot_config(role, path)))
 
-    def _show_snapshot(self, job: TrainingJob, snapshot: Snapshot) -> None:
+    def _surface_check(self) -> None:
+        self._surface_check_posted = False
+        self._show_due_surface()
+
+    def _show_due_surface(self, force: bool = False) -> None:
+        """Draw the newest snapshot's surfaces on the class world, at most every
+        :data:`SURFACE_REDRAW_PERIOD` s (each drawing sends every viewer two meshes); checked at each
+        message from the worker, and at its end whatever the time."""
+        due = self._surface_due
+        now = time.monotonic()
+        if due is None or self.closed:
+            return
+        wait = SURFACE_REDRAW_PERIOD - (now - self._surface_shown_at)
+        if not force and wait > 0:
+            if not self._surface_check_posted:  # look again when it is due, messages or not
+                self._surface_check_posted = self.lab.loop.post_later(wait, self._surface_check)
+            return
+        self._surface_due, self._surface_shown_at = None, now
+        job, snapshot = due
         world = self.lab.class_world
         world.surface_tracker.override = (
             f"· training snapshot, step {snapshot.step:,}",
             snapshot_config(job.settings.role, snapshot.path),
         )
+        world.surface_tracker.override_until_reset = job.ended
         world.request_redraw()
-        if self.trying:
-            self._put_on_robots(job.settings.role, snapshot.path)
 
     def use(self, session: Trainer, name: str) -> None:
         """Keep the current run's best actor under ``name`` in every world's controller dropdowns."""
@@ -562,6 +601,20 @@ class TrainingPanel:
                 aspect=1.6,
                 visible=False,
             )
+            self.versus = gui.add_uplot(
+                data=(np.zeros(0),) * 3,
+                series=(
+                    viser.uplot.Series(label="step"),
+                    viser.uplot.Series(label="Villela's IAE / the snapshot's", stroke="#c0392b", width=2,
+                                       points={"show": True, "size": 6}),
+                    viser.uplot.Series(label="Villela (1)", stroke="#888888", width=1, dash=(4.0, 4.0)),
+                ),
+                title=VERSUS_TITLE,
+                scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
+                legend=viser.uplot.Legend(show=True, live=False),
+                aspect=1.6,
+                visible=False,
+            )
         self._show_weights()
 
         @self.role.on_update
@@ -642,6 +695,11 @@ class TrainingPanel:
         if len(job.snapshots) != self._snapshot_sent:
             self._snapshot_sent = len(job.snapshots)
             self.evaluation.content = evaluation_line(job.snapshots)
+            rated = [(s.step, 1.0 / s.ratio) for s in job.snapshots if s.ratio is not None and s.ratio > 0]
+            if rated:
+                steps, better = (np.array(column, dtype=float) for column in zip(*rated, strict=True))
+                self.versus.data = (steps, better, np.ones_like(steps))
+                self.versus.visible = True
         if len(job.curve) != self._curve_sent and job.curve:
             self._curve_sent = len(job.curve)
             rows = np.array(job.curve[-CURVE_POINTS:], dtype=float)

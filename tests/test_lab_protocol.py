@@ -18,6 +18,7 @@ import pytest
 from app._viser import messages
 from app.plots import CHART_SPECS
 from app.server import Lab
+from app.training import VERSUS_TITLE
 from khepera_lab.sim.commands import SetController
 
 from .helpers import free_port, wait_for
@@ -277,7 +278,8 @@ def test_the_live_chart_is_drawn_inside_its_folder(lab: Lab, client: WireClient)
             what=f"the {chart} chart",
         )
     charts = client.messages("GuiUplotMessage")
-    # The three charts, and the Training panel's learning curve (a single-user lab: this browser may train).
+    # The three charts, and the Training panel's two (a single-user lab: this browser may train).
     titles = sorted(m["props"]["title"] for m in charts)
-    assert titles == sorted([title for title, _ in CHART_SPECS.values()] + ["Learning curve (training episodes)"])
+    training_charts = ["Learning curve (training episodes)", VERSUS_TITLE]
+    assert titles == sorted([title for title, _ in CHART_SPECS.values()] + training_charts)
     assert {m["container_uuid"] for m in charts} == {folder["uuid"]}

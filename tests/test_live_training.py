@@ -25,9 +25,17 @@ from safetensors.numpy import load_file
 
 from app._viser import element_uuid, messages
 from app.server import TOKEN_FIELD, Lab
+from app.training import evaluation_line
 from khepera_lab.cli.command import build_parser
 from khepera_lab.cli.train import training_plan
-from khepera_lab.rl.live import LessonSettings, TrainingJob, lesson_command, lesson_settings, reward_weights
+from khepera_lab.rl.live import (
+    LessonSettings,
+    Snapshot,
+    TrainingJob,
+    lesson_command,
+    lesson_settings,
+    reward_weights,
+)
 
 from .helpers import ROOT, free_port, wait_for
 from .wire import WireClient, connect, gui_set
@@ -89,6 +97,24 @@ def test_a_lesson_is_a_train_command_line_and_nothing_else() -> None:
     assert again["command_line"] == plan["command_line"] and again["task"] == task and again["ddpg"] == ddpg
     shaped = reward_weights("leader", "shaped")
     assert {"leader_e", "leader_vd", "leader_ds", "d_s_weight"} <= set(shaped)
+
+
+def validated(iae: list[float], arrivals: float = 1.0, stalls: float = 0.0, collisions: float = 0.0) -> Snapshot:
+    result = {"layout_total_iae": iae, "formation_arrivals": arrivals, "formation_stalls": stalls,
+              "formation_collisions": collisions}
+    return Snapshot(step=4200, path=Path("step.safetensors"), median_total_iae=float(np.median(iae)),
+                    villela_median_total_iae=67.3, beats=0.75, result=result, kept=True)
+
+
+def test_a_snapshot_beats_villela_only_with_a_lower_iae_and_every_robot_arriving_unstalled() -> None:
+    assert validated([41.2, 95.2, 39.0, 61.0]).beats_villela
+    assert not validated([70.0, 95.2, 69.0, 81.0]).beats_villela  # ratio above 1
+    stalled = validated([41.2, 95.2, 39.0, 61.0], stalls=0.25)  # the lesson's seed 0 at step 4,200
+    assert not stalled.beats_villela and stalled.ratio < 1.0
+    assert "does not beat Villela yet (0.25 stalled robots per layout)" in evaluation_line([stalled])
+    short = validated([41.2, 95.2, 39.0, 61.0], arrivals=0.75, collisions=0.5)
+    assert short.shortfalls == ["the leader misses its goal on 25% of the layouts", "0.5 collisions per layout"]
+    assert "**beats Villela**" in evaluation_line([validated([41.2, 95.2, 39.0, 61.0])])
 
 
 def test_train_refuses_a_bad_reward_weight_in_one_line() -> None:

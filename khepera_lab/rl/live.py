@@ -180,9 +180,25 @@ class Snapshot:
         return self.median_total_iae / self.villela_median_total_iae
 
     @property
+    def shortfalls(self) -> list[str]:
+        """What keeps a snapshot with a lower median IAE from beating Villela: on its validation layouts
+        every robot must arrive, none stall and none collide (a lower IAE from a formation that stops
+        short is not a win; on held-out suite layouts such snapshots lose to Villela)."""
+        result = self.result
+        words = []
+        if result.get("formation_arrivals", 1.0) < 1.0:
+            words.append(f"the leader misses its goal on {1.0 - result['formation_arrivals']:.0%} of the layouts")
+        if result.get("formation_stalls", 0.0) > 0.0:
+            words.append(f"{result['formation_stalls']:g} stalled robots per layout")
+        if result.get("formation_collisions", 0.0) > 0.0:
+            words.append(f"{result['formation_collisions']:g} collisions per layout")
+        return words
+
+    @property
     def beats_villela(self) -> bool:
+        """Its median total IAE is below Villela's and nothing in :attr:`shortfalls` holds."""
         ratio = self.ratio
-        return ratio is not None and ratio < 1.0
+        return ratio is not None and ratio < 1.0 and not self.shortfalls
 
 
 @dataclass
