@@ -282,6 +282,11 @@ def test_use_this_policy_reaches_a_students_sandbox_and_download_runs(classroom:
     job = wait_for(lambda: classroom.training.current, what="the job")
     wait_for(lambda: job.ended, 300, "the training to end")
     assert job.state == "finished", job.why
+    # The class world's surfaces are the last snapshot's, and stay until the world is reset.
+    tracker = classroom.class_world.surface_tracker
+    wait_for(lambda: tracker.override is not None and f"step {job.snapshots[-1].step:,}" in tracker.override[0],
+             what="the last snapshot's surfaces")
+    assert tracker.override_until_reset
     panel = teacher.session.training_panel
     wait_for(lambda: not panel.use.disabled, what="Use this policy to be enabled")
     gui_set(teacher, "Name", "lesson-1")
@@ -327,6 +332,8 @@ def test_use_this_policy_reaches_a_students_sandbox_and_download_runs(classroom:
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert str(folder / "policy.safetensors") in (tmp_path / "run" / "scenario.yaml").read_text()
+    classroom.class_world.reset()
+    wait_for(lambda: tracker.override is None, what="the robots' own surfaces after a reset")
 
 
 def test_a_policy_upload_is_kept_for_every_world_or_refused_in_one_line(classroom: Lab, tmp_path: Path) -> None:
