@@ -93,9 +93,12 @@ class TrainingHost(Protocol):
     loop: ViserLoop
     notices: Notifier
 
-POLICY_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,40}$")
+POLICY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,39}$")
+"""A kept policy's name, which is also its folder's: it starts with a letter or digit (never '.' or '..')."""
 MAX_PENDING = 4
 """Starts waiting for a free worker at most; a further one is refused."""
+KEPT_ENDED_JOBS = 4
+"""Ended trainings the lab remembers besides the running ones (their folders stay on disk)."""
 MAX_POLICIES = 20
 """Trained policies a lab keeps in its dropdowns at most."""
 VERSUS_TITLE = "Against Villela (each snapshot, validation layouts; above 1 = lower IAE)"
@@ -237,7 +240,8 @@ class LabTraining:
         self.policies: dict[str, TrainedPolicy] = {}
         self.trying = False
         self._tried_before: tuple[str, Any] | None = None
-        self._reference: list[float] | None = None
+        self._references: dict[str, list[float]] = {}
+        """Villela's totals on the validation layouts, by role (a leader's are cooperative runs)."""
         self._count = 0
         self._surface_due: tuple[TrainingJob, Snapshot] | None = None
         self._surface_shown_at = -math.inf
@@ -273,8 +277,12 @@ class LabTraining:
 
     # ------------------------------------------------------------------------------ actions
     def _refused(self, session: Trainer) -> bool:
-        if self.may_train(session) and not self.closed:
+        """Whether ``session`` may not train now: not allowed, no longer connected, or the lab closing."""
+        connected = self.lab.sessions.get(session.client.client_id) is session
+        if connected and self.may_train(session) and not self.closed:
             return False
+        if not connected:
+            return True
         self.lab.notices.notify(
             "Only the teacher trains policies in a classroom.", title="Not applied", clients=[session.client]
         )
@@ -309,13 +317,15 @@ class LabTraining:
         self._launch(settings)
 
     def _launch(self, settings: Any) -> None:
-        self._count += 1
-        folder = self.folder / f"run_{self._count:03d}_{settings.role}_seed{settings.seed}"
-        if folder.exists():
-            shutil.rmtree(folder)
-        job = TrainingJob(settings, folder, reference=self._reference, on_change=self._from_reader)
-        self.jobs.append(job)
-        self.jobs = [j for j in self.jobs if not j.ended or j is job][-8:]  # keep the last few ended
+        while True:  # a --training-dir reused by another lab keeps its runs
+            self._count += 1
+            folder = self.folder / f"run_{self._count:03d}_{settings.role}_seed{settings.seed}"
+            if not folder.exists():
+                break
+        reference = self._references.get(settings.role)
+        job = TrainingJob(settings, folder, reference=reference, on_change=self._from_reader)
+        ended = [j for j in self.jobs if j.ended][-KEPT_ENDED_JOBS:]
+        self.jobs = [j for j in self.jobs if not j.ended or j in ended] + [job]
         job.start()
         self._refresh()
 
@@ -328,7 +338,7 @@ class LabTraining:
         if self.closed:
             return
         if kind == "reference" and job.reference:
-            self._reference = list(job.reference)
+            self._references[job.settings.role] = list(job.reference)
         if kind == "snapshot" and job is self.current and job.snapshots:
             self._surface_due = (job, job.snapshots[-1])
             if self.trying:
@@ -443,7 +453,7 @@ class LabTraining:
         name = str(name).strip()
         if not POLICY_NAME.match(name):
             self.lab.notices.notify(
-                f"name: {name[:40]!r} must be 1-40 letters, digits, '_', '.' or '-'",
+                f"name: {name[:40]!r} must be 1-40 letters, digits, '_', '.' or '-', starting with a letter or digit",
                 title="Not applied",
                 clients=[session.client],
             )
@@ -455,7 +465,10 @@ class LabTraining:
         if label not in self.policies and len(self.policies) >= MAX_POLICIES:
             self._keep(TrainedPolicy(label, job.settings.role, path.parent), session)  # says why, keeps nothing
             return
-        target = self.folder / "policies" / name
+        policies = (self.folder / "policies").resolve()
+        target = policies / name
+        if target.resolve().parent != policies:  # the pattern allows no such name; the check is the last word
+            return
         if target.exists():
             shutil.rmtree(target)
         target.mkdir(parents=True)
@@ -476,18 +489,23 @@ class LabTraining:
         target = self.folder / "uploads" / upload_name(source)
         incoming = Path(tempfile.mkdtemp(prefix="incoming-", dir=self.folder))
         try:
-            checkpoint = policy_bytes(source, content)
-            (incoming / "policy.safetensors").write_bytes(checkpoint)
-            actor = load_policy(incoming / "policy.safetensors")
-            check_role(actor, cooperative="d_s" in actor.observation_names)
-        except (ValueError, OSError, zipfile.BadZipFile) as error:
+            try:
+                checkpoint = policy_bytes(source, content)
+                (incoming / "policy.safetensors").write_bytes(checkpoint)
+                actor = load_policy(incoming / "policy.safetensors")
+                check_role(actor, cooperative="d_s" in actor.observation_names)
+            # Any failure of a hostile file (a corrupt deflate stream, an encrypted member, an unknown
+            # compression method, ...) is the upload's, said in one line without the server's paths.
+            except Exception as error:
+                why = str(error).replace(str(incoming), "the upload") or type(error).__name__
+                self.lab.notices.notify(one_line(f"{source}: {why}", 240), title="Policy not loaded",
+                                        clients=[session.client])
+                return
+            shutil.rmtree(target, ignore_errors=True)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            incoming.rename(target)
+        finally:
             shutil.rmtree(incoming, ignore_errors=True)
-            self.lab.notices.notify(one_line(f"{source}: {error}", 240), title="Policy not loaded",
-                                    clients=[session.client])
-            return
-        shutil.rmtree(target, ignore_errors=True)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        incoming.rename(target)
         role = "leader" if "d_s" in actor.observation_names else "follower"
         self._keep(TrainedPolicy(label, role, target), session)
 

@@ -56,6 +56,7 @@ def click(wire: WireClient, handle) -> None:
         ({"role": "pilot"}, "role"),
         ({"reward": "bonus"}, "reward"),
         ({"action": "teleport"}, "action"),
+        ({"role": "leader", "action": "unicycle"}, "action"),
         ({"steps": 10**9}, "steps"),
         ({"steps": "many"}, "steps"),
         ({"seed": -1}, "seed"),
@@ -214,8 +215,16 @@ def start(wire: WireClient, **fields: object) -> None:
     click(wire, panel.start)
 
 
+def process_group_alive(group: int) -> bool:
+    try:
+        os.killpg(group, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
 @pytest.mark.slow
-def test_a_killed_worker_leaves_the_lab_up_and_a_new_start_works(single: Lab) -> None:
+def test_a_killed_worker_leaves_the_lab_up_and_a_new_start_works(single: Lab, tmp_path: Path) -> None:
     wire = connect(single)
     wait_for(lambda: wire.session.drawn, what="the panel")
     panel = wire.session.training_panel
@@ -227,19 +236,40 @@ def test_a_killed_worker_leaves_the_lab_up_and_a_new_start_works(single: Lab) ->
     click(wire, panel.start)
     wait_for(lambda: any("It waits" in n for n in wire.notifications()), what="the queued notice")
     assert len(single.training.pending) == 1 and len(single.training.running) == 1
+    # Killed once its validation worker runs (a child that inherited its output could keep the lab's
+    # pipe open): the lab sees it die, and nothing of its process group is left.
+    wait_for(lambda: job.snapshots, 120, "the first snapshot")
     frames = single.class_world.frames_rendered
+    group = job.pid
     os.kill(job.pid, signal.SIGKILL)
     wait_for(lambda: job.state == "failed", 30, "the lab to see the worker die")
     assert "exit code -9" in job.why
+    wait_for(lambda: not process_group_alive(group), 30, "the worker's validation processes to end")
     wait_for(lambda: any("Training ended" in n and "-9" in n for n in wire.notifications()), what="the notice")
     # The lab is untouched: it keeps drawing, and the waiting Start runs now.
     wait_for(lambda: single.class_world.frames_rendered > frames + 5, what="the lab to keep drawing")
     assert single.error is None
     second = wait_for(lambda: single.training.current is not job and single.training.current, what="the next job")
-    wait_for(lambda: second.state == "running" and second.curve, 120, "the queued training to run")
+    wait_for(lambda: second.state == "running" and second.snapshots, 120, "the queued training to validate")
     click(wire, panel.stop)
+    for _ in range(50):  # clicks on Pause after Stop change nothing and never block the lab
+        click(wire, panel.pause)
     wait_for(lambda: second.ended, 120, "the stop")
     assert second.state == "stopped" and (second.folder / "policy.safetensors").is_file()
+    # A stopped lesson's command stops where it did, and trains the same weights on the command line.
+    command = (second.folder / "command.txt").read_text().strip()
+    assert command.endswith(f"--stop-at-step {second.step}"), (command, second.step)
+    words = shlex.split(command)
+    words[words.index("--out") + 1] = str(tmp_path / "cli")
+    done = subprocess.run(
+        [sys.executable, "-m", "khepera_lab.cli", *words[1:], "--no-progress"],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    lab_weights = load_file(second.folder / "policy.safetensors")
+    cli_weights = load_file(tmp_path / "cli" / "policy.safetensors")
+    assert lab_weights.keys() == cli_weights.keys()
+    assert all(np.array_equal(lab_weights[key], cli_weights[key]) for key in lab_weights)
 
 
 def test_forged_training_messages_from_a_student_change_nothing(classroom: Lab) -> None:
@@ -336,6 +366,29 @@ def test_use_this_policy_reaches_a_students_sandbox_and_download_runs(classroom:
     wait_for(lambda: tracker.override is None, what="the robots' own surfaces after a reset")
 
 
+def damaged_archives(checkpoint: bytes) -> dict[str, bytes]:
+    """Zipped folders whose one policy.safetensors cannot be read: its deflate stream corrupted, flagged
+    encrypted, or packed with a compression method zipfile does not know."""
+    clean = io.BytesIO()
+    with zipfile.ZipFile(clean, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("run/policy.safetensors", checkpoint)
+    data = clean.getvalue()
+    header = zipfile.sizeFileHeader + len("run/policy.safetensors")
+    corrupt = bytearray(data)
+    corrupt[header + 5 : header + 40] = b"\xff" * 35
+    def patched(offset_in_local: int, offset_in_central: int, value: bytes) -> bytes:
+        out = bytearray(data)
+        central = data.rindex(b"PK\x01\x02")
+        out[offset_in_local : offset_in_local + len(value)] = value
+        out[central + offset_in_central : central + offset_in_central + len(value)] = value
+        return bytes(out)
+    return {
+        "corrupt.zip": bytes(corrupt),
+        "encrypted.zip": patched(6, 8, b"\x01\x00"),  # general purpose flag bit 0
+        "unknown-method.zip": patched(8, 10, b"\x63\x00"),  # method 99 (AES)
+    }
+
+
 def test_a_policy_upload_is_kept_for_every_world_or_refused_in_one_line(classroom: Lab, tmp_path: Path) -> None:
     from khepera_lab.model.assets import resolve_policy
 
@@ -352,6 +405,7 @@ def test_a_policy_upload_is_kept_for_every_world_or_refused_in_one_line(classroo
         archive.writestr("a/policy.safetensors", shipped)
         archive.writestr("b/policy.safetensors", shipped)
     bad = {
+        **damaged_archives(shipped),
         "garbage.safetensors": b"not a checkpoint at all",
         "passwd.safetensors": b"root:x:0:0:root:/root:/bin/bash\n" * 10,
         "huge.safetensors": b"0" * 5_000_000,
@@ -361,9 +415,10 @@ def test_a_policy_upload_is_kept_for_every_world_or_refused_in_one_line(classroo
     }
     for name, content in bad.items():
         teacher.session.upload_policy(name, content)
-    wait_for(lambda: sum("Policy not loaded" in n for n in teacher.notifications()) >= len(bad), what="six refusals")
+    wait_for(lambda: sum("Policy not loaded" in n for n in teacher.notifications()) >= len(bad), what="the refusals")
     refusals = [n for n in teacher.notifications() if "Policy not loaded" in n]
-    assert all("\n" not in n and len(n) < 320 for n in refusals), refusals
+    assert all("\n" not in n and len(n) < 320 and "incoming-" not in n for n in refusals), refusals
+    assert classroom.loop.failures == 0, classroom.loop.last_failure
     assert classroom.training.policies == {}
     assert not any(p.name.startswith("incoming-") for p in (tmp_path / "training").iterdir())
     # A student may not add a policy to every world's menu, whatever the file.
@@ -372,6 +427,11 @@ def test_a_policy_upload_is_kept_for_every_world_or_refused_in_one_line(classroo
     # The teacher's good uploads: a checkpoint, and a zipped folder as Download gives it.
     teacher.session.upload_policy("../../evil name!.safetensors", shipped)
     teacher.session.upload_policy("lesson-folder.zip", folder.getvalue())
+    # A kept policy's name is a folder's: '..' and '.' are refused and touch nothing.
+    for name in ("..", ".", "../x", ".hidden"):
+        teacher.session.use_training(name)
+    wait_for(lambda: sum("must be 1-40 letters" in n for n in teacher.notifications()) >= 4, what="the name refusals")
+    assert (tmp_path / "training").is_dir()
     for label in ("DDPG · evil_name", "DDPG · lesson-folder"):
         wait_for(lambda label=label: label in student.session.panels.follower_controller.options, what=label)
     kept = classroom.training.policies["DDPG · evil_name"].folder

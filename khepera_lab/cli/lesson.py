@@ -43,12 +43,14 @@ class _Reporter:
         """Read ``pause``, ``resume`` and ``stop`` lines; the lab gone (end of input) is a stop."""
         for line in commands:
             word = line.strip()
+            if word == "stop" or self.stopping.is_set():
+                self.stopping.set()
+                self.running.set()
+                continue  # read on to the end: a lab writing more words must never find the pipe full
             if word == "pause":
                 self.running.clear()
             elif word == "resume":
                 self.running.set()
-            elif word == "stop":
-                break
         self.stopping.set()
         self.running.set()
 
@@ -87,12 +89,28 @@ class _Reporter:
         self.send("snapshot", step=int(step), path=str(path), result=result, kept=bool(kept))
 
 
+def _record_stop(out: Path, command_line: str, steps_done: int) -> None:
+    """A stopped lesson's command is the command that stops where it did: ``--stop-at-step`` added to
+    ``command.txt`` and ``config.json`` (not to the weights' file, which records no command line)."""
+    command = f"{command_line} --stop-at-step {steps_done}"
+    (out / "command.txt").write_text(command + "\n")
+    config = json.loads((out / "config.json").read_text())
+    config["command_line"] = command
+    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+
+
 def worker_main(words: list[str], reference: list[float] | None) -> int:
     """The training process: parse ``words`` as the CLI does, send Villela's reference, train, report.
 
     Messages go to the real standard output; everything else the run prints goes to ``training.log``
     in its folder. An error ends it with one ``failed`` line."""
-    channel = sys.stdout
+    # The lab reads this process's standard output to its end: only this process may hold it. The
+    # channel is a private, non-inheritable copy; descriptor 1 itself becomes /dev/null, so that the
+    # validation workers this run spawns (which inherit 0-2) cannot keep the lab's pipe open after us.
+    channel = os.fdopen(os.dup(sys.stdout.fileno()), "w", buffering=1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, sys.stdout.fileno())
+    os.close(null)
     sys.stdout = sys.stderr
     with contextlib.suppress(OSError, AttributeError):
         os.nice(LESSON_NICE)  # the lab's worlds first; its validations (spawned from here) inherit it
@@ -115,6 +133,8 @@ def worker_main(words: list[str], reference: list[float] | None) -> int:
             reference = villela_reference(task, task.validation_layouts)
         reporter.send("reference", totals=reference)
         summary = run_training(**plan, observer=reporter, validation_nice=0)
+        if reporter.stopping.is_set():
+            _record_stop(out, plan["command_line"], int(summary["steps_done"]))
         reporter.flush()
         reporter.send(
             "finished",

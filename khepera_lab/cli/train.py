@@ -108,6 +108,13 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "goes on, the snapshots written to OUT/snapshots/; the same validations and the same kept actor "
         "as 0 (default: 0, in line)",
     )
+    parser.add_argument(
+        "--stop-at-step",
+        type=cli_int("--stop-at-step", 1, 10_000_000),
+        metavar="N",
+        help="end the run at the first episode end at or past step N, as the lab's Stop does (a stopped "
+        "lesson's command.txt has it, so that it trains the same weights)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_train)
 
@@ -170,6 +177,8 @@ def training_plan(args: argparse.Namespace) -> dict[str, Any]:
         words += ["--task", setting]
     for setting in ddpg_settings:
         words += ["--ddpg", setting]
+    if args.stop_at_step is not None:
+        words += ["--stop-at-step", str(args.stop_at_step)]
     return {
         "role": args.role,
         "out": out,
@@ -181,6 +190,7 @@ def training_plan(args: argparse.Namespace) -> dict[str, Any]:
         "progress": not args.no_progress,
         "eval_episodes": args.eval_episodes,
         "validation_workers": args.validation_workers,
+        "stop_at_step": args.stop_at_step,
     }
 
 

@@ -31,6 +31,7 @@ import json
 import math
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import threading
@@ -40,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 LESSON_STEPS = 15_000
 """The default step budget of a lesson (see ``LESSON_SETTINGS`` for the rest of the recipe)."""
@@ -100,6 +101,15 @@ class LessonSettings(BaseModel):
                 raise ValueError(f"weight {name[:40]!r} must be a number from {low:g} to {high:g}, got {value!r:.40}")
         return weights
 
+    @model_validator(mode="after")
+    def _startable(self) -> LessonSettings:
+        if self.role == "leader" and self.action != "wheels":
+            raise ValueError(
+                "action: a leader lesson starts from the shipped follower, whose actor drives the wheels; "
+                "(forward, turn) is for follower lessons"
+            )
+        return self
+
     def chosen_weights(self) -> dict[str, float]:
         """Every weight of the chosen reward: the defaults, with the ones set here."""
         weights = reward_weights(self.role, self.reward)
@@ -120,8 +130,11 @@ def lesson_settings(data: dict[str, Any]) -> LessonSettings:
         return settings
     except ValidationError as error:
         first = error.errors()[0]
-        where = ".".join(str(part) for part in first["loc"]) or "settings"
-        raise ValueError(f"{where}: {first['msg']} (got {str(first.get('input'))[:40]!r})") from None
+        message = first["msg"].removeprefix("Value error, ")
+        if not first["loc"]:  # a rule across fields names its field itself
+            raise ValueError(message) from None
+        where = ".".join(str(part) for part in first["loc"])
+        raise ValueError(f"{where}: {message} (got {str(first.get('input'))[:40]!r})") from None
 
 
 def lesson_command(settings: LessonSettings, out: Path) -> list[str]:
@@ -148,6 +161,8 @@ def lesson_command(settings: LessonSettings, out: Path) -> list[str]:
 
 MAX_MESSAGE_BYTES = 1_000_000
 """A line from the worker longer than this is not read (a validation row is a few hundred bytes)."""
+MAX_COMMANDS = 1_000
+"""Pause/resume words a run takes at most (a client clicking in a loop must not fill the worker's pipe)."""
 WORKER_MODULE = "khepera_lab.cli.lesson"
 """The worker's entry point (``python -m``): it runs a command line, so it lives with the CLI."""
 
@@ -229,6 +244,7 @@ class TrainingJob:
         self._process: subprocess.Popen | None = None
         self._reader: threading.Thread | None = None
         self._lock = threading.Lock()
+        self._commands = 0
 
     # ----------------------------------------------------------------------------- control
     @property
@@ -257,25 +273,33 @@ class TrainingJob:
             env=env,
             text=True,
             bufsize=1,
+            start_new_session=True,  # its own process group: close() ends its validation workers with it
         )
         self._reader = threading.Thread(target=self._read, name="khepera-lab-training-reader", daemon=True)
         self._reader.start()
         return self
 
     def _command(self, word: str) -> None:
+        """Send one word to the worker, never blocking the caller (viser's loop): the worker reads its
+        input to the end, and past :data:`MAX_COMMANDS` words a run takes no more."""
         process = self._process
-        if process is None or process.stdin is None:
+        if process is None or process.stdin is None or process.stdin.closed:
             return
+        with self._lock:
+            if self._commands >= MAX_COMMANDS and word != "stop":
+                return
+            self._commands += 1
         with contextlib.suppress(OSError, ValueError):  # the worker may just have ended
+            os.set_blocking(process.stdin.fileno(), False)
             process.stdin.write(word + "\n")
             process.stdin.flush()
 
     def pause(self) -> None:
-        if not self.ended:
+        if not self.ended and self.state != "stopping":
             self._command("pause")
 
     def resume(self) -> None:
-        if not self.ended:
+        if not self.ended and self.state != "stopping":
             self._command("resume")
 
     def stop(self) -> None:
@@ -285,22 +309,28 @@ class TrainingJob:
             self._set_state("stopping")
 
     def close(self, timeout: float = 10.0) -> None:
-        """End the process: asked to stop, then terminated, then killed, each with a deadline."""
+        """End the process and its validation workers: asked to stop, then its process group
+        terminated, then killed, each with a deadline."""
         process = self._process
         if process is None:
             return
         self._command("stop")
-        for end in (None, process.terminate, process.kill):
-            if end is not None:
+        for signal_number in (None, signal.SIGTERM, signal.SIGKILL):
+            if signal_number is not None:
                 with contextlib.suppress(OSError):
-                    end()
+                    os.killpg(process.pid, signal_number)
             try:
                 process.wait(timeout)
                 break
             except subprocess.TimeoutExpired:
                 continue
+        with contextlib.suppress(OSError):  # the group's last members (a validation in progress)
+            os.killpg(process.pid, signal.SIGKILL)
         if self._reader is not None:
             self._reader.join(timeout)
+        with contextlib.suppress(OSError, ValueError):
+            if process.stdin is not None:
+                process.stdin.close()
 
     def wait(self, timeout: float) -> bool:
         """Block until the job has ended (True) or ``timeout`` seconds passed (False)."""
@@ -336,6 +366,8 @@ class TrainingJob:
         with self._lock:
             if self.state in ENDED:
                 return
+            if self.state == "stopping" and state in ("running", "paused"):
+                return  # a message sent before the worker read "stop"
             self.state = state
             if state in ENDED:
                 self.ended_at = time.monotonic()
@@ -370,8 +402,13 @@ class TrainingJob:
             self.why = f"the training worker ended unexpectedly (exit code {code})"
             self._set_state("failed")
             self._tell("failed")
+        with contextlib.suppress(OSError):  # its validation workers, if it died with some running
+            os.killpg(process.pid, signal.SIGKILL)
         with contextlib.suppress(OSError, ValueError):
             process.stdout.close()
+        with contextlib.suppress(OSError, ValueError):
+            if process.stdin is not None:
+                process.stdin.close()
 
     def _tell(self, kind: str) -> None:
         if self.on_change is not None:

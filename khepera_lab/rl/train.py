@@ -387,6 +387,7 @@ def run_training(
     observer: TrainingObserver | None = None,
     validation_workers: int = 0,
     validation_nice: int = VALIDATION_NICE,
+    stop_at_step: int | None = None,
 ) -> dict[str, Any]:
     """Train one policy and write its folder; returns the summary saved in ``config.json``.
 
@@ -394,7 +395,8 @@ def run_training(
     end the run early: what it is told, and when, depends only on the run, so it changes nothing of it.
     ``validation_workers`` > 0 validates in that many processes while training goes on (see
     :class:`Validations`, ``validation_nice`` below this process): the same validations and the
-    same kept actor, sooner."""
+    same kept actor, sooner. ``stop_at_step`` ends the run at the first episode end at or past it, the
+    point where an observer's stop at that episode would have ended it."""
     from khepera_lab.rl.ddpg import train
 
     task = task or default_task(role)
@@ -414,7 +416,8 @@ def run_training(
         if validating and row.step >= (runs.submitted + 1) * task.validate_every:
             runs.submit(row.step, agent.numpy_actor())
         runs.collect()
-        return observer is not None and observer.episode(row)
+        stop = observer is not None and observer.episode(row)
+        return stop or (stop_at_step is not None and row.step >= stop_at_step)
 
     try:
         result = train(env, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
