@@ -297,3 +297,21 @@ def test_a_unicycle_actor_reads_its_outputs_as_forward_and_turn_and_says_so_in_i
     save_actor_checkpoint(forged, dataclasses.replace(_spec(), output="teleport"), _layers())
     with pytest.raises(CheckpointError, match="unknown output"):
         load_actor_checkpoint(forged)
+
+
+def test_the_policy_cache_keeps_the_most_recently_used_few(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    from khepera_lab.controllers import ddpg as module
+    from khepera_lab.model.assets import resolve_policy
+
+    monkeypatch.setattr(module, "CACHED_POLICIES", 2)
+    monkeypatch.setattr(module, "_CACHE", module.OrderedDict())
+    paths = [tmp_path / f"p{k}.safetensors" for k in range(3)]
+    for path in paths:
+        shutil.copy(resolve_policy("follower"), path)
+    first = module.load_policy(paths[0])
+    module.load_policy(paths[1])
+    assert module.load_policy(paths[0]) is first  # used again: now the newest
+    module.load_policy(paths[2])  # drops the least recently used, paths[1]
+    assert [Path(key[0]).name for key in module._CACHE] == ["p0.safetensors", "p2.safetensors"]

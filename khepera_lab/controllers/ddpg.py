@@ -27,6 +27,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -288,7 +290,11 @@ def load_actor_checkpoint(path: str | Path) -> NumpyActor:
     return NumpyActor(spec, layers, source)
 
 
-_CACHE: dict[tuple[str, int, int], NumpyActor] = {}
+_CACHE: OrderedDict[tuple[str, int, int], NumpyActor] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+CACHED_POLICIES = 64
+"""Actors :func:`load_policy` keeps, the least recently used dropped first (a lab that trains and takes
+uploads all day reads many checkpoints; each lesson's snapshots are a new file)."""
 
 
 def load_policy(name_or_path: str | Path, expected_inputs: Sequence[str] | None = None) -> NumpyActor:
@@ -296,10 +302,16 @@ def load_policy(name_or_path: str | Path, expected_inputs: Sequence[str] | None 
     path = resolve_policy(name_or_path)
     stat = os.stat(path)
     key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
-    actor = _CACHE.get(key)
+    with _CACHE_LOCK:
+        actor = _CACHE.get(key)
+        if actor is not None:
+            _CACHE.move_to_end(key)
     if actor is None:
         actor = load_actor_checkpoint(path)
-        _CACHE[key] = actor
+        with _CACHE_LOCK:
+            _CACHE[key] = actor
+            while len(_CACHE) > CACHED_POLICIES:
+                _CACHE.popitem(last=False)
     if expected_inputs is not None and actor.observation_names != tuple(expected_inputs):
         raise CheckpointError(
             f"{path}: the policy takes inputs {list(actor.observation_names)}, but this use needs "
