@@ -338,6 +338,10 @@ class Session:
             self.lab.teacher_action(action, self)
 
     def download(self, what: str, client: Client = None) -> None:
+        if not self.lab.loop.on_loop():  # the world's frames are booked on viser's loop only
+            self.lab.loop.post(lambda: self.download(what, client))
+            return
+        self.world.catch_up()
         frame = self.world.shown
         if frame is None:
             return

@@ -205,6 +205,14 @@ class LabWorld:
             self.draw_seconds += time.perf_counter() - started
             self.draws += 1
 
+    def catch_up(self) -> None:
+        """Book the frames stepped but not drawn yet (on viser's loop): a download of the run taken
+        right after a pause must hold its last steps too."""
+        if self.detached:
+            return
+        while self._queue:
+            self._book(self._queue.popleft())
+
     def _draw_frames(self) -> None:
         with self._lock:
             self._draw_posted = False
