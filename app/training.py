@@ -25,6 +25,7 @@ import tempfile
 import time
 import zipfile
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -561,6 +562,15 @@ class LabTraining:
 
 
 # ------------------------------------------------------------------------------------ the panel
+def _on_loop(action: Callable[[], None]) -> Callable[[viser.GuiEvent], Any]:
+    """A viser callback that runs ``action`` on viser's loop (an async callback), whatever the event."""
+
+    async def callback(event: viser.GuiEvent) -> None:
+        action()
+
+    return callback
+
+
 class TrainingPanel:
     """One browser's Training folder (built for whoever may train) and its learning-curve chart."""
 
@@ -634,39 +644,22 @@ class TrainingPanel:
                 visible=False,
             )
         self._show_weights()
-
-        @self.role.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            self._show_weights()
-
-        @self.reward.on_update
-        async def _(event: viser.GuiEvent) -> None:
-            self._show_weights()
-
-        @self.start.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            session.start_training(self.values())
-
-        @self.pause.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            session.pause_training()
-
-        @self.stop.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            session.stop_training()
+        for field in (self.role, self.reward):
+            field.on_update(_on_loop(self._show_weights))
+        clicks: list[tuple[viser.GuiButtonHandle, Callable[[], None]]] = [
+            (self.start, lambda: session.start_training(self.values())),
+            (self.pause, session.pause_training),
+            (self.stop, session.stop_training),
+            (self.use, lambda: session.use_training(str(self.name.value))),
+            (self.download, session.download_training),
+        ]
+        for button, action in clicks:  # each only posts to the lab, which authorises it when it acts
+            button.on_click(_on_loop(action))
 
         @self.try_it.on_update
         async def _(event: viser.GuiEvent) -> None:
             if event.client is not None:
                 session.try_training(bool(self.try_it.value))
-
-        @self.use.on_click
-        async def _(event: viser.GuiEvent) -> None:
-            session.use_training(str(self.name.value))
-
-        @self.download.on_click
-        def _(event: viser.GuiEvent) -> None:
-            session.download_training()
 
         @self.upload.on_upload
         def _(event: viser.GuiEvent) -> None:
