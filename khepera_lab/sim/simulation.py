@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from time import perf_counter
 
@@ -299,21 +300,29 @@ class Simulation:
         return frame
 
     # -------------------------------------------------------------------------------- stepping
-    def step(self) -> Frame:
-        """Apply queued commands, sense, control, and advance the world one control period."""
+    def step(self, before_control: Callable[[np.ndarray], None] | None = None) -> Frame:
+        """Apply queued commands, sense, control, and advance the world one control period.
+
+        ``before_control`` is called with this step's raw IR readings (robots × 8, what each robot's
+        firmware reports) after sensing and before any controller runs: the simulator bridge hands them
+        to external robot programs there and installs their answers as the controllers' output."""
         if self.profile is not None:
-            return self._profiled_step(self.profile)
+            return self._profiled_step(self.profile, before_control)
         self._apply_pending()
         sensed = self._sense()
+        if before_control is not None:
+            before_control(sensed.raw.copy())
         decided = self._decide(sensed)
         self._move(decided)
         return self._finish(sensed, decided)
 
-    def _profiled_step(self, profile: StepProfile) -> Frame:
+    def _profiled_step(self, profile: StepProfile, before_control: Callable[[np.ndarray], None] | None) -> Frame:
         """``step()`` with each stage timed into ``profile`` (``Simulation(profile=True)``)."""
         started = perf_counter()
         self._apply_pending()
         sensed = self._sense()
+        if before_control is not None:
+            before_control(sensed.raw.copy())
         sensing_done = perf_counter()
         decided = self._decide(sensed)
         control_done = perf_counter()
