@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("model", "controllers", "sim", "experiments", "rl", "app", "cli")
+LAYERS = ("model", "controllers", "sim", "experiments", "rl", "deploy", "app", "cli")
 """Bottom to top. ``app`` (the lab) sits under ``cli``, whose ``serve`` starts it."""
 
 

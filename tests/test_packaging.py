@@ -55,6 +55,8 @@ def test_the_wheel_holds_the_package_data_the_lab_and_the_shipped_assets(wheel: 
         "khepera_lab_app/server.py",
         "khepera_lab/cli/command.py",
         "khepera_lab/sim/simulation.py",
+        "khepera_lab/_deploy/khepera4/main.c",
+        "khepera_lab/_deploy/khepera4/Makefile",
     ):
         assert required in names
     shipped = {

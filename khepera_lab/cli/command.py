@@ -1,4 +1,5 @@
-"""The ``khepera-lab`` command line: run, compare, scenarios, report, evaluate, sweep, serve, train, surface."""
+"""The ``khepera-lab`` command line: run, compare, scenarios, report, evaluate, sweep, serve, train, surface,
+export, bridge."""
 
 from __future__ import annotations
 
@@ -329,6 +330,7 @@ def _serve_parser() -> Callable[[argparse._SubParsersAction], None]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The whole ``khepera-lab`` command line."""
+    from khepera_lab.cli.deploy import add_deploy_parsers
     from khepera_lab.cli.train import add_rl_parsers
 
     parser = OneLineParser(
@@ -346,6 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     _serve_parser()(sub)
     add_rl_parsers(sub)
     _add_surface(sub)
+    add_deploy_parsers(sub)
     return parser
 
 

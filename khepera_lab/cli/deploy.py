@@ -23,7 +23,9 @@ def add_deploy_parsers(sub: argparse._SubParsersAction) -> None:
         "m/s: clipping, scaling, tanh and the wheel limit are inside. Nothing is written outside --out.",
     )
     parser.add_argument(
-        "policy", metavar="POLICY", help="a shipped policy (follower, leader), a folder 'train' wrote, or a .safetensors file"
+        "policy",
+        metavar="POLICY",
+        help="a shipped policy (follower, leader), a folder 'train' wrote, or a .safetensors file",
     )
     parser.add_argument("--format", choices=["c", "onnx"], required=True, help="c (C99) or onnx")
     parser.add_argument("--out", type=cli_path("--out"), required=True, help="the folder to write into")
@@ -40,7 +42,9 @@ def add_deploy_parsers(sub: argparse._SubParsersAction) -> None:
         "like 'run' does.",
     )
     bridge.add_argument("scenario", metavar="SCENARIO_OR_FILE", help="a built-in scenario or a scenario file")
-    bridge.add_argument("--port", type=cli_int("--port", 0, 65535), default=7650, help="TCP port (default 7650; 0: any)")
+    bridge.add_argument(
+        "--port", type=cli_int("--port", 0, 65535), default=7650, help="TCP port (default 7650; 0: any)"
+    )
     bridge.add_argument(
         "--host", default="127.0.0.1", choices=["127.0.0.1", "localhost"], help="listen on loopback only"
     )
@@ -78,8 +82,9 @@ def _export(args: argparse.Namespace) -> int:
 
 def _bridge(args: argparse.Namespace) -> int:
     from khepera_lab.deploy.bridge import BridgeError, SimulatorBridge, bridge_scenario
-    from khepera_lab.experiments.runs import write_run
-    from khepera_lab.model.scenario import load_scenario
+    from khepera_lab.experiments.metrics import compute_metrics, format_metrics
+    from khepera_lab.experiments.recorder import TrajectoryWriter
+    from khepera_lab.model.scenario import load_scenario, save_scenario
 
     scenario = bridge_scenario(load_scenario(args.scenario), duration=args.duration, cooperative=args.cooperative)
     bridge = SimulatorBridge(scenario, host=args.host, port=args.port, wait=args.wait)
@@ -90,6 +95,14 @@ def _bridge(args: argparse.Namespace) -> int:
         raise CliError(str(error)) from None
     finally:
         bridge.close()
-    write_run(scenario, frames, args.out)
-    print(f"bridge: {len(frames)} steps; wrote {args.out}")
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    with TrajectoryWriter(out / "trajectory.csv", out / "trajectory.parquet") as writer:
+        for frame in frames:
+            writer.write(frame)
+    metrics = compute_metrics(frames)
+    metrics.write_json(out / "metrics.json")
+    save_scenario(scenario, out / "scenario.yaml")
+    print(format_metrics(metrics))
+    print(f"bridge: {len(frames)} steps; wrote {out}/trajectory.csv, trajectory.parquet, metrics.json, scenario.yaml")
     return 0

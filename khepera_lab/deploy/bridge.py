@@ -23,6 +23,7 @@ naming its robot: after that the closed loop is no longer the one under test.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import selectors
 import socket
@@ -176,10 +177,8 @@ class SimulatorBridge:
         self._selector.unregister(connection)
         del pending[connection]
         if problem is not None:
-            try:
+            with contextlib.suppress(OSError):
                 program.send(f"ERROR {problem}")
-            except OSError:
-                pass
             connection.close()
             return
         x, y, theta = self.simulation.world.poses()[index].tolist()
@@ -253,7 +252,9 @@ class SimulatorBridge:
                     raise ValueError
                 left, right = float(words[2]), float(words[3])
             except ValueError:
-                raise BridgeError(f"robot {name}: expected 'WHEELS {step} <v_left> <v_right>', got {line[:80]!r}") from None
+                raise BridgeError(
+                    f"robot {name}: expected 'WHEELS {step} <v_left> <v_right>', got {line[:80]!r}"
+                ) from None
             if not (math.isfinite(left) and math.isfinite(right)):
                 raise BridgeError(f"robot {name}: non-finite wheel speeds {line[:80]!r}")
             self._remotes[index].wheels = (left, right)

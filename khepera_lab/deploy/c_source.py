@@ -118,7 +118,9 @@ def source_text(policy: ExportablePolicy) -> str:
         parts.append(_array(f"weight_{k}", weight))
         parts.append(_array(f"bias_{k}", bias))
     distance, reading = ir_response_table()
-    parts.append("\n/* The Webots Khepera IV IR table, readings increasing (khepera_lab/model/data/ir_response_webots.csv). */\n")
+    parts.append(
+        "\n/* The Webots Khepera IV IR table, readings increasing (khepera_lab/model/data/ir_response_webots.csv). */\n"
+    )
     parts.append(_double_array("ir_reading", reading[::-1]))
     parts.append(_double_array("ir_distance", distance[::-1]))
     parts.append(

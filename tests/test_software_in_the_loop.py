@@ -1,0 +1,147 @@
+"""Software in the loop: the robot program of ``deploy/khepera4``, built with the simulator bridge, drives
+the pymunk world (one process per robot, their radio over UDP on 127.0.0.1) and its closed loop matches
+the Python controllers' run: every position within 5 mm over 30 s, the leader's arrival in the same
+control period (the bar: within one). Also the bridge's refusals of a misbehaving program."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import threading
+from pathlib import Path
+
+import pytest
+
+from khepera_lab.deploy.bridge import BridgeError, SimulatorBridge, bridge_scenario
+from khepera_lab.deploy.sil import build_program, run_in_the_loop
+from khepera_lab.experiments.runs import with_overrides
+from khepera_lab.model.scenario import Scenario, load_scenario
+
+pytestmark = pytest.mark.skipif(shutil.which("cc") is None or shutil.which("make") is None, reason="needs cc and make")
+TRAJECTORY_BAR = 0.005
+DEADLINE = 60.0
+
+
+def scenario(name: str, cooperative: bool, duration: float = 30.0, stop: str | None = None) -> Scenario:
+    chosen = with_overrides(load_scenario(name), cooperative=cooperative, duration=duration)
+    if stop is None:
+        return chosen
+    data = chosen.model_dump()
+    data["faults"]["robot_faults"] = [{"robot": stop, "kind": "stop", "at": 5.0}]
+    return Scenario.model_validate(data)
+
+
+def check(comparison, bar: float = TRAJECTORY_BAR) -> None:
+    error = comparison.position_error
+    assert error.shape[0] == len(comparison.reference)
+    assert error.max() <= bar, f"largest gap {error.max() * 1000:.3f} mm"
+    arrival, programs = comparison.arrival(comparison.reference), comparison.arrival(comparison.programs)
+    assert arrival is not None and programs is not None
+    assert abs(arrival - programs) <= 1
+
+
+def test_single_matches_the_python_controller(tmp_path: Path) -> None:
+    comparison = run_in_the_loop(scenario("single", False), tmp_path, wait=DEADLINE)
+    check(comparison)
+    log = (tmp_path / "logs" / "robot.csv").read_text().splitlines()
+    assert log[0].startswith("step,time,x,y") and len(log) == 1 + len(comparison.programs)
+
+
+def test_three_programs_in_cooperative_formation_match_the_python_controllers(tmp_path: Path) -> None:
+    comparison = run_in_the_loop(scenario("formation", True), tmp_path, wait=DEADLINE)
+    check(comparison)
+    assert len(comparison.programs[0].names) == 3
+    waited = max(f.d_s_seen for f in comparison.programs)
+    assert waited > 0.3  # the leader was told its followers' error: the radio and d_s ran
+
+
+def test_the_programs_wait_guard_leaves_out_a_stopped_follower_as_the_lab_does(tmp_path: Path) -> None:
+    comparison = run_in_the_loop(scenario("formation", True, 60.0, stop="follower_1"), tmp_path, wait=DEADLINE)
+    check(comparison)
+    left_out = [f.time for f in comparison.reference for e in f.events if e.kind == "follower_dropped"]
+    assert left_out == [15.0]
+    logged = (tmp_path / "logs" / "leader.csv").read_text().splitlines()
+    d_s = {round(float(row.split(",")[1]), 2): float(row.split(",")[7]) for row in logged[1:]}
+    # Before the drop the stopped follower's error counts; from 15 s on it does not.
+    dropped = comparison.reference[300].distance_error[1]
+    assert d_s[14.95] > dropped - 0.01 and d_s[15.0] < d_s[14.95] - dropped + 0.01
+
+
+def bridge_for(name: str = "single") -> tuple[SimulatorBridge, threading.Thread, dict]:
+    bridge = SimulatorBridge(bridge_scenario(scenario(name, False, 1.0)), port=0, wait=5.0)
+    outcome: dict = {}
+
+    def serve() -> None:
+        try:
+            outcome["frames"] = bridge.run()
+        except BridgeError as error:
+            outcome["error"] = str(error)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    return bridge, thread, outcome
+
+
+def talk(port: int, *lines: str) -> tuple[socket.socket, list[str]]:
+    connection = socket.create_connection(("127.0.0.1", port), timeout=DEADLINE)
+    received: list[str] = []
+    stream = connection.makefile("r")
+    for line in lines:
+        connection.sendall(line.encode() + b"\n")
+        received.append(stream.readline().strip())
+    return connection, received
+
+
+def test_the_bridge_refuses_a_program_that_misbehaves() -> None:
+    bridge, thread, outcome = bridge_for()
+    try:
+        stranger, answers = talk(bridge.port, "HELLO nobody")
+        assert answers[0].startswith("ERROR") and "robot" in answers[0]
+        stranger.close()
+        program, answers = talk(bridge.port, "HELLO robot")
+        assert answers[0].startswith("WELCOME 0.05 ")
+        first = program.makefile("r").readline().split()
+        assert first[:4] == ["SENSE", "0", "0", "0"] and len(first) == 12
+        program.sendall(b"WHEELS 0 nan 0.1\n")
+        thread.join(DEADLINE)
+        assert not thread.is_alive()
+        assert "robot" in outcome["error"] and "non-finite" in outcome["error"]
+        program.close()
+    finally:
+        bridge.close()
+
+    bridge, thread, outcome = bridge_for()
+    try:
+        program, _ = talk(bridge.port, "HELLO robot")
+        program.sendall(b"W" * 2000)  # no line break, past the line limit
+        thread.join(DEADLINE)
+        assert not thread.is_alive() and "without a line break" in outcome["error"]
+        program.close()
+    finally:
+        bridge.close()
+
+    bridge, thread, outcome = bridge_for()
+    try:
+        program, _ = talk(bridge.port, "HELLO robot")
+        program.close()  # gone mid-run
+        thread.join(DEADLINE)
+        assert not thread.is_alive() and "disconnected" in outcome["error"]
+    finally:
+        bridge.close()
+    with pytest.raises(BridgeError, match="loopback"):
+        SimulatorBridge(bridge_scenario(scenario("single", False, 1.0)), host="0.0.0.0")
+
+
+def test_the_robot_program_refuses_bad_options_in_one_line(tmp_path: Path) -> None:
+    program = build_program("follower", tmp_path)
+    for arguments, words in (
+        (["--role", "leader", "--name", "r", "--period", "abc"], "--period must be a number"),
+        (["--role", "wheel", "--name", "r"], "--role must be leader or follower"),
+        (["--role", "follower", "--name", "f"], "needs --index"),
+        (["--role", "leader", "--name", "r", "--pose", "1,2"], "--pose takes 3 numbers"),
+        (["--role", "leader", "--name", "r", "--bridge", "127.0.0.1:1"], "cannot connect"),
+    ):
+        done = subprocess.run([str(program), *arguments], capture_output=True, text=True, timeout=DEADLINE)
+        assert done.returncode != 0 and words in done.stderr, (arguments, done.stderr)
+        assert done.stderr.count("\n") == 1 or done.stderr.startswith(f"khepera4: {words}")
