@@ -63,3 +63,12 @@ def test_04_evaluates_the_controller_sets_on_the_seeded_suite() -> None:
     assert re.search(r"^layout 0: \d followers, \d obstacles, villela ", out, re.M)
     assert re.search(r"^layout 0: \d followers, \d obstacles, ddpg ", out, re.M)
     assert "| villela | on | 1 |" in out and "| ddpg | on | 1 |" in out
+
+
+def test_05_runs_the_c_robot_program_in_the_loop_and_draws_both_trajectories(tmp_path) -> None:
+    figure = tmp_path / "sil.png"
+    out = run_example("05_software_in_the_loop.py", "formation", "10", str(figure), timeout=180)
+    gap = r"largest gap between the C program's and Python's positions (\d+\.\d+) mm"
+    gaps = [float(g) for g in re.findall(gap, out)]
+    assert len(gaps) == 3 and max(gaps) < 5.0, out
+    assert figure.stat().st_size > 10_000
