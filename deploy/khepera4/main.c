@@ -224,20 +224,31 @@ static void leader_radio(const options_t *o, radio_t *radio, long k, const pose_
     }
 }
 
-/* A follower: the leader's pose of period k (or the last heard), then its report out. */
-static void follower_radio(const options_t *o, radio_t *radio, long k, pose_t *leader) {
+/* A follower: the newest leader pose sent after the one it last used, waiting for it until the deadline
+ * (or the last one heard). Returns the leader's period number of the pose in use, which the report
+ * echoes: the robots' clocks and period counts are their own, so the leader matches a report to its
+ * period by that number, never by the follower's. */
+static long follower_radio(const options_t *o, radio_t *radio, long used, pose_t *leader) {
     char line[LINE];
     double deadline = now_ms() + o->radio_wait_ms;
+    long newest = used;
+    int wait = o->radio_wait_ms;
     for (;;) {
-        double left = deadline - now_ms();
         long step;
         pose_t p;
-        if (left <= 0 || radio_receive(radio, line, sizeof line, (int)ceil(left)) != 1) return;
-        if (sscanf(line, "P %ld %lf %lf %lf", &step, &p.x, &p.y, &p.theta) != 4) continue;
-        if (step >= k) {
-            *leader = p;
-            if (step == k) return;
+        int got = radio_receive(radio, line, sizeof line, wait);
+        if (got != 1) {
+            if (newest > used || now_ms() >= deadline) return newest;
+            wait = (int)ceil(deadline - now_ms());
+            continue;
         }
+        if (sscanf(line, "P %ld %lf %lf %lf", &step, &p.x, &p.y, &p.theta) == 4 && step > newest) {
+            *leader = p;
+            newest = step;
+        }
+        /* after the first new pose, only what is already queued: take the newest of it */
+        wait = newest > used ? 0 : (int)ceil(deadline - now_ms());
+        if (wait < 0) wait = 0;
     }
 }
 
@@ -250,7 +261,7 @@ int main(int argc, char **argv) {
     double reported_d[MAX_FOLLOWERS], commands[MAX_FOLLOWERS][2], last_command[2] = {0.0, 0.0};
     int heard[MAX_FOLLOWERS];
     pose_t pose, poses[MAX_FOLLOWERS], leader = {0.0, 0.0, 0.0};
-    long step, last_left = 0, last_right = 0;
+    long step, last_left = 0, last_right = 0, leader_step = -1;
     int status, have_radio, f, code = 0;
     FILE *log = NULL;
     if (parse(argc, argv, &o) != 0) return 2;
@@ -307,10 +318,10 @@ int main(int argc, char **argv) {
             }
         } else {
             char line[LINE];
-            follower_radio(&o, &radio, step, &leader);
+            leader_step = follower_radio(&o, &radio, leader_step, &leader);
             slot_position(&leader, o.rho, o.phi, &tx, &ty);
             position_errors(&pose, tx, ty, &d, &e);
-            snprintf(line, sizeof line, "R %ld %d %.17g %.17g %.17g %.17g %.17g %.17g", step, o.index, d, pose.x,
+            snprintf(line, sizeof line, "R %ld %d %.17g %.17g %.17g %.17g %.17g %.17g", leader_step, o.index, d, pose.x,
                      pose.y, pose.theta, last_command[0], last_command[1]);
             radio_send(&radio, line);
         }

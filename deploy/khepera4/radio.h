@@ -1,7 +1,7 @@
-/* radio.h: the paper's §3 radio over UDP. The leader sends its pose every control period ("P k x y theta");
- * each follower answers with its distance to its slot, its pose and its last wheel command
- * ("R k index d x y theta v_left v_right"). Each side waits for the message of the current period until a
- * deadline, and otherwise works from the last one it heard. */
+/* radio.h: the paper's §3 radio over UDP. The leader sends its pose every control period ("P k x y theta",
+ * k its own period count); each follower answers with its distance to its slot, its pose and its last wheel
+ * command, naming the leader's period of the pose it used ("R k index d x y theta v_left v_right"). Each
+ * side waits for the other's message until a deadline, and otherwise works from the last one it heard. */
 #ifndef RADIO_H
 #define RADIO_H
 
