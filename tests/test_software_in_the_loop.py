@@ -9,6 +9,7 @@ import shutil
 import socket
 import subprocess
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -68,21 +69,6 @@ def test_the_programs_wait_guard_leaves_out_a_stopped_follower_as_the_lab_does(t
     assert d_s[14.95] > dropped - 0.01 and d_s[15.0] < d_s[14.95] - dropped + 0.01
 
 
-def bridge_for(name: str = "single") -> tuple[SimulatorBridge, threading.Thread, dict]:
-    bridge = SimulatorBridge(bridge_scenario(scenario(name, False, 1.0)), port=0, wait=5.0)
-    outcome: dict = {}
-
-    def serve() -> None:
-        try:
-            outcome["frames"] = bridge.run()
-        except BridgeError as error:
-            outcome["error"] = str(error)
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    return bridge, thread, outcome
-
-
 def talk(port: int, *lines: str) -> tuple[socket.socket, list[str]]:
     connection = socket.create_connection(("127.0.0.1", port), timeout=DEADLINE)
     received: list[str] = []
@@ -93,9 +79,30 @@ def talk(port: int, *lines: str) -> tuple[socket.socket, list[str]]:
     return connection, received
 
 
-def test_the_bridge_refuses_a_program_that_misbehaves() -> None:
-    bridge, thread, outcome = bridge_for()
+def misbehave(act: Callable[[SimulatorBridge], None]) -> str:
+    """Run a 1 s `single` bridge, let ``act`` play its program, and return the error the run ended with."""
+    bridge = SimulatorBridge(bridge_scenario(scenario("single", False, 1.0)), port=0, wait=5.0)
+    outcome: dict[str, str] = {}
+
+    def serve() -> None:
+        try:
+            bridge.run()
+        except BridgeError as error:
+            outcome["error"] = str(error)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
     try:
+        act(bridge)
+        thread.join(DEADLINE)
+        assert not thread.is_alive()
+    finally:
+        bridge.close()
+    return outcome["error"]
+
+
+def test_the_bridge_refuses_a_program_that_misbehaves() -> None:
+    def non_finite(bridge: SimulatorBridge) -> None:
         stranger, answers = talk(bridge.port, "HELLO nobody")
         assert answers[0].startswith("ERROR") and "robot" in answers[0]
         stranger.close()
@@ -104,31 +111,19 @@ def test_the_bridge_refuses_a_program_that_misbehaves() -> None:
         first = program.makefile("r").readline().split()
         assert first[:4] == ["SENSE", "0", "0", "0"] and len(first) == 12
         program.sendall(b"WHEELS 0 nan 0.1\n")
-        thread.join(DEADLINE)
-        assert not thread.is_alive()
-        assert "robot" in outcome["error"] and "non-finite" in outcome["error"]
-        program.close()
-    finally:
-        bridge.close()
 
-    bridge, thread, outcome = bridge_for()
-    try:
+    def endless_line(bridge: SimulatorBridge) -> None:
         program, _ = talk(bridge.port, "HELLO robot")
         program.sendall(b"W" * 2000)  # no line break, past the line limit
-        thread.join(DEADLINE)
-        assert not thread.is_alive() and "without a line break" in outcome["error"]
-        program.close()
-    finally:
-        bridge.close()
 
-    bridge, thread, outcome = bridge_for()
-    try:
+    def gone(bridge: SimulatorBridge) -> None:
         program, _ = talk(bridge.port, "HELLO robot")
         program.close()  # gone mid-run
-        thread.join(DEADLINE)
-        assert not thread.is_alive() and "disconnected" in outcome["error"]
-    finally:
-        bridge.close()
+
+    error = misbehave(non_finite)
+    assert "robot" in error and "non-finite" in error
+    assert "without a line break" in misbehave(endless_line)
+    assert "disconnected" in misbehave(gone)
     with pytest.raises(BridgeError, match="loopback"):
         SimulatorBridge(bridge_scenario(scenario("single", False, 1.0)), host="0.0.0.0")
 

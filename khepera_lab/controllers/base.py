@@ -76,6 +76,22 @@ def make_controller(config: object, robot: KheperaIV) -> Controller:
     return factory(config, robot)
 
 
+class ExternalWheels:
+    """A controller whose wheel speeds are set from outside between steps (``action``): an agent's action
+    in an environment, or an external robot program's answer through the simulator bridge."""
+
+    name = "external"
+
+    def __init__(self) -> None:
+        self.action = (0.0, 0.0)
+
+    def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
+        return self.action
+
+    def reset(self) -> None:
+        self.action = (0.0, 0.0)
+
+
 class StoppedController:
     """What a failed robot runs until its controller is set again or the simulation resets."""
 

@@ -32,7 +32,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from khepera_lab.controllers.base import Observation
+from khepera_lab.controllers.base import ExternalWheels
 from khepera_lab.model.robot import calibration
 from khepera_lab.model.scenario import Scenario
 from khepera_lab.sim.frame import Frame
@@ -61,19 +61,10 @@ def bridge_scenario(scenario: Scenario, *, duration: float | None = None, cooper
     return Scenario.model_validate(data)
 
 
-class _RemoteWheels:
+class _RemoteWheels(ExternalWheels):
     """A controller whose output is what the robot's program answered this step."""
 
     name = "bridge"
-
-    def __init__(self) -> None:
-        self.wheels = (0.0, 0.0)
-
-    def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
-        return self.wheels
-
-    def reset(self) -> None:
-        self.wheels = (0.0, 0.0)
 
 
 class _Program:
@@ -257,7 +248,7 @@ class SimulatorBridge:
                 ) from None
             if not (math.isfinite(left) and math.isfinite(right)):
                 raise BridgeError(f"robot {name}: non-finite wheel speeds {line[:80]!r}")
-            self._remotes[index].wheels = (left, right)
+            self._remotes[index].action = (left, right)
             return True
         return False
 

@@ -10,26 +10,17 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from khepera_lab.controllers import Observation
+from khepera_lab.controllers.base import ExternalWheels
 from khepera_lab.controllers.ddpg import unicycle_wheels
 from khepera_lab.controllers.features import IR_EXTRA
 
 __all__ = ["IR_EXTRA", "ActionController", "unicycle_action", "wheel_action"]
 
 
-class ActionController:
+class ActionController(ExternalWheels):
     """A controller whose wheel speeds are whatever the environment last set: the agent's action."""
 
     name = "agent"
-
-    def __init__(self) -> None:
-        self.action = (0.0, 0.0)
-
-    def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
-        return self.action
-
-    def reset(self) -> None:
-        self.action = (0.0, 0.0)
 
 
 def _action_pair(action: Sequence[float], shape_name: str, values_name: str) -> np.ndarray:
