@@ -12,9 +12,10 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from khepera_lab.deploy.bridge import BridgeError, SimulatorBridge, bridge_scenario
+from khepera_lab.deploy.bridge import SPEED_UNIT, BridgeError, SimulatorBridge, bridge_scenario
 from khepera_lab.deploy.sil import build_program, run_in_the_loop
 from khepera_lab.experiments.runs import with_overrides
 from khepera_lab.model.scenario import Scenario, load_scenario
@@ -140,3 +141,11 @@ def test_the_robot_program_refuses_bad_options_in_one_line(tmp_path: Path) -> No
         done = subprocess.run([str(program), *arguments], capture_output=True, text=True, timeout=DEADLINE)
         assert done.returncode != 0 and words in done.stderr, (arguments, done.stderr)
         assert done.stderr.count("\n") == 1 or done.stderr.startswith(f"khepera4: {words}")
+
+
+def test_with_firmware_speeds_the_world_drives_whole_speed_units(tmp_path: Path) -> None:
+    comparison = run_in_the_loop(scenario("single", False, 5.0), tmp_path, wait=DEADLINE, firmware_speeds=True)
+    units = np.array([f.wheel_speeds for f in comparison.programs]) / SPEED_UNIT
+    assert np.abs(units).max() > 100  # it drove (0.1 m/s is 147 units)
+    assert np.abs(units - np.rint(units)).max() < 1e-6
+    assert 0 < comparison.position_error.max() < 0.02  # rounded, the loop drifts from Python's, but not far

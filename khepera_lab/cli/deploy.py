@@ -58,6 +58,11 @@ def add_deploy_parsers(sub: argparse._SubParsersAction) -> None:
         default=30.0,
         help="seconds to wait for every program to connect, and for each answer (default 30)",
     )
+    bridge.add_argument(
+        "--firmware-speeds",
+        action="store_true",
+        help="round the programs' wheel speeds to the firmware unit (0.678181 mm/s), as kh4_set_speed does",
+    )
     bridge.add_argument("--out", type=cli_path("--out"), default=Path("runs/bridge"), help="output folder")
     bridge.set_defaults(handler=_bridge)
 
@@ -87,7 +92,9 @@ def _bridge(args: argparse.Namespace) -> int:
     from khepera_lab.model.scenario import load_scenario, save_scenario
 
     scenario = bridge_scenario(load_scenario(args.scenario), duration=args.duration, cooperative=args.cooperative)
-    bridge = SimulatorBridge(scenario, host=args.host, port=args.port, wait=args.wait)
+    bridge = SimulatorBridge(
+        scenario, host=args.host, port=args.port, wait=args.wait, firmware_speeds=args.firmware_speeds
+    )
     print(f"bridge: {scenario.name} on {args.host}:{bridge.port}, waiting for {', '.join(bridge.names)}", flush=True)
     try:
         frames = bridge.run()

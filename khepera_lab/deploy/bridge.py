@@ -41,6 +41,8 @@ from khepera_lab.sim.simulation import Simulation
 MAX_LINE = 512
 PULSES_PER_M = calibration()["wheels"]["encoder_pulses_per_mm"] * 1000.0
 """Encoder pulses per metre of wheel travel (K-Team: 147.4 per mm, ``khepera_iv.toml``)."""
+SPEED_UNIT = calibration()["wheels"]["speed_unit_mm_s"] / 1000.0
+"""One firmware speed unit in m/s (K-Team: 0.678181 mm/s, ``khepera_iv.toml``)."""
 LOOPBACK = ("127.0.0.1", "localhost")
 
 
@@ -102,13 +104,24 @@ class _Program:
 class SimulatorBridge:
     """A world of ``scenario`` (see :func:`bridge_scenario`) whose robots are driven by connected programs."""
 
-    def __init__(self, scenario: Scenario, *, host: str = "127.0.0.1", port: int = 0, wait: float = 30.0) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        wait: float = 30.0,
+        firmware_speeds: bool = False,
+    ) -> None:
+        """``firmware_speeds``: round each answered wheel speed to the firmware's unit, as
+        ``kh4_set_speed`` on the robot does (off: the world drives the m/s the program asked for)."""
         if host not in LOOPBACK:
             raise BridgeError(f"host {host!r}: the bridge listens on loopback only")
         self.scenario = scenario
         self.simulation = Simulation(scenario)
         self.names = self.simulation.names
         self.wait = wait
+        self.speed_unit = SPEED_UNIT if firmware_speeds else None
         self._remotes = [_RemoteWheels() for _ in self.names]
         for index, remote in enumerate(self._remotes):
             self.simulation.install_controller(index, remote)
@@ -248,6 +261,8 @@ class SimulatorBridge:
                 ) from None
             if not (math.isfinite(left) and math.isfinite(right)):
                 raise BridgeError(f"robot {name}: non-finite wheel speeds {line[:80]!r}")
+            if self.speed_unit is not None:
+                left, right = (round(v / self.speed_unit) * self.speed_unit for v in (left, right))
             self._remotes[index].action = (left, right)
             return True
         return False

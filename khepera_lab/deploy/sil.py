@@ -170,9 +170,11 @@ def run_in_the_loop(
     follower_policy: str = "follower",
     leader_policy: str = "leader",
     wait: float = 30.0,
+    firmware_speeds: bool = False,
 ) -> LoopComparison:
     """Build the programs, run ``scenario`` with one per robot through the bridge, and the same scenario
-    with the Python DDPG controllers; each program's log is ``build/logs/<robot>.csv``."""
+    with the Python DDPG controllers; each program's log is ``build/logs/<robot>.csv``. With
+    ``firmware_speeds`` the bridge rounds the programs' wheel speeds as the robot's firmware does."""
     check_portable(scenario)
     scenario = _ddpg(scenario, follower_policy, leader_policy)
     follower_program = build_program(follower_policy, build / "follower")
@@ -180,7 +182,7 @@ def run_in_the_loop(
         build_program(leader_policy, build / "leader") if scenario.formation.cooperative else follower_program
     )
     logs = output_folder(build / "logs")
-    bridge = SimulatorBridge(bridge_scenario(scenario), port=0, wait=wait)
+    bridge = SimulatorBridge(bridge_scenario(scenario), port=0, wait=wait, firmware_speeds=firmware_speeds)
     outcome: dict[str, object] = {}
 
     def serve() -> None:
