@@ -1,5 +1,5 @@
 """The ``khepera-lab`` command line: ``main`` (run, compare, scenarios, report, serve, surface),
-``suite`` (evaluate, sweep), ``train`` and the shared ``options``.
+``suite`` (evaluate, sweep), ``train``, ``deploy`` (export, bridge) and the shared ``options``.
 
 ``main`` and ``build_parser`` are importable from here (``khepera_lab.cli:main`` is the console script);
 they load ``khepera_lab.cli.command`` only when used, so importing ``khepera_lab.cli.options`` stays light.
