@@ -5,9 +5,12 @@ control period (the bar: within one). Also the bridge's refusals of a misbehavin
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import socket
 import subprocess
+import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -149,3 +152,37 @@ def test_with_firmware_speeds_the_world_drives_whole_speed_units(tmp_path: Path)
     assert np.abs(units).max() > 100  # it drove (0.1 m/s is 147 units)
     assert np.abs(units - np.rint(units)).max() < 1e-6
     assert 0 < comparison.position_error.max() < 0.02  # rounded, the loop drifts from Python's, but not far
+
+
+def test_the_bridge_command_runs_a_program_and_writes_the_run(tmp_path: Path) -> None:
+    program = build_program("follower", tmp_path / "build")
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "khepera_lab.cli", "bridge", "single", "--port", "0", "--duration", "2"]
+    bridge = subprocess.Popen(
+        [*command, "--wait", "30", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert bridge.stdout is not None
+        first = bridge.stdout.readline()
+        port = re.search(r"on 127\.0\.0\.1:(\d+), waiting for robot", first)
+        assert port, first
+        arguments = ["--role", "leader", "--name", "robot", "--bridge", f"127.0.0.1:{port.group(1)}"]
+        done = subprocess.run(
+            [str(program), *arguments, "--target", "-0.8,0.0"],
+            capture_output=True,
+            text=True,
+            timeout=DEADLINE,
+        )
+        assert done.returncode == 0, done.stderr
+        assert bridge.wait(timeout=DEADLINE) == 0, bridge.stderr.read() if bridge.stderr else ""
+    finally:
+        if bridge.poll() is None:
+            bridge.kill()
+            bridge.wait()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["duration"] == pytest.approx(2.0, abs=0.06)
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert len(rows) == 1 + 40 and ",bridge," in rows[1]
