@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -186,3 +187,32 @@ def test_the_bridge_command_runs_a_program_and_writes_the_run(tmp_path: Path) ->
     assert metrics["duration"] == pytest.approx(2.0, abs=0.06)
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert len(rows) == 1 + 40 and ",bridge," in rows[1]
+
+
+def test_sigterm_ends_the_program_cleanly_mid_run(tmp_path: Path) -> None:
+    program = build_program("follower", tmp_path)
+    bridge = SimulatorBridge(bridge_scenario(scenario("single", False, 600.0)), port=0, wait=5.0)
+    outcome: dict[str, str] = {}
+    driving = threading.Event()
+
+    def serve() -> None:
+        try:
+            bridge.run(on_frame=lambda frame: driving.set() if frame.step >= 20 else None)
+        except BridgeError as error:
+            outcome["error"] = str(error)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    arguments = ["--role", "leader", "--name", "robot", "--bridge", f"127.0.0.1:{bridge.port}", "--target", "-0.8,0"]
+    process = subprocess.Popen([str(program), *arguments], stderr=subprocess.PIPE, text=True)
+    try:
+        assert driving.wait(DEADLINE) and process.poll() is None  # it is driving
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=DEADLINE) == 0  # through robot_io_close (on the robot: wheels stopped)
+        thread.join(DEADLINE)
+        assert not thread.is_alive() and "disconnected" in outcome["error"]
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        bridge.close()

@@ -8,6 +8,7 @@
  * robot_io_sim.c a `khepera-lab bridge` world (software in the loop). Options: see usage() and README.md. */
 #define _POSIX_C_SOURCE 200112L
 #include <math.h>
+#include <signal.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -19,6 +20,14 @@
 #include "robot_io.h"
 
 #define LINE 512
+
+/* Set by SIGINT or SIGTERM: the loop ends after the current period and robot_io_close stops the wheels. */
+static volatile sig_atomic_t stop_requested = 0;
+
+static void request_stop(int signal_number) {
+    (void)signal_number;
+    stop_requested = 1;
+}
 
 typedef struct {
     int leader, cooperative, followers, index, listen_port, radio_wait_ms;
@@ -262,9 +271,17 @@ int main(int argc, char **argv) {
     int heard[MAX_FOLLOWERS];
     pose_t pose, poses[MAX_FOLLOWERS], leader = {0.0, 0.0, 0.0};
     long step, last_left = 0, last_right = 0, leader_step = -1;
-    int status, have_radio, f, code = 0;
+    int status = 0, have_radio, f, code = 0;
     FILE *log = NULL;
     if (parse(argc, argv, &o) != 0) return 2;
+    {
+        struct sigaction action;
+        memset(&action, 0, sizeof action);
+        action.sa_handler = request_stop; /* no SA_RESTART: a blocking read returns, and the loop ends */
+        sigemptyset(&action.sa_mask);
+        sigaction(SIGINT, &action, NULL);
+        sigaction(SIGTERM, &action, NULL);
+    }
     have_radio = o.listen_port > 0;
     if (have_radio && radio_open(&radio, o.bind_host, o.listen_port, o.peer_count, o.peers) != 0) return 2;
     if (o.leader && o.cooperative) {
@@ -285,7 +302,7 @@ int main(int argc, char **argv) {
     }
     if (o.log != NULL && (log = fopen(o.log, "w")) != NULL)
         fprintf(log, "step,time,x,y,theta,d,e,d_s,v_left,v_right\n");
-    while ((status = robot_io_wait_period(io, &step)) == 1) {
+    while (!stop_requested && (status = robot_io_wait_period(io, &step)) == 1) {
         double t = step * o.settings.period, d, e, d_s = 0.0, v[2], distance[IR_COUNT], tx, ty;
         float raw[IR_COUNT], obs[KHEPERA_POLICY_INPUTS], wheels[2];
         long left, right;
@@ -345,7 +362,7 @@ int main(int argc, char **argv) {
             fprintf(log, "%ld,%.4f,%.9f,%.9f,%.9f,%.9f,%.9f,%.9f,%.9f,%.9f\n", step, t, pose.x, pose.y, pose.theta,
                     d, e, d_s, v[0], v[1]);
     }
-    if (status < 0) code = 1;
+    if (status < 0 && !stop_requested) code = 1;
     if (log != NULL) fclose(log);
     robot_io_close(io);
     if (have_radio) radio_close(&radio);
