@@ -62,6 +62,30 @@ def test_three_programs_in_cooperative_formation_match_the_python_controllers(tm
     assert waited > 0.3  # the leader was told its followers' error: the radio and d_s ran
 
 
+def test_radio_messages_with_non_finite_or_garbled_values_are_ignored(tmp_path: Path) -> None:
+    """Another machine on the network sends the robots nan poses (with a period number far ahead, which a
+    follower would keep for the rest of the run), nan reports and garbage: the programs ignore them and the
+    closed loop still matches the Python run. (A forged finite pose cannot be told from the leader's: the
+    radio is unauthenticated, as the paper's is; the README says to keep the robots on their own network.)"""
+    hostile = [
+        b"P 999999999 nan nan nan", b"P 999999998 inf 0 0", b"R 0 0 nan 0 0 0 0 0", b"R 1 1 0.1 -inf 0 0 0 0",
+        b"R 2 7 0.1 0 0 0 0 0", b"P", b"\xff" * 600, b"P 999999997 1e999 0 0",
+    ]
+    sent = {"count": 0}
+
+    def intruder(ports, finished: threading.Event) -> None:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as radio:
+            while not finished.wait(0.005):
+                for port in ports:
+                    radio.sendto(hostile[sent["count"] % len(hostile)], ("127.0.0.1", port))
+                sent["count"] += 1
+
+    comparison = run_in_the_loop(scenario("formation", True, 10.0), tmp_path, wait=DEADLINE, intruder=intruder)
+    assert sent["count"] >= 5
+    error = comparison.position_error
+    assert error.max() <= TRAJECTORY_BAR, f"largest gap {error.max() * 1000:.3f} mm"
+
+
 def test_the_programs_wait_guard_leaves_out_a_stopped_follower_as_the_lab_does(tmp_path: Path) -> None:
     comparison = run_in_the_loop(scenario("formation", True, 60.0, stop="follower_1"), tmp_path, wait=DEADLINE)
     check(comparison)

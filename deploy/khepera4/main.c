@@ -207,6 +207,15 @@ typedef struct {
     double command[2];
 } report_t;
 
+/* 1 when every value is finite: a radio message carrying nan or inf is ignored like a garbled one, so
+ * another machine on the network cannot stop a robot by sending one. */
+static int all_finite(const double *values, int count) {
+    int i;
+    for (i = 0; i < count; ++i)
+        if (!isfinite(values[i])) return 0;
+    return 1;
+}
+
 /* The leader: its pose out, then the followers' reports of period k until all are in or the deadline. */
 static void leader_radio(const options_t *o, radio_t *radio, long k, const pose_t *pose, report_t *reports) {
     char line[LINE];
@@ -223,7 +232,8 @@ static void leader_radio(const options_t *o, radio_t *radio, long k, const pose_
         if (left <= 0 || radio_receive(radio, line, sizeof line, (int)ceil(left)) != 1) break;
         if (sscanf(line, "R %ld %d %lf %lf %lf %lf %lf %lf", &step, &index, &r.d, &r.pose.x, &r.pose.y,
                    &r.pose.theta, &r.command[0], &r.command[1]) != 8 ||
-            step != k || index < 0 || index >= o->followers || reports[index].heard)
+            !all_finite(&r.d, 1) || !all_finite(&r.pose.x, 1) || !all_finite(&r.pose.y, 1) ||
+            !all_finite(&r.pose.theta, 1) || !all_finite(r.command, 2) || step != k || index < 0 || index >= o->followers || reports[index].heard)
             continue;
         r.heard = 1;
         reports[index] = r;
@@ -251,7 +261,8 @@ static long follower_radio(const options_t *o, radio_t *radio, long used, pose_t
             wait = (int)ceil(deadline - now_ms());
             continue;
         }
-        if (sscanf(line, "P %ld %lf %lf %lf", &step, &p.x, &p.y, &p.theta) == 4 && step > newest) {
+        if (sscanf(line, "P %ld %lf %lf %lf", &step, &p.x, &p.y, &p.theta) == 4 && step > newest &&
+            all_finite(&p.x, 1) && all_finite(&p.y, 1) && all_finite(&p.theta, 1)) {
             *leader = p;
             newest = step;
         }

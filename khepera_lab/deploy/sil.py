@@ -14,7 +14,7 @@ import shutil
 import socket
 import subprocess
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -171,10 +171,13 @@ def run_in_the_loop(
     leader_policy: str = "leader",
     wait: float = 30.0,
     firmware_speeds: bool = False,
+    intruder: Callable[[Sequence[int], threading.Event], None] | None = None,
 ) -> LoopComparison:
     """Build the programs, run ``scenario`` with one per robot through the bridge, and the same scenario
     with the Python DDPG controllers; each program's log is ``build/logs/<robot>.csv``. With
-    ``firmware_speeds`` the bridge rounds the programs' wheel speeds as the robot's firmware does."""
+    ``firmware_speeds`` the bridge rounds the programs' wheel speeds as the robot's firmware does.
+    ``intruder``, when given, runs in a thread beside the programs with their radio ports and an event
+    set when the run is over: a test sends hostile radio traffic through it."""
     check_portable(scenario)
     scenario = _ddpg(scenario, follower_policy, leader_policy)
     follower_program = build_program(follower_policy, build / "follower")
@@ -196,12 +199,16 @@ def run_in_the_loop(
     ports = _free_udp_ports(len(scenario.robots))
     commands = program_commands(scenario, leader_program, follower_program, bridge.port, ports, logs)
     processes = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for c in commands]
+    finished = threading.Event()
+    if intruder is not None:
+        threading.Thread(target=intruder, args=(ports, finished), name="sil-intruder", daemon=True).start()
     try:
         server.join(wait + scenario.steps * 0.05 + 60)
         if server.is_alive():
             raise BridgeError("the bridge did not finish in time")
         statuses = [p.wait(timeout=30) for p in processes]
     finally:
+        finished.set()
         for process in processes:
             if process.poll() is None:
                 process.kill()
