@@ -29,10 +29,15 @@ so an upgrade that moves one fails there, with the name, instead of somewhere in
 * :func:`run_javascript` (``client._websock_connection``): run the lab's script in one browser (viser
   only runs scripts it writes itself).
 * :func:`websocket_subprotocol`: the subprotocol viser's websocket expects (the tests' wire client).
+* :class:`SceneScope` (``viser.infra._infra._message_producer``, the broadcast buffer's
+  ``message_from_id``): viser sends the server's scene to every browser; the lab sends the class world
+  only to the browsers that can see it (not to a student in a sandbox, nor to a hidden tab).
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 from collections.abc import Callable, Coroutine
 from typing import Any
 
@@ -42,6 +47,7 @@ from viser import _messages as messages
 
 __all__ = [
     "IncomingConsumer",
+    "SceneScope",
     "client_of_connection",
     "element_uuid",
     "guard_incoming",
@@ -134,3 +140,156 @@ def run_javascript(client: viser.ClientHandle, source: str) -> None:
 def websocket_subprotocol() -> str:
     """The websocket subprotocol a viser client asks for (the server refuses other versions)."""
     return f"viser-v{viser.__version__}"
+
+
+# ------------------------------------------------------------------------ what each browser is sent
+class SceneScope:
+    """Which browsers are sent the server scene's nodes under ``root`` (the class world's drawing).
+
+    viser sends every message of the server's scene to every browser. A student inside a sandbox, or a
+    tab that is hidden, cannot see the class world, and drawing it for them costs the lab and the network
+    for nothing. A browser that is :meth:`away` is sent none of the messages naming a node under ``root``
+    (from the moment the next window of messages leaves); its copy of those nodes is removed, so it shows
+    nothing stale. When it is :meth:`back`, it is sent the current state of every such node (viser's
+    persistent buffer of the server's scene: what a browser that connects now would be sent) before any
+    newer message, so it sees the world as it is, not as it was when it left.
+
+    Done in viser's per-connection producer (``viser.infra._infra._message_producer``), which this
+    replaces, module-wide, with one that sends the server scene's messages through the scope of their
+    server (other servers of the process are unchanged).
+    """
+
+    def __init__(self, server: viser.ViserServer, root: str) -> None:
+        if not hasattr(_infra, "_message_producer"):
+            raise RuntimeError("this viser version has no message producer to scope (needs viser 1.1)")
+        self.root = root
+        self._buffer = server._websock_server._broadcast_buffer
+        self._away: set[int] = set()
+        self._wakers: dict[int, asyncio.Event] = {}
+        self.withheld: dict[int, int] = {}
+        """Per browser: how many messages under ``root`` were not sent to it (for tests and benchmarks)."""
+        _install_scoped_producer()
+        _SCOPES[id(self._buffer)] = self
+
+    def close(self) -> None:
+        """Stop scoping (the server is stopping)."""
+        _SCOPES.pop(id(self._buffer), None)
+
+    def under(self, message: messages.Message) -> bool:
+        """Whether ``message`` names a node at or under the root."""
+        name = getattr(message, "name", None)
+        return isinstance(name, str) and (name == self.root or name.startswith(self.root + "/"))
+
+    def sees(self, client_id: int) -> bool:
+        return client_id not in self._away
+
+    def away(self, client_id: int) -> None:
+        """``client_id`` stops being sent the nodes under the root (and its copy of them is removed)."""
+        if client_id not in self._away:
+            self._away.add(client_id)
+            self._wake(client_id)
+
+    def back(self, client_id: int) -> None:
+        """``client_id`` is sent the nodes under the root again, starting with their current state."""
+        if client_id in self._away:
+            self._away.discard(client_id)
+            self._wake(client_id)
+
+    def forget(self, client_id: int) -> None:
+        """The browser has gone."""
+        self._away.discard(client_id)
+        self._wakers.pop(client_id, None)
+        self.withheld.pop(client_id, None)
+
+    def _wake(self, client_id: int) -> None:
+        waker = self._wakers.get(client_id)
+        if waker is not None:
+            with contextlib.suppress(RuntimeError):  # the loop has closed: nothing to wake
+                self._buffer.event_loop.call_soon_threadsafe(waker.set)
+
+    def _current(self) -> list[messages.Message]:
+        """The persistent messages under the root, oldest first: the nodes' current state."""
+        buffer = self._buffer
+        with buffer.buffer_lock:
+            held = sorted(buffer.message_from_id.items())
+        return [message for _, message in held if self.under(message)]
+
+    def _removals(self) -> list[messages.Message]:
+        """One removal per node under the root, deepest first (a removal does not cascade)."""
+        names = {m.name for m in self._current() if m.entity_type == "scene"}  # type: ignore[attr-defined]
+        return [messages.RemoveSceneNodeMessage(name) for name in sorted(names, key=len, reverse=True)]
+
+    async def windows(self, client_id: int, inner: Any) -> Any:
+        """``inner``'s windows as ``client_id`` is to be sent them (see the class docstring)."""
+        waker = self._wakers.setdefault(client_id, asyncio.Event())
+        sending = self.sees(client_id)
+        pending: asyncio.Future | None = None
+        woken: asyncio.Future | None = None
+        try:
+            while True:
+                if pending is None:
+                    pending = asyncio.ensure_future(inner.__anext__())
+                if woken is None:
+                    woken = asyncio.ensure_future(waker.wait())
+                await asyncio.wait((pending, woken), return_when=asyncio.FIRST_COMPLETED)
+                window: list[messages.Message] = []
+                if pending.done():
+                    finished, pending = pending, None
+                    try:
+                        arrived = finished.result()
+                    except StopAsyncIteration:
+                        return
+                    kept = [m for m in arrived if sending or not self.under(m)]
+                    if len(kept) < len(arrived):
+                        self.withheld[client_id] = self.withheld.get(client_id, 0) + len(arrived) - len(kept)
+                    window.extend(kept)
+                if woken.done():
+                    woken = None
+                    waker.clear()
+                now = self.sees(client_id)
+                if now != sending:
+                    sending = now
+                    window.extend(self._current() if now else self._removals())
+                if window:
+                    yield window
+        finally:
+            for task in (pending, woken):
+                if task is not None and not task.done():
+                    task.cancel()
+                    with contextlib.suppress(BaseException):
+                        await task
+            await inner.aclose()
+
+
+class _ScopedBuffer:
+    """The face of a broadcast buffer that viser's producer reads: its windows through a scope."""
+
+    def __init__(self, buffer: Any, scope: SceneScope) -> None:
+        self._buffer, self._scope = buffer, scope
+
+    @property
+    def done(self) -> bool:
+        return self._buffer.done
+
+    def window_generator(self, client_id: int, backlog_done_message: Any = None) -> Any:
+        inner = self._buffer.window_generator(client_id, backlog_done_message=backlog_done_message)
+        return self._scope.windows(client_id, inner)
+
+
+_SCOPES: dict[int, SceneScope] = {}
+_ORIGINAL_PRODUCER: Any = None
+
+
+def _install_scoped_producer() -> None:
+    global _ORIGINAL_PRODUCER
+    if _ORIGINAL_PRODUCER is not None:
+        return
+    original = _infra._message_producer
+    _ORIGINAL_PRODUCER = original
+
+    async def scoped_producer(websocket: Any, buffer: Any, client_id: int, *args: Any, **kwargs: Any) -> None:
+        scope = _SCOPES.get(id(buffer))
+        scoped = _ScopedBuffer(buffer, scope) if scope is not None else buffer
+        await original(websocket, scoped, client_id, *args, **kwargs)
+
+    _infra._message_producer = scoped_producer

@@ -49,6 +49,10 @@ class ClassHost(Protocol):
         """A browser dragged a gizmo of ``world`` (applied if that browser may change it)."""
         ...
 
+    def scope_class_world(self, session: Session) -> None:
+        """Send the class world to ``session``'s browser only while it shows it."""
+        ...
+
 
 class Classroom:
     """Opens, closes and frees the sandboxes of a lab; pushes, resets and pauses them for the teacher."""
@@ -101,8 +105,8 @@ class Classroom:
             on_event=lab.on_world_events,
         )
         world.scene.on_drag = lambda *drag: lab.on_world_drag(world, *drag)
-        session.class_hidden = client.scene.add_frame(CLASS_ROOT, visible=False, show_axes=False)
         session.sandbox = world
+        lab.scope_class_world(session)
         self.sandboxes[client.client_id] = world
         session.show_world(world)
         world.run_on(self.thread)
@@ -117,8 +121,7 @@ class Classroom:
         session.sandbox = None
         session.show_world(self.lab.class_world)
         world.close()
-        if session.class_hidden is not None:
-            session.class_hidden.visible = True
+        self.lab.scope_class_world(session)
         self.lab.class_world.request_redraw()
 
     def forget(self, session: Session) -> None:

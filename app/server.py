@@ -175,6 +175,8 @@ class Lab:
             on_event=self.on_world_events,
         )
         self.class_world.scene.on_drag = lambda *drag: self.on_world_drag(self.class_world, *drag)
+        self.class_scope = _viser.SceneScope(self.server, CLASS_ROOT)
+        """Which browsers are sent the class world: not a student in a sandbox, nor a hidden tab."""
         self._class_thread = RunnerThread("khepera-lab-class")
         self.class_world.run_on(self._class_thread)
         self.classroom_worlds = Classroom(self)
@@ -235,6 +237,7 @@ class Lab:
         self._class_thread.stop()
         self.classroom_worlds.thread.stop()
         guard.uninstall(self.server)
+        self.class_scope.close()
         self.server.stop()
 
     def __enter__(self) -> Lab:
@@ -339,15 +342,29 @@ class Lab:
         session = self.sessions.pop(client_id, None)
         self._last_refusal = {k: t for k, t in self._last_refusal.items() if k[0] != client_id}
         self.policy.forget_client(client_id)
+        self.class_scope.forget(client_id)
         if session is None:
             return
         if session in session.world.viewers:
             session.world.viewers.remove(session)
         self.classroom_worlds.forget(session)
 
+    def scope_class_world(self, session: Session) -> None:
+        """Send the class world to ``session``'s browser only while it shows it: not inside a sandbox, not
+        while its tab is hidden (on its return it is sent the world as it is then)."""
+        client_id = session.client.client_id
+        if session.sandbox is None and not session.hidden:
+            self.class_scope.back(client_id)
+        else:
+            self.class_scope.away(client_id)
+
     def _visibility(self, session: Session, hidden: bool) -> None:
-        """A sandbox pauses while its tab is hidden and plays again when it shows (if it was playing)."""
-        session.hidden = hidden
+        """A hidden tab is sent nothing of its world (its panel and, in the class, the class world) until it
+        shows again; a sandbox pauses meanwhile and plays again when it shows (if it was playing)."""
+        was_hidden, session.hidden = session.hidden, hidden
+        self.scope_class_world(session)
+        if was_hidden and not hidden:
+            session.world.request_redraw()
         world = session.sandbox
         if world is None:
             return

@@ -88,7 +88,6 @@ class Session:
         self.camera_size: tuple[int, int] | None = None
         self.css_width: float | None = None
         """The page's width in CSS pixels, as the page reports it (the panel's share of the view)."""
-        self.class_hidden: viser.FrameHandle | None = None
         self.panels = Panels(
             client.gui,
             self,
@@ -476,7 +475,10 @@ class Session:
         self.panels.set_place(text, editable=self.may_edit(), in_sandbox=in_sandbox)
 
     def draw(self, frame: Frame, *, slow: bool) -> None:
-        """The panel's share of a drawing: run state always, status, metrics and charts when ``slow``."""
+        """The panel's share of a drawing: run state always, status, metrics and charts when ``slow``;
+        nothing while the tab is hidden (its world redraws when it shows again)."""
+        if self.hidden:
+            return
         world = self.world
         self.panels.show_run_state(not world.paused)
         if not slow:

@@ -91,6 +91,24 @@ def test_the_message_consumer_can_be_replaced() -> None:
     )
 
 
+def test_the_message_producer_can_be_scoped() -> None:
+    producer = need(_viser, "_ORIGINAL_PRODUCER", "") or infra._message_producer
+    assert inspect.iscoroutinefunction(producer), "viser's _message_producer is no longer a coroutine function"
+    assert list(inspect.signature(producer).parameters)[:3] == ["websocket", "buffer", "client_id"], (
+        f"viser's _message_producer takes {inspect.signature(producer)} now (SceneScope's takes "
+        "(websocket, buffer, client_id, ...))"
+    )
+    source = inspect.getsource(producer)
+    for used in ("buffer.window_generator(", "buffer.done"):
+        assert used in source, f"viser's _message_producer no longer uses {used} (SceneScope's buffer face has it)"
+    # Looked up by its module-level name for each connection, with the broadcast buffer.
+    assert "_message_producer(" in inspect.getsource(infra) and "self._broadcast_buffer," in inspect.getsource(infra)
+    buffer_fields = {f.name for f in dataclasses.fields(need(infra, "AsyncMessageBuffer", "for SceneScope"))}
+    missing = {"message_from_id", "buffer_lock", "event_loop", "done"} - buffer_fields
+    assert not missing, f"viser's AsyncMessageBuffer has no {sorted(missing)} (SceneScope reads the current state)"
+    assert "name" in {f.name for f in dataclasses.fields(_messages.RemoveSceneNodeMessage)}
+
+
 @pytest.fixture
 def server() -> Iterator[viser.ViserServer]:
     running = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
@@ -101,6 +119,7 @@ def server() -> Iterator[viser.ViserServer]:
 def test_the_server_client_and_handle_internals_exist(server: viser.ViserServer) -> None:
     websock_server = need(server, "_websock_server", "to find the client of a connection")
     assert isinstance(need(websock_server, "_live_connections", "to find the client of a connection"), dict)
+    need(websock_server, "_broadcast_buffer", "for SceneScope: the server scene's messages and current state")
     assert isinstance(need(server, "_connected_clients", "to tell a connected client without a copy"), dict)
     assert isinstance(need(server.gui, "_gui_input_handle_from_uuid", "to look a GUI update's input up"), dict)
     assert isinstance(need(server.gui, "_current_file_upload_states", "to drop a refused upload's parts"), dict)
