@@ -13,6 +13,7 @@ from typing import Protocol
 
 from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.interaction import live_scenario
+from khepera_lab.sim.pool import WorldPool
 from khepera_lab.sim.runner import RunnerThread
 
 from .controls import Client
@@ -35,6 +36,7 @@ class ClassHost(Protocol):
     sessions: dict[int, Session]
     class_world: LabWorld
     max_sandboxes: int
+    pool: WorldPool | None
     sandboxes_per_address: int
     sandbox_render_hz: float
     plot_hz: float
@@ -51,6 +53,10 @@ class ClassHost(Protocol):
 
     def scope_class_world(self, session: Session) -> None:
         """Send the class world to ``session``'s browser only while it shows it."""
+        ...
+
+    def on_world_restart(self, world: LabWorld, why: str) -> None:
+        """A world's worker died and it was started again (its viewers are told)."""
         ...
 
 
@@ -103,6 +109,8 @@ class Classroom:
             render_hz=lab.sandbox_render_hz,
             plot_hz=lab.plot_hz,
             on_event=lab.on_world_events,
+            pool=lab.pool,
+            on_restart=lab.on_world_restart,
         )
         world.scene.on_drag = lambda *drag: lab.on_world_drag(world, *drag)
         session.sandbox = world

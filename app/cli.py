@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import errno
 import ipaddress
+import os
 import signal
 import socket
 import threading
@@ -85,6 +86,14 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
         default=1,
         help="live trainings (the Training panel) at once, each in its own process on a core of its own "
         "(default: 1; a later Start waits)",
+    )
+    parser.add_argument(
+        "--world-workers",
+        type=cli_int("--world-workers", 0, 64),
+        default=os.cpu_count() or 1,
+        help="worker processes that step the worlds (the class world and the sandboxes), so that stepping "
+        "does not share a core with the drawing; 0 steps them in the lab's own process (default: one per "
+        f"core, {os.cpu_count() or 1} here)",
     )
     parser.add_argument(
         "--training-dir",
@@ -178,6 +187,7 @@ def _serve(args: argparse.Namespace) -> int:
         sandboxes_per_address=args.sandboxes_per_address,
         scenario_files=tuple(args.scenario_file),
         training_workers=args.training_workers,
+        world_workers=args.world_workers,
         training_dir=args.training_dir,
     )
     if busy or lab.port != args.port:

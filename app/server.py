@@ -34,6 +34,7 @@ import viser
 from khepera_lab.model.scenario import Scenario, ScenarioError, builtin_names, load_scenario
 from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.interaction import floor_point
+from khepera_lab.sim.pool import WorldPool
 from khepera_lab.sim.runner import RunnerThread
 
 from . import _viser, guard
@@ -103,6 +104,9 @@ class Lab:
         sandbox_render_hz: the most drawings per second of each sandbox (each student's own screen;
             40 of them at 30 Hz would take more than this lab's share of a 2-core laptop).
         training_workers: live trainings (:mod:`app.training`) at once; each takes a core.
+        world_workers: step the worlds (the class world and every sandbox) in this many worker processes
+            (:mod:`khepera_lab.sim.pool`), so that they do not share this process's GIL with the drawing;
+            0 (the default here, and for tests) steps them in this process. ``serve`` uses one per core.
         training_dir: where live trainings write their folders (a temporary folder, removed when the
             lab stops, if not given).
     """
@@ -127,6 +131,7 @@ class Lab:
         verbose: bool = False,
         training_workers: int = 1,
         training_dir: str | Path | None = None,
+        world_workers: int = 0,
     ) -> None:
         if isinstance(scenario, Scenario):
             initial = scenario
@@ -151,6 +156,8 @@ class Lab:
         self._last_refusal: dict[tuple[str | int, str], float] = {}
         self._wait_for_browser = wait_for_browser and not paused
 
+        if not (isinstance(world_workers, int) and 0 <= world_workers <= 64):
+            raise ValueError(f"world_workers must be a whole number from 0 to 64, got {world_workers!r}")
         self.server = viser.ViserServer(host=host, port=port, label="khepera-lab", verbose=verbose)
         self.policy = guard.install(self.server, extra=self._permission)
         self.policy.notify = self._tell_dropped
@@ -162,6 +169,8 @@ class Lab:
         # Shadows cost a lot of fill rate on weak (or software) WebGL and add little on a flat floor.
         self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         self.server.scene.set_up_direction("+z")
+        self.pool = WorldPool(world_workers) if world_workers else None
+        """The worker processes that step the worlds (None: they step in this process)."""
         self.class_world = LabWorld(
             "class",
             initial,
@@ -173,6 +182,9 @@ class Lab:
             render_hz=render_hz,
             plot_hz=plot_hz,
             on_event=self.on_world_events,
+            pool=self.pool,
+            on_restart=self.on_world_restart,
+            exclusive=True,
         )
         self.class_world.scene.on_drag = lambda *drag: self.on_world_drag(self.class_world, *drag)
         self.class_scope = _viser.SceneScope(self.server, CLASS_ROOT)
@@ -238,6 +250,8 @@ class Lab:
         self.classroom_worlds.thread.stop()
         guard.uninstall(self.server)
         self.class_scope.close()
+        if self.pool is not None:
+            self.pool.close()
         self.server.stop()
 
     def __enter__(self) -> Lab:
@@ -446,6 +460,17 @@ class Lab:
         client = self.server.get_clients().get(client_id)  # type: ignore[arg-type]
         if client is not None:
             self.notices.notify(f"{why[:1].upper()}{why[1:]}.", title="Not applied", clients=[client])
+
+    def on_world_restart(self, world: LabWorld, why: str) -> None:
+        """A world's worker process died and the world was started again: its viewers are told (from a
+        pool's reader thread; the notice is sent on viser's loop)."""
+
+        def tell() -> None:
+            viewers = [session.client for session in world.viewers]
+            if viewers:
+                self.notices.notify(f"This world {why}.", title="World restarted", clients=viewers)
+
+        self.loop.post(tell)
 
     def on_world_events(self, world: LabWorld, frame: Frame) -> None:
         """A world's events as notifications to the browsers that look at it (on viser's loop)."""

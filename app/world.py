@@ -26,6 +26,7 @@ from khepera_lab.experiments.recorder import Recorder
 from khepera_lab.model.scenario import Arena, Scenario
 from khepera_lab.sim.commands import Command
 from khepera_lab.sim.frame import Frame
+from khepera_lab.sim.pool import RemoteRunner, WorldPool
 from khepera_lab.sim.runner import Runner, RunnerThread
 from khepera_lab.sim.simulation import Simulation
 
@@ -57,6 +58,9 @@ class LabWorld:
         render_hz: float = 30.0,
         plot_hz: float = 2.0,
         on_event: Callable[[LabWorld, Frame], None] | None = None,
+        pool: WorldPool | None = None,
+        on_restart: Callable[[LabWorld, str], None] | None = None,
+        exclusive: bool = False,
     ) -> None:
         self.name = name
         self.loop = loop
@@ -83,12 +87,20 @@ class LabWorld:
         self._draw_posted = False
         self._lock = threading.Lock()
         self._ready = threading.Event()
-        self._simulation = Simulation(scenario)
-        self.runner = Runner(
-            self._simulation, self, speed=speed, paused=paused, render_hz=render_hz, plot_hz=plot_hz
-        )
-        """The Runner stepping this world's Simulation. The lab goes through the methods below; this
-        stays public for measurements (benchmarks/lab_frame.py times its Simulation)."""
+        self.on_restart = on_restart
+        self.runner: Runner | RemoteRunner
+        """What steps this world's Simulation: a Runner in this process, or a RemoteRunner whose
+        Simulation steps in a worker process of ``pool``. The lab goes through the methods below; this
+        stays public for measurements (benchmarks/lab_frame.py times an in-process Simulation)."""
+        if pool is None:
+            self.runner = Runner(
+                Simulation(scenario), self, speed=speed, paused=paused, render_hz=render_hz, plot_hz=plot_hz
+            )
+        else:
+            self.runner = pool.open(
+                scenario, self, speed=speed, paused=paused, render_hz=render_hz, plot_hz=plot_hz,
+                on_restart=self._restarted, exclusive=exclusive,
+            )
 
     # ----------------------------------------------------------------- steering (any thread)
     def submit(self, command: Command) -> None:
@@ -120,12 +132,17 @@ class LabWorld:
         self.runner.request_redraw()
 
     def run_on(self, thread: RunnerThread) -> None:
-        """Have ``thread`` step this world (one thread can step many worlds)."""
-        thread.add(self.runner)
+        """Have ``thread`` step this world (one thread can step many worlds); a world of a pool is
+        stepped by its worker already."""
+        if isinstance(self.runner, Runner):
+            thread.add(self.runner)
 
     def leave(self, thread: RunnerThread) -> None:
-        """Stop ``thread`` stepping this world."""
-        thread.remove(self.runner)
+        """Stop stepping this world (``thread`` stops stepping it; a pool's worker drops it)."""
+        if isinstance(self.runner, Runner):
+            thread.remove(self.runner)
+        else:
+            self.runner.close()
 
     # ----------------------------------------------------------------- reading (any thread)
     @property
@@ -136,7 +153,7 @@ class LabWorld:
     @property
     def scenario(self) -> Scenario:
         """The scenario the simulation runs now (after a reset into another one, that one)."""
-        return self._simulation.scenario
+        return self.runner.scenario
 
     @property
     def arena(self) -> Arena:
@@ -175,7 +192,7 @@ class LabWorld:
     def is_current(self, frame: Frame) -> bool:
         """Whether ``frame`` has taken every command submitted to this world so far (an older frame
         predates some browser's edit and must not be written back onto its controls)."""
-        return frame.commands_applied >= self._simulation.commands_submitted
+        return frame.commands_applied >= self.runner.commands_submitted
 
     @property
     def ready(self) -> threading.Event:
@@ -195,6 +212,11 @@ class LabWorld:
         if not self.loop.post(self._draw):
             with self._lock:
                 self._draw_posted = False
+
+    def _restarted(self, why: str) -> None:
+        """The worker stepping this world died and it was started again (a pool's reader thread)."""
+        if self.on_restart is not None:
+            self.on_restart(self, why)
 
     # ------------------------------------------------------------------ viser's loop thread
     def _draw(self) -> None:
@@ -244,7 +266,8 @@ class LabWorld:
     def _book(self, frame: Frame) -> None:
         previous = self.shown
         self.shown = frame
-        new_run = previous is None or any(e.kind == "reset" for e in frame.events)
+        # A reset, or a world started again on another worker (its time starts over with no reset event).
+        new_run = previous is None or any(e.kind == "reset" for e in frame.events) or frame.time < previous.time
         if new_run:
             self.resets += 1
             self.scene.rebuild(frame)

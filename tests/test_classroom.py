@@ -27,10 +27,11 @@ RACE_TRIES = int(os.environ.get("KHEPERA_RACE_TRIES", "50"))
 TOKEN = "classroom-test-token"
 
 
-@pytest.fixture
-def lab() -> Iterator[Lab]:
+@pytest.fixture(params=[0, 2], ids=["in-process", "2-world-workers"])
+def lab(request: pytest.FixtureRequest) -> Iterator[Lab]:
+    """The lab with its worlds stepped in its own process, and in two worker processes (issue 21)."""
     with Lab("formation", port=free_port(), speed=4.0, classroom=True, teacher_token=TOKEN, max_sandboxes=2,
-             sandboxes_per_address=3) as running:  # every test client is on 127.0.0.1
+             sandboxes_per_address=3, world_workers=request.param) as running:  # every test client is on 127.0.0.1
         yield running
 
 

@@ -22,10 +22,11 @@ BODIES = f"{CLASS_ROOT}/robots/bodies"
 """The class robots' node: updated at every drawing while the class world runs."""
 
 
-@pytest.fixture
-def lab() -> Iterator[Lab]:
+@pytest.fixture(params=[0, 2], ids=["in-process", "2-world-workers"])
+def lab(request: pytest.FixtureRequest) -> Iterator[Lab]:
+    """The lab with its worlds stepped in its own process, and in two worker processes (issue 21)."""
     with Lab("formation", port=free_port(), speed=4.0, classroom=True, teacher_token=TOKEN, max_sandboxes=2,
-             sandboxes_per_address=3) as running:
+             sandboxes_per_address=3, world_workers=request.param) as running:
         yield running
 
 
@@ -122,7 +123,10 @@ def test_a_hidden_tab_is_sent_nothing_of_the_class_world_until_it_shows_again(la
         shown = len(received(watcher))
         run_class_for(lab, 1.0, teacher)
         assert any(m.get("name") == BODIES for m in class_updates(watcher, shown))
-        assert any(m.get("type") == "GuiUpdateMessage" for m in received(watcher)[shown:])
+        wait_for(
+            lambda: any(m.get("type") == "GuiUpdateMessage" for m in received(watcher)[shown:]),
+            what="its panel drawn again",
+        )
     finally:
         for wire in (teacher, watcher):
             wire.close()

@@ -122,6 +122,17 @@ class Runner:
             self._wake()
 
     @property
+    def scenario(self) -> Scenario:
+        """The scenario the simulation runs now (after a reset into another one, that one)."""
+        return self.simulation.scenario
+
+    @property
+    def commands_submitted(self) -> int:
+        """Commands (resets included) submitted so far; a frame whose ``commands_applied`` is as many
+        has taken them all."""
+        return self.simulation.commands_submitted
+
+    @property
     def falling_behind(self) -> bool:
         """Running, measured long enough, and slower than 85 % of the asked speed."""
         return not self.paused and len(self._rtf_window) > 20 and self.achieved_rtf < 0.85 * self.speed
