@@ -22,7 +22,7 @@ from collections.abc import Callable
 import viser
 
 from khepera_lab.experiments.metrics import MetricsAccumulator
-from khepera_lab.experiments.recorder import Recorder
+from khepera_lab.experiments.recorder import CompactRecorder
 from khepera_lab.model.scenario import Arena, Scenario
 from khepera_lab.sim.commands import Command
 from khepera_lab.sim.frame import Frame
@@ -74,7 +74,7 @@ class LabWorld:
         self.surface_tracker = SurfaceTracker(self.surface)
         self.history = PlotHistory()
         self.metrics: MetricsAccumulator | None = None
-        self.recorder = Recorder(max_frames=RECORDED_FRAMES)
+        self.recorder = CompactRecorder(max_frames=RECORDED_FRAMES)
         self.viewers: list[Viewer] = []
         self.on_event = on_event
         self.resets = 0
@@ -273,7 +273,7 @@ class LabWorld:
             self.scene.rebuild(frame)
             self.history.restart(frame)
             self.metrics = MetricsAccumulator()
-            self.recorder.frames.clear()
+            self.recorder.clear()
             self.surface_tracker.restart()
         if not frame.preview:
             self.scene.add_trail_point(frame)

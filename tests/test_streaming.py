@@ -65,3 +65,29 @@ def test_a_failed_run_leaves_no_file_under_the_final_name(tmp_path: Path) -> Non
         writer.write(frame)
         raise RuntimeError("the run broke")
     assert not target.exists() and not list(tmp_path.iterdir())
+
+
+def test_the_compact_recorder_gives_the_recorder_s_rows_and_keeps_the_last_frames() -> None:
+    """The lab's recorder (numbers in blocks) gives exactly the rows of the frames it was given, across a
+    reset into another scenario's robots, and only the last ``max_frames`` frames."""
+    from khepera_lab.experiments.recorder import CompactRecorder
+    from khepera_lab.model.scenario import DDPGControllerConfig, RobotFault
+    from khepera_lab.sim.commands import InjectFault, Reset, SetController
+
+    simulation = Simulation(load_scenario("formation"))
+    full, compact = Recorder(max_frames=300), CompactRecorder(max_frames=300, block_rows=50)
+    for step in range(700):
+        if step == 100:
+            simulation.submit(InjectFault(RobotFault(robot="follower_1", kind="stop", at=0.0)))
+        if step == 200:
+            simulation.submit(SetController("followers", DDPGControllerConfig()))
+        if step == 450:
+            simulation.submit(Reset(load_scenario("obstacles")))
+        frame = simulation.step()
+        full.append(frame)
+        compact.append(frame)
+    assert len(compact) == len(full) == 300
+    assert list(compact.rows()) == list(full.rows())
+    assert len(compact._numbers) <= 300 * 5 // 50 + 2  # old blocks are freed
+    compact.clear()
+    assert len(compact) == 0 and list(compact.rows()) == []

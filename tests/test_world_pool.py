@@ -137,3 +137,25 @@ def test_a_pool_refuses_a_bad_size() -> None:
     for bad in (0, -1, 65, 2.5, "2"):
         with pytest.raises(ValueError, match="world workers"):
             WorldPool(bad)  # type: ignore[arg-type]
+
+
+def test_a_worker_that_stops_answering_is_killed_and_its_worlds_start_again() -> None:
+    """A stuck worker (SIGSTOP: alive, answering nothing, as with a controller that never returns)."""
+    pool = WorldPool(2, hang_seconds=1.0)
+    try:
+        listener = Listener()
+        restarts: list[str] = []
+        runner = pool.open(load_scenario("single"), listener, on_restart=restarts.append)
+        wait_for(lambda: listener.count() > 5, what="the world to run")
+        stuck = runner.worker
+        assert stuck is not None
+        os.kill(stuck.pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        wait_for(lambda: restarts == [RESTARTED], what="the stuck worker's world restarted")
+        count = listener.count()
+        wait_for(lambda: listener.count() > count + 3, what="the world stepping again")
+        assert pool.hung == 1 and runner.worker is not stuck
+        assert time.monotonic() - stopped < 1.0 + 2.0  # the hang bound, then back within 2 s
+        wait_for(lambda: stuck.process.poll() is not None, what="the stuck process killed")
+    finally:
+        pool.close()

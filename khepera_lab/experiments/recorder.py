@@ -124,6 +124,127 @@ class Recorder:
         return path
 
 
+NUMERIC_COLUMNS = (
+    "t", "x", "y", "theta", "v_left", "v_right", *IR_COLUMNS, "target_x", "target_y", "d", "e", "d_s",
+    "reward", "cooperative", "collisions", "link_age", "dropped",
+)
+"""The columns a :class:`CompactRecorder` keeps as numbers (the rest are names, kept as codes)."""
+_TEXT_COLUMNS = ("robot", "role", "controller", "fault")
+_WHOLE = {"collisions": int, "cooperative": bool, "dropped": bool}
+"""Numeric columns that are read back as another type (rows equal :func:`frame_rows`'s)."""
+
+
+class CompactRecorder:
+    """The rows of the last ``max_frames`` frames in blocks of numbers, not the frames themselves.
+
+    A frame is a few kilobytes of small objects; a row here is 28 numbers and four name codes. A lab with
+    40 sandboxes kept about 7 MB a sandbox in frames after two minutes, and when the sandboxes closed those
+    frames, freed between the class world's, left the heap in pieces the system never got back. Blocks of
+    ``block_rows`` rows are large single allocations, freed whole. :meth:`rows` gives exactly what
+    :func:`frame_rows` gives for the same frames (a test).
+    """
+
+    def __init__(self, max_frames: int | None = 100_000, *, block_rows: int = 4096) -> None:
+        self.max_frames = max_frames
+        self.block_rows = block_rows
+        self._numbers: deque[np.ndarray] = deque()
+        self._codes: deque[np.ndarray] = deque()
+        self._frame_of: deque[np.ndarray] = deque()
+        self._used = 0
+        """Rows used in the last block."""
+        self._names: list[str] = []
+        self._code_of: dict[str, int] = {}
+        self.frames = 0
+        """Frames appended since the last :meth:`clear`."""
+
+    def __len__(self) -> int:
+        """Frames kept."""
+        return self.frames if self.max_frames is None else min(self.frames, self.max_frames)
+
+    def clear(self) -> None:
+        self._numbers.clear()
+        self._codes.clear()
+        self._frame_of.clear()
+        self._used = 0
+        self._names.clear()
+        self._code_of.clear()
+        self.frames = 0
+
+    def _code(self, text: str) -> int:
+        code = self._code_of.get(text)
+        if code is None:
+            code = self._code_of[text] = len(self._names)
+            self._names.append(text)
+        return code
+
+    def append(self, frame: Frame) -> None:
+        n = frame.robot_count
+        numbers = np.empty((n, len(NUMERIC_COLUMNS)))
+        numbers[:, 0] = round(frame.time, 9)
+        numbers[:, 1:4] = frame.poses
+        numbers[:, 4:6] = frame.wheel_speeds
+        numbers[:, 6:14] = frame.ir_raw
+        numbers[:, 14:16] = frame.target_points
+        numbers[:, 16] = frame.distance_error
+        numbers[:, 17] = frame.heading_error
+        numbers[:, 18] = frame.d_s
+        numbers[:, 19] = frame.rewards
+        numbers[:, 20] = frame.cooperative
+        numbers[:, 21] = frame.collisions
+        numbers[:, 22] = frame.link_age
+        numbers[:, 23] = frame.dropped
+        codes = [
+            (self._code(frame.names[i]), self._code(frame.roles[i]), self._code(frame.controllers[i]),
+             self._code(frame.robot_faults[i] or ""))
+            for i in range(n)
+        ]
+        start = 0
+        while start < n:
+            if not self._numbers or self._used == self.block_rows:
+                self._numbers.append(np.empty((self.block_rows, len(NUMERIC_COLUMNS))))
+                self._codes.append(np.empty((self.block_rows, len(_TEXT_COLUMNS)), dtype=np.int32))
+                self._frame_of.append(np.empty(self.block_rows, dtype=np.int64))
+                self._used = 0
+            take = min(n - start, self.block_rows - self._used)
+            rows = slice(self._used, self._used + take)
+            self._numbers[-1][rows] = numbers[start : start + take]
+            self._codes[-1][rows] = codes[start : start + take]
+            self._frame_of[-1][rows] = self.frames
+            self._used += take
+            start += take
+        self.frames += 1
+        self._drop_old()
+
+    def _drop_old(self) -> None:
+        """Free the blocks that hold only frames older than the last ``max_frames``."""
+        if self.max_frames is None:
+            return
+        first = self.frames - self.max_frames
+        while len(self._frame_of) > 1 and self._frame_of[0][-1] < first:
+            self._numbers.popleft()
+            self._codes.popleft()
+            self._frame_of.popleft()
+
+    def rows(self) -> Iterator[list]:
+        """One list per robot per kept frame, in :data:`COLUMNS` order, as :func:`frame_rows` gives."""
+        first = 0 if self.max_frames is None else self.frames - self.max_frames
+        names = self._names
+        last = len(self._numbers) - 1
+        index = {name: k for k, name in enumerate(NUMERIC_COLUMNS)}
+        whole = {index[name]: kind for name, kind in _WHOLE.items()}
+        blocks = zip(self._numbers, self._codes, self._frame_of, strict=True)
+        for b, (numbers, codes, frame_of) in enumerate(blocks):
+            used = self._used if b == last else self.block_rows
+            kept = zip(numbers[:used].tolist(), codes[:used].tolist(), frame_of[:used].tolist(), strict=True)
+            for values, code, frame in kept:
+                if frame < first:
+                    continue
+                for k, kind in whole.items():
+                    values[k] = kind(values[k])
+                robot, role, controller, fault = (names[c] for c in code)
+                yield [values[0], robot, role, *values[1:20], controller, *values[20:], fault]
+
+
 class TrajectoryWriter:
     """Streams frames into a CSV and/or a Parquet file, ``chunk_frames`` at a time (flat memory).
 

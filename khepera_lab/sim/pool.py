@@ -52,9 +52,13 @@ SHARED_FIELDS = ("scenario", "names", "roles", "controllers", "controller_config
 """Frame fields a worker sends only when they changed since the world's previous frame."""
 BATCH_FRAMES = 16
 """A worker sends a world's frames at its drawing requests, or once this many are waiting."""
-RECYCLE_AFTER = 8
+RECYCLE_AFTER = 4
 """A worker that has hosted this many worlds is replaced once it hosts none (its memory goes back)."""
 RESTARTED = "its worker process stopped; it was started again from its last layout"
+HANG_SECONDS = 5.0
+"""A worker hosting worlds that has sent nothing for this long is stuck (a controller that never returns,
+a stopped process): it is killed, and its worlds start again elsewhere. A running world reports at every
+drawing, a paused one twice a second."""
 START_TIMEOUT = 60.0
 """Seconds a new worker may take to report that it is ready."""
 
@@ -281,6 +285,7 @@ class _Worker:
         """Idle and about to be replaced by a fresh process (given a world only when no other can take it)."""
         self._send_lock = threading.Lock()
         self.connection, self.process = _start_worker(index)
+        self.last_heard = time.monotonic()
         self.reader = threading.Thread(target=self._read, name=f"khepera-lab-worlds-{index}-reader", daemon=True)
         self.reader.start()
 
@@ -301,6 +306,7 @@ class _Worker:
                 message = self.connection.recv()
             except (EOFError, OSError):
                 break
+            self.last_heard = time.monotonic()
             kind, world_id, *rest = message
             runner = self.worlds.get(world_id)
             if runner is not None and kind == "frames" and runner.worker is self:
@@ -327,7 +333,9 @@ class _Worker:
 class WorldPool:
     """``workers`` processes stepping worlds for one lab (see the module docstring)."""
 
-    def __init__(self, workers: int | None = None, *, recycle_after: int = RECYCLE_AFTER) -> None:
+    def __init__(
+        self, workers: int | None = None, *, recycle_after: int = RECYCLE_AFTER, hang_seconds: float = HANG_SECONDS
+    ) -> None:
         count = os.cpu_count() or 1 if workers is None else workers
         if not (isinstance(count, int) and 1 <= count <= 64):
             raise ValueError(f"world workers must be a whole number from 1 to 64, got {workers!r}")
@@ -339,7 +347,23 @@ class WorldPool:
         self._lock = threading.RLock()
         self._next_id = 0
         self._closing = False
+        self.hang_seconds = hang_seconds
+        self.hung = 0
+        """Workers killed because they had stopped answering."""
         self.workers: list[_Worker] = [_Worker(self, index) for index in range(count)]
+        self._stopped = threading.Event()
+        threading.Thread(target=self._watch, name="khepera-lab-worlds-watchdog", daemon=True).start()
+
+    def _watch(self) -> None:
+        """Kill a worker that hosts worlds and has gone silent (its reader then restarts its worlds)."""
+        while not self._stopped.wait(min(0.5, self.hang_seconds / 4)):
+            now = time.monotonic()
+            with self._lock:
+                stuck = [w for w in self.workers if w.alive and w.worlds and now - w.last_heard > self.hang_seconds]
+            for worker in stuck:
+                self.hung += 1
+                with contextlib.suppress(OSError):
+                    worker.process.kill()
 
     def open(
         self,
@@ -376,6 +400,8 @@ class WorldPool:
             ready = [w for w in ready if not any(r.exclusive for r in w.worlds.values())] or ready
         worker = min(ready, key=lambda w: len(w.worlds))
         worker.retiring = False
+        if not worker.worlds:
+            worker.last_heard = time.monotonic()  # silent until now because it had nothing to say
         worker.worlds[runner.world_id] = runner
         worker.hosted += 1
         runner.worker = worker
@@ -416,7 +442,9 @@ class WorldPool:
             worker.worlds.clear()
             for runner in orphans:
                 runner._orphaned()
-            if any(w.alive for w in self.workers):
+            # At once on a live worker, but never onto an exclusive world's: the class world must not
+            # pay for a sandbox worker's death (they wait the second its replacement takes to start).
+            if any(w.alive and not any(r.exclusive for r in w.worlds.values()) for w in self.workers):
                 for runner in orphans:
                     self._place(runner)
                     runner._restarted(RESTARTED)
@@ -435,6 +463,7 @@ class WorldPool:
 
     def close(self) -> None:
         """Stop every worker (their worlds end)."""
+        self._stopped.set()
         with self._lock:
             self._closing = True
             workers = list(self.workers)
