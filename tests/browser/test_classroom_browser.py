@@ -207,3 +207,26 @@ def test_the_teachers_buttons_reach_the_sandbox(pages: tuple[LabPage, LabPage], 
     wait_for(lambda: sandbox.latest.scenario.name == classroom.class_world.scenario.name, what="the push")
     student.page.get_by_text("pushed").first.wait_for()
     assert teacher.errors == [] and student.errors == []
+
+
+def test_back_in_the_class_the_student_is_drawn_the_class_world_again(
+    pages: tuple[LabPage, LabPage], classroom: Lab, screenshots: Path
+) -> None:
+    """Inside the sandbox the student's page was sent nothing of the class world (its copy was removed);
+    back in the class it is sent the class world as it is, and draws it again (issue 21). Last: it closes
+    the sandbox the tests above share."""
+    teacher, student = pages
+    if not classroom.class_world.paused:
+        teacher.page.get_by_role("button", name="Pause", exact=True).click()
+    wait_for(lambda: classroom.class_world.settled, what="the class world to pause")
+    assert classroom.class_scope.withheld.get(student.client_id, 0) > 0  # it was sent none of it meanwhile
+    leader = (*classroom.latest.poses[0, :2], 0.0)
+    student.page.get_by_role("button", name="Back to the class").click()
+    wait_for(lambda: student.client_id not in classroom.sandboxes, what="the sandbox to close")
+
+    def student_sees_the_class() -> bool:
+        shot = student.screenshot(screenshots / "student_back.png")
+        return orange_pixels_near(shot, student.project(leader)) > SEEN
+
+    wait_for(student_sees_the_class, timeout=90, what="the student's page to draw the class world again")
+    assert student.errors == []
