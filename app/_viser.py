@@ -38,6 +38,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
+import time
 from collections.abc import Callable, Coroutine
 from typing import Any
 
@@ -143,6 +145,10 @@ def websocket_subprotocol() -> str:
 
 
 # ------------------------------------------------------------------------ what each browser is sent
+MIN_SCOPE_CHANGE = 0.25
+"""Seconds between two changes of what one browser is sent (each "back" resends the whole class world)."""
+
+
 class SceneScope:
     """Which browsers are sent the server scene's nodes under ``root`` (the class world's drawing).
 
@@ -223,6 +229,7 @@ class SceneScope:
         """``inner``'s windows as ``client_id`` is to be sent them (see the class docstring)."""
         waker = self._wakers.setdefault(client_id, asyncio.Event())
         sending = self.sees(client_id)
+        last_change = -math.inf
         pending: asyncio.Future | None = None
         woken: asyncio.Future | None = None
         try:
@@ -248,8 +255,12 @@ class SceneScope:
                     waker.clear()
                 now = self.sees(client_id)
                 if now != sending:
-                    sending = now
-                    window.extend(self._current() if now else self._removals())
+                    wait = last_change + MIN_SCOPE_CHANGE - time.monotonic()
+                    if wait > 0:  # a tab flipping hidden/visible fast gets one resend per MIN_SCOPE_CHANGE
+                        asyncio.get_running_loop().call_later(wait, waker.set)
+                    else:
+                        sending, last_change = now, time.monotonic()
+                        window.extend(self._current() if now else self._removals())
                 if window:
                     yield window
         finally:

@@ -6,6 +6,7 @@ Each browser is a WireClient (viser's wire format, on 127.0.0.1); what it counts
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 
 import msgspec
@@ -143,3 +144,22 @@ def test_a_browser_that_never_left_gets_every_class_update(lab: Lab) -> None:
     finally:
         for wire in (teacher, student):
             wire.close()
+
+
+def test_a_tab_flipping_hidden_and_visible_gets_the_class_world_resent_at_most_four_times_a_second(lab: Lab) -> None:
+    """Each return resends the whole class world: a hostile (or flickering) tab cannot make the lab do
+    that for every message it sends."""
+    flipper = as_student(lab)
+    try:
+        wait_for(lambda: BODIES in class_nodes(flipper), what="the class robots on the page")
+        start, began = len(received(flipper)), time.monotonic()
+        for k in range(60):
+            gui_set(flipper, VISIBILITY_FIELD, "hidden" if k % 2 == 0 else "visible")
+            wait_for(lambda k=k: flipper.session.hidden is (k % 2 == 0), what="the flip taken")
+        wanted = class_nodes(flipper) | {BODIES}
+        wait_for(lambda: class_nodes(flipper) >= wanted, what="the class world shown at the end")
+        seconds = time.monotonic() - began
+        resent = [m for m in received(flipper)[start:] if m.get("name") == BODIES and "props" in m]
+        assert len(resent) <= 2 + seconds / 0.25, f"{len(resent)} resends in {seconds:.2f} s"
+    finally:
+        flipper.close()

@@ -159,3 +159,29 @@ def test_a_worker_that_stops_answering_is_killed_and_its_worlds_start_again() ->
         wait_for(lambda: stuck.process.poll() is not None, what="the stuck process killed")
     finally:
         pool.close()
+
+
+def test_steering_while_a_world_waits_for_a_new_worker_is_kept_and_new_worlds_wait_too() -> None:
+    """One worker, killed: until its replacement has started, a command, a pause and a new world wait;
+    then they all reach it (nothing lost, counts right, the pause settles)."""
+    pool = WorldPool(1)
+    try:
+        listener = Listener()
+        runner = pool.open(load_scenario("formation"), listener)
+        wait_for(lambda: listener.count() > 5, what="the world to run")
+        victim = runner.worker
+        assert victim is not None
+        os.kill(victim.pid, signal.SIGKILL)
+        wait_for(lambda: runner.worker is not victim, what="the world without its worker")
+        runner.submit(SetCooperative(True))
+        runner.pause()
+        late = Listener()
+        pool.open(load_scenario("single"), late)  # no live worker now: it waits for the new one
+        wait_for(lambda: runner.restarts == 1, what="the world started again")
+        wait_for(lambda: listener.frames[-1].cooperative, what="the command that waited")
+        wait_for(lambda: runner.settled, what="the pause that waited to settle")
+        assert runner.commands_submitted == 1 == listener.frames[-1].commands_applied
+        wait_for(lambda: late.count() > 3, what="the world opened while no worker was alive")
+        assert pool.replaced == 1
+    finally:
+        pool.close()

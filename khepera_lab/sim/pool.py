@@ -48,8 +48,13 @@ from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.interaction import live_scenario
 from khepera_lab.sim.runner import FrameListener
 
-SHARED_FIELDS = ("scenario", "names", "roles", "controllers", "controller_configs", "faults", "obstacles")
-"""Frame fields a worker sends only when they changed since the world's previous frame."""
+SHARED_FIELDS = ("names", "roles", "controllers", "controller_configs", "faults", "obstacles")
+"""Frame fields a worker sends only when they changed since the world's previous frame (and the scenario,
+only with the first frame of each)."""
+WAIT_FOR_A_WORKER = ("submit", "reset", "step")
+"""Steering that waits while a world has no worker (the rest is in its ``open``)."""
+RESTARTS_RUNNING = 2
+"""A world started again this many times after its worker died starts paused from then on."""
 BATCH_FRAMES = 16
 """A worker sends a world's frames at its drawing requests, or once this many are waiting."""
 RECYCLE_AFTER = 4
@@ -113,6 +118,7 @@ class RemoteRunner:
         self.worker: _Worker | None = None
         self._state = RunnerState(paused, False, 0.0, 0, False, 0)
         self._sent = 0
+        self._pending: list[tuple[str, tuple]] = []
         self._previous: Frame | None = None
         self._closed = False
         self._lock = threading.Lock()
@@ -121,8 +127,7 @@ class RemoteRunner:
     def submit(self, command: Command) -> None:
         """Queue a command for the next step (raises CommandError at once for plainly bad values)."""
         precheck(command, self.scenario)
-        self.commands_submitted += 1
-        self._send("submit", command)
+        self._send("submit", command, counted=True)
 
     def play(self) -> None:
         self.paused = False
@@ -139,8 +144,7 @@ class RemoteRunner:
     def reset(self, scenario: Scenario | None = None) -> None:
         """Start the current (or the given) scenario over (counted as a command, as Runner.reset)."""
         precheck(Reset(scenario), self.scenario)
-        self.commands_submitted += 1
-        self._send("reset", scenario)
+        self._send("reset", scenario, counted=True)
 
     def request_redraw(self) -> None:
         self._send("redraw")
@@ -179,23 +183,45 @@ class RemoteRunner:
         return self._closed
 
     # ------------------------------------------------------------------ the pool's side
-    def _send(self, kind: str, *args: object) -> None:
+    def _send(self, kind: str, *args: object, counted: bool = False) -> None:
+        """Send a steering message to the worker (under this runner's lock, so that it follows the world's
+        ``open``). Between a worker's death and the world's new start, commands and steps wait and are
+        sent after the ``open``; play, pause and speed are in the ``open`` itself."""
         with self._lock:
+            if self._closed:
+                return
+            if counted:
+                self.commands_submitted += 1
+            if self.worker is None:
+                if kind in WAIT_FOR_A_WORKER:
+                    self._pending.append((kind, args))
+                return
             self._sent += 1
-            worker = self.worker
-        if worker is not None and not self._closed:
-            worker.send((kind, self.world_id, *args))
+            self.worker.send((kind, self.world_id, *args))
+
+    def _attach(self, worker: _Worker) -> None:
+        """Start on ``worker`` (the pool's lock held): the ``open``, then what waited for it."""
+        with self._lock:
+            self.worker = worker
+            worker.send(self._opening())
+            for kind, args in self._pending:
+                self._sent += 1
+                worker.send((kind, self.world_id, *args))
+            self._pending.clear()
+
+    def _refused(self) -> None:
+        """The worker refused a command the lab had passed (its scenario had changed meanwhile)."""
+        with self._lock:
+            self.commands_submitted = max(0, self.commands_submitted - 1)
 
     def _opening(self) -> tuple:
         """The message that starts this world on a worker."""
         return ("open", self.world_id, self.scenario, self.speed, self.paused, self.render_hz, self.plot_hz)
 
-    def _deliver(self, packed: list[dict], render: bool | None, state: RunnerState, scenario: Scenario | None) -> None:
+    def _deliver(self, packed: list[dict], render: bool | None, state: RunnerState) -> None:
         """One batch from the worker (its reader thread): the frames in order, then a drawing if asked."""
         if self._closed:
             return
-        if scenario is not None:
-            self.scenario = scenario
         for fields in packed:
             frame = self._unpack(fields)
             try:
@@ -212,9 +238,13 @@ class RemoteRunner:
 
     def _unpack(self, fields: dict) -> Frame:
         previous = self._previous
+        if "scenario" in fields:  # sent with the first frame of a scenario
+            self.scenario = fields["scenario"]
+        else:
+            fields["scenario"] = self.scenario
         for name in SHARED_FIELDS:
             if name not in fields:
-                fields[name] = self.scenario if name == "scenario" else getattr(previous, name)
+                fields[name] = getattr(previous, name)
         frame = Frame(**fields)
         self._previous = frame
         return frame
@@ -230,6 +260,9 @@ class RemoteRunner:
             self._previous = None
             self.commands_submitted = 0
             self._sent = 0
+            self._pending.clear()
+            if self.restarts >= RESTARTS_RUNNING:
+                self.paused = True  # it keeps taking workers down: it waits for someone to press Play
             self._state = RunnerState(self.paused, False, 0.0, self._state.frames_rendered, False, 0)
 
     def _restarted(self, why: str) -> None:
@@ -265,8 +298,16 @@ def _start_worker(index: int) -> tuple[Connection, subprocess.Popen]:
         pass
     finally:
         listener.close()
-    if not accepted or not accepted[0].poll(START_TIMEOUT) or accepted[0].recv() != ("ready",):
+    try:
+        ready = bool(accepted) and accepted[0].poll(START_TIMEOUT) and accepted[0].recv() == ("ready",)
+    except (OSError, EOFError):
+        ready = False
+    if not ready:
+        for connection in accepted:
+            connection.close()
         process.kill()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(5.0)
         raise RuntimeError(f"world worker {index} did not start within {START_TIMEOUT:.0f} s")
     return accepted[0], process
 
@@ -309,22 +350,28 @@ class _Worker:
             self.last_heard = time.monotonic()
             kind, world_id, *rest = message
             runner = self.worlds.get(world_id)
-            if runner is not None and kind == "frames" and runner.worker is self:
-                try:
-                    runner._deliver(*rest)
-                except Exception:  # a malformed batch must not end the reader (the worker lives on)
-                    runner.listener_errors += 1
+            if runner is None or runner.worker is not self:
+                continue
+            if kind == "refused":
+                runner._refused()
+                continue
+            try:
+                runner._deliver(*rest)
+            except Exception:  # a malformed batch must not end the reader (the worker lives on)
+                runner.listener_errors += 1
         self.alive = False
         self.pool._worker_gone(self)
 
     def stop(self, timeout: float = 5.0) -> None:
         """End the process (asked to stop, then killed if it does not)."""
-        self.send(("stop", -1))
+        with self._send_lock, contextlib.suppress(OSError, ValueError):
+            self.connection.send(("stop", -1))
         try:
             self.process.wait(timeout)
         except subprocess.TimeoutExpired:
             self.process.kill()
-            self.process.wait(timeout)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.process.wait(timeout)
         with self._send_lock:
             self.alive = False
             self.connection.close()
@@ -347,10 +394,19 @@ class WorldPool:
         self._lock = threading.RLock()
         self._next_id = 0
         self._closing = False
+        self._waiting: list[tuple[RemoteRunner, bool]] = []
+        """Worlds with no live worker to go to (with whether they are restarting), placed on the next."""
         self.hang_seconds = hang_seconds
         self.hung = 0
         """Workers killed because they had stopped answering."""
-        self.workers: list[_Worker] = [_Worker(self, index) for index in range(count)]
+        self.workers: list[_Worker] = []
+        try:
+            for index in range(count):
+                self.workers.append(_Worker(self, index))
+        except BaseException:
+            for worker in self.workers:
+                worker.stop()
+            raise
         self._stopped = threading.Event()
         threading.Thread(target=self._watch, name="khepera-lab-worlds-watchdog", daemon=True).start()
 
@@ -379,7 +435,8 @@ class WorldPool:
     ) -> RemoteRunner:
         """Start a world on the least loaded worker; its frames go to ``listener`` (from a reader thread).
         An ``exclusive`` world (the lab's class world) gets a worker of its own while the pool has more
-        than one: a sandbox whose worker dies then never takes the teacher's world with it."""
+        than one: a sandbox whose worker dies then never takes the teacher's world with it. With no live
+        worker (one is starting again), the world starts on the next one."""
         with self._lock:
             world_id = self._next_id
             self._next_id += 1
@@ -391,24 +448,31 @@ class WorldPool:
             self._place(runner)
         return runner
 
-    def _place(self, runner: RemoteRunner) -> None:
+    def _place(self, runner: RemoteRunner, restarting: bool = False) -> None:
+        """Start ``runner`` on a live worker (the lock held): an exclusive world on an empty one, any other
+        away from exclusive worlds, both preferring workers that are not retiring; with none, it waits."""
         live = [w for w in self.workers if w.alive]
-        ready = [w for w in live if not w.retiring] or live
+        if not live:
+            self._waiting.append((runner, restarting))
+            return
         if runner.exclusive:
-            ready = [w for w in ready if not w.worlds] or ready
+            fitting = [w for w in live if not w.worlds] or live
         else:
-            ready = [w for w in ready if not any(r.exclusive for r in w.worlds.values())] or ready
+            fitting = [w for w in live if not any(r.exclusive for r in w.worlds.values())] or live
+        ready = [w for w in fitting if not w.retiring] or fitting
         worker = min(ready, key=lambda w: len(w.worlds))
         worker.retiring = False
         if not worker.worlds:
             worker.last_heard = time.monotonic()  # silent until now because it had nothing to say
         worker.worlds[runner.world_id] = runner
         worker.hosted += 1
-        runner.worker = worker
-        worker.send(runner._opening())
+        runner._attach(worker)
+        if restarting:
+            runner._restarted(RESTARTED)
 
     def _close_world(self, runner: RemoteRunner) -> None:
         with self._lock:
+            self._waiting = [(r, again) for r, again in self._waiting if r is not runner]
             worker = runner.worker
             if worker is None or worker.worlds.pop(runner.world_id, None) is None:
                 return
@@ -419,50 +483,75 @@ class WorldPool:
         if retire:
             threading.Thread(target=self._recycle, args=(worker,), name="khepera-lab-recycle", daemon=True).start()
 
+    def _spawn(self, index: int) -> _Worker | None:
+        """A new worker (three tries a second apart), or None if none would start or the pool is closing."""
+        for attempt in range(3):
+            if self._closing:
+                return None
+            try:
+                return _Worker(self, index)
+            except (RuntimeError, OSError):
+                if attempt < 2:
+                    time.sleep(1.0)
+        return None
+
+    def _install(self, old: _Worker, fresh: _Worker) -> bool:
+        """Put ``fresh`` in ``old``'s place (the lock held) and start the worlds waiting for a worker;
+        False (and ``fresh`` is stopped) when the pool is closing or ``old`` is no longer in it."""
+        if self._closing or old not in self.workers:
+            threading.Thread(target=fresh.stop, daemon=True).start()
+            return False
+        self.workers[self.workers.index(old)] = fresh
+        waiting, self._waiting = self._waiting, []
+        for runner, restarting in waiting:
+            if not runner.closed:
+                self._place(runner, restarting)
+        if not fresh.alive:  # it died before it was in the pool: its reader's report was ignored
+            threading.Thread(target=self._worker_gone, args=(fresh,), daemon=True).start()
+        return True
+
     def _recycle(self, worker: _Worker) -> None:
         """Replace an idle worker by a fresh process (off the caller's thread: starting one takes a second)."""
-        fresh = _Worker(self, worker.index)
+        fresh = self._spawn(worker.index)
         with self._lock:
-            if self._closing or worker not in self.workers or worker.worlds:
-                fresh.stop()  # it was given a world meanwhile, or the pool is closing: keep things as they are
+            if fresh is None or worker.worlds or not worker.alive:
+                # it was given a world meanwhile, died (its reader mends that), or no process would start
                 worker.retiring = False
+                if fresh is not None:
+                    threading.Thread(target=fresh.stop, daemon=True).start()
                 return
-            self.workers[self.workers.index(worker)] = fresh
-            worker.alive = False  # its pipe closing is a retirement, not a death to mend
+            if not self._install(worker, fresh):
+                return
             self.recycled += 1
-        worker.stop()
+        worker.stop()  # no longer in the pool: its reader's end is not a death to mend
 
     def _worker_gone(self, worker: _Worker) -> None:
         """A worker's pipe closed: unless the pool stopped or retired it, its worlds start again at once
-        on the live workers (or on its replacement when none is left), and a new process takes its place."""
+        on the live workers (never onto an exclusive world's: the class world must not pay for a sandbox
+        worker's death; they wait the second its replacement takes), and a new process takes its place."""
         with self._lock:
             if self._closing or worker not in self.workers:
                 return
+            worker.alive = False
             orphans = [runner for runner in worker.worlds.values() if not runner.closed]
             worker.worlds.clear()
             for runner in orphans:
                 runner._orphaned()
-            # At once on a live worker, but never onto an exclusive world's: the class world must not
-            # pay for a sandbox worker's death (they wait the second its replacement takes to start).
-            if any(w.alive and not any(r.exclusive for r in w.worlds.values()) for w in self.workers):
-                for runner in orphans:
-                    self._place(runner)
-                    runner._restarted(RESTARTED)
-                orphans = []
-        fresh = _Worker(self, worker.index)
-        with self._lock:
-            if self._closing:
-                fresh.stop()
-                return
-            self.workers[self.workers.index(worker)] = fresh
-            self.replaced += 1
+            others = [w for w in self.workers if w.alive and not any(r.exclusive for r in w.worlds.values())]
             for runner in orphans:
-                if not runner.closed:
-                    self._place(runner)
-                    runner._restarted(RESTARTED)
+                if others or runner.exclusive:
+                    self._place(runner, restarting=True)
+                else:
+                    self._waiting.append((runner, True))
+        fresh = self._spawn(worker.index)
+        if fresh is None:
+            return  # the waiting worlds start when some worker does (none would start now)
+        with self._lock:
+            if self._install(worker, fresh):
+                self.replaced += 1
 
     def close(self) -> None:
-        """Stop every worker (their worlds end)."""
+        """Stop every worker (their worlds end); a worker still starting is stopped once it has."""
         self._stopped.set()
         with self._lock:
             self._closing = True
@@ -492,7 +581,9 @@ class _Shipper:
                 value = fields[name]
                 if value is getattr(previous, name) or value == getattr(previous, name):
                     del fields[name]
-        fields.pop("scenario", None)  # sent on its own, when it changes
+        scenario = fields.pop("scenario")
+        if scenario is not self._scenario:  # with the first frame of each scenario only
+            fields["scenario"] = self._scenario = scenario
         self._previous = frame
         self._waiting.append(fields)
         if len(self._waiting) >= BATCH_FRAMES:
@@ -503,9 +594,6 @@ class _Shipper:
 
     def flush(self, render: bool | None) -> None:
         runner = self.runner
-        scenario = runner.simulation.scenario
-        changed = scenario if scenario is not self._scenario else None
-        self._scenario = scenario
         state = RunnerState(
             runner.paused,
             runner.settled,
@@ -515,7 +603,7 @@ class _Shipper:
             self.handled,
         )
         waiting, self._waiting = self._waiting, []
-        self.send(("frames", self.world_id, waiting, render, state, changed))
+        self.send(("frames", self.world_id, waiting, render, state))
 
 
 def serve_worlds(connection: Connection) -> None:
@@ -532,8 +620,10 @@ def serve_worlds(connection: Connection) -> None:
     thread = RunnerThread("khepera-lab-worker").start()
     worlds: dict[int, tuple[Runner, _Shipper]] = {}
     send(("ready",))
-    while True:
+    while thread.alive:  # a world whose step raised ended the thread: end, and the lab restarts the worlds
         try:
+            if not connection.poll(0.5):
+                continue
             kind, world_id, *args = connection.recv()
         except (EOFError, OSError):
             break  # the lab has gone
@@ -542,9 +632,12 @@ def serve_worlds(connection: Connection) -> None:
         if kind == "open":
             scenario, speed, paused, render_hz, plot_hz = args
             shipper = _Shipper(world_id, send)
-            runner = Runner(
-                Simulation(scenario), shipper, speed=speed, paused=paused, render_hz=render_hz, plot_hz=plot_hz
-            )
+            try:
+                simulation = Simulation(scenario)
+            except Exception:  # a layout that cannot be built: the lab is told (as a refusal), the rest runs on
+                send(("refused", world_id))
+                continue
+            runner = Runner(simulation, shipper, speed=speed, paused=paused, render_hz=render_hz, plot_hz=plot_hz)
             shipper.runner = runner
             worlds[world_id] = (runner, shipper)
             thread.add(runner)
@@ -557,8 +650,10 @@ def serve_worlds(connection: Connection) -> None:
             thread.remove(runner)
             del worlds[world_id]
         elif kind == "submit":
-            with contextlib.suppress(Exception):  # checked in the lab already; a late refusal must not kill it
+            try:
                 runner.submit(args[0])
+            except Exception:  # checked in the lab already, against a scenario that has changed since
+                send(("refused", world_id))
         elif kind == "play":
             runner.play()
         elif kind == "pause":
