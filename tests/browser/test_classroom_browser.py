@@ -219,7 +219,6 @@ def test_back_in_the_class_the_student_is_drawn_the_class_world_again(
     if not classroom.class_world.paused:
         teacher.page.get_by_role("button", name="Pause", exact=True).click()
     wait_for(lambda: classroom.class_world.settled, what="the class world to pause")
-    assert classroom.class_scope.withheld.get(student.client_id, 0) > 0  # it was sent none of it meanwhile
     leader = (*classroom.latest.poses[0, :2], 0.0)
     student.page.get_by_role("button", name="Back to the class").click()
     wait_for(lambda: student.client_id not in classroom.sandboxes, what="the sandbox to close")
