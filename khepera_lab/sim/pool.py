@@ -9,13 +9,12 @@ Runner of its own. The :class:`~khepera_lab.sim.frame.Frame` stays the contract:
 frame and each drawing request to the lab; commands go the other way.
 
 Transport: one ``multiprocessing.connection`` over a Unix socket per worker (a plain process, see
-:func:`_start_worker`), carrying
-pickled tuples. A frame is sent without the fields that did not change since the world's previous frame
-(the scenario, names, controller settings, faults, obstacles); the lab fills them from the one before.
-Measured (``benchmarks/classroom.py`` and the README): about 1.2 kB and 60 µs of the lab's time to
-receive one such frame, against 5 kB and 140 µs for the whole frame, so at 41 worlds × 20 frames/s the
-lab spends about 5 % of a core receiving; shared memory would save part of that at the cost of a
-fixed-size frame layout, and Ray actors are the choice only when the worlds live on other machines.
+:func:`_start_worker`), carrying pickled tuples. A frame is sent without the fields that did not change
+since the world's previous frame (the scenario, names, controller settings, faults, obstacles); the lab
+fills them from the one before. Measured on the ``obstacles`` scenario: 2.6 kB and 80 + 70 µs to pickle
+and unpickle such a frame, against 5.1 kB and 140 + 140 µs for the whole frame; shared memory would save
+part of that at the cost of a fixed frame layout, and Ray actors are the choice only when the worlds live
+on other machines (README, "Performance").
 
 Faults: a worker that dies (killed, out of memory, a crash in native code) is replaced; each world it
 hosted is started again on a live worker from its last layout (the robots at their start), and its
@@ -55,6 +54,7 @@ WAIT_FOR_A_WORKER = ("submit", "reset", "step")
 """Steering that waits while a world has no worker (the rest is in its ``open``)."""
 RESTARTS_RUNNING = 2
 """A world started again this many times after its worker died starts paused from then on."""
+FRAME_FIELDS = tuple(field.name for field in dataclasses.fields(Frame))
 BATCH_FRAMES = 16
 """A worker sends a world's frames at its drawing requests, or once this many are waiting."""
 RECYCLE_AFTER = 4
@@ -97,6 +97,7 @@ class RemoteRunner:
         render_hz: float,
         plot_hz: float,
         on_restart: Callable[[str], None] | None,
+        exclusive: bool = False,
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be a positive number, got {speed}")
@@ -113,7 +114,7 @@ class RemoteRunner:
         self.commands_submitted = 0
         self.listener_errors = 0
         self.restarts = 0
-        self.exclusive = False
+        self.exclusive = exclusive
         """Whether it gets a worker of its own (see :meth:`WorldPool.open`)."""
         self.worker: _Worker | None = None
         self._state = RunnerState(paused, False, 0.0, 0, False, 0)
@@ -442,9 +443,8 @@ class WorldPool:
             self._next_id += 1
             runner = RemoteRunner(
                 self, world_id, scenario, listener, speed=speed, paused=paused, render_hz=render_hz,
-                plot_hz=plot_hz, on_restart=on_restart,
+                plot_hz=plot_hz, on_restart=on_restart, exclusive=exclusive,
             )
-            runner.exclusive = exclusive
             self._place(runner)
         return runner
 
@@ -574,7 +574,7 @@ class _Shipper:
         self._scenario: Scenario | None = None
 
     def on_frame(self, frame: Frame) -> None:
-        fields = {f.name: getattr(frame, f.name) for f in dataclasses.fields(frame)}
+        fields = {name: getattr(frame, name) for name in FRAME_FIELDS}
         previous = self._previous
         if previous is not None:
             for name in SHARED_FIELDS:
