@@ -28,6 +28,9 @@ so an upgrade that moves one fails there, with the name, instead of somewhere in
   browser may show its own click, still on its way or refused).
 * :func:`run_javascript` (``client._websock_connection``): run the lab's script in one browser (viser
   only runs scripts it writes itself).
+* :func:`set_props_together` (``handle._impl.props``, ``_cast_value_recursive``, the scene API's
+  ``_queue_scene_message``): change several props of a scene node in one ``SceneNodeUpdateMessage``
+  (viser sends one message per prop set; a robot's poses are two props, sent 20 times a second).
 * :func:`websocket_subprotocol`: the subprotocol viser's websocket expects (the tests' wire client).
 * :class:`SceneScope` (``viser.infra._infra._message_producer``, the broadcast buffer's
   ``message_from_id``): viser sends the server's scene to every browser; the lab sends the class world
@@ -43,6 +46,7 @@ import time
 from collections.abc import Callable, Coroutine
 from typing import Any
 
+import numpy as np
 import viser
 import viser.infra._infra as _infra
 from viser import _messages as messages
@@ -59,6 +63,7 @@ __all__ = [
     "messages",
     "resend_value",
     "run_javascript",
+    "set_props_together",
     "websocket_subprotocol",
 ]
 
@@ -137,6 +142,34 @@ def resend_value(handle: viser.GuiInputHandle, value: object) -> None:
 def run_javascript(client: viser.ClientHandle, source: str) -> None:
     """Run the JavaScript ``source`` in ``client``'s page."""
     client._websock_connection.queue_message(messages.RunJavascriptMessage(source=source))
+
+
+def set_props_together(handle: Any, **values: Any) -> bool:
+    """Set array props of a scene node as viser's setters would (cast, skipped when equal), but send the
+    changed ones in one message instead of one each; returns whether anything was sent.
+
+    Callers set the same group of props every time, so that viser's latest-wins slot for the group
+    (keyed by the props' names) always holds the latest of each."""
+    impl = handle._impl
+    if impl.removed:
+        raise RuntimeError(f"cannot update the removed scene node {impl.name}")
+    changed = False
+    updates: dict[str, Any] = {}
+    for name, value in values.items():
+        value = handle._cast_value_recursive(handle._prop_hints[name], value, name)
+        current = getattr(impl.props, name)
+        if isinstance(current, np.ndarray) and value.dtype != current.dtype:
+            value = value.astype(current.dtype)
+        if not (isinstance(current, np.ndarray) and current.shape == value.shape and np.array_equal(current, value)):
+            changed = True
+        updates[name] = value
+    if not changed:
+        return False
+    for name, value in updates.items():
+        setattr(impl.props, name, value.copy())
+        updates[name] = value.copy()  # the wire's own copy: neither the caller's nor the server's array
+    impl.api._queue_scene_message(messages.SceneNodeUpdateMessage(impl.name, updates))
+    return True
 
 
 def websocket_subprotocol() -> str:

@@ -4,11 +4,15 @@
 A world keeps one :class:`PlotHistory`, a fixed-size ring buffer sampled every ``sample_period`` of
 simulated time, so a lab left running for hours keeps and sends the same amount of data. Each browser
 has a :class:`PlotView` that shows one chart at a time and sends it only when the history changed
-(viser resends a uPlot's whole arrays, so the history is short: 30 s at 2 samples/s). With many robots
+(viser resends a uPlot's whole arrays, so the history is short, 30 s at 2 samples/s, sent as float32 at most once
+a second). With many robots
 only the first ``max_plotted`` are drawn.
 """
 
 from __future__ import annotations
+
+import math
+import time
 
 import numpy as np
 import viser
@@ -17,6 +21,10 @@ import viser.uplot
 from khepera_lab.sim.frame import Frame
 
 from .look import robot_colour
+
+PUSH_INTERVAL = 1.0
+"""Wall seconds between two sends of a chart (viser resends its whole arrays: a 30 s history at float32 is
+about 1.2 kB a send). A new chart, a restart or another choice is sent at once."""
 
 
 def _hex(colour: tuple[int, int, int]) -> str:
@@ -117,6 +125,7 @@ class PlotView:
         self._names: tuple[str, ...] = ()
         self._roles: tuple[str, ...] = ()
         self._sent_version = -1
+        self._sent_at = -math.inf
 
     def restart(self, frame: Frame) -> None:
         """Show charts for the robots of ``frame``."""
@@ -179,7 +188,11 @@ class PlotView:
             return
         if history.names != self._names:
             return  # a restart is on its way
+        now = time.monotonic()
+        if self._sent_version >= 0 and now - self._sent_at < PUSH_INTERVAL:
+            return  # sent again at the next push after the interval
         self._sent_version = history.version
-        values = ring.series(CHART_SPECS[self.chosen][1])
+        self._sent_at = now
+        values = ring.series(CHART_SPECS[self.chosen][1]).astype(np.float32)
         handle = self._chart(self.chosen)
-        handle.data = (ring.time(), *(values[:, j].copy() for j in range(values.shape[1])))
+        handle.data = (ring.time().astype(np.float32), *(values[:, j].copy() for j in range(values.shape[1])))

@@ -25,6 +25,7 @@ from khepera_lab.model.robot import KheperaIV
 from khepera_lab.model.scenario import Arena, BoxObstacle, CylinderObstacle
 from khepera_lab.sim.frame import Frame
 
+from ._viser import set_props_together
 from .framing import frame_view, free_width
 from .look import (
     FAULT_COLOUR,
@@ -47,6 +48,15 @@ DRAG_TIMEOUT = 3.0
 """Seconds without a drag update after which a drag counts as over (the browser went away)."""
 RESYNC_DELAY = 0.25
 """Seconds after a drag ends before the gizmos are put back on the simulation's poses."""
+MIN_VISIBLE_MOVE = 0.004
+"""Metres a robot must move for the robots to be sent again: two pixels of a 2 m arena shown 1,000 pixels
+wide (a projector's view). Smaller motion is sent within :data:`MAX_STALE`."""
+MIN_VISIBLE_TURN = math.radians(2.0)
+"""A turn that moves the heading arrow's tip (7 cm out) by about 2.5 mm."""
+MAX_STALE = 0.25
+"""Seconds the robots as drawn may lag a smaller motion."""
+TRAIL_MIN_STEP = 0.001
+"""Metres a robot must have moved since the trail's last point for a new one (a still robot adds none)."""
 DragHandler = Callable[[str, float, float, "float | None", "viser.ClientHandle | None"], None]
 """(what: "target" or an obstacle's name, x, y, yaw for a turned box or None, the dragging browser)."""
 
@@ -93,8 +103,8 @@ class LabScene:
         trail_period: float = 0.2,
         time_mark_period: float = 5.0,
         max_time_marks: int = 40,
-        chunk_points: int = 8,
-        max_chunks: int = 120,
+        chunk_points: int = 4,
+        max_chunks: int = 240,
     ) -> None:
         self.scene = scene
         self.root = root
@@ -122,10 +132,18 @@ class LabScene:
         self._colours = np.zeros((0, 3), dtype=np.uint8)
         self._failures: tuple[str | None, ...] = ()
         self._last_trail_time = -math.inf
+        self._last_trail_points: np.ndarray | None = None
         self._next_mark_time = 0.0
         self._last_target: tuple[float, float] | None = None
         self._robot: KheperaIV | None = None
         self._resync_at: float | None = None
+        self._drawn_poses: np.ndarray | None = None
+        """The poses the robots were last sent at (None: send them at the next update)."""
+        self._drawn_slots: np.ndarray | None = None
+        self._drawn_at = -math.inf
+        self.behind = False
+        """Whether the robots as sent lag the last frame by a motion too small to send yet: the owner
+        calls :meth:`update` with ``exact=True`` within :data:`MAX_STALE` seconds."""
         self.on_drag: DragHandler | None = None  # set by the owner, to hear drags
         self._drags: dict[str, float] = {}
         self.scene.set_up_direction("+z")
@@ -147,7 +165,7 @@ class LabScene:
             f"{self.root}/robots/bodies",
             meshes.body.vertices,
             meshes.body.faces,
-            wxyzs,
+            np.tile((1.0, 0.0, 0.0, 0.0), (count, 1)),  # never turned: the body is round
             positions,
             batched_colors=self._body_colours(frame.controller_failures),
             lod="off",
@@ -189,13 +207,16 @@ class LabScene:
         for obstacle in frame.obstacles:
             self._add_obstacle(obstacle)
         self._last_trail_time = -math.inf
+        self._last_trail_points = None
         self._next_mark_time = 0.0
         self.update(frame)
 
     def clear_dynamic(self) -> None:
         """Remove robots, trails, marks, target, obstacles and rays (the arena is redrawn by rebuild)."""
+        self._drawn_poses = None  # the robots are sent whole at the next update
         if self.trails is not None:
             self.trails.clear()
+        self._last_trail_points = None
         self.time_marks.clear()
         for handle in (self._bodies, self._marks, self._slots, self._ir, self._links, self.target_gizmo):
             if handle is not None:
@@ -213,6 +234,7 @@ class LabScene:
         """Drop every trail chunk and time mark; new ones start from the robots' current poses."""
         if self.trails is not None:
             self.trails.clear()
+        self._last_trail_points = None
         self.time_marks.clear()
 
     def _draw_arena(self, arena: Arena) -> None:
@@ -355,7 +377,12 @@ class LabScene:
         if self.trails is None:
             return
         if frame.time - self._last_trail_time >= self.trail_period - 1e-9:
-            self.trails.add(frame.poses[:, :2])
+            points = frame.poses[:, :2]
+            last = self._last_trail_points
+            # Robots standing still add nothing: a stopped formation sends no trail updates.
+            if last is None or last.shape != points.shape or np.max(np.abs(points - last)) >= TRAIL_MIN_STEP:
+                self.trails.add(points)
+                self._last_trail_points = points.copy()
             self._last_trail_time = frame.time
         if frame.time >= self._next_mark_time - 1e-9:
             self.time_marks.add(frame, visible=self.show_trails)
@@ -364,8 +391,14 @@ class LabScene:
             ) * self.time_mark_period
 
 
-    def update(self, frame: Frame) -> None:
-        """Move robots, slots and rays to ``frame``; move gizmos the simulation moved (not while dragged)."""
+    def update(self, frame: Frame, *, exact: bool = False) -> None:
+        """Move robots, slots and rays to ``frame``; move gizmos the simulation moved (not while dragged).
+
+        The robots (and their slots, rays and links) are sent only when one moved or turned visibly
+        since they were last sent (:data:`MIN_VISIBLE_MOVE`, :data:`MIN_VISIBLE_TURN`), or when
+        something else about them changed; a smaller motion waits, at most :data:`MAX_STALE` seconds
+        (then :attr:`behind` asks the owner for an ``exact`` update). Robots at 5 cm/s are then sent 10
+        times a second instead of 20: each send moves them 5 mm, two pixels of a projected arena."""
         if self._bodies is None:
             return
         dragging = self.active_drags()
@@ -373,11 +406,47 @@ class LabScene:
         if force:
             self._resync_at = None
             self._last_target = None
+        if self._robots_due(frame, exact=exact):
+            self._draw_robots(frame)
+        target_name = f"{self.root}/target"
+        if frame.goal != self._last_target and target_name not in dragging and self.target_gizmo is not None:
+            self.target_gizmo.position = (frame.goal[0], frame.goal[1], 0.0)
+        self._last_target = frame.goal
+        self._sync_obstacles(frame, dragging, force)
+
+    def _robots_due(self, frame: Frame, *, exact: bool) -> bool:
+        """Whether the robots must be sent now (see :meth:`update`); sets :attr:`behind` otherwise."""
+        drawn = self._drawn_poses
+        if exact or drawn is None or drawn.shape != frame.poses.shape:
+            return True
+        if frame.controller_failures != self._failures:
+            return True
+        links_shown = self.show_links and frame.robot_count > 1 and self._link_colours is not None
+        if links_shown and not np.array_equal(self._link_colours_of(frame), self._link_colours):
+            return True
+        if frame.robot_count == 0:
+            return False
+        slots = np.asarray(frame.target_points)
+        if self._drawn_slots is None or self._drawn_slots.shape != slots.shape:
+            return True
+        moved = max(float(np.max(np.abs(frame.poses[:, :2] - drawn[:, :2]))),
+                    float(np.max(np.abs(slots - self._drawn_slots))))
+        turned = float(np.max(np.abs(np.angle(np.exp(1j * (frame.poses[:, 2] - drawn[:, 2]))))))
+        if moved >= MIN_VISIBLE_MOVE or turned >= MIN_VISIBLE_TURN:
+            return True
+        if moved == 0.0 and turned == 0.0 and not self.show_ir:
+            self.behind = False
+            return False
+        if time.monotonic() - self._drawn_at >= MAX_STALE:
+            return True
+        self.behind = True
+        return False
+
+    def _draw_robots(self, frame: Frame) -> None:
+        assert self._bodies is not None and self._marks is not None
         positions, wxyzs = self._instance_poses(frame)
-        for handle in (self._bodies, self._marks):
-            assert handle is not None
-            handle.batched_positions = positions
-            handle.batched_wxyzs = wxyzs
+        self._bodies.batched_positions = positions  # a round body: its heading shows in the marks only
+        set_props_together(self._marks, batched_positions=positions, batched_wxyzs=wxyzs)
         if frame.controller_failures != self._failures:
             self._failures = tuple(frame.controller_failures)
             self._bodies.batched_colors = self._body_colours(frame.controller_failures)
@@ -389,11 +458,10 @@ class LabScene:
             self._update_ir(frame)
         if self.show_links:
             self._update_links(frame)
-        target_name = f"{self.root}/target"
-        if frame.goal != self._last_target and target_name not in dragging and self.target_gizmo is not None:
-            self.target_gizmo.position = (frame.goal[0], frame.goal[1], 0.0)
-        self._last_target = frame.goal
-        self._sync_obstacles(frame, dragging, force)
+        self._drawn_poses = np.array(frame.poses, copy=True)
+        self._drawn_slots = np.array(frame.target_points, copy=True)
+        self._drawn_at = time.monotonic()
+        self.behind = False
 
     def _sync_obstacles(self, frame: Frame, dragging: set[str] | frozenset[str], force: bool = False) -> None:
         current = {o.name: o for o in frame.obstacles}
@@ -446,8 +514,7 @@ class LabScene:
         segments[:, 0, :2] = frame.poses[0, :2]
         segments[:, 1, :2] = frame.poses[1:, :2]
         segments[:, :, 2] = LINK_Z
-        timeout = frame.faults.drop_timeout
-        colours = link_colours(np.array(frame.link_age[1:]), np.array(frame.dropped[1:]), timeout or 2.0)
+        colours = self._link_colours_of(frame)
         if self._links is None:
             self._link_colours = colours
             self._links = self.scene.add_line_segments(
@@ -460,6 +527,18 @@ class LabScene:
             self._links.colors = np.repeat(colours[:, None, :], 2, axis=1)
 
     @property
+    def robot_positions_sent(self) -> np.ndarray | None:
+        """The robots' positions (N×3) as last sent to the browsers; None before the first frame."""
+        if self._bodies is None:
+            return None
+        return np.array(self._bodies.batched_positions)
+
+    @staticmethod
+    def _link_colours_of(frame: Frame) -> np.ndarray:
+        timeout = frame.faults.drop_timeout or 2.0
+        return link_colours(np.array(frame.link_age[1:]), np.array(frame.dropped[1:]), timeout)
+
+    @property
     def link_colours(self) -> np.ndarray | None:
         """The colour (k×3 uint8) of each leader → follower line as last sent to the browsers; None
         while no lines are drawn (hidden, or fewer than two robots)."""
@@ -468,6 +547,7 @@ class LabScene:
         return np.asarray(self._links.colors)[:, 0, :]
 
     def set_links_visible(self, visible: bool) -> None:
+        self._drawn_poses = None  # the robots are sent whole at the next update
         self.show_links = visible
         if not visible and self._links is not None:
             self._links.remove()
@@ -475,12 +555,14 @@ class LabScene:
             self._link_colours = None
 
     def set_ir_visible(self, visible: bool) -> None:
+        self._drawn_poses = None  # the robots are sent whole at the next update
         self.show_ir = visible
         if not visible and self._ir is not None:
             self._ir.remove()
             self._ir = None
 
     def set_slots_visible(self, visible: bool) -> None:
+        self._drawn_poses = None  # the robots are sent whole at the next update
         self.show_slots = visible
         if self._slots is not None:
             self._slots.visible = visible

@@ -37,7 +37,9 @@ LABEL_SCALE = 1.0
 ticks stay readable on a projector. Not larger: with any other scale viser 1.1's client drew none of
 them for a browser that joined after they were made (seen in Chromium at 1.15)."""
 SURFACE_PATH_POINTS = 150
-"""The (e, d) path drawn on the control surface keeps this many points (re-sent whole when it changed)."""
+"""The (e, d) path drawn on the control surface keeps about this many points (whole chunks leave it)."""
+SURFACE_PATH_CHUNK = 25
+"""Points per node of the path: the newest chunk is re-sent as it grows, full ones never again."""
 SURFACE_PATH_PERIOD = 1.0
 """At most one path redraw per this many seconds of wall time (the path is the biggest message)."""
 
@@ -106,7 +108,10 @@ class SurfaceView:
         self._wheel_limit = 0.1
         self._origin = np.zeros(3)
         self._nodes: list[viser.SceneNodeHandle] = []
-        self._paths: dict[str, viser.LineSegmentsHandle] = {}
+        self._paths: dict[tuple[str, int], viser.LineSegmentsHandle] = {}
+        """The path's chunk nodes by (wheel, chunk number)."""
+        self._complete_paths: set[tuple[str, int]] = set()
+        """Chunks drawn with all their points: they are not sent again."""
         self.title = ""
 
     def _to_scene(self, e: np.ndarray, d: np.ndarray, v: np.ndarray, offset_y: float) -> np.ndarray:
@@ -139,9 +144,7 @@ class SurfaceView:
         for node in self._nodes:
             node.remove()
         self._nodes = []
-        for path in self._paths.values():
-            path.remove()
-        self._paths = {}
+        self.clear_path()
 
     def _draw(self) -> None:
         self._clear()
@@ -227,28 +230,55 @@ class SurfaceView:
                 )
             )
 
-    def update_path(self, e: np.ndarray, d: np.ndarray) -> None:
-        """Draw the (e, d) path on both surfaces (points in time order)."""
+    def update_path(self, e: np.ndarray, d: np.ndarray, first: int = 0) -> None:
+        """Draw the (e, d) path on both surfaces: points in time order, ``first`` the number of the
+        first one since the path began.
+
+        The path is drawn in chunks of :data:`SURFACE_PATH_CHUNK` points, each its own node: a full
+        chunk is sent once, only the newest is sent again as it grows, and a chunk is removed once
+        all its points have left the path. (The whole path re-sent was 7 kB a second while a robot
+        moved, more than the robots themselves.)"""
         surface = self.surface
         if surface is None or len(e) < 2 or not self.visible:
             return
+        size, last = SURFACE_PATH_CHUNK, first + len(e) - 1
         d = np.clip(d, 0.0, self.d_max)
+        for key in [k for k in self._paths if (k[1] + 1) * size < first]:
+            self._paths.pop(key).remove()
+            self._complete_paths.discard(key)
         for wheel, values in (("v_L", surface.v_left), ("v_R", surface.v_right)):
             offset = SURFACE_OFFSETS[wheel]
-            points = self._to_scene(e, d, bilinear(surface, values, e, d), offset)
-            points[:, 2] += 0.01
-            segments = np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
-            # Skip the jumps where e wraps from +pi to -pi.
-            segments = segments[np.abs(np.diff(e)) < math.pi]
-            if len(segments) == 0:
-                continue
-            handle = self._paths.get(wheel)
-            if handle is None:
-                self._paths[wheel] = self.scene.add_line_segments(
-                    f"{self.root}/{wheel}_path", segments, (20, 20, 20), thickness=0.012
-                )
-            else:
-                handle.points = segments
+            for chunk in range(first // size, last // size + 1):
+                lo, hi = max(chunk * size, first), min((chunk + 1) * size, last)
+                key = (wheel, chunk)
+                if hi <= lo or key in self._complete_paths:
+                    continue
+                ce, cd = e[lo - first : hi - first + 1], d[lo - first : hi - first + 1]
+                points = self._to_scene(ce, cd, bilinear(surface, values, ce, cd), offset)
+                points[:, 2] += 0.01
+                segments = np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
+                # Skip the jumps where e wraps from +pi to -pi.
+                segments = segments[np.abs(np.diff(ce)) < math.pi]
+                if hi == (chunk + 1) * size:
+                    self._complete_paths.add(key)
+                if len(segments) == 0:
+                    continue
+                handle = self._paths.get(key)
+                if handle is None or handle.points.shape != segments.shape:
+                    if handle is not None:
+                        handle.remove()
+                    self._paths[key] = self.scene.add_line_segments(
+                        f"{self.root}/{wheel}_path_{chunk}", segments, (20, 20, 20), thickness=0.012
+                    )
+                else:
+                    handle.points = segments
+
+    def clear_path(self) -> None:
+        """Remove the path (it is drawn again, whole, by the next :meth:`update_path`)."""
+        for path in self._paths.values():
+            path.remove()
+        self._paths = {}
+        self._complete_paths = set()
 
     def set_visible(self, visible: bool) -> None:
         self.visible = visible
@@ -360,7 +390,9 @@ class SurfaceTracker:
         stale = self._drawn != self._added
         due = self._drawn < 0 or now - self._drawn_at >= self.period
         if self._path and stale and due:
+            if self._drawn < 0:
+                view.clear_path()
             path = np.array(self._path)
-            view.update_path(path[:, 0], path[:, 1])
+            view.update_path(path[:, 0], path[:, 1], first=self._added - len(path))
             self._drawn = self._added
             self._drawn_at = now

@@ -15,6 +15,7 @@ import viser
 
 from khepera_lab.sim.frame import Frame
 
+from ._viser import set_props_together
 from .look import TRAIL_Z
 
 
@@ -86,8 +87,7 @@ class TrailChunks:
                 f"{self._prefix}/tail", segments, colours, thickness=self._thickness, visible=self.visible
             )
         else:
-            self._tail_handle.points = segments
-            self._tail_handle.colors = colours
+            set_props_together(self._tail_handle, points=segments, colors=colours)
 
     def set_visible(self, visible: bool) -> None:
         self.visible = visible

@@ -33,7 +33,7 @@ from khepera_lab.sim.simulation import Simulation
 from .controls import Viewer, ViewState
 from .loop import ViserLoop
 from .plots import PlotHistory
-from .scene import LabScene
+from .scene import MAX_STALE, LabScene
 from .surface_view import SurfaceTracker, SurfaceView
 
 MAX_QUEUED = 2_000
@@ -85,6 +85,7 @@ class LabWorld:
         self._queue: deque[Frame] = deque(maxlen=MAX_QUEUED)
         self._slow_wanted = False
         self._draw_posted = False
+        self._catch_up_posted = False
         self._lock = threading.Lock()
         self._ready = threading.Event()
         self.on_restart = on_restart
@@ -257,11 +258,19 @@ class LabWorld:
                 viewer.book(frame, frame, new_run=False)
         self._apply_view(frame)
         self.scene.update(frame)
+        if self.scene.behind and not self._catch_up_posted:
+            self._catch_up_posted = self.loop.post_later(MAX_STALE, self._draw_robots_exactly)
         if slow:
             self.surface_tracker.draw(frame)
         for viewer in list(self.viewers):
             viewer.draw(frame, slow=slow)
         self._ready.set()
+
+    def _draw_robots_exactly(self) -> None:
+        """Send the robots at the frame on screen, when a motion too small to send was left behind."""
+        self._catch_up_posted = False
+        if not self.detached and self.shown is not None and self.scene.behind:
+            self.scene.update(self.shown, exact=True)
 
     def _book(self, frame: Frame) -> None:
         previous = self.shown
