@@ -33,7 +33,9 @@ TEACHER_ACTIONS = ("Push", "Push current", "Reset all", "Pause all")
 """The teacher's buttons for every sandbox: push the class's layout (robots at their start) or its state
 as it is now, reset or pause them all."""
 NO_OBSTACLE = "(none)"
-CHARTS = ("Distance", "Wheels", "Rewards")
+CHARTS = ("Distance", "Wheels", "Rewards", "None")
+"""The charts a browser can show; "None" shows none and is sent nothing (viser does not tell the server
+that a folder was folded, so folding "Live plots" alone still receives the chart)."""
 # Notifications go to the lower left, where they hide neither the panel's first controls (viser shows
 # "Software WebGL rendering detected" top left on machines without a GPU) nor the arena.
 NOTIFICATION_STYLE = "<style>.mantine-Notifications-root{top:auto!important;bottom:1em!important}</style>"

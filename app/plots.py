@@ -4,9 +4,8 @@
 A world keeps one :class:`PlotHistory`, a fixed-size ring buffer sampled every ``sample_period`` of
 simulated time, so a lab left running for hours keeps and sends the same amount of data. Each browser
 has a :class:`PlotView` that shows one chart at a time and sends it only when the history changed
-(viser resends a uPlot's whole arrays, so the history is short, 30 s at 2 samples/s, sent as float32 at most once
-a second). With many robots
-only the first ``max_plotted`` are drawn.
+(viser resends a uPlot's whole arrays, so the history is short, 30 s at 2 samples/s, sent at most once a
+second). With many robots only the first ``max_plotted`` are drawn.
 """
 
 from __future__ import annotations
@@ -22,9 +21,11 @@ from khepera_lab.sim.frame import Frame
 
 from .look import robot_colour
 
+NO_CHART = "None"
+"""The choice that shows no chart: a browser that wants none is sent none."""
 PUSH_INTERVAL = 1.0
-"""Wall seconds between two sends of a chart (viser resends its whole arrays: a 30 s history at float32 is
-about 1.2 kB a send). A new chart, a restart or another choice is sent at once."""
+"""Wall seconds between two sends of a chart (viser resends its whole arrays, as float64: a 30 s history of
+four series is 2.4 kB a send). A new chart, a restart or another choice is sent at once."""
 
 
 def _hex(colour: tuple[int, int, int]) -> str:
@@ -134,8 +135,9 @@ class PlotView:
         self._show_only(self.chosen)
 
     def show(self, chart: str) -> None:
-        """Show ``chart`` (Distance, Wheels or Rewards) instead of the one shown."""
-        if chart in CHART_SPECS:
+        """Show ``chart`` (Distance, Wheels or Rewards) instead of the one shown; "None": no chart, and
+        nothing is sent for it."""
+        if chart in CHART_SPECS or chart == NO_CHART:
             self.chosen = chart
             self._sent_version = -1
             self._show_only(chart)
@@ -143,7 +145,8 @@ class PlotView:
     def _show_only(self, chart: str) -> None:
         for handle in self._charts.values():
             handle.visible = False
-        self._chart(chart).visible = True
+        if chart != NO_CHART:
+            self._chart(chart).visible = True
 
     def _chart(self, chart: str) -> viser.GuiUplotHandle:
         key = (chart, self._names)
@@ -184,6 +187,8 @@ class PlotView:
     def push(self, history: PlotHistory) -> None:
         """Send the chosen chart's data if the history changed since it was last sent."""
         ring = history.ring
+        if self.chosen == NO_CHART:
+            return
         if ring is None or ring.count < 2 or history.version == self._sent_version:
             return
         if history.names != self._names:
@@ -193,6 +198,6 @@ class PlotView:
             return  # sent again at the next push after the interval
         self._sent_version = history.version
         self._sent_at = now
-        values = ring.series(CHART_SPECS[self.chosen][1]).astype(np.float32)
+        values = ring.series(CHART_SPECS[self.chosen][1])
         handle = self._chart(self.chosen)
-        handle.data = (ring.time().astype(np.float32), *(values[:, j].copy() for j in range(values.shape[1])))
+        handle.data = (ring.time(), *(values[:, j].copy() for j in range(values.shape[1])))

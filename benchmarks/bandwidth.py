@@ -8,8 +8,8 @@ client of ``benchmarks/classroom.py``). Two windows are measured, each with a fr
   that the leaders moved and had not arrived when the window closed);
 * **settled**: once both worlds' leaders have arrived and their robots stand still.
 
-Bytes per second received by the projector (the class world) and by the student (the sandbox, plus the
-class world, which viser broadcasts to every page) are printed and written to
+Bytes per second received by the projector (the class world) and by the student (the sandbox; until issue
+21 also the class world, which viser broadcast to every page) are printed and written to
 ``benchmarks/results/bandwidth.json``. Run: ``.venv/bin/python benchmarks/bandwidth.py [--seconds 15]``.
 Network traffic stays on 127.0.0.1.
 """

@@ -12,7 +12,7 @@ import pytest
 import viser
 
 from app._viser import set_props_together
-from app.plots import PUSH_INTERVAL, PlotHistory, PlotView
+from app.plots import NO_CHART, PUSH_INTERVAL, PlotHistory, PlotView
 from app.scene import MAX_STALE, MIN_VISIBLE_MOVE, LabScene
 from app.server import Lab
 from app.surface_view import SURFACE_PATH_CHUNK, SurfaceView
@@ -159,6 +159,11 @@ def test_a_chart_is_sent_at_most_once_a_second(server: viser.ViserServer, wire: 
         pushed.append(view._sent_version == before)
     assert pushed.count(True) == 1  # the first; the rest come within PUSH_INTERVAL (20 steps take less)
     assert PUSH_INTERVAL >= 0.5
+    view.show(NO_CHART)  # no chart: nothing is sent, however the history changes
+    for _ in range(5):
+        history.add(simulation.step())
+        view.push(history)
+        assert view._sent_version == -1
 
 
 def test_set_props_together_sends_one_message_and_nothing_for_equal_values(
