@@ -17,6 +17,7 @@ from app.scene import MAX_STALE, MIN_VISIBLE_MOVE, LabScene
 from app.server import Lab
 from app.surface_view import SURFACE_PATH_CHUNK, SurfaceView
 from khepera_lab.model.scenario import VillelaControllerConfig, load_scenario
+from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.simulation import Simulation
 
 from .helpers import free_port, wait_for
@@ -55,13 +56,19 @@ def flush(server: viser.ViserServer, wire: WireClient, root: str) -> None:
     probe.remove()
 
 
+def formation_scene(server: viser.ViserServer, root: str) -> tuple[Simulation, LabScene, Frame]:
+    """A real formation run and its scene under ``root``, built from the run's first frame."""
+    simulation = Simulation(load_scenario("formation"))
+    scene = LabScene(server.scene, root=root)
+    first = simulation.step()
+    scene.rebuild(first)
+    return simulation, scene, first
+
+
 def test_robots_are_sent_when_they_moved_visibly_and_exactly_after_a_smaller_motion(
     server: viser.ViserServer, wire: WireClient
 ) -> None:
-    simulation = Simulation(load_scenario("formation"))
-    scene = LabScene(server.scene, root="/rates_a")
-    first = simulation.step()
-    scene.rebuild(first)
+    simulation, scene, first = formation_scene(server, "/rates_a")
     drawn = scene.robot_positions_sent
     assert drawn is not None and np.allclose(drawn[:, :2], first.poses[:, :2], atol=1e-6)
 
@@ -95,10 +102,7 @@ def test_robots_are_sent_when_they_moved_visibly_and_exactly_after_a_smaller_mot
 def test_a_formation_standing_still_sends_no_robot_or_trail_updates(
     server: viser.ViserServer, wire: WireClient
 ) -> None:
-    simulation = Simulation(load_scenario("formation"))
-    scene = LabScene(server.scene, root="/rates_b")
-    frame = simulation.step()
-    scene.rebuild(frame)
+    simulation, scene, frame = formation_scene(server, "/rates_b")
     for _ in range(10):
         scene.add_trail_point(simulation.step())
         frame = simulation.step()
