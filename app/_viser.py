@@ -31,6 +31,10 @@ so an upgrade that moves one fails there, with the name, instead of somewhere in
 * :func:`set_props_together` (``handle._impl.props``, ``_cast_value_recursive``, the scene API's
   ``_queue_scene_message``): change several props of a scene node in one ``SceneNodeUpdateMessage``
   (viser sends one message per prop set; a robot's poses are two props, sent 20 times a second).
+* :func:`share_prop_hints` (``viser._assignable_props_api.AssignablePropsBase._prop_hints``): viser
+  evaluates the type hints of a handle's props once per handle (a ``cached_property``): hundreds of
+  short-lived typing objects and a dict kept for every trail chunk, label or path node the lab makes,
+  turning typing's caches over all lesson long. The lab shares one dict per props class instead.
 * :func:`websocket_subprotocol`: the subprotocol viser's websocket expects (the tests' wire client).
 * :class:`SceneScope` (``viser.infra._infra._message_producer``, the broadcast buffer's
   ``message_from_id``): viser sends the server's scene to every browser; the lab sends the class world
@@ -43,11 +47,13 @@ import asyncio
 import contextlib
 import math
 import time
+import typing
 from collections.abc import Callable, Coroutine
 from typing import Any
 
 import numpy as np
 import viser
+import viser._assignable_props_api as _assignable_props
 import viser.infra._infra as _infra
 from viser import _messages as messages
 
@@ -64,6 +70,7 @@ __all__ = [
     "resend_value",
     "run_javascript",
     "set_props_together",
+    "share_prop_hints",
     "websocket_subprotocol",
 ]
 
@@ -170,6 +177,27 @@ def set_props_together(handle: Any, **values: Any) -> bool:
         updates[name] = value.copy()  # the wire's own copy: neither the caller's nor the server's array
     impl.api._queue_scene_message(messages.SceneNodeUpdateMessage(impl.name, updates))
     return True
+
+
+_PROP_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def share_prop_hints() -> None:
+    """Make every handle of a props class share one dict of its type hints (see the module's text).
+
+    Idempotent; the hints are the same :func:`typing.get_type_hints` gives, evaluated once per class."""
+    base = _assignable_props.AssignablePropsBase
+    if isinstance(base.__dict__.get("_prop_hints"), property):
+        return
+
+    def shared(handle: Any) -> dict[str, Any]:
+        kind = type(handle._impl.props)
+        hints = _PROP_HINTS.get(kind)
+        if hints is None:
+            hints = _PROP_HINTS[kind] = typing.get_type_hints(kind)
+        return hints
+
+    base._prop_hints = property(shared)
 
 
 def websocket_subprotocol() -> str:

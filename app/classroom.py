@@ -133,15 +133,13 @@ class Classroom:
         self.lab.class_world.request_redraw()
 
     def forget(self, session: Session) -> None:
-        """The student's browser has gone: stop its sandbox (its scene went with it) and, when it was the
-        last, hand the lesson's memory back."""
+        """The student's browser has gone: stop its sandbox (its scene went with it). The lab hands the
+        lesson's memory back once the last has gone (:func:`release_memory`)."""
         world = self.sandboxes.pop(session.client.client_id, None)
         if world is not None:
             world.leave(self.thread)
             world.detach()
         session.sandbox = None
-        if world is not None and not self.sandboxes:
-            release_memory()
 
     def teacher_action(self, action: str, session: Session) -> None:
         """Push the class's layout (robots at their start) or its current state into every sandbox,

@@ -105,6 +105,7 @@ class LabScene:
         max_time_marks: int = 40,
         chunk_points: int = 4,
         max_chunks: int = 240,
+        merge_every: int = 8,
     ) -> None:
         self.scene = scene
         self.root = root
@@ -113,6 +114,7 @@ class LabScene:
         self.max_time_marks = max_time_marks
         self.chunk_points = chunk_points
         self.max_chunks = max_chunks
+        self.merge_every = merge_every
         self.show_ir = False
         self.show_slots = True
         self.show_trails = True
@@ -186,6 +188,7 @@ class LabScene:
             prefix=f"{self.root}/trails",
             chunk_points=self.chunk_points,
             max_chunks=self.max_chunks,
+            merge_every=self.merge_every,
         )
         self.trails.set_visible(self.show_trails)
         self.time_marks.colours = self._colours

@@ -39,7 +39,7 @@ from khepera_lab.sim.runner import RunnerThread
 
 from . import _viser, guard
 from ._viser import messages
-from .classroom import CLASS_ROOT, Classroom
+from .classroom import CLASS_ROOT, Classroom, release_memory
 from .controls import Client
 from .loop import ViserLoop
 from .notices import Notifier
@@ -56,6 +56,10 @@ PAGE_WIDTH_RANGE = (100, 20_000)
 """A page's width as its browser reports it, in CSS pixels; anything else is ignored."""
 REFUSAL_EVERY = 5.0
 """Seconds between two 'not applied' notices to the same browser about dropped messages."""
+RELEASE_AFTER = 1.0
+"""Seconds after the last browser left (no sandbox open) before the lab's freed memory is handed back."""
+RELEASE_EVERY = 10.0
+"""Seconds between two hand-backs (each is a full garbage collection on viser's loop, about 0.1 s)."""
 
 
 def _report_script(uuid: str, source: str, event: str = "visibilitychange") -> str:
@@ -154,6 +158,10 @@ class Lab:
         self.sandbox_render_hz = sandbox_render_hz
         self.sessions: dict[int, Session] = {}
         self._last_refusal: dict[tuple[str | int, str], float] = {}
+        self._release_generation = 0
+        self._released_at = -math.inf
+        self.memory_releases = 0
+        """How many times the lab handed freed memory back after a lesson (for tests and benchmarks)."""
         self._wait_for_browser = wait_for_browser and not paused
 
         if not (isinstance(world_workers, int) and 0 <= world_workers <= 64):
@@ -188,6 +196,7 @@ class Lab:
         )
         self.class_world.scene.on_drag = lambda *drag: self.on_world_drag(self.class_world, *drag)
         self.class_scope = _viser.SceneScope(self.server, CLASS_ROOT)
+        _viser.share_prop_hints()  # one dict of type hints per props class, not per handle
         """Which browsers are sent the class world: not a student in a sandbox, nor a hidden tab."""
         self._class_thread = RunnerThread("khepera-lab-class")
         self.class_world.run_on(self._class_thread)
@@ -362,6 +371,28 @@ class Lab:
         if session in session.world.viewers:
             session.world.viewers.remove(session)
         self.classroom_worlds.forget(session)
+        if not self.classroom_worlds.sandboxes:
+            self._release_memory_soon()
+
+    def _release_memory_soon(self) -> None:
+        """Give a closed lesson's memory back to the system :data:`RELEASE_AFTER` seconds after the last
+        browser without a sandbox left (viser still holds a leaving browser's buffers while it tells the
+        lab; released at once, they would stay). At most once per :data:`RELEASE_EVERY` seconds."""
+        self._release_generation += 1
+        generation = self._release_generation
+
+        def release() -> None:
+            now = time.monotonic()
+            if generation != self._release_generation or self.classroom_worlds.sandboxes:
+                return  # someone left since (a later release is due), or a sandbox opened
+            if now - self._released_at < RELEASE_EVERY:
+                self.loop.post_later(RELEASE_EVERY - (now - self._released_at), release)
+                return
+            self._released_at = now
+            release_memory()
+            self.memory_releases += 1
+
+        self.loop.post_later(RELEASE_AFTER, release)
 
     def scope_class_world(self, session: Session) -> None:
         """Send the class world to ``session``'s browser only while it shows it: not inside a sandbox, not

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 
 import numpy as np
 import trimesh
@@ -23,6 +22,8 @@ from khepera_lab.controllers.surface import ControlSurface, control_surface
 from khepera_lab.model.robot import KheperaIV
 from khepera_lab.model.scenario import Arena, ControllerConfig
 from khepera_lab.sim.frame import Frame
+
+from .plots import RingHistory
 
 SURFACE_WIDTH = 1.2  # metres of scene along e
 SURFACE_DEPTH = 1.0  # metres of scene along d
@@ -306,7 +307,10 @@ class SurfaceTracker:
         self.period = period
         self.robot = 0
         """The index of the robot whose surface and path are shown."""
-        self._path: deque[tuple[float, float]] = deque(maxlen=points)
+        self._path = RingHistory(points, {"ed": 2})
+        """The robot's recent (e, d), in two arrays: not a tuple per point (a lesson of 40 sandboxes kept
+        thousands of them alive, scattered through the lab's heap)."""
+        self._last_point: tuple[float, float] | None = None
         self._added = 0
         self._drawn = -1
         self._drawn_at = -math.inf
@@ -324,6 +328,7 @@ class SurfaceTracker:
         """A new run: the leader's surface, sampled again, and an empty path."""
         self.robot = 0
         self._path.clear()
+        self._last_point = None
         self._drawn = -1
         self._key = None
         if self.override_until_reset:
@@ -335,9 +340,10 @@ class SurfaceTracker:
             return
         i = self.robot
         point = (float(frame.heading_error[i]), float(frame.distance_error[i]))
-        last = self._path[-1] if self._path else None
+        last = self._last_point
         if last is None or abs(point[0] - last[0]) > 0.02 or abs(point[1] - last[1]) > 0.005:
-            self._path.append(point)
+            self._path.append(0.0, ed=np.array(point))
+            self._last_point = point
             self._added += 1
 
     def follow(self, frame: Frame, name: str | None) -> None:
@@ -348,6 +354,7 @@ class SurfaceTracker:
         if index != self.robot:
             self.robot = index
             self._path.clear()
+            self._last_point = None
             self._drawn = -1
             self._key = None
 
@@ -389,10 +396,10 @@ class SurfaceTracker:
         now = time.monotonic()
         stale = self._drawn != self._added
         due = self._drawn < 0 or now - self._drawn_at >= self.period
-        if self._path and stale and due:
+        if self._path.count and stale and due:
             if self._drawn < 0:
                 view.clear_path()
-            path = np.array(self._path)
+            path = self._path.series("ed")
             view.update_path(path[:, 0], path[:, 1], first=self._added - len(path))
             self._drawn = self._added
             self._drawn_at = now

@@ -214,6 +214,22 @@ def test_hidden_tabs_pause_sandboxes_disconnects_free_them_and_the_limit_is_told
             wire.close()
 
 
+def test_the_lesson_s_memory_is_handed_back_after_the_last_sandbox_s_browser_is_gone(lab: Lab) -> None:
+    students = [as_student(lab) for _ in range(2)]
+    try:
+        for student in students:
+            open_sandbox(lab, student)
+        students[0].close()
+        wait_for(lambda: len(lab.sandboxes) == 1, what="the first sandbox freed")
+        assert lab.memory_releases == 0  # a sandbox is still open: nothing handed back yet
+        students[1].close()
+        wait_for(lambda: lab.memory_releases == 1, what="the memory handed back once the last has gone")
+        assert not lab.sandboxes
+    finally:
+        for wire in students:
+            wire.close()
+
+
 def test_a_non_ascii_or_huge_token_is_just_wrong(lab: Lab, capfd: pytest.CaptureFixture) -> None:
     wire = connect(lab)
     try:

@@ -19,10 +19,11 @@ from app.cli import lan_addresses, serve_host, usable_addresses
 from app.look import khepera_meshes, yaw_from_quaternion, yaw_quaternions
 from app.plots import RingHistory
 from app.surface_view import SurfaceView, bilinear
-from app.trails import TrailChunks
+from app.trails import TimeMarks, TrailChunks
 from khepera_lab.cli import build_parser
 from khepera_lab.model.robot import KheperaIV
 from khepera_lab.model.scenario import VillelaControllerConfig, load_scenario
+from khepera_lab.sim.simulation import Simulation
 
 from .helpers import ROOT as REPO
 from .helpers import free_port
@@ -49,6 +50,51 @@ def test_trails_stay_bounded_over_a_long_run(server: viser.ViserServer) -> None:
     assert newest.shape == (2 * 16, 2, 3)
     trails.clear()
     assert trails.segment_count == 0 and not trails.chunks
+
+
+def test_merged_trail_chunks_keep_every_segment_in_fewer_nodes(server: viser.ViserServer) -> None:
+    colours = np.array([[255, 0, 0], [0, 0, 255]])
+    plain = TrailChunks(server.scene, colours, prefix="/test_plain", chunk_points=4, max_chunks=40)
+    merged = TrailChunks(server.scene, colours, prefix="/test_merged", chunk_points=4, max_chunks=40, merge_every=8)
+    angle = np.linspace(0, 4 * math.pi, 400)
+    for a in angle:
+        points = np.array([[math.cos(a), math.sin(a)], [0.5 * math.cos(a), 0.5 * math.sin(a)]])
+        plain.add(points)
+        merged.add(points)
+    # The same segments, each robot's in time order, in far fewer nodes: at most 5 merged ones and the
+    # 7 newest chunks not merged yet (the length bound drops a merged chunk whole: up to 7 chunks fewer).
+    assert len(plain.chunks) == 40 and len(merged.chunks) <= 40 // 8 + 7
+
+    def per_robot(trail: TrailChunks) -> np.ndarray:
+        return np.concatenate([np.asarray(h.points).reshape(2, -1, 2, 3) for h in trail.chunks], axis=1)
+    mine, theirs = per_robot(merged), per_robot(plain)
+    assert 33 * 4 <= mine.shape[1] <= 40 * 4
+    assert np.array_equal(mine, theirs[:, -mine.shape[1]:])
+    assert np.array_equal(mine[:, 1:, 0], mine[:, :-1, 1])  # each segment starts where the last ended
+    for trail in (plain, merged):
+        trail.clear()
+        assert trail.segment_count == 0
+
+
+def test_time_marks_share_a_few_clouds_and_keep_the_newest(server: viser.ViserServer) -> None:
+    simulation = Simulation(load_scenario("formation"))
+    marks = TimeMarks(server.scene, max_marks=12, prefix="/test_marks", group=8)
+    marks.colours = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], dtype=np.uint8)
+    frames = []
+    for _ in range(20):
+        for _ in range(10):
+            frame = simulation.step()
+        frames.append(frame)
+        marks.add(frame)
+    assert len(marks) == 12
+    clouds = [g.cloud for g in marks._groups]
+    assert len(clouds) == 2  # 20 marks in groups of 8, the oldest 8 gone: two clouds, not twelve nodes
+    shown = np.concatenate([np.asarray(c.points) for c in clouds])
+    expected = np.concatenate([f.poses[:, :2] for f in frames[-12:]])
+    # Exactly the 12 newest marks, in order (viser sends point clouds as float16: millimetres).
+    assert np.allclose(shown[:, :2], expected, atol=2e-3)
+    marks.clear()
+    assert len(marks) == 0 and not marks._groups
 
 
 def test_ring_history_keeps_the_last_samples_in_order() -> None:

@@ -9,9 +9,11 @@ names; the last one runs each helper of ``app._viser`` against a real server and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 import viser
 import viser.infra._infra as infra
@@ -107,6 +109,29 @@ def test_the_message_producer_can_be_scoped() -> None:
     missing = {"message_from_id", "buffer_lock", "event_loop", "done"} - buffer_fields
     assert not missing, f"viser's AsyncMessageBuffer has no {sorted(missing)} (SceneScope reads the current state)"
     assert "name" in {f.name for f in dataclasses.fields(_messages.RemoveSceneNodeMessage)}
+
+
+def test_prop_hints_can_be_shared_per_props_class() -> None:
+    import typing
+
+    import viser._assignable_props_api as assignable
+
+    hints = need(assignable.AssignablePropsBase, "_prop_hints", "for share_prop_hints")
+    assert isinstance(hints, (property, functools.cached_property)), (
+        "viser's AssignablePropsBase._prop_hints is no longer a (cached) property (share_prop_hints replaces it)"
+    )
+    _viser.share_prop_hints()
+    _viser.share_prop_hints()  # idempotent
+    running = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        first = running.scene.add_line_segments("/a", np.zeros((1, 2, 3)), (0, 0, 0))
+        second = running.scene.add_line_segments("/b", np.zeros((1, 2, 3)), (0, 0, 0))
+        assert first._prop_hints is second._prop_hints  # one dict for the class
+        assert first._prop_hints == typing.get_type_hints(type(first._impl.props))
+        second.points = np.ones((2, 2, 3))  # the setters still cast and compare by the hints
+        assert second.points.dtype == np.float32 and second.points.shape == (2, 2, 3)
+    finally:
+        running.stop()
 
 
 @pytest.fixture
