@@ -196,8 +196,8 @@ class Lab:
         )
         self.class_world.scene.on_drag = lambda *drag: self.on_world_drag(self.class_world, *drag)
         self.class_scope = _viser.SceneScope(self.server, CLASS_ROOT)
-        _viser.share_prop_hints()  # one dict of type hints per props class, not per handle
         """Which browsers are sent the class world: not a student in a sandbox, nor a hidden tab."""
+        _viser.share_prop_hints()  # one dict of type hints per props class, not per handle
         self._class_thread = RunnerThread("khepera-lab-class")
         self.class_world.run_on(self._class_thread)
         self.classroom_worlds = Classroom(self)

@@ -122,6 +122,7 @@ class TrailChunks:
 
     @property
     def segment_count_of_chunks(self) -> int:
+        """Segments in the chunk nodes (the tail not counted): what the trail's length bound counts."""
         return sum(int(h.points.shape[0]) for h in self.chunks)
 
     def set_visible(self, visible: bool) -> None:
