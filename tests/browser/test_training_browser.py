@@ -14,6 +14,7 @@ temporary folder).
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -102,6 +103,13 @@ def surface_patch(page: LabPage, path: Path) -> np.ndarray:
     return image[y0:y1, x0:x1]
 
 
+def shown_snapshot_step(lab: Lab) -> int:
+    """The training step of the snapshot whose surfaces the class world shows (-1: none)."""
+    override = lab.class_world.surface_tracker.override
+    found = re.search(r"step ([\d,]+)", override[0]) if override is not None else None
+    return int(found.group(1).replace(",", "")) if found else -1
+
+
 def test_a_lesson_beats_villela_on_screen_and_is_kept(
     teacher: LabPage, student_context: BrowserContext, classroom: Lab, tmp_path: Path
 ) -> None:
@@ -143,7 +151,9 @@ def test_a_lesson_beats_villela_on_screen_and_is_kept(
     # The surfaces changed: the newest snapshot's differ from the first one's, pixel by pixel.
     newest = job.snapshots[-1].step
     assert newest > first_step
-    wait_for(lambda: f"{newest:,}" in (classroom.class_world.surface_tracker.override or ("",))[0], 30, "redraw")
+    # Redrawn for that snapshot or a newer one (the lab draws only the newest due, so one that came after
+    # it within the redraw period replaces it).
+    wait_for(lambda: shown_snapshot_step(classroom) >= newest, 30, "redraw")
     changes: list[float] = []
 
     def surfaces_changed() -> bool:
