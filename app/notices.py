@@ -71,3 +71,5 @@ class Notifier:
             self.notify(event.message, title="Fault", clients=clients, info=True)
         elif event.kind in ("follower_dropped", "follower_back"):
             self.notify(event.message, title="Cooperation", clients=clients, info=True)
+        elif event.kind in ("fallback_on", "fallback_off"):
+            self.notify(event.message, title="Liveness fallback", clients=clients, info=True)

@@ -65,6 +65,9 @@ def input_values(names: Sequence[str], observation: Observation) -> list[float]:
 
 
 OUTPUTS = ("wheels", "unicycle")
+STILL_TARGET_STEP = 1e-4
+"""A target that moved at most this far (m) since the last control step stands still (a slot moves at
+the leader's speed, millimetres a step; a parked one not at all)."""
 
 
 def unicycle_wheels(raw: np.ndarray) -> np.ndarray:
@@ -348,9 +351,14 @@ class DDPGController:
             else None
         )
         self.stop_radius = config.stop_radius
+        self.settle_radius = config.settle_radius
+        self.settle_release = max(config.settle_release, config.settle_radius)
+        self._last_target: tuple[float, float] | None = None
+        self.settled = False
+        """Stopped inside ``settle_radius`` of a still target (until it moves or the robot is pushed off)."""
 
     def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
-        if observation.d < self.stop_radius:
+        if observation.d < self.stop_radius or self._settles(observation):
             return 0.0, 0.0
         actor = self.policy
         if observation.cooperative and self.cooperative_policy is not None:
@@ -358,8 +366,22 @@ class DDPGController:
         action = actor(input_values(actor.observation_names, observation))
         return float(action[0]), float(action[1])
 
+    def _settles(self, observation: Observation) -> bool:
+        """Whether the robot stands still at its parked target this step (see ``settle_radius``)."""
+        if self.settle_radius <= 0.0:
+            return False
+        target = (observation.target_x, observation.target_y)
+        last, self._last_target = self._last_target, target
+        still = last is not None and math.dist(last, target) <= STILL_TARGET_STEP
+        if self.settled:
+            self.settled = still and observation.d <= self.settle_release
+        else:
+            self.settled = still and observation.d < self.settle_radius
+        return self.settled
+
     def reset(self) -> None:
-        pass
+        self._last_target = None
+        self.settled = False
 
 
 @register_controller("ddpg")

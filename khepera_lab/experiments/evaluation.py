@@ -85,6 +85,12 @@ class LayoutRun:
     """The longest any follower was left out of the leader's d_s (s)."""
     max_flips_per_s: float = 0.0
     """The most wheel-sign flips per second of any robot of the run."""
+    fallback_handovers: int = 0
+    """How often a stuck robot was handed to the liveness fallback (``FallbackConfig``)."""
+    fallback_time: float = 0.0
+    """Seconds, summed over the robots, that the fallback drove instead of their controllers."""
+    duration: float = 0.0
+    """Seconds of the run."""
 
 
 def _standstill_windows(frames: Sequence[Frame], robot: int, window_steps: int) -> list[int]:
@@ -165,6 +171,9 @@ def run_layout(
         follower_stalls=sum(1 for r in metrics.robots[1:] if r.name in stalled),
         out_of_d_s_max=max((r.out_of_d_s for r in metrics.robots[1:]), default=0.0),
         max_flips_per_s=max(r.wheel_flips_per_s for r in metrics.robots),
+        fallback_handovers=metrics.fallback_handovers,
+        fallback_time=sum(r.fallback_time for r in metrics.robots),
+        duration=metrics.duration,
     )
 
 
@@ -231,6 +240,10 @@ class SetSummary:
     """The most wheel-sign flips per second of any robot in any layout."""
     mean_flips_per_s: float = 0.0
     """Mean over layouts of a run's most-chattering robot's flips per second."""
+    fallback_handovers: int = 0
+    """Handovers to the liveness fallback, summed over layouts."""
+    fallback_share: float = 0.0
+    """The fallback's share of all robot-seconds of the suite (0: every robot drove on its own)."""
 
 
 def summarise(runs: Sequence[LayoutRun], baseline: str | None = None) -> list[SetSummary]:
@@ -285,9 +298,17 @@ def summarise(runs: Sequence[LayoutRun], baseline: str | None = None) -> list[Se
                     out_of_d_s=float(sum(r.out_of_d_s_max for r in own)),
                     max_flips_per_s=float(max(r.max_flips_per_s for r in own)),
                     mean_flips_per_s=float(np.mean([r.max_flips_per_s for r in own])),
+                    fallback_handovers=sum(r.fallback_handovers for r in own),
+                    fallback_share=_fallback_share(own),
                 )
             )
     return summaries
+
+
+def _fallback_share(runs: Sequence[LayoutRun]) -> float:
+    """The fallback's robot-seconds over all robot-seconds of ``runs``."""
+    robot_seconds = sum(r.duration * (r.followers + 1) for r in runs)
+    return float(sum(r.fallback_time for r in runs) / robot_seconds) if robot_seconds > 0 else 0.0
 
 
 SUMMARY_HEADER = (
@@ -310,6 +331,7 @@ SUMMARY_HEADER = (
     "stalls leader/followers",
     "out of d_s s",
     "flips/s max (mean)",
+    "fallback handovers (share of robot time)",
 )
 
 
@@ -338,6 +360,7 @@ def summary_rows(summaries: Iterable[SetSummary]) -> list[list]:
                 f"{s.leader_stalls}/{s.follower_stalls}",
                 round(s.out_of_d_s, 1),
                 f"{s.max_flips_per_s:.2f} ({s.mean_flips_per_s:.2f})",
+                f"{s.fallback_handovers} ({s.fallback_share:.1%})",
             ]
         )
     return rows

@@ -44,6 +44,9 @@ class SuiteConfig:
     max_followers: int = 4
     faults: FaultsConfig | None = None
     """Sensor and radio faults for every layout (None: none)."""
+    fallback: bool = True
+    """Run the liveness fallback (``FallbackConfig``) in every layout: the suite measures the lab as it
+    is deployed. Training validations turn it off, so a policy is chosen on its own behaviour."""
 
 
 def _inside(x: float, y: float, half_w: float, half_h: float, margin: float) -> bool:
@@ -140,6 +143,7 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                 },
                 "duration": float(duration),
                 "safety": {"enabled": True},
+                "fallback": {"enabled": config.fallback},
                 "seed": int(rng.integers(2**31)),
                 **({"faults": config.faults.model_dump()} if config.faults is not None else {}),
             }

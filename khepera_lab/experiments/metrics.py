@@ -34,6 +34,8 @@ class RobotMetrics:
     wheel_flips_per_s: float = 0.0
     """Chatter: steps at which a wheel's command flipped sign, both commands at least
     :data:`FLIP_SPEED` of the wheel limit, per second of the run."""
+    fallback_time: float = 0.0
+    """Seconds the liveness fallback drove the robot instead of its controller (``FallbackConfig``)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,8 @@ class RunMetrics:
     """Root mean square of the followers' slot errors over the run and the followers (m)."""
     faults: tuple[str, ...] = ()
     """What happened to robots (motor stops, worn wheels, kidnaps, repairs), in order (at most 100)."""
+    fallback_handovers: int = 0
+    """How often a stuck robot was handed to the liveness fallback."""
 
     @property
     def leader(self) -> RobotMetrics:
@@ -111,6 +115,9 @@ class MetricsAccumulator:
         self._gap_sum = 0.0
         self._gap_max = 0.0
         self._slot_square_sum = 0.0
+        self._fallback: np.ndarray | None = None
+        self._falling_back: set[str] = set()
+        self._handovers = 0
 
     def add(self, frame: Frame) -> None:
         """Count one frame (frames in time order, all of one run)."""
@@ -120,7 +127,7 @@ class MetricsAccumulator:
         if self._iae is None:
             n = frame.robot_count
             self._iae, self._ise, self._path = np.zeros(n), np.zeros(n), np.zeros(n)
-            self._out, self._flips = np.zeros(n), np.zeros(n)
+            self._out, self._flips, self._fallback = np.zeros(n), np.zeros(n), np.zeros(n)
         else:
             self._path += np.linalg.norm(xy - self._previous_xy, axis=1)
             least = FLIP_SPEED * frame.scenario.robot.max_wheel_speed
@@ -153,6 +160,15 @@ class MetricsAccumulator:
                 self._drops += 1
             elif event.kind == "fault" and len(self._faults) < 100:
                 self._faults.append(event.message)
+            elif event.kind == "fallback_on" and event.robot is not None:
+                self._falling_back.add(event.robot)
+                self._handovers += 1
+            elif event.kind == "fallback_off":
+                self._falling_back.discard(event.robot)
+        if self._falling_back:
+            for i, name in enumerate(frame.names):
+                if name in self._falling_back:
+                    self._fallback[i] += period
         self._last = frame
         self.frames += 1
 
@@ -183,6 +199,7 @@ class MetricsAccumulator:
                                             (int(c) for c in last.collisions_by_kind[i]), strict=True)),
                 out_of_d_s=float(self._out[i]),
                 wheel_flips_per_s=float(self._flips[i]) / (self.frames * last.control_period),
+                fallback_time=float(self._fallback[i]),
             )
             for i in range(last.robot_count)
         )
@@ -204,6 +221,7 @@ class MetricsAccumulator:
             d_s_gap_mean=self._gap_sum / self.frames,
             d_s_gap_max=float(self._gap_max),
             rms_formation_error=math.sqrt(self._slot_square_sum / self.frames),
+            fallback_handovers=self._handovers,
         )
 
 

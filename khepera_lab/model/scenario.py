@@ -117,6 +117,9 @@ class DDPGControllerConfig(_Model):
     ``policy`` drives the robot from (e, d); a cooperative leader uses ``cooperative_policy`` from
     (e_l, d_l, d_s) instead. Each names a shipped policy in ``assets/policies`` or a checkpoint path.
     Inside ``stop_radius`` of its target the robot stops, as Villela's does (0: the actor decides).
+    Inside ``settle_radius`` of a target that stands still the robot stops too, and stays stopped until
+    its target moves or it is pushed beyond ``settle_release``: it docks at a parked slot without
+    dithering round it, and still follows a slot that moves (which a stop radius cannot: it lags).
     """
 
     type: Literal["ddpg"] = "ddpg"
@@ -124,6 +127,12 @@ class DDPGControllerConfig(_Model):
     cooperative_policy: str | None = Field("leader", min_length=1, max_length=300, pattern=r"^[^\x00-\x1f]+$")
     stop_radius: float = Field(
         0.0, ge=0.0, le=10.0, description="inside this distance of its target the robot stops (m)"
+    )
+    settle_radius: float = Field(
+        0.0, ge=0.0, le=1.0, description="stop inside this distance of a target that stands still (m)"
+    )
+    settle_release: float = Field(
+        0.04, ge=0.0, le=2.0, description="a settled robot drives again beyond this distance (m)"
     )
 
 
@@ -201,6 +210,39 @@ class SafetyConfig(_Model):
     map_min_gap: float = Field(
         0.005, ge=0.0, le=0.2, description="the true gap to a mapped obstacle the shield keeps (m)"
     )
+
+
+class FallbackConfig(_Model):
+    """The liveness fallback: a robot that is stuck is driven by Villela's law until it has made progress.
+
+    A Simplex-style switch (Sha, "Using simplicity to control complexity", IEEE Software 2001), for
+    progress rather than safety: a learned controller next to an obstacle, a wall or a parked neighbour
+    can meet a point where its command and the avoidance layer's cancel (it pivots towards its target,
+    the layer turns it back by as much) and stand there for the rest of the run. A robot is *stuck* when
+    its own measured position has moved less than ``move`` within the last ``after`` seconds while it is
+    more than ``arrived`` from its target and its controller still commands at least ``min_command``
+    on a wheel (a robot that stands still by choice, a waiting leader or one at its slot, is not stuck).
+    Then ``controller`` (Villela's law, which drives forward while it turns, so that the avoidance layer
+    slides it along what it meets) drives the robot, until it is ``progress`` closer to its target than
+    when it got stuck, reaches ``arrived``, is ``retreat`` farther (the law drove it the wrong way: its
+    controller tries again from there), or ``hold`` seconds have passed. Every handover and hand-back
+    is an event of the Frame. The avoidance layer, saturation and the shield apply after it as after any
+    controller. Robots driven by Villela's law already, or by an environment's actions, are left alone.
+    """
+
+    enabled: bool = False
+    after: float = Field(2.0, gt=0.0, le=60.0, description="seconds without motion that make a robot stuck")
+    move: float = Field(0.01, ge=0.0, le=1.0, description="moving less than this (m) within 'after' is standing still")
+    arrived: float = Field(0.05, ge=0.0, le=10.0, description="a robot this close to its target is not stuck (m)")
+    min_command: float = Field(
+        0.01, ge=0.0, le=1.0, description="the least wheel command (m/s) of a robot that means to move"
+    )
+    progress: float = Field(0.1, gt=0.0, le=10.0, description="hand back once this much closer to the target (m)")
+    retreat: float = Field(
+        0.1, ge=0.0, le=10.0, description="hand back once this much farther from the target (m; 0: never)"
+    )
+    hold: float = Field(10.0, gt=0.0, le=600.0, description="hand back after this long at the latest (s)")
+    controller: VillelaControllerConfig = Field(default_factory=VillelaControllerConfig)
 
 
 class RobotConfig(_Model):
@@ -356,6 +398,7 @@ class Scenario(_Model):
     controllers: RoleControllers = Field(default_factory=RoleControllers)
     avoidance: BraitenbergConfig = Field(default_factory=BraitenbergConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    fallback: FallbackConfig = Field(default_factory=FallbackConfig)
     sensors: SensorNoise = Field(default_factory=SensorNoise)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
     rewards: RewardWeights = Field(default_factory=RewardWeights)

@@ -28,6 +28,7 @@ import numpy as np
 from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor, check_role, load_policy, save_actor_checkpoint
 from khepera_lab.controllers.features import CLIP_SETTINGS, policy_bounds, with_d_s
 from khepera_lab.model.assets import resolve_policy
+from khepera_lab.model.scenario import Scenario
 from khepera_lab.rl.config import DDPGConfig, Role, TaskConfig, default_ddpg, default_task
 from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
 
@@ -134,6 +135,14 @@ class _Drive:
         pass
 
 
+def validation_layout(index: int) -> Scenario:
+    """Formation layout ``index`` of the validation seed, without the liveness fallback: a policy is
+    chosen on its own behaviour (and the recipe's validations are the ones its weights were kept by)."""
+    from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
+
+    return generate_layout(VALIDATION_LAYOUT_SEED, index, SuiteConfig(seed=VALIDATION_LAYOUT_SEED, fallback=False))
+
+
 def validate_in_formations(
     actor: NumpyActor, task: TaskConfig, layouts: int, follower: NumpyActor | None = None
 ) -> dict[str, float]:
@@ -142,7 +151,6 @@ def validate_in_formations(
     ``follower`` (a cooperative policy). Reports the mean total IAE (the leader's share weighted by
     ``task.validation_leader_weight``), arrivals, stalls and a score."""
     from khepera_lab.experiments.evaluation import count_stalls
-    from khepera_lab.experiments.layouts import generate_layout
     from khepera_lab.experiments.metrics import compute_metrics
     from khepera_lab.experiments.runs import with_overrides
     from khepera_lab.sim.simulation import Simulation
@@ -150,7 +158,7 @@ def validate_in_formations(
     cooperative = task.role == "leader"
     iae, arrived, stalls, d_s, collisions, flips, totals = [], [], [], [], [], [], []
     for index in range(layouts):
-        layout = generate_layout(VALIDATION_LAYOUT_SEED, index)
+        layout = validation_layout(index)
         scenario = with_overrides(
             layout, cooperative=cooperative, duration=min(layout.duration, VALIDATION_SECONDS)
         )
@@ -188,12 +196,11 @@ def villela_reference(task: TaskConfig, layouts: int) -> list[float]:
     """Villela's total IAE on each of the ``layouts`` validation layouts of a task, run as a validation
     runs them (same layouts, cooperation and duration): what a validation's ``layout_total_iae`` is
     compared with, so that "it beats Villela now" is a number (the lab's live training line)."""
-    from khepera_lab.experiments.layouts import generate_layout
     from khepera_lab.experiments.runs import run_scenario, with_overrides
 
     totals = []
     for index in range(layouts):
-        layout = generate_layout(VALIDATION_LAYOUT_SEED, index)
+        layout = validation_layout(index)
         scenario = with_overrides(
             layout,
             cooperative=task.role == "leader",

@@ -24,7 +24,9 @@ from khepera_lab.model.scenario import (
 )
 from khepera_lab.sim.formation import FormationErrors
 
-EventKind = Literal["reset", "rejected", "robot_stopped", "fault", "follower_dropped", "follower_back"]
+EventKind = Literal[
+    "reset", "rejected", "robot_stopped", "fault", "follower_dropped", "follower_back", "fallback_on", "fallback_off"
+]
 
 
 @dataclass(frozen=True)
@@ -33,7 +35,10 @@ class Event:
 
     * ``reset``: the simulation started over (``message`` names the scenario);
     * ``rejected``: a command could not be applied (``command`` is its class name);
-    * ``robot_stopped``: a controller raised or returned non-finite wheel speeds (``robot`` names it).
+    * ``robot_stopped``: a controller raised or returned non-finite wheel speeds (``robot`` names it);
+    * ``follower_dropped``/``follower_back``: the leader's d_s left a follower out, or took it back;
+    * ``fallback_on``/``fallback_off``: a stuck robot was handed to the liveness fallback, or back to its
+      controller (``FallbackConfig``).
     """
 
     kind: EventKind

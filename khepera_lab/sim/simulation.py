@@ -20,6 +20,7 @@ import numpy as np
 from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
 from khepera_lab.controllers.base import StoppedController
 from khepera_lab.controllers.shield import map_gaps, shield_wheels
+from khepera_lab.controllers.villela import VillelaController
 from khepera_lab.model.robot import saturate_wheels, wrap_angle
 from khepera_lab.model.scenario import ControllerConfig, FaultsConfig, RobotFault, Scenario, Slot
 from khepera_lab.sim.commands import (
@@ -39,6 +40,7 @@ from khepera_lab.sim.commands import (
     precheck,
 )
 from khepera_lab.sim.cooperation import WaitGuard
+from khepera_lab.sim.fallback import LivenessFallback
 from khepera_lab.sim.faults import Radio, RobotFaults, SensorFaults
 from khepera_lab.sim.formation import formation_errors, formation_slots, shape_slots
 from khepera_lab.sim.frame import Event, FormationState, Frame, PhysicsError, StepProfile, WorldView, frozen
@@ -69,6 +71,10 @@ class _Decided:
     d_s: float
     d_s_seen: float
 
+
+FALLBACK_EXEMPT = frozenset({"villela", "external", "stopped"})
+"""Controllers the liveness fallback leaves alone: its own law, an environment's or a bridge's actions
+(whose learner must see what its actions do), and a robot stopped on purpose."""
 
 class Simulation:
     """A running scenario. ``submit()`` is thread-safe; ``step()`` and ``observe()`` belong to one thread."""
@@ -111,6 +117,11 @@ class Simulation:
         self._commanded: list[tuple[float, float]] = [(0.0, 0.0)] * len(scenario.robots)
         self.avoidance_enabled = scenario.avoidance.enabled
         self.avoidance_layer = BraitenbergLayer(scenario.avoidance, scenario.avoidance.speed_scale)
+        fallback = scenario.fallback
+        self.fallback = (
+            LivenessFallback(fallback, len(self.names), scenario.control_period) if fallback.enabled else None
+        )
+        self._fallback_law = VillelaController(fallback.controller, robot.axle_length)
         self.goal = (scenario.target.x, scenario.target.y)
         self.ir_response = IRResponse(robot.ir_max_reading)
         seeds = np.random.SeedSequence(scenario.seed).spawn(2)
@@ -396,6 +407,7 @@ class Simulation:
         angles, period = scenario.robot.ir_angles_rad, scenario.control_period
         mapped = self._obstacles_cache if shielded and scenario.safety.known_obstacles else ()
         radius = scenario.robot.body_radius
+        fallback = self.fallback
         for i in range(n):
             x, y, theta = pose_rows[i]
             leader_cooperates = cooperative and i == 0
@@ -414,6 +426,9 @@ class Simulation:
                 ir_distance=tuple(sensed_rows[i]),
             )
             v_left, v_right = self._control(i, observation)
+            eligible = fallback is not None and self.controllers[i].name not in FALLBACK_EXEMPT
+            if eligible and fallback.decide(i, self.time, x, y, own_d[i], (v_left, v_right)):
+                v_left, v_right = self._fallback_law.wheel_speeds(observation)
             if self.avoidance_enabled:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
             v_left, v_right = saturate_wheels(v_left, v_right, limit)
@@ -426,6 +441,14 @@ class Simulation:
             commanded.append((v_left, v_right))
             wheels.append(self.robot_faults.wheels(i, commanded[-1]))
         self._commanded = commanded
+        if fallback is not None:
+            for change in fallback.changes():
+                name = self.names[change.robot]
+                if change.engaged:
+                    kind, what = "fallback_on", f"driven by the fallback law: it {change.reason}"
+                else:
+                    kind, what = "fallback_off", f"back to its controller: {change.reason}"
+                self._events.append(Event(kind, f"'{name}' {what} at t = {self.time:.2f} s", robot=name))
         if scenario.robot.limit_acceleration:
             wheels = self._ramp(wheels, scenario.robot.wheel_acceleration * scenario.control_period)
         return _Decided(wheels, (targets, d, e), rewards, d_s, d_s_seen)

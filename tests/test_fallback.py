@@ -1,0 +1,141 @@
+"""The liveness fallback (``scenario.fallback``): a stuck robot is driven by Villela's law until it has made
+progress, every handover is an event, and the suite counts how long the fallback drove."""
+
+from __future__ import annotations
+
+import pytest
+
+from khepera_lab.experiments.evaluation import count_stalls, run_layout
+from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
+from khepera_lab.experiments.metrics import compute_metrics
+from khepera_lab.model.scenario import FallbackConfig, ScenarioError, scenario_from_text
+from khepera_lab.sim.fallback import LivenessFallback
+from khepera_lab.sim.simulation import Simulation
+
+from .helpers import scenario
+
+PERIOD = 0.05
+PIVOT = (-0.05, 0.05)
+"""A pivot on the spot: the wheels turn, the robot's position does not change."""
+
+
+def _stand(fallback: LivenessFallback, steps: int, *, d: float = 0.5, command=PIVOT, start: int = 0) -> list[bool]:
+    """Robot 0 standing at the origin for ``steps`` steps; whether the fallback drove it each step."""
+    return [fallback.decide(0, (start + k) * PERIOD, 0.0, 0.0, d, command) for k in range(steps)]
+
+
+def test_a_robot_that_turns_on_the_spot_for_the_window_is_handed_over_once() -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0), robots=1, period=PERIOD)
+    driven = _stand(fallback, 30)
+    assert driven.index(True) == 20  # one window of 1 s = 20 periods after the first sample
+    assert all(driven[20:])
+    changes = fallback.changes()
+    assert [(c.robot, c.engaged) for c in changes] == [(0, True)]
+    assert "0.50 m from its target" in changes[0].reason
+    assert fallback.changes() == []
+    assert fallback.engaged == (True,)
+
+
+@pytest.mark.parametrize(
+    ("what", "d", "command"),
+    [("stands still by choice", 0.5, (0.0, 0.005)), ("is at its target", 0.04, PIVOT)],
+)
+def test_a_robot_that_is_not_stuck_is_left_alone(what: str, d: float, command: tuple[float, float]) -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0), robots=1, period=PERIOD)
+    assert not any(_stand(fallback, 60, d=d, command=command)), what
+    assert fallback.changes() == []
+
+
+def test_a_robot_that_moves_is_left_alone() -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0, move=0.01), robots=1, period=PERIOD)
+    # 1 mm a step: 2 cm a window, more than the 1 cm that is standing still.
+    assert not any(fallback.decide(0, k * PERIOD, 0.001 * k, 0.0, 0.5, PIVOT) for k in range(60))
+
+
+@pytest.mark.parametrize(
+    ("d_after", "reason"),
+    [(0.39, "0.11 m closer to its target"), (0.61, "0.11 m farther from its target"), (0.03, "within 0.05 m")],
+)
+def test_the_fallback_hands_back_on_progress_on_retreat_and_at_the_target(d_after: float, reason: str) -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0), robots=1, period=PERIOD)
+    _stand(fallback, 21)
+    fallback.changes()
+    assert fallback.decide(0, 1.1, 0.0, 0.0, 0.45, PIVOT)  # still on the way
+    assert not fallback.decide(0, 1.15, 0.0, 0.0, d_after, PIVOT)
+    (change,) = fallback.changes()
+    assert not change.engaged and reason in change.reason
+    # Handed back with an empty window: the controller gets a whole window before it can be stuck again.
+    assert not any(_stand(fallback, 19, start=24))
+
+
+def test_the_fallback_hands_back_after_hold_seconds_at_the_latest() -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0, hold=2.0), robots=1, period=PERIOD)
+    driven = _stand(fallback, 61)
+    assert driven[20:60] == [True] * 40 and not driven[60]
+    assert [c.engaged for c in fallback.changes()] == [True, False]
+
+
+def _pivoting(**fallback: object):
+    """A robot whose controller only pivots on the spot, 1 m from its target: it never gets there."""
+    return scenario(
+        controllers={"leader": {"type": "constant", "v_left": -0.05, "v_right": 0.05}},
+        fallback=fallback,
+        duration=30.0,
+    )
+
+
+def test_in_a_world_the_fallback_drives_a_stuck_robot_to_its_target_and_says_so() -> None:
+    frames = Simulation(_pivoting(enabled=True)).run()
+    events = [e for f in frames for e in f.events if e.kind.startswith("fallback")]
+    assert events[0].kind == "fallback_on" and events[0].robot == "robot"
+    assert "driven by the fallback law" in events[0].message and "t = 2.0" in events[0].message
+    assert frames[-1].distance_error[0] < 0.6  # Villela's law took it part of the way at least
+    metrics = compute_metrics(frames)
+    assert metrics.fallback_handovers == sum(e.kind == "fallback_on" for e in events) >= 1
+    assert 0.0 < metrics.robots[0].fallback_time < 30.0
+
+
+def test_without_the_fallback_the_pivoting_robot_never_leaves_its_start() -> None:
+    frames = Simulation(_pivoting(enabled=False)).run()
+    assert not any(e.kind.startswith("fallback") for f in frames for e in f.events)
+    assert frames[-1].distance_error[0] == pytest.approx(1.0, abs=1e-6)
+    assert compute_metrics(frames).robots[0].fallback_time == 0.0
+
+
+def test_a_villela_robot_is_never_handed_to_its_own_law() -> None:
+    # Villela's robot facing away from its target inside a wall corner would be its own fallback.
+    blocked = scenario(fallback={"enabled": True}, duration=10.0,
+                       obstacles=[{"kind": "box", "name": "wall", "x": 0.2, "y": 0.0, "width": 0.1, "height": 1.0}])
+    frames = Simulation(blocked).run()
+    assert not any(e.kind.startswith("fallback") for f in frames for e in f.events)
+
+
+def test_a_bad_fallback_setting_is_one_line_naming_the_field() -> None:
+    text = "name: t\nrobots: [{name: r, role: leader, x: 0, y: 0}]\ntarget: {x: 1, y: 0}\nfallback: {after: -1}\n"
+    with pytest.raises(ScenarioError) as raised:
+        scenario_from_text(text, "t.yaml")
+    message = str(raised.value)
+    assert "fallback.after" in message and "-1" in message and "\n" not in message.strip()
+
+
+def test_the_suite_runs_the_fallback_and_training_validations_do_not() -> None:
+    from khepera_lab.rl.train import validation_layout
+
+    assert generate_layout(2025, 0).fallback.enabled
+    assert not generate_layout(2025, 0, SuiteConfig(fallback=False)).fallback.enabled
+    assert not validation_layout(0).fallback.enabled
+
+
+def test_a_shipped_ddpg_follower_that_stalled_at_an_obstacle_now_gets_on() -> None:
+    """Suite layout 13, non-cooperative: the shipped follower_1 pivots towards its slot while the
+    avoidance layer turns it back by as much (its front-left sensor sees an obstacle at 10 cm), and it
+    stood there for the rest of the run (measured). With the fallback it is not stalled."""
+    layout = generate_layout(2025, 13)
+    without = run_layout(generate_layout(2025, 13, SuiteConfig(fallback=False)), 13, "ddpg", False)
+    with_fallback = run_layout(layout, 13, "ddpg", False)
+    assert "follower_1" in without.stalled
+    assert with_fallback.stalled == ()
+    assert with_fallback.fallback_handovers >= 1 and with_fallback.fallback_time > 0
+    assert without.fallback_handovers == 0
+    frames_stalls = count_stalls(Simulation(layout).run())  # Villela's own layout: not stalled either
+    assert frames_stalls[0] == ()
