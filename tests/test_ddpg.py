@@ -216,6 +216,28 @@ def test_a_ddpg_robot_stops_inside_its_stop_radius_and_the_actor_decides_outside
         DDPGControllerConfig(stop_radius=-0.01)
 
 
+def test_a_settling_ddpg_robot_stops_at_a_parked_target_and_follows_a_moving_one() -> None:
+    """``settle_radius``: inside it of a target that stood still since the last step the wheels are 0,
+    and stay 0 until the target moves or the robot is beyond ``settle_release``; a moving target is
+    followed by the actor however close it is."""
+    free = make_controller(DDPGControllerConfig(), KheperaIV())
+    settling = make_controller(DDPGControllerConfig(settle_radius=0.02, settle_release=0.04), KheperaIV())
+
+    def seen(d: float, target_x: float) -> Observation:
+        return Observation(d=d, e=1.0, target_x=target_x, target_y=0.0)
+
+    assert settling.wheel_speeds(seen(0.01, 0.0)) == free.wheel_speeds(seen(0.01, 0.0))  # no motion known yet
+    assert settling.wheel_speeds(seen(0.01, 0.0)) == (0.0, 0.0)  # parked: settled
+    assert settling.wheel_speeds(seen(0.035, 0.0)) == (0.0, 0.0)  # pushed a little: still settled
+    assert settling.wheel_speeds(seen(0.045, 0.0)) == free.wheel_speeds(seen(0.045, 0.0))  # beyond the release
+    assert settling.wheel_speeds(seen(0.01, 0.0)) == (0.0, 0.0)
+    assert settling.wheel_speeds(seen(0.01, 0.005)) == free.wheel_speeds(seen(0.01, 0.005))  # the slot moves
+    settling.reset()
+    assert not settling.settled
+    with pytest.raises(ValueError, match="settle_radius"):
+        DDPGControllerConfig(settle_radius=-0.01)
+
+
 @pytest.mark.parametrize(
     ("option", "words"),
     [
