@@ -85,6 +85,8 @@ def main() -> int:
     parser.add_argument("--evaluate-only", action="store_true")
     parser.add_argument("--train-only", action="store_true")
     parser.add_argument("--results", action="store_true", help="also write benchmarks/results/seeds.json")
+    parser.add_argument("--no-fallback", action="store_true",
+                        help="evaluate without the liveness fallback (the policies alone)")
     parser.add_argument("train_args", nargs="*", help="extra arguments for both train commands (after --)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -98,7 +100,7 @@ def main() -> int:
         if args.train_only:
             return 0
     train_times = {s: train_times.get(s) or recorded_train_seconds(s, args.out) for s in args.seeds}
-    suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed)
+    suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed, fallback=not args.no_fallback)
     folders = [args.out / f"seed{s}" for s in args.seeds]
     if args.workers is None:
         report = seed_report(folders, suite)
@@ -114,7 +116,7 @@ def main() -> int:
     table = seed_table(report)
     result = {
         "seeds": args.seeds,
-        "suite": {"layouts": args.layouts, "seed": args.suite_seed},
+        "suite": {"layouts": args.layouts, "seed": args.suite_seed, "fallback": not args.no_fallback},
         "per_seed": {name: {mode: asdict(s) for mode, s in modes.items()} for name, modes in report.per_seed.items()},
         "aggregate": report.aggregate,
         "median_seed": report.median_seed,

@@ -85,10 +85,22 @@ def test_evaluate_with_a_fault_writes_its_summary_with_the_fault(tmp_path: Path)
     assert suite["faults"]["packet_loss"] == 0.3 and (out / "summary.md").is_file()
 
 
+def test_evaluate_runs_with_the_fallback_and_without_it_when_asked(tmp_path: Path) -> None:
+    for flag, expected in (([], True), (["--no-fallback"], False)):
+        out = tmp_path / str(expected)
+        assert main(["evaluate", "--layouts", "1", "--sets", "ddpg", "--modes", "off", *flag,
+                     "--out", str(out), "--no-progress"]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["suite"]["fallback"] is expected
+        assert "fallback_handovers" in summary["runs"][0]
+        if not expected:
+            assert summary["runs"][0]["fallback_handovers"] == 0
+
+
 @pytest.mark.parametrize(
     ("extra", "named"),
     [(["--robustness", "--fault", "packet_loss=nan"], "--fault"), (["--robustness", "--workers", "2"], "--workers"),
-     (["--robustness", "--address", "127.0.0.1:1"], "--address")],
+     (["--robustness", "--address", "127.0.0.1:1"], "--address"), (["--robustness", "--no-fallback"], "--no-fallback")],
 )
 def test_evaluate_refuses_what_it_would_ignore_or_overwrite_before_any_work(
     extra: list[str], named: str, tmp_path: Path, capsys: pytest.CaptureFixture

@@ -62,6 +62,12 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     fault_arguments(parser, robots=False)
     _ray_options(parser, what="layouts")
     parser.add_argument(
+        "--no-fallback",
+        action="store_true",
+        help="run the layouts without the liveness fallback (a stuck robot is not handed to Villela's "
+        "law; the controllers alone, as the recipe's validations judge them)",
+    )
+    parser.add_argument(
         "--robustness",
         action="store_true",
         help="instead: sweep packet loss (0, 0.1, 0.3, 0.5, 0.8) and IR noise (off, the Webots table, the "
@@ -104,7 +110,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise CliError(f"--out {args.out} is a file, not a folder")
     if args.robustness:
         ignored = [name for name, given in (("--fault", args.fault), ("--workers", args.workers is not None),
-                                            ("--address", args.address is not None), ("--seeds", bool(args.seeds)))
+                                            ("--address", args.address is not None), ("--seeds", bool(args.seeds)),
+                                            ("--no-fallback", args.no_fallback))
                    if given]
         if ignored:
             raise CliError(f"--robustness sweeps its own faults in one process; it takes no {', '.join(ignored)}")
@@ -122,7 +129,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.seeds:
         return _evaluate_seeds(args, sets[0], modes, faults_from(args, FaultsConfig()))
 
-    config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()))
+    config = SuiteConfig(
+        seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()), fallback=not args.no_fallback
+    )
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
         if args.workers is None and args.address is None:
@@ -154,7 +163,7 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
 
     if args.out.exists() and not args.out.is_dir():
         raise CliError(f"--out {args.out} exists and is not a folder")
-    config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=faults)
+    config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback)
     total = args.layouts * len(modes) * (1 + len(args.seeds))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
         on_ray = args.workers is not None or args.address is not None
