@@ -98,13 +98,17 @@ def test_the_programs_wait_guard_leaves_out_a_stopped_follower_as_the_lab_does(t
     assert d_s[14.95] > dropped - 0.01 and d_s[15.0] < d_s[14.95] - dropped + 0.01
 
 
-def talk(port: int, *lines: str) -> tuple[socket.socket, list[str]]:
+def talk(port: int, *lines: str, then: int = 0) -> tuple[socket.socket, list[str]]:
+    """Send each line and read one answer to it, then read ``then`` more lines, all through one buffered
+    reader (a second reader would miss what the first one had already buffered, e.g. a SENSE line that
+    arrived with the WELCOME)."""
     connection = socket.create_connection(("127.0.0.1", port), timeout=DEADLINE)
     received: list[str] = []
     stream = connection.makefile("r")
     for line in lines:
         connection.sendall(line.encode() + b"\n")
         received.append(stream.readline().strip())
+    received += [stream.readline().strip() for _ in range(then)]
     return connection, received
 
 
@@ -135,9 +139,9 @@ def test_the_bridge_refuses_a_program_that_misbehaves() -> None:
         stranger, answers = talk(bridge.port, "HELLO nobody")
         assert answers[0].startswith("ERROR") and "robot" in answers[0]
         stranger.close()
-        program, answers = talk(bridge.port, "HELLO robot")
+        program, answers = talk(bridge.port, "HELLO robot", then=1)
         assert answers[0].startswith("WELCOME 0.05 ")
-        first = program.makefile("r").readline().split()
+        first = answers[1].split()
         assert first[:4] == ["SENSE", "0", "0", "0"] and len(first) == 12
         program.sendall(b"WHEELS 0 nan 0.1\n")
 

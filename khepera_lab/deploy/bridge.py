@@ -207,7 +207,7 @@ class SimulatorBridge:
                 if on_frame is not None:
                     on_frame(frame)
         finally:
-            for program in self._programs.values():
+            for program in list(self._programs.values()):  # close() may empty it from another thread
                 try:
                     program.connection.setblocking(True)
                     program.send("END")
@@ -269,7 +269,7 @@ class SimulatorBridge:
 
     def close(self) -> None:
         """Close every connection and the listening socket."""
-        for program in self._programs.values():
+        for program in list(self._programs.values()):
             program.connection.close()
         self._programs.clear()
         self._listener.close()
