@@ -13,7 +13,8 @@ Run: ``.venv/bin/python benchmarks/seeds.py --seeds 0 1 2 3 4 --layouts 20 --out
 (``--jobs 2`` trainings at once, one torch thread each; about 5 minutes of CPU per seed to train, and the
 evaluation; ``--workers 2`` evaluates on a local Ray). ``--evaluate-only`` re-evaluates folders
 trained before. Writes ``OUT/seeds.json`` and
-``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds.json``.
+``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds.json`` (``seeds_no_fallback.json``
+with ``--no-fallback``).
 """
 
 from __future__ import annotations
@@ -127,7 +128,8 @@ def main() -> int:
     (args.out / "seeds.md").write_text(table)
     print(table)
     if args.results:
-        Path(__file__).with_name("results").joinpath("seeds.json").write_text(json.dumps(result, indent=2))
+        name = "seeds_no_fallback.json" if args.no_fallback else "seeds.json"
+        Path(__file__).with_name("results").joinpath(name).write_text(json.dumps(result, indent=2))
     return 0
 
 

@@ -100,7 +100,7 @@ def test_evaluate_runs_with_the_fallback_and_without_it_when_asked(tmp_path: Pat
 @pytest.mark.parametrize(
     ("extra", "named"),
     [(["--robustness", "--fault", "packet_loss=nan"], "--fault"), (["--robustness", "--workers", "2"], "--workers"),
-     (["--robustness", "--address", "127.0.0.1:1"], "--address"), (["--robustness", "--no-fallback"], "--no-fallback")],
+     (["--robustness", "--address", "127.0.0.1:1"], "--address")],
 )
 def test_evaluate_refuses_what_it_would_ignore_or_overwrite_before_any_work(
     extra: list[str], named: str, tmp_path: Path, capsys: pytest.CaptureFixture

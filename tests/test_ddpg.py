@@ -223,19 +223,23 @@ def test_a_settling_ddpg_robot_stops_at_a_parked_target_and_follows_a_moving_one
     free = make_controller(DDPGControllerConfig(), KheperaIV())
     settling = make_controller(DDPGControllerConfig(settle_radius=0.02, settle_release=0.04), KheperaIV())
 
-    def seen(d: float, target_x: float) -> Observation:
-        return Observation(d=d, e=1.0, target_x=target_x, target_y=0.0)
+    clock = iter(0.05 * k for k in range(100))
 
-    assert settling.wheel_speeds(seen(0.01, 0.0)) == free.wheel_speeds(seen(0.01, 0.0))  # no motion known yet
+    def seen(d: float, target_x: float) -> Observation:
+        return Observation(d=d, e=1.0, target_x=target_x, target_y=0.0, time=next(clock))
+
+    assert settling.wheel_speeds(seen(0.01, 0.0)) != (0.0, 0.0)  # no motion of the target known yet
     assert settling.wheel_speeds(seen(0.01, 0.0)) == (0.0, 0.0)  # parked: settled
     assert settling.wheel_speeds(seen(0.035, 0.0)) == (0.0, 0.0)  # pushed a little: still settled
     assert settling.wheel_speeds(seen(0.045, 0.0)) == free.wheel_speeds(seen(0.045, 0.0))  # beyond the release
     assert settling.wheel_speeds(seen(0.01, 0.0)) == (0.0, 0.0)
-    assert settling.wheel_speeds(seen(0.01, 0.005)) == free.wheel_speeds(seen(0.01, 0.005))  # the slot moves
+    assert settling.wheel_speeds(seen(0.01, 0.005)) != (0.0, 0.0)  # the slot moves at 10 cm/s: followed
     settling.reset()
     assert not settling.settled
     with pytest.raises(ValueError, match="settle_radius"):
         DDPGControllerConfig(settle_radius=-0.01)
+    with pytest.raises(ValueError, match="settle_release"):
+        DDPGControllerConfig(settle_radius=0.03, settle_release=0.02)
 
 
 @pytest.mark.parametrize(

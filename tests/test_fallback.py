@@ -19,9 +19,12 @@ PIVOT = (-0.05, 0.05)
 """A pivot on the spot: the wheels turn, the robot's position does not change."""
 
 
+ORIGIN, TARGET = (0.0, 0.0), (0.5, 0.0)
+
+
 def _stand(fallback: LivenessFallback, steps: int, *, d: float = 0.5, command=PIVOT, start: int = 0) -> list[bool]:
     """Robot 0 standing at the origin for ``steps`` steps; whether the fallback drove it each step."""
-    return [fallback.decide(0, (start + k) * PERIOD, 0.0, 0.0, d, command) for k in range(steps)]
+    return [fallback.decide(0, (start + k) * PERIOD, ORIGIN, TARGET, d, command) for k in range(steps)]
 
 
 def test_a_robot_that_turns_on_the_spot_for_the_window_is_handed_over_once() -> None:
@@ -49,23 +52,79 @@ def test_a_robot_that_is_not_stuck_is_left_alone(what: str, d: float, command: t
 def test_a_robot_that_moves_is_left_alone() -> None:
     fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0, move=0.01), robots=1, period=PERIOD)
     # 1 mm a step: 2 cm a window, more than the 1 cm that is standing still.
-    assert not any(fallback.decide(0, k * PERIOD, 0.001 * k, 0.0, 0.5, PIVOT) for k in range(60))
+    assert not any(fallback.decide(0, k * PERIOD, (0.001 * k, 0.0), TARGET, 0.5, PIVOT) for k in range(60))
+
+
+def test_a_robot_that_stood_still_by_choice_gets_a_whole_window_once_it_means_to_move() -> None:
+    """A waiting leader (or a follower at its slot) commands nothing while it stands; when it starts
+    again it is not taken over at once, though its position has not changed for seconds."""
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0), robots=1, period=PERIOD)
+    assert not any(_stand(fallback, 60, command=(0.0, 0.0)))
+    assert not any(_stand(fallback, 20, start=60))  # 20 commanding periods: not yet a whole window
+    assert _stand(fallback, 1, start=80) == [True]
 
 
 @pytest.mark.parametrize(
     ("d_after", "reason"),
-    [(0.39, "0.11 m closer to its target"), (0.61, "0.11 m farther from its target"), (0.03, "within 0.05 m")],
+    [(0.39, "0.11 m closer to its target"), (0.61, "0.11 m farther from where its target was"),
+     (0.03, "within 0.05 m")],
 )
 def test_the_fallback_hands_back_on_progress_on_retreat_and_at_the_target(d_after: float, reason: str) -> None:
     fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0), robots=1, period=PERIOD)
     _stand(fallback, 21)
     fallback.changes()
-    assert fallback.decide(0, 1.1, 0.0, 0.0, 0.45, PIVOT)  # still on the way
-    assert not fallback.decide(0, 1.15, 0.0, 0.0, d_after, PIVOT)
+    assert fallback.decide(0, 1.1, ORIGIN, TARGET, 0.45, PIVOT)  # still on the way
+    # The robot itself moved: 0.61 from where the target was means it drove away (not that the target did).
+    position = (0.5 - d_after, 0.0)
+    assert not fallback.decide(0, 1.15, position, TARGET, d_after, PIVOT)
     (change,) = fallback.changes()
     assert not change.engaged and reason in change.reason
     # Handed back with an empty window: the controller gets a whole window before it can be stuck again.
-    assert not any(_stand(fallback, 19, start=24))
+    assert not any(_stand(fallback, 20, start=24))
+
+
+def test_a_follower_whose_slot_moved_away_is_not_handed_back_for_a_retreat_it_did_not_make() -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0), robots=1, period=PERIOD)
+    _stand(fallback, 21)
+    # The slot moved 0.3 m on with the leader; the robot stayed where it was: 0.8 m from the slot now.
+    assert fallback.decide(0, 1.1, ORIGIN, (0.8, 0.0), 0.8, PIVOT)
+
+
+def test_release_hands_back_at_once_and_says_why() -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0), robots=1, period=PERIOD)
+    _stand(fallback, 21)
+    fallback.release(0, "its controller changed")
+    assert fallback.engaged == (False,)
+    assert [c.engaged for c in fallback.changes()] == [True, False]
+    fallback.release(0, "again")  # not driven by the fallback: nothing to hand back, nothing said
+    assert fallback.changes() == []
+
+
+def test_a_robot_given_another_controller_is_let_go_at_once_with_an_event() -> None:
+    from khepera_lab.model.scenario import VillelaControllerConfig
+    from khepera_lab.sim.commands import SetController
+
+    simulation = Simulation(_pivoting(enabled=True))
+    simulation.run(60)  # engaged at 2 s
+    assert simulation.fallback.engaged == (True,)
+    simulation.submit(SetController(who="robot", config=VillelaControllerConfig()))
+    frames = simulation.run(40)
+    off = [e for f in frames for e in f.events if e.kind == "fallback_off"]
+    assert [e.robot for e in off] == ["robot"] and "controller" in off[0].message
+    assert simulation.fallback.engaged == (False,)
+    assert compute_metrics(frames).robots[0].fallback_time <= PERIOD
+
+
+def test_a_robot_whose_motors_a_fault_stopped_is_left_alone() -> None:
+    stopped = scenario(
+        controllers={"leader": {"type": "constant", "v_left": 0.05, "v_right": 0.05}},
+        fallback={"enabled": True},
+        faults={"robot_faults": [{"robot": "robot", "kind": "stop", "at": 0.5}]},
+        duration=30.0,
+    )
+    frames = Simulation(stopped).run()
+    assert frames[-1].distance_error[0] > 0.9  # its motors stopped half a second in: it stands
+    assert not any(e.kind.startswith("fallback") for f in frames for e in f.events)
 
 
 def test_the_fallback_hands_back_after_hold_seconds_at_the_latest() -> None:
@@ -103,10 +162,12 @@ def test_without_the_fallback_the_pivoting_robot_never_leaves_its_start() -> Non
 
 
 def test_a_villela_robot_is_never_handed_to_its_own_law() -> None:
-    # Villela's robot facing away from its target inside a wall corner would be its own fallback.
-    blocked = scenario(fallback={"enabled": True}, duration=10.0,
-                       obstacles=[{"kind": "box", "name": "wall", "x": 0.2, "y": 0.0, "width": 0.1, "height": 1.0}])
+    # Villela's robot pinned against a wall in front of it (the shield off): stuck while it commands.
+    blocked = scenario(fallback={"enabled": True}, duration=10.0, target={"x": 1.0, "y": 0.0},
+                       obstacles=[{"kind": "box", "name": "wall", "x": 0.2, "y": 0.0, "width": 0.1, "height": 1.0}],
+                       avoidance={"enabled": False})
     frames = Simulation(blocked).run()
+    assert frames[-1].poses[0, 0] < 0.1 and frames[-1].wheel_speeds[0].max() > 0.01  # stuck, commanding
     assert not any(e.kind.startswith("fallback") for f in frames for e in f.events)
 
 

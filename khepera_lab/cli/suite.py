@@ -110,16 +110,16 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise CliError(f"--out {args.out} is a file, not a folder")
     if args.robustness:
         ignored = [name for name, given in (("--fault", args.fault), ("--workers", args.workers is not None),
-                                            ("--address", args.address is not None), ("--seeds", bool(args.seeds)),
-                                            ("--no-fallback", args.no_fallback))
+                                            ("--address", args.address is not None), ("--seeds", bool(args.seeds)))
                    if given]
         if ignored:
             raise CliError(f"--robustness sweeps its own faults in one process; it takes no {', '.join(ignored)}")
         from khepera_lab.experiments.robustness import run_robustness, write_robustness
 
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
-            rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update())
-        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed)
+            rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(),
+                                  fallback=not args.no_fallback)
+        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, fallback=not args.no_fallback)
         print(paths["md"].read_text())
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
         return 0

@@ -65,9 +65,10 @@ def input_values(names: Sequence[str], observation: Observation) -> list[float]:
 
 
 OUTPUTS = ("wheels", "unicycle")
-STILL_TARGET_STEP = 1e-4
-"""A target that moved at most this far (m) since the last control step stands still (a slot moves at
-the leader's speed, millimetres a step; a parked one not at all)."""
+STILL_TARGET_SPEED = 0.002
+"""A target that moved no faster than this (m/s) since the last control step stands still (a slot moves
+at its leader's speed, centimetres a second; a parked one not at all). Noise on the leader's measured
+pose moves its followers' slots, so with position noise a follower may never settle."""
 
 
 def unicycle_wheels(raw: np.ndarray) -> np.ndarray:
@@ -352,13 +353,15 @@ class DDPGController:
         )
         self.stop_radius = config.stop_radius
         self.settle_radius = config.settle_radius
-        self.settle_release = max(config.settle_release, config.settle_radius)
-        self._last_target: tuple[float, float] | None = None
+        self.settle_release = config.settle_release
+        self._last_target: tuple[float, float, float] | None = None
+        """The target (x, y) and the time of the last call."""
         self.settled = False
         """Stopped inside ``settle_radius`` of a still target (until it moves or the robot is pushed off)."""
 
     def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
-        if observation.d < self.stop_radius or self._settles(observation):
+        settles = self._settles(observation)
+        if settles or observation.d < self.stop_radius:
             return 0.0, 0.0
         actor = self.policy
         if observation.cooperative and self.cooperative_policy is not None:
@@ -370,9 +373,10 @@ class DDPGController:
         """Whether the robot stands still at its parked target this step (see ``settle_radius``)."""
         if self.settle_radius <= 0.0:
             return False
-        target = (observation.target_x, observation.target_y)
+        target = (observation.target_x, observation.target_y, observation.time)
         last, self._last_target = self._last_target, target
-        still = last is not None and math.dist(last, target) <= STILL_TARGET_STEP
+        elapsed = target[2] - last[2] if last is not None else 0.0
+        still = elapsed > 0 and math.dist(last[:2], target[:2]) <= STILL_TARGET_SPEED * elapsed
         if self.settled:
             self.settled = still and observation.d <= self.settle_release
         else:

@@ -52,10 +52,12 @@ class BridgeError(RuntimeError):
 
 def bridge_scenario(scenario: Scenario, *, duration: float | None = None, cooperative: bool | None = None) -> Scenario:
     """The scenario as the bridge's world runs it: avoidance and the shield off (the programs run their
-    own), with the given duration and cooperation."""
+    own), no liveness fallback (the robot program drives, whatever happens), with the given duration and
+    cooperation."""
     data = scenario.model_dump()
     data["avoidance"]["enabled"] = False
     data["safety"]["enabled"] = False
+    data["fallback"]["enabled"] = False
     if duration is not None:
         data["duration"] = duration
     if cooperative is not None:

@@ -58,10 +58,11 @@ def run_robustness(
     controller_sets: Sequence[str | ControllerSet],
     *,
     on_run: Callable[[], None] | None = None,
+    fallback: bool = True,
 ) -> list[RobustnessRow]:
     """Every layout, cooperative, under every set at every level (the no-fault runs of both families are
-    the same runs and are run once)."""
-    base = SuiteConfig(seed=seed, layouts=layouts)
+    the same runs and are run once); ``fallback`` runs the liveness fallback, as the suite does."""
+    base = SuiteConfig(seed=seed, layouts=layouts, fallback=fallback)
     scenarios = [generate_layout(seed, index, base) for index in range(layouts)]
     cache: dict[tuple[str, str], list] = {}
     rows = []
@@ -110,7 +111,9 @@ HEADER = (
 )
 
 
-def write_robustness(rows: Sequence[RobustnessRow], out: str | Path, *, layouts: int, seed: int) -> dict[str, Path]:
+def write_robustness(
+    rows: Sequence[RobustnessRow], out: str | Path, *, layouts: int, seed: int, fallback: bool = True
+) -> dict[str, Path]:
     """robustness.csv, .json, .md and .png in ``out``."""
     from khepera_lab.experiments.plotting import plot_robustness
     from khepera_lab.experiments.tables import markdown_table
@@ -123,7 +126,8 @@ def write_robustness(rows: Sequence[RobustnessRow], out: str | Path, *, layouts:
         writer.writerow(list(asdict(rows[0]).keys()))
         writer.writerows(list(asdict(row).values()) for row in rows)
     paths["json"].write_text(
-        json.dumps({"seed": seed, "layouts": layouts, "rows": [asdict(r) for r in rows]}, indent=2) + "\n"
+        json.dumps({"seed": seed, "layouts": layouts, "fallback": fallback, "rows": [asdict(r) for r in rows]},
+                   indent=2) + "\n"
     )
     table = markdown_table(
         HEADER,

@@ -135,6 +135,14 @@ class DDPGControllerConfig(_Model):
         0.04, ge=0.0, le=2.0, description="a settled robot drives again beyond this distance (m)"
     )
 
+    @model_validator(mode="after")
+    def _release_beyond_settle(self) -> DDPGControllerConfig:
+        if self.settle_release < self.settle_radius:
+            raise ValueError(
+                f"settle_release ({self.settle_release}) must be at least settle_radius ({self.settle_radius})"
+            )
+        return self
+
 
 ControllerConfig = Annotated[
     ConstantControllerConfig | VillelaControllerConfig | DDPGControllerConfig, Field(discriminator="type")

@@ -2,8 +2,8 @@
 
 One :class:`LivenessFallback` per simulation decides, each control step and for each robot, whether its
 own controller or the fallback law drives it. It reads only what the robot itself knows: its measured
-position, its distance to its target and its controller's command, so that the same rule can run on a
-robot.
+position, its target and its distance to it, and its controller's command, so that the same rule can
+run on a robot.
 """
 
 from __future__ import annotations
@@ -13,6 +13,10 @@ from collections import deque
 from typing import NamedTuple
 
 from khepera_lab.model.scenario import FallbackConfig
+
+SAMPLE_PERIOD = 0.05
+"""Seconds between two positions kept for the stuck test (at most ``after / SAMPLE_PERIOD`` + 1 of them
+per robot, whatever the control period)."""
 
 
 class Handover(NamedTuple):
@@ -25,7 +29,8 @@ class Handover(NamedTuple):
 
 class _Engagement(NamedTuple):
     since: float
-    distance: float
+    d_at_start: float
+    target_at_start: tuple[float, float]
 
 
 class LivenessFallback:
@@ -33,8 +38,10 @@ class LivenessFallback:
 
     def __init__(self, config: FallbackConfig, robots: int, period: float) -> None:
         self.config = config
-        self._window = max(1, round(config.after / period))
+        self._every = max(1, round(SAMPLE_PERIOD / period))
+        self._window = max(1, round(config.after / (period * self._every)))
         self._positions: list[deque[tuple[float, float]]] = [deque(maxlen=self._window + 1) for _ in range(robots)]
+        self._steps = [0] * robots
         self._engaged: list[_Engagement | None] = [None] * robots
         self._changes: list[Handover] = []
 
@@ -43,41 +50,69 @@ class LivenessFallback:
         """Which robots the fallback law drives now."""
         return tuple(e is not None for e in self._engaged)
 
-    def decide(self, robot: int, time: float, x: float, y: float, d: float, command: tuple[float, float]) -> bool:
-        """Whether the fallback law drives ``robot`` this step, from its measured position (m), its
-        distance to its target ``d`` (m) and its own controller's ``command`` (m/s) at ``time`` (s)."""
+    def decide(
+        self,
+        robot: int,
+        time: float,
+        position: tuple[float, float],
+        target: tuple[float, float],
+        d: float,
+        command: tuple[float, float],
+    ) -> bool:
+        """Whether the fallback law drives ``robot`` this step, from its measured ``position`` (m), its
+        ``target`` and distance ``d`` to it (m) and its own controller's ``command`` (m/s) at ``time`` (s)."""
         config = self.config
-        positions = self._positions[robot]
         engagement = self._engaged[robot]
         if engagement is not None:
-            reason = None
-            if d <= config.arrived:
-                reason = f"within {config.arrived:g} m of its target"
-            elif engagement.distance - d >= config.progress:
-                reason = f"{engagement.distance - d:.2f} m closer to its target"
-            elif config.retreat > 0 and d - engagement.distance >= config.retreat:
-                reason = f"{d - engagement.distance:.2f} m farther from its target"
-            elif time - engagement.since >= config.hold - 1e-9:
-                reason = f"{config.hold:g} s passed"
+            reason = self._hand_back_reason(engagement, time, position, d)
             if reason is None:
                 return True
-            self._engaged[robot] = None
-            positions.clear()
-            self._changes.append(Handover(robot, False, reason))
-        positions.append((x, y))
-        if len(positions) <= self._window or d <= config.arrived:
+            self.release(robot, reason)
+        positions = self._positions[robot]
+        if d <= config.arrived or max(abs(command[0]), abs(command[1])) < config.min_command:
+            positions.clear()  # standing still by choice: a whole window of commanded motion must follow
+            self._steps[robot] = 0
             return False
-        if max(abs(command[0]), abs(command[1])) < config.min_command or not self._still(positions, x, y):
+        if self._steps[robot] % self._every == 0:
+            positions.append(position)
+        self._steps[robot] += 1
+        if len(positions) <= self._window or not self._still(positions, position):
             return False
-        self._engaged[robot] = _Engagement(time, d)
+        self._engaged[robot] = _Engagement(time, d, target)
         why = f"moved under {config.move:g} m in {config.after:g} s, {d:.2f} m from its target"
         self._changes.append(Handover(robot, True, why))
         return True
 
-    def _still(self, positions: deque[tuple[float, float]], x: float, y: float) -> bool:
-        """Whether every position of the window is within ``move`` of (x, y)."""
+    def release(self, robot: int, reason: str) -> None:
+        """Hand ``robot`` back to its controller now (if the fallback drives it) and start its window
+        over: its controller was changed or stopped, or a hand-back rule was met."""
+        if self._engaged[robot] is not None:
+            self._engaged[robot] = None
+            self._changes.append(Handover(robot, False, reason))
+        self._positions[robot].clear()
+        self._steps[robot] = 0
+
+    def _hand_back_reason(
+        self, engagement: _Engagement, time: float, position: tuple[float, float], d: float
+    ) -> str | None:
+        """Why an engaged robot goes back to its controller this step; None while it stays engaged."""
+        config = self.config
+        if d <= config.arrived:
+            return f"within {config.arrived:g} m of its target"
+        if engagement.d_at_start - d >= config.progress:
+            return f"{engagement.d_at_start - d:.2f} m closer to its target"
+        # A follower's target moves with its leader: a retreat is judged from where the target was.
+        away = math.dist(position, engagement.target_at_start) - engagement.d_at_start
+        if config.retreat > 0 and away >= config.retreat:
+            return f"{away:.2f} m farther from where its target was when it got stuck"
+        if time - engagement.since >= config.hold - 1e-9:
+            return f"{config.hold:g} s passed"
+        return None
+
+    def _still(self, positions: deque[tuple[float, float]], position: tuple[float, float]) -> bool:
+        """Whether every position of the window is within ``move`` of ``position``."""
         move = self.config.move
-        return all(math.hypot(px - x, py - y) < move for px, py in positions)
+        return all(math.dist(p, position) < move for p in positions)
 
     def changes(self) -> list[Handover]:
         """The handovers since the last call, oldest first."""

@@ -18,7 +18,7 @@ from time import perf_counter
 import numpy as np
 
 from khepera_lab.controllers import BraitenbergLayer, Controller, Observation, make_controller
-from khepera_lab.controllers.base import StoppedController
+from khepera_lab.controllers.base import ExternalWheels, StoppedController
 from khepera_lab.controllers.shield import map_gaps, shield_wheels
 from khepera_lab.controllers.villela import VillelaController
 from khepera_lab.model.robot import saturate_wheels, wrap_angle
@@ -72,9 +72,11 @@ class _Decided:
     d_s_seen: float
 
 
-FALLBACK_EXEMPT = frozenset({"villela", "external", "stopped"})
-"""Controllers the liveness fallback leaves alone: its own law, an environment's or a bridge's actions
-(whose learner must see what its actions do), and a robot stopped on purpose."""
+FALLBACK_EXEMPT = (VillelaController, ExternalWheels, StoppedController)
+"""Controllers the liveness fallback leaves alone: its own law, whatever sets wheels from outside (an
+environment's agent, whose learner must see what its actions do; a robot program on the bridge), and a
+robot stopped on purpose. A robot whose motors a fault stopped is left alone too."""
+
 
 class Simulation:
     """A running scenario. ``submit()`` is thread-safe; ``step()`` and ``observe()`` belong to one thread."""
@@ -224,6 +226,7 @@ class Simulation:
                     self.controllers[index] = make_controller(config, self.scenario.robot)
                     self._controller_configs[index] = config
                     self._controller_failures[index] = None
+                    self._release_fallback(index)
             case SetCooperative(cooperative=cooperative):
                 self.cooperative = bool(cooperative)
             case SetAvoidance(enabled=enabled):
@@ -255,6 +258,7 @@ class Simulation:
         self.controllers[index] = controller
         self._controller_configs[index] = None
         self._controller_failures[index] = None
+        self._release_fallback(index)
 
     def _resolve(self, who: int | str) -> list[int]:
         if isinstance(who, int):
@@ -426,8 +430,7 @@ class Simulation:
                 ir_distance=tuple(sensed_rows[i]),
             )
             v_left, v_right = self._control(i, observation)
-            eligible = fallback is not None and self.controllers[i].name not in FALLBACK_EXEMPT
-            if eligible and fallback.decide(i, self.time, x, y, own_d[i], (v_left, v_right)):
+            if fallback is not None and self._fallback_drives(i, observation, (v_left, v_right)):
                 v_left, v_right = self._fallback_law.wheel_speeds(observation)
             if self.avoidance_enabled:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
@@ -539,6 +542,22 @@ class Simulation:
         self._applied_wheels = ramped
         return ramped
 
+    def _fallback_drives(self, index: int, observation: Observation, command: tuple[float, float]) -> bool:
+        """Whether the liveness fallback drives robot ``index`` this step instead of its controller."""
+        fallback = self.fallback
+        assert fallback is not None
+        if isinstance(self.controllers[index], FALLBACK_EXEMPT) or self.robot_faults.motor_stopped[index]:
+            fallback.release(index, "its controller or its motors changed")
+            return False
+        position = (observation.x, observation.y)
+        target = (observation.target_x, observation.target_y)
+        return fallback.decide(index, self.time, position, target, observation.d, command)
+
+    def _release_fallback(self, index: int) -> None:
+        """Robot ``index`` got a new controller (or was stopped): the fallback lets go of it at once."""
+        if self.fallback is not None:
+            self.fallback.release(index, "its controller changed")
+
     def _control(self, index: int, observation: Observation) -> tuple[float, float]:
         """The controller's wheel speeds; a controller that raises or returns non-finite stops its robot."""
         try:
@@ -555,6 +574,7 @@ class Simulation:
         message = f"robot '{name}' stopped: controller '{self.controllers[index].name}' {why}"
         self._controller_failures[index] = message
         self.controllers[index] = StoppedController()
+        self._release_fallback(index)
         self._events.append(Event("robot_stopped", message, robot=name))
         return 0.0, 0.0
 
@@ -577,6 +597,7 @@ class Simulation:
         message = f"{why}: put back and stopped"
         self._controller_failures[index] = message
         self.controllers[index] = StoppedController()
+        self._release_fallback(index)
         self._events.append(Event("robot_stopped", message, robot=name))
 
     def run(self, steps: int | None = None) -> list[Frame]:
