@@ -92,6 +92,7 @@ def test_evaluate_runs_with_the_fallback_and_without_it_when_asked(tmp_path: Pat
                      "--out", str(out), "--no-progress"]) == 0
         summary = json.loads((out / "summary.json").read_text())
         assert summary["suite"]["fallback"] is expected
+        assert f"liveness fallback {'on' if expected else 'off'}" in (out / "summary.md").read_text()
         assert "fallback_handovers" in summary["runs"][0]
         if not expected:
             assert summary["runs"][0]["fallback_handovers"] == 0

@@ -7,7 +7,7 @@ import pytest
 
 from khepera_lab.experiments.evaluation import count_stalls, run_layout
 from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
-from khepera_lab.experiments.metrics import compute_metrics
+from khepera_lab.experiments.metrics import compute_metrics, format_metrics
 from khepera_lab.model.scenario import FallbackConfig, ScenarioError, scenario_from_text
 from khepera_lab.sim.fallback import LivenessFallback
 from khepera_lab.sim.simulation import Simulation
@@ -152,6 +152,7 @@ def test_in_a_world_the_fallback_drives_a_stuck_robot_to_its_target_and_says_so(
     metrics = compute_metrics(frames)
     assert metrics.fallback_handovers == sum(e.kind == "fallback_on" for e in events) >= 1
     assert 0.0 < metrics.robots[0].fallback_time < 30.0
+    assert f"liveness fallback: {metrics.fallback_handovers} handovers" in format_metrics(metrics)
 
 
 def test_without_the_fallback_the_pivoting_robot_never_leaves_its_start() -> None:

@@ -402,7 +402,8 @@ def write_evaluation(
         + "\n"
     )
     paths["table"].write_text(
-        f"# Evaluation: {config.layouts} layouts, seed {config.seed}\n\n"
+        f"# Evaluation: {config.layouts} layouts, seed {config.seed}, liveness fallback "
+        f"{'on' if config.fallback else 'off'}\n\n"
         + markdown_table(SUMMARY_HEADER, summary_rows(summaries))
         + "\n"
     )

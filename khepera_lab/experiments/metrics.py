@@ -255,4 +255,7 @@ def format_metrics(metrics: RunMetrics) -> str:
         f"{opt(metrics.leader_arrival_time)}; formation settled {opt(metrics.settle_time)}; "
         f"collisions {metrics.collisions}"
     )
+    if metrics.fallback_handovers:
+        seconds = sum(r.fallback_time for r in metrics.robots)
+        lines.append(f"liveness fallback: {metrics.fallback_handovers} handovers, {seconds:.1f} robot-seconds")
     return "\n".join(lines)
