@@ -232,10 +232,13 @@ class FallbackConfig(_Model):
     on a wheel (a robot that stands still by choice, a waiting leader or one at its slot, is not stuck).
     Then ``controller`` (Villela's law, which drives forward while it turns, so that the avoidance layer
     slides it along what it meets) drives the robot, until it is ``progress`` closer to its target than
-    when it got stuck, reaches ``arrived``, is ``retreat`` farther (the law drove it the wrong way: its
-    controller tries again from there), or ``hold`` seconds have passed. Every handover and hand-back
-    is an event of the Frame. The avoidance layer, saturation and the shield apply after it as after any
-    controller. Robots driven by Villela's law already, or by an environment's actions, are left alone.
+    when it got stuck, reaches ``arrived``, is ``retreat`` farther from where its target was when it got
+    stuck (the law drove it the wrong way: its controller tries again from there; a follower's slot moves
+    with its leader, so the slot's position then is the reference), or ``hold`` seconds have passed.
+    Every handover and hand-back is an event of the Frame. The avoidance layer, saturation and the shield
+    apply after it as after any controller. Robots driven by Villela's law already, by wheels set from
+    outside (an environment's agent, a robot program on the bridge), a stopped controller and a robot
+    whose motors a fault stopped are left alone; a robot given another controller is let go at once.
     """
 
     enabled: bool = False
@@ -247,7 +250,8 @@ class FallbackConfig(_Model):
     )
     progress: float = Field(0.1, gt=0.0, le=10.0, description="hand back once this much closer to the target (m)")
     retreat: float = Field(
-        0.1, ge=0.0, le=10.0, description="hand back once this much farther from the target (m; 0: never)"
+        0.1, ge=0.0, le=10.0,
+        description="hand back once this much farther from where the target was when stuck (m; 0: never)",
     )
     hold: float = Field(10.0, gt=0.0, le=600.0, description="hand back after this long at the latest (s)")
     controller: VillelaControllerConfig = Field(default_factory=VillelaControllerConfig)
