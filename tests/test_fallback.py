@@ -64,6 +64,39 @@ def test_a_robot_that_stood_still_by_choice_gets_a_whole_window_once_it_means_to
     assert _stand(fallback, 1, start=80) == [True]
 
 
+def test_a_robot_that_stops_short_where_the_law_would_drive_on_is_stuck() -> None:
+    """A learned leader that stands 13 cm from its goal with its followers in place: the fallback law
+    (Villela's eq. 6, d_s = 0) would drive, so standing there is not a choice (``standing: law``)."""
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0), robots=1, period=PERIOD)
+    goal = (0.13, 0.0)
+    driven = [fallback.decide(0, k * PERIOD, ORIGIN, goal, 0.13, (0.0, 0.0), (0.05, 0.05)) for k in range(30)]
+    assert driven.index(True) == 20 and all(driven[20:])
+
+
+@pytest.mark.parametrize(
+    ("standing", "law_command"),
+    [("law", (0.0, 0.0)), ("own", (0.05, 0.05))],
+)
+def test_a_robot_stands_by_choice_when_the_law_would_stand_too_or_its_own_command_decides(
+    standing: str, law_command: tuple[float, float]
+) -> None:
+    """A cooperative leader whose followers are far from their slots (eq. 6 gives V = 0) waits; with
+    ``standing: own`` a robot that commands nothing is never taken over."""
+    fallback = LivenessFallback(FallbackConfig(enabled=True, after=1.0, standing=standing), robots=1, period=PERIOD)
+    assert not any(fallback.decide(0, k * PERIOD, ORIGIN, TARGET, 0.5, (0.0, 0.0), law_command) for k in range(60))
+
+
+def test_in_a_world_a_robot_that_stops_short_is_driven_in_step_by_step_and_with_own_it_is_not() -> None:
+    """Handed back after each 10 cm of progress, stuck again 2 s later: 1 m in about 40 s."""
+    stopped = {"leader": {"type": "constant", "v_left": 0.0, "v_right": 0.0}}
+    alone = Simulation(scenario(controllers=stopped, fallback={"enabled": True}, duration=60.0)).run()
+    assert alone[-1].distance_error[0] < 0.05  # Villela's law drove it in and handed it back there
+    kinds = [e.kind for f in alone for e in f.events if e.kind.startswith("fallback")]
+    assert kinds[:2] == ["fallback_on", "fallback_off"]
+    own = Simulation(scenario(controllers=stopped, fallback={"enabled": True, "standing": "own"}, duration=60.0)).run()
+    assert own[-1].distance_error[0] == pytest.approx(1.0, abs=1e-6)
+
+
 @pytest.mark.parametrize(
     ("d_after", "reason"),
     [(0.39, "0.11 m closer to its target"), (0.61, "0.11 m farther from where its target was"),

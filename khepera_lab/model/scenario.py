@@ -229,7 +229,7 @@ class FallbackConfig(_Model):
     the layer turns it back by as much) and stand there for the rest of the run. A robot is *stuck* when
     its own measured position has moved less than ``move`` within the last ``after`` seconds while it is
     more than ``arrived`` from its target and its controller still commands at least ``min_command``
-    on a wheel (a robot that stands still by choice, a waiting leader or one at its slot, is not stuck).
+    on a wheel, or the fallback law would (``standing: law``; see below).
     Then ``controller`` (Villela's law, which drives forward while it turns, so that the avoidance layer
     slides it along what it meets) drives the robot, until it is ``progress`` closer to its target than
     when it got stuck, reaches ``arrived``, is ``retreat`` farther from where its target was when it got
@@ -239,6 +239,13 @@ class FallbackConfig(_Model):
     apply after it as after any controller. Robots driven by Villela's law already, by wheels set from
     outside (an environment's agent, a robot program on the bridge), a stopped controller and a robot
     whose motors a fault stopped are left alone; a robot given another controller is let go at once.
+
+    Standing still by choice is never overruled. With ``standing: law`` (the default) a robot stands by
+    choice when both its controller and the fallback law command less than ``min_command``: a
+    cooperative leader whose followers are far enough from their slots that eq. 6 waits, or a robot
+    inside the law's stop radius. A learned leader that stops short of its goal while its followers are
+    in place is then stuck like any other robot. With ``standing: own`` the controller's command alone
+    decides (a controller that commands nothing is never taken over).
     """
 
     enabled: bool = False
@@ -255,6 +262,9 @@ class FallbackConfig(_Model):
     )
     hold: float = Field(10.0, gt=0.0, le=600.0, description="hand back after this long at the latest (s)")
     controller: VillelaControllerConfig = Field(default_factory=VillelaControllerConfig)
+    standing: Literal["law", "own"] = Field(
+        "law", description="who says a robot stands still by choice: the fallback law too, or its own controller"
+    )
 
 
 class RobotConfig(_Model):

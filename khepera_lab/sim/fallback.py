@@ -58,9 +58,12 @@ class LivenessFallback:
         target: tuple[float, float],
         d: float,
         command: tuple[float, float],
+        law_command: tuple[float, float] | None = None,
     ) -> bool:
         """Whether the fallback law drives ``robot`` this step, from its measured ``position`` (m), its
-        ``target`` and distance ``d`` to it (m) and its own controller's ``command`` (m/s) at ``time`` (s)."""
+        ``target`` and distance ``d`` to it (m) and its own controller's ``command`` (m/s) at ``time`` (s).
+        ``law_command`` is what the fallback law would command now: with ``standing: law`` a robot stands
+        by choice only when that is below ``min_command`` too."""
         config = self.config
         engagement = self._engaged[robot]
         if engagement is not None:
@@ -69,7 +72,7 @@ class LivenessFallback:
                 return True
             self.release(robot, reason)
         positions = self._positions[robot]
-        if d <= config.arrived or max(abs(command[0]), abs(command[1])) < config.min_command:
+        if d <= config.arrived or self._stands_by_choice(command, law_command):
             positions.clear()  # standing still by choice: a whole window of commanded motion must follow
             self._steps[robot] = 0
             return False
@@ -82,6 +85,14 @@ class LivenessFallback:
         why = f"moved under {config.move:g} m in {config.after:g} s, {d:.2f} m from its target"
         self._changes.append(Handover(robot, True, why))
         return True
+
+    def _stands_by_choice(self, command: tuple[float, float], law_command: tuple[float, float] | None) -> bool:
+        least = self.config.min_command
+        if max(abs(command[0]), abs(command[1])) >= least:
+            return False
+        if self.config.standing == "own" or law_command is None:
+            return True
+        return max(abs(law_command[0]), abs(law_command[1])) < least
 
     def release(self, robot: int, reason: str) -> None:
         """Hand ``robot`` back to its controller now (if the fallback drives it) and start its window

@@ -430,8 +430,10 @@ class Simulation:
                 ir_distance=tuple(sensed_rows[i]),
             )
             v_left, v_right = self._control(i, observation)
-            if fallback is not None and self._fallback_drives(i, observation, (v_left, v_right)):
-                v_left, v_right = self._fallback_law.wheel_speeds(observation)
+            if fallback is not None:
+                law = self._fallback_drives(i, observation, (v_left, v_right))
+                if law is not None:
+                    v_left, v_right = law
             if self.avoidance_enabled:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
             v_left, v_right = saturate_wheels(v_left, v_right, limit)
@@ -542,16 +544,20 @@ class Simulation:
         self._applied_wheels = ramped
         return ramped
 
-    def _fallback_drives(self, index: int, observation: Observation, command: tuple[float, float]) -> bool:
-        """Whether the liveness fallback drives robot ``index`` this step instead of its controller."""
+    def _fallback_drives(
+        self, index: int, observation: Observation, command: tuple[float, float]
+    ) -> tuple[float, float] | None:
+        """The fallback law's wheel speeds if the liveness fallback drives robot ``index`` this step
+        instead of its controller, else None."""
         fallback = self.fallback
         assert fallback is not None
         if isinstance(self.controllers[index], FALLBACK_EXEMPT) or self.robot_faults.motor_stopped[index]:
             fallback.release(index, "its controller or its motors changed")
-            return False
+            return None
         position = (observation.x, observation.y)
         target = (observation.target_x, observation.target_y)
-        return fallback.decide(index, self.time, position, target, observation.d, command)
+        law = self._fallback_law.wheel_speeds(observation)
+        return law if fallback.decide(index, self.time, position, target, observation.d, command, law) else None
 
     def _release_fallback(self, index: int) -> None:
         """Robot ``index`` got a new controller (or was stopped): the fallback lets go of it at once."""
