@@ -21,6 +21,8 @@ one), so a robot pivoting towards its target does not flip between "the side sen
 
 from __future__ import annotations
 
+import numpy as np
+
 from khepera_lab.model.scenario import BraitenbergConfig
 
 # Sensor order of the firmware (khepera_iv.toml): back-left, left, front-left, front, front-right,
@@ -137,3 +139,48 @@ class BraitenbergLayer:
         if not self.config.scale_with_speed:
             return 1.0
         return min(1.0, max(0.0, 0.5 * (v_left + v_right) / self.speed_scale))
+
+
+def batch_layer_refusal(config: BraitenbergConfig) -> str | None:
+    """Why :func:`apply_batch` cannot run ``config`` (the options that keep per-robot state over
+    time), or None when it can."""
+    if config.mode != "add":
+        return f"avoidance.mode {config.mode!r} (the batched layer is the additive one)"
+    for field in ("hold_time", "front_release"):
+        if getattr(config, field) > 0:
+            return f"avoidance.{field} {getattr(config, field)} (it keeps state per robot; the batched layer has none)"
+    if config.side_hold:
+        return "avoidance.side_hold (it keeps state per robot; the batched layer has none)"
+    return None
+
+
+def apply_batch(
+    config: BraitenbergConfig, v_left: np.ndarray, v_right: np.ndarray, distances: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`BraitenbergLayer.apply` on arrays: wheel speeds of any shape S and sensed distances of
+    shape S + (8,), for the additive layer without per-robot state (see :func:`batch_layer_refusal`);
+    a test holds it to the scalar layer's output."""
+    refusal = batch_layer_refusal(config)
+    if refusal is not None:
+        raise ValueError(f"the batched avoidance layer cannot run {refusal}")
+    limit, scale, floor = config.sensing_range, config.speed_scale, config.min_side_distance
+    closeness = np.where(distances >= limit, 0.0, 1.0 - np.maximum(distances, 0.0) / limit)
+
+    def term(index: int, weight: float) -> np.ndarray:
+        return np.where(distances[..., index] > floor, weight * closeness[..., index], 0.0)
+
+    away_from_left = scale * (term(LEFT, config.side_weight) + term(FRONT_LEFT, config.diagonal_weight))
+    away_from_right = scale * (term(RIGHT, config.side_weight) + term(FRONT_RIGHT, config.diagonal_weight))
+    side_turn = away_from_left - away_from_right
+    front = closeness[..., FRONT]
+    if config.front_blend <= 0:
+        share = np.where(front > 0, 1.0, 0.0)
+    else:
+        share = np.minimum(1.0, front / config.front_blend)
+    w_fl, w_f, w_fr = config.front_weights
+    front_turn = scale * (w_fl * closeness[..., FRONT_LEFT] + w_f * front + w_fr * closeness[..., FRONT_RIGHT])
+    turn = np.where(share <= 0.0, side_turn, share * front_turn + (1.0 - share) * side_turn)
+    if config.scale_with_speed:
+        turn = turn * np.minimum(1.0, np.maximum(0.0, 0.5 * (v_left + v_right) / scale))
+    seen = (distances[..., LEFT:RIGHT + 1] < limit).any(axis=-1)
+    return np.where(seen, v_left + turn, v_left), np.where(seen, v_right - turn, v_right)

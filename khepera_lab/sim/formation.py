@@ -7,11 +7,34 @@ A follower's target point is its slot, ``p_leader + rho·(cos(theta_leader + phi
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import NamedTuple
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
 
 from khepera_lab.model.robot import wrap_angle
 from khepera_lab.model.scenario import FormationConfig, FormationShape, Slot
+
+
+def wrap_angles(angle: np.ndarray) -> np.ndarray:
+    """:func:`~khepera_lab.model.robot.wrap_angle` for arrays: each angle wrapped to (-pi, pi]."""
+    wrapped = angle - math.tau * np.round(angle / math.tau)
+    return np.where(wrapped <= -math.pi, wrapped + math.tau, np.where(wrapped > math.pi, wrapped - math.tau, wrapped))
+
+
+class Maths(NamedTuple):
+    """The few functions the formation's formulas call, for floats or for arrays: the formulas below are
+    written once and run on one robot (the Simulation) or on a batch of worlds (``sim/batch.py``)."""
+
+    hypot: Callable[[Any, Any], Any]
+    atan2: Callable[[Any, Any], Any]
+    cos: Callable[[Any], Any]
+    sin: Callable[[Any], Any]
+    wrap: Callable[[Any], Any]
+
+
+FLOATS = Maths(math.hypot, math.atan2, math.cos, math.sin, wrap_angle)
+ARRAYS = Maths(np.hypot, np.arctan2, np.cos, np.sin, wrap_angles)
 
 _BEHIND_LEFT = math.pi - math.pi / 4
 _DIAGONAL = math.sqrt(2.0)
@@ -63,18 +86,20 @@ def formation_slots(config: FormationConfig, followers: int) -> tuple[Slot, ...]
     return tuple(shape_slots(config.shape, config.spacing, followers))
 
 
-def slot_position(x: float, y: float, theta: float, slot: Slot) -> tuple[float, float]:
-    """World position of a slot relative to a leader pose."""
+def slot_position(x: float, y: float, theta: float, slot: Slot, maths: Maths = FLOATS) -> tuple[Any, Any]:
+    """World position of a slot relative to a leader pose (floats, or arrays with ``maths=ARRAYS`` and
+    a slot whose ``rho`` and ``phi`` are arrays too)."""
     angle = theta + slot.phi
-    return x + slot.rho * math.cos(angle), y + slot.rho * math.sin(angle)
+    return x + slot.rho * maths.cos(angle), y + slot.rho * maths.sin(angle)
 
 
 def position_errors(
-    x: float, y: float, theta: float, target_x: float, target_y: float
-) -> tuple[float, float]:
-    """(d, e): distance to the target, and heading error wrap(atan2(dy, dx) - theta) in (-pi, pi]."""
+    x: float, y: float, theta: float, target_x: float, target_y: float, maths: Maths = FLOATS
+) -> tuple[Any, Any]:
+    """(d, e): distance to the target, and heading error wrap(atan2(dy, dx) - theta) in (-pi, pi]
+    (floats, or arrays of any shape with ``maths=ARRAYS``)."""
     dx, dy = target_x - x, target_y - y
-    return math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - theta)
+    return maths.hypot(dx, dy), maths.wrap(maths.atan2(dy, dx) - theta)
 
 
 class FormationErrors(NamedTuple):
@@ -113,3 +138,30 @@ def formation_errors(
         x, y, theta = poses[i]
         d[i], e[i] = position_errors(x, y, theta, targets[i][0], targets[i][1])
     return FormationErrors(targets, d, e, sum(d[1:]))
+
+
+class BatchSlots(NamedTuple):
+    """The followers' slots as arrays for :func:`formation_errors_batch`: (followers,) shared by every
+    world, or (worlds, followers)."""
+
+    rho: np.ndarray
+    phi: np.ndarray
+
+    @classmethod
+    def of(cls, slots: Sequence[Slot]) -> BatchSlots:
+        return cls(np.array([s.rho for s in slots], dtype=float), np.array([s.phi for s in slots], dtype=float))
+
+
+def formation_errors_batch(
+    poses: np.ndarray, goal: np.ndarray, slots: BatchSlots
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`formation_errors` for a batch of worlds, with the same formulas: ``poses`` (worlds, robots,
+    3), ``goal`` (worlds, 2) and the followers' slots. Returns the target points
+    (worlds, robots, 2), d and e (worlds, robots) and d_s (worlds)."""
+    leader = poses[:, :1, :]
+    targets = np.empty(poses.shape[:2] + (2,))
+    targets[:, 0] = goal
+    sx, sy = slot_position(leader[..., 0], leader[..., 1], leader[..., 2], slots, ARRAYS)
+    targets[:, 1:, 0], targets[:, 1:, 1] = sx, sy
+    d, e = position_errors(poses[..., 0], poses[..., 1], poses[..., 2], targets[..., 0], targets[..., 1], ARRAYS)
+    return targets, d, e, d[:, 1:].sum(axis=1)

@@ -49,6 +49,24 @@ def step_rewards(
     return rewards
 
 
+def step_rewards_batch(
+    e: np.ndarray,
+    d: np.ndarray,
+    previous_d: np.ndarray,
+    d_s: np.ndarray,
+    cooperative: bool,
+    weights: RewardWeights,
+    control_period: float,
+) -> np.ndarray:
+    """:func:`step_rewards` for a batch of worlds, with the same reward functions: ``e``, ``d`` and
+    ``previous_d`` (worlds, robots), ``d_s`` (worlds); returns (worlds, robots), the leader first."""
+    v_d = (d - previous_d) / control_period
+    rewards = np.empty_like(d)
+    rewards[:, 0] = leader_reward(e[:, 0], v_d[:, 0], d_s, cooperative, weights)
+    rewards[:, 1:] = follower_reward(e[:, 1:], v_d[:, 1:], weights)
+    return rewards
+
+
 @dataclass(frozen=True)
 class RewardShaping:
     """The terms added to the paper's reward so that a learner drives all the way to its target (the

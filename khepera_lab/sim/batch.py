@@ -1,0 +1,568 @@
+"""Many worlds of one scenario family stepped together in numpy: the batched world for training at scale.
+
+A :class:`BatchedWorld` holds N worlds with the same number of robots (arrays of shape (N, robots, …))
+and steps them all at once. What it shares with the pymunk :class:`~khepera_lab.sim.world.World`, and
+where it differs:
+
+* **Free space: the same motion.** Each control period a robot moves along the chord of its exact
+  unicycle arc (:func:`khepera_lab.model.robot.chord_velocity`'s rule) and turns by ω·Ts, which is
+  where the pymunk world's robot ends after its substeps. The agreement tests hold every pose within
+  1e-9 m of the ``Simulation``'s over 10 s.
+* **IR: the same rays, cast analytically.** Each of the 8 rays starts at its mount point and reaches
+  ``ir_range``; it is intersected with the arena's inner faces, with every box (slab test in the box's
+  frame) and every cylinder and other robot (circle test), as Chipmunk's segment queries do (a ray that
+  starts inside a shape does not see it). Readings go through the same Webots table
+  (:class:`~khepera_lab.sim.sensors.IRResponse`).
+* **Errors and rewards from the same formulas**: d, e and d_s by
+  :func:`~khepera_lab.sim.formation.formation_errors_batch` (the Simulation's formulas on arrays), the
+  paper's rewards by :mod:`khepera_lab.sim.rewards`' own functions.
+* **Contacts without a physics engine.** After the move, a robot that overlaps a wall, a box or a
+  cylinder is put back onto its surface along the shortest way out; two robots that overlap are pushed
+  apart along the line between their centres, each by the share of the overlap its own motion towards
+  the other made (both half when neither moved): a robot cannot push another one, as in the pymunk
+  world, whose wheels hold a pushed robot with more force than any robot can push. A contact never
+  turns a robot (its heading follows its wheels only: the pymunk world's infinite moment). The overlap
+  left after a step is 0 up to rounding, where pymunk's solver leaves up to about 1 cm; each robot's
+  contact this step is flagged by kind (robot, obstacle, wall) in :attr:`BatchedWorld.touching`, and a
+  contact that starts after the robot touched nothing of that kind for ``COLLISION_GAP`` s counts as a
+  collision, as in the pymunk world (per kind rather than per pair of shapes). Trajectories after a
+  contact are not the pymunk world's (see the agreement tests for how far they part).
+
+Only numpy; no physics engine, no torch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from typing import NamedTuple
+
+from khepera_lab.controllers.braitenberg import apply_batch, batch_layer_refusal
+from khepera_lab.model.robot import KheperaIV
+from khepera_lab.model.scenario import BoxObstacle, CylinderObstacle, Scenario
+from khepera_lab.sim.formation import BatchSlots, formation_errors_batch, formation_slots
+from khepera_lab.sim.rewards import step_rewards_batch
+from khepera_lab.sim.sensors import IRResponse
+from khepera_lab.sim.world import COLLISION_GAP
+
+ROBOT, OBSTACLE, WALL = 0, 1, 2
+"""Columns of :attr:`BatchedWorld.touching` and :attr:`BatchedWorld.collisions` (the pymunk world's order)."""
+_NO_HIT = np.inf
+_SEPARATION_PASSES = 3
+"""Rounds of robot-robot separation per step (a push can press a robot into a third one)."""
+
+
+class BatchError(ValueError):
+    """A batch that cannot be built: worlds of different shape, or a bad array."""
+
+
+@dataclass
+class BatchLayouts:
+    """The static geometry of N worlds as padded arrays (a padding entry has ``valid`` False).
+
+    ``half`` (N, 2): the arena's half width and height; ``cylinders`` (N, C, 3): x, y, radius;
+    ``boxes`` (N, B, 5): x, y, half width, half height, angle."""
+
+    half: np.ndarray
+    cylinders: np.ndarray
+    cylinder_valid: np.ndarray
+    boxes: np.ndarray
+    box_valid: np.ndarray
+    box_cos: np.ndarray | None = None
+    box_sin: np.ndarray | None = None
+    box_corner: np.ndarray | None = None
+    """Each box's cos and sin of its angle and its half diagonal (N, B), kept with ``boxes``."""
+
+    def __post_init__(self) -> None:
+        self._box_trig()
+
+    def _box_trig(self) -> None:
+        self.box_cos, self.box_sin = np.cos(self.boxes[..., 4]), np.sin(self.boxes[..., 4])
+        self.box_corner = np.hypot(self.boxes[..., 2], self.boxes[..., 3])
+
+    @property
+    def worlds(self) -> int:
+        return self.half.shape[0]
+
+    @classmethod
+    def of(cls, scenarios: Sequence[Scenario], cylinders: int | None = None, boxes: int | None = None) -> BatchLayouts:
+        """The layouts of ``scenarios``, padded to the most cylinders and boxes of any (or to the given
+        counts, so that layouts drawn later fit the same arrays)."""
+        cyl = [[o for o in s.obstacles if isinstance(o, CylinderObstacle)] for s in scenarios]
+        box = [[o for o in s.obstacles if isinstance(o, BoxObstacle)] for s in scenarios]
+        c = max((len(x) for x in cyl), default=0) if cylinders is None else cylinders
+        b = max((len(x) for x in box), default=0) if boxes is None else boxes
+        if any(len(x) > c for x in cyl) or any(len(x) > b for x in box):
+            raise BatchError(f"a layout has more obstacles than the batch's {c} cylinders and {b} boxes")
+        n = len(scenarios)
+        layouts = cls(
+            half=np.array([[s.arena.width / 2, s.arena.height / 2] for s in scenarios], dtype=float).reshape(n, 2),
+            cylinders=np.zeros((n, c, 3)),
+            cylinder_valid=np.zeros((n, c), dtype=bool),
+            boxes=np.zeros((n, b, 5)),
+            box_valid=np.zeros((n, b), dtype=bool),
+        )
+        for k in range(n):
+            layouts.set_world(k, scenarios[k])
+        return layouts
+
+    def set_world(self, index: int, scenario: Scenario) -> None:
+        """World ``index`` takes ``scenario``'s arena and obstacles (an auto-reset to a new layout)."""
+        cylinders = [o for o in scenario.obstacles if isinstance(o, CylinderObstacle)]
+        boxes = [o for o in scenario.obstacles if isinstance(o, BoxObstacle)]
+        if len(cylinders) > self.cylinders.shape[1] or len(boxes) > self.boxes.shape[1]:
+            raise BatchError(
+                f"scenario '{scenario.name}' has {len(cylinders)} cylinders and {len(boxes)} boxes; "
+                f"the batch holds {self.cylinders.shape[1]} and {self.boxes.shape[1]}"
+            )
+        self.half[index] = (scenario.arena.width / 2, scenario.arena.height / 2)
+        self.cylinders[index] = 0.0
+        self.cylinder_valid[index] = False
+        for j, o in enumerate(cylinders):
+            self.cylinders[index, j] = (o.x, o.y, o.radius)
+            self.cylinder_valid[index, j] = True
+        self.boxes[index] = 0.0
+        self.box_valid[index] = False
+        for j, o in enumerate(boxes):
+            self.boxes[index, j] = (o.x, o.y, o.width / 2, o.height / 2, o.angle)
+            self.box_valid[index, j] = True
+        assert self.box_cos is not None and self.box_sin is not None and self.box_corner is not None
+        self.box_cos[index], self.box_sin[index] = np.cos(self.boxes[index, :, 4]), np.sin(self.boxes[index, :, 4])
+        self.box_corner[index] = np.hypot(self.boxes[index, :, 2], self.boxes[index, :, 3])
+
+
+class BatchedWorld:
+    """N worlds of R robots each, stepped together (see the module docstring for what is exact)."""
+
+    def __init__(
+        self, robot: KheperaIV, layouts: BatchLayouts, poses: np.ndarray, control_period: float = 0.05
+    ) -> None:
+        poses = np.array(poses, dtype=float)
+        if poses.ndim != 3 or poses.shape[2] != 3 or poses.shape[0] != layouts.worlds:
+            raise BatchError(f"poses must be ({layouts.worlds}, robots, 3), got {poses.shape}")
+        if not np.isfinite(poses).all():
+            raise BatchError("poses must be finite")
+        if not (math.isfinite(control_period) and control_period > 0):
+            raise BatchError(f"control_period must be > 0, got {control_period}")
+        self.robot = robot
+        self.layouts = layouts
+        self.poses = poses
+        self.control_period = control_period
+        self.time = np.zeros(layouts.worlds)
+        n, r = poses.shape[:2]
+        angles = np.array(robot.ir_angles_rad)
+        self._ray_cos, self._ray_sin = np.cos(angles), np.sin(angles)
+        self._not_self = ~np.eye(r, dtype=bool)
+        self.touching = np.zeros((n, r, 3), dtype=bool)
+        """Per world and robot: whether it touched another robot, an obstacle, a wall this step."""
+        self.collisions = np.zeros((n, r, 3), dtype=np.int64)
+        """Per world and robot: collisions so far by kind (a touch after ``COLLISION_GAP`` s apart)."""
+        self._apart_since = np.full((n, r, 3), np.inf)  # never touched: a first touch counts
+        self._was_touching = np.zeros((n, r, 3), dtype=bool)
+
+    @classmethod
+    def of(cls, scenarios: Sequence[Scenario], **pad: int) -> BatchedWorld:
+        """One world per scenario (the same robot model, control period and number of robots)."""
+        if not scenarios:
+            raise BatchError("a batch needs at least one scenario")
+        first = scenarios[0]
+        for s in scenarios[1:]:
+            if len(s.robots) != len(first.robots) or s.robot != first.robot or s.control_period != first.control_period:
+                raise BatchError(f"scenario '{s.name}' differs from '{first.name}' in robots or control period")
+        poses = np.array([[(r.x, r.y, r.theta) for r in s.robots] for s in scenarios], dtype=float)
+        return cls(first.robot, BatchLayouts.of(scenarios, **pad), poses, first.control_period)
+
+    @property
+    def worlds(self) -> int:
+        return self.poses.shape[0]
+
+    @property
+    def robots(self) -> int:
+        return self.poses.shape[1]
+
+    # ------------------------------------------------------------------------------------ motion
+    def step(self, wheels: np.ndarray) -> np.ndarray:
+        """Advance every world one control period with wheel speeds (worlds, robots, 2) in m/s, already
+        saturated. Returns :attr:`touching` (worlds, robots, 3) of this step."""
+        wheels = np.asarray(wheels, dtype=float)
+        if wheels.shape != self.poses.shape[:2] + (2,):
+            raise BatchError(f"wheels must be {self.poses.shape[:2] + (2,)}, got {wheels.shape}")
+        if not np.isfinite(wheels).all():
+            raise BatchError("wheel speeds must be finite")
+        before = self.poses[..., :2].copy()
+        v = 0.5 * (wheels[..., 0] + wheels[..., 1])
+        omega = (wheels[..., 1] - wheels[..., 0]) / self.robot.axle_length
+        period = self.control_period
+        # The chord of the exact arc (chord_velocity's rule, times the period).
+        half_turn = 0.5 * omega * period
+        small = np.abs(half_turn) < 1e-9
+        safe = np.where(small, 1.0, half_turn)
+        scale = np.where(small, v, v * np.sin(safe) / safe)
+        heading = self.poses[..., 2] + half_turn
+        self.poses[..., 0] += scale * np.cos(heading) * period
+        self.poses[..., 1] += scale * np.sin(heading) * period
+        self.poses[..., 2] += omega * period
+        self._resolve_contacts(before)
+        self.time += period
+        return self.touching
+
+    def _resolve_contacts(self, before: np.ndarray) -> None:
+        """Put every overlapping robot back onto what it overlaps, and flag the contacts. A push can
+        press a robot into a third shape, so the worlds with a contact are gone over again (up to
+        ``_SEPARATION_PASSES`` times in all)."""
+        touching = np.zeros_like(self.touching)
+        radius = self.robot.body_radius
+        worlds = np.arange(self.worlds)
+        for _ in range(_SEPARATION_PASSES):
+            poses = self.poses[worlds]
+            xy = poses[..., :2]
+            robots = self._separate_robots(xy, before[worlds], radius)
+            obstacles = self._out_of_cylinders(xy, worlds, radius) | self._out_of_boxes(xy, worlds, radius)
+            walls = self._inside_walls(xy, worlds, radius)
+            self.poses[worlds] = poses
+            touching[worlds, :, ROBOT] |= robots
+            touching[worlds, :, OBSTACLE] |= obstacles
+            touching[worlds, :, WALL] |= walls
+            worlds = worlds[(robots | obstacles | walls).any(axis=1)]
+            if worlds.size == 0:
+                break
+        period = self.control_period
+        starts = touching & ~self._was_touching & (self._apart_since >= COLLISION_GAP - 1e-9)
+        self.collisions += starts
+        self._apart_since = np.where(touching, 0.0, self._apart_since + period)
+        self._was_touching = touching
+        self.touching = touching
+
+    def _inside_walls(self, xy: np.ndarray, worlds: np.ndarray, radius: float) -> np.ndarray:
+        """Robots (of ``worlds``, positions ``xy`` changed in place) pressed into a wall, put back."""
+        limit = self.layouts.half[worlds, None, :] - radius
+        out = np.abs(xy) > limit
+        if out.any():
+            np.minimum(xy, limit, out=xy)
+            np.maximum(xy, -limit, out=xy)
+        return out.any(axis=-1)
+
+    def _out_of_cylinders(self, xy: np.ndarray, worlds: np.ndarray, radius: float) -> np.ndarray:
+        """Robots overlapping a cylinder, put back onto it along the centre line."""
+        layouts = self.layouts
+        inside = np.zeros(xy.shape[:2], dtype=bool)
+        if layouts.cylinders.shape[1] == 0:
+            return inside
+        cylinders = layouts.cylinders[worlds]
+        gx = xy[:, :, None, 0] - cylinders[:, None, :, 0]  # (W, R, C)
+        gy = xy[:, :, None, 1] - cylinders[:, None, :, 1]
+        reach = cylinders[:, None, :, 2] + radius
+        pressed = (gx * gx + gy * gy < reach * reach) & layouts.cylinder_valid[worlds, None, :]
+        world, who, which = np.nonzero(pressed)
+        if world.size == 0:
+            return inside
+        ox, oy = gx[world, who, which], gy[world, who, which]
+        distance = np.hypot(ox, oy)
+        safe = np.where(distance > 0, distance, 1.0)
+        push = reach[world, 0, which] - distance
+        # Out along the centre line (a robot exactly on a centre goes out along +x).
+        np.add.at(xy[..., 0], (world, who), push * np.where(distance > 0, ox / safe, 1.0))
+        np.add.at(xy[..., 1], (world, who), push * np.where(distance > 0, oy / safe, 0.0))
+        inside[world, who] = True
+        return inside
+
+    def _out_of_boxes(self, xy: np.ndarray, worlds: np.ndarray, radius: float) -> np.ndarray:
+        """Robots overlapping a box, put back onto it: along the nearest point's normal, or out through
+        the nearest face if the centre went inside."""
+        layouts = self.layouts
+        inside = np.zeros(xy.shape[:2], dtype=bool)
+        if layouts.boxes.shape[1] == 0:
+            return inside
+        boxes = layouts.boxes[worlds]
+        gx = xy[:, :, None, 0] - boxes[:, None, :, 0]  # (W, R, B)
+        gy = xy[:, :, None, 1] - boxes[:, None, :, 1]
+        span = layouts.box_corner[worlds, None, :] + radius
+        near = (gx * gx + gy * gy < span * span) & layouts.box_valid[worlds, None, :]
+        world, who, which = np.nonzero(near)
+        if world.size == 0:
+            return inside
+        cos_a, sin_a = layouts.box_cos[worlds][world, which], layouts.box_sin[worlds][world, which]
+        dx, dy = gx[world, who, which], gy[world, who, which]
+        lx, ly = dx * cos_a + dy * sin_a, -dx * sin_a + dy * cos_a  # the centre in the box's frame
+        hx, hy = boxes[world, which, 2], boxes[world, which, 3]
+        ex, ey = lx - np.clip(lx, -hx, hx), ly - np.clip(ly, -hy, hy)  # from the box's nearest point
+        gap = np.hypot(ex, ey)
+        within = (np.abs(lx) <= hx) & (np.abs(ly) <= hy)
+        pressed = (gap < radius) | within
+        if not pressed.any():
+            return inside
+        safe = np.where(gap > 0, gap, 1.0)
+        out_x = np.where(within, 0.0, ex / safe * (radius - gap))
+        out_y = np.where(within, 0.0, ey / safe * (radius - gap))
+        face_x, face_y = hx - np.abs(lx), hy - np.abs(ly)
+        through_x = within & (face_x <= face_y)
+        out_x = np.where(through_x, np.where(lx >= 0, 1.0, -1.0) * (face_x + radius), out_x)
+        out_y = np.where(within & ~through_x, np.where(ly >= 0, 1.0, -1.0) * (face_y + radius), out_y)
+        out_x, out_y = np.where(pressed, out_x, 0.0), np.where(pressed, out_y, 0.0)
+        np.add.at(xy[..., 0], (world, who), out_x * cos_a - out_y * sin_a)
+        np.add.at(xy[..., 1], (world, who), out_x * sin_a + out_y * cos_a)
+        inside[world[pressed], who[pressed]] = True
+        return inside
+
+    def _separate_robots(self, xy: np.ndarray, before: np.ndarray, radius: float) -> np.ndarray:
+        """Overlapping robots pushed apart, each by the share of the overlap its own motion made."""
+        r = xy.shape[1]
+        pressed_any = np.zeros(xy.shape[:2], dtype=bool)
+        if r < 2:
+            return pressed_any
+        offset = xy[:, :, None, :] - xy[:, None, :, :]  # (W, R, R, 2): from robot j to robot i
+        square = offset[..., 0] ** 2 + offset[..., 1] ** 2
+        pressed = (square < (2 * radius) ** 2) & self._not_self
+        world, i, j = np.nonzero(pressed)
+        if world.size == 0:
+            return pressed_any
+        ox, oy = offset[world, i, j, 0], offset[world, i, j, 1]
+        distance = np.sqrt(square[world, i, j])
+        safe = np.where(distance > 0, distance, 1.0)
+        ux, uy = np.where(distance > 0, ox / safe, 1.0), np.where(distance > 0, oy / safe, 0.0)
+        # Exactly coincident robots part along ±x: i gets +x, j (its pair entry) -x.
+        ux = np.where(distance > 0, ux, np.where(i < j, 1.0, -1.0))
+        moved = xy - before
+        towards_i = np.maximum(0.0, -(moved[world, i, 0] * ux + moved[world, i, 1] * uy))
+        towards_j = np.maximum(0.0, moved[world, j, 0] * ux + moved[world, j, 1] * uy)
+        together = towards_i + towards_j
+        share = np.where(together > 0, towards_i / np.where(together > 0, together, 1.0), 0.5)
+        push = (2 * radius - distance) * share
+        np.add.at(xy[..., 0], (world, i), push * ux)
+        np.add.at(xy[..., 1], (world, i), push * uy)
+        pressed_any[world, i] = True
+        return pressed_any
+
+    def set_poses(self, worlds: np.ndarray, poses: np.ndarray) -> None:
+        """Put the robots of ``worlds`` (indices or a mask) at ``poses`` (a reset); their contact
+        history starts over."""
+        self.poses[worlds] = poses
+        self.touching[worlds] = False
+        self._was_touching[worlds] = False
+        self._apart_since[worlds] = np.inf
+        self.collisions[worlds] = 0
+        self.time[worlds] = 0.0
+
+    # ------------------------------------------------------------------------------------ sensing
+    def ir_distances(self) -> np.ndarray:
+        """The distance each IR ray travels from its mount point before it hits a shape, (N, R, 8);
+        ``ir_range`` where it hits nothing within range (the pymunk world's ``ir_distances``).
+
+        Only the (robot, shape) pairs close enough for a ray to reach are cast (a few in a hundred in a
+        4 x 3 m arena); the rest cannot be seen, as the pymunk world's nearby-shape check also says."""
+        robot = self.robot
+        mount, reach = robot.ir_mount_radius, robot.ir_range
+        n, r = self.poses.shape[:2]
+        theta = self.poses[..., 2].reshape(-1, 1)
+        cos_t, sin_t = np.cos(theta), np.sin(theta)
+        ux = cos_t * self._ray_cos - sin_t * self._ray_sin  # (N·R, 8)
+        uy = sin_t * self._ray_cos + cos_t * self._ray_sin
+        px, py = self.poses[..., 0].reshape(-1, 1), self.poses[..., 1].reshape(-1, 1)
+        best = np.full((n * r, 8), _NO_HIT)
+        self._walls(best, px, py, ux, uy, mount, reach)
+        self._circles(best, px, py, ux, uy, mount, reach)
+        if self.layouts.boxes.shape[1]:
+            self._boxes(best, px, py, ux, uy, mount, reach)
+        return np.minimum(best, reach).reshape(n, r, 8)
+
+    def _walls(self, best: np.ndarray, px: np.ndarray, py: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+               mount: float, reach: float) -> None:
+        """The arena's inner faces (the faces of the wall boxes that a ray from inside meets first), for
+        the robots within reach of one."""
+        half = np.repeat(self.layouts.half, self.robots, axis=0)  # (N·R, 2)
+        margin = mount + reach
+        near = np.flatnonzero((np.abs(px[:, 0]) > half[:, 0] - margin) | (np.abs(py[:, 0]) > half[:, 1] - margin))
+        if near.size == 0:
+            return
+        hx, hy = half[near, 0:1], half[near, 1:2]
+        vx, vy = ux[near], uy[near]
+        ox, oy = px[near] + mount * vx, py[near] + mount * vy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(vx > 0, (hx - ox) / vx, np.where(vx < 0, (-hx - ox) / vx, _NO_HIT))
+            ty = np.where(vy > 0, (hy - oy) / vy, np.where(vy < 0, (-hy - oy) / vy, _NO_HIT))
+        t = np.minimum(tx, ty)
+        best[near] = np.minimum(best[near], np.where(t >= 0, t, _NO_HIT))
+
+    def _circles(self, best: np.ndarray, px: np.ndarray, py: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+                 mount: float, reach: float) -> None:
+        """Cylinders and the other robots (Chipmunk's circle query: the nearer root, and none for a ray
+        that starts inside the circle), for the pairs within reach."""
+        layouts, n, r = self.layouts, self.worlds, self.robots
+        c = layouts.cylinders.shape[1]
+        centres = np.empty((n, c + r, 2))
+        radii = np.empty((n, c + r))
+        valid = np.empty((n, r, c + r), dtype=bool)
+        centres[:, :c] = layouts.cylinders[..., :2]
+        radii[:, :c] = layouts.cylinders[..., 2]
+        valid[:, :, :c] = layouts.cylinder_valid[:, None, :]
+        centres[:, c:] = self.poses[..., :2]
+        radii[:, c:] = self.robot.body_radius
+        valid[:, :, c:] = self._not_self
+        gx = self.poses[:, :, None, 0] - centres[:, None, :, 0]  # (N, R, K): robot centre - circle centre
+        gy = self.poses[:, :, None, 1] - centres[:, None, :, 1]
+        span = mount + reach + radii[:, None, :]
+        world, who, shape = np.nonzero(valid & (gx * gx + gy * gy < span * span))
+        if world.size == 0:
+            return
+        ray = world * r + who
+        vx, vy = ux[ray], uy[ray]  # (M, 8)
+        fx = gx[world, who, shape][:, None] + mount * vx  # ray start - circle centre
+        fy = gy[world, who, shape][:, None] + mount * vy
+        b = fx * vx + fy * vy
+        cc = fx * fx + fy * fy - (radii[world, shape] ** 2)[:, None]
+        disc = b * b - cc
+        hit = (disc >= 0) & (cc >= 0) & (b <= 0)
+        t = np.where(hit, -b - np.sqrt(np.where(hit, disc, 0.0)), _NO_HIT)
+        np.minimum.at(best, ray, t)
+
+    def _boxes(self, best: np.ndarray, px: np.ndarray, py: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+               mount: float, reach: float) -> None:
+        """Boxes: a slab test in each box's frame, for the pairs within reach."""
+        layouts, r = self.layouts, self.robots
+        boxes = layouts.boxes
+        corner = np.hypot(boxes[..., 2], boxes[..., 3])  # (N, B)
+        gx = self.poses[:, :, None, 0] - boxes[:, None, :, 0]
+        gy = self.poses[:, :, None, 1] - boxes[:, None, :, 1]
+        span = mount + reach + corner[:, None, :]
+        world, who, box = np.nonzero(layouts.box_valid[:, None, :] & (gx * gx + gy * gy < span * span))
+        if world.size == 0:
+            return
+        ray = world * r + who
+        angle = boxes[world, box, 4][:, None]
+        cos_a, sin_a = np.cos(angle), np.sin(angle)
+        hx, hy = boxes[world, box, 2][:, None], boxes[world, box, 3][:, None]
+        dx = gx[world, who, box][:, None] + mount * ux[ray]  # ray start - box centre
+        dy = gy[world, who, box][:, None] + mount * uy[ray]
+        lx, ly = dx * cos_a + dy * sin_a, -dx * sin_a + dy * cos_a  # in the box's frame
+        vx = ux[ray] * cos_a + uy[ray] * sin_a
+        vy = -ux[ray] * sin_a + uy[ray] * cos_a
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ax, bx = (-hx - lx) / vx, (hx - lx) / vx
+            ay, by = (-hy - ly) / vy, (hy - ly) / vy
+        # A ray parallel to a slab's faces is inside that slab for every t, or for none.
+        inside_x, inside_y = np.abs(lx) <= hx, np.abs(ly) <= hy
+        enter_x = np.where(vx != 0, np.minimum(ax, bx), np.where(inside_x, -_NO_HIT, _NO_HIT))
+        leave_x = np.where(vx != 0, np.maximum(ax, bx), np.where(inside_x, _NO_HIT, -_NO_HIT))
+        enter_y = np.where(vy != 0, np.minimum(ay, by), np.where(inside_y, -_NO_HIT, _NO_HIT))
+        leave_y = np.where(vy != 0, np.maximum(ay, by), np.where(inside_y, _NO_HIT, -_NO_HIT))
+        enter, leave = np.maximum(enter_x, enter_y), np.minimum(leave_x, leave_y)
+        t = np.where((enter <= leave) & (enter >= 0), enter, _NO_HIT)
+        np.minimum.at(best, ray, t)
+
+    # ------------------------------------------------------------------------------------ errors
+    def formation_errors(self, goal: np.ndarray, slots: BatchSlots) -> tuple[np.ndarray, ...]:
+        """(target points, d, e, d_s) of every world at its current poses (the Simulation's formulas)."""
+        return formation_errors_batch(self.poses, np.asarray(goal, dtype=float), slots)
+
+
+class BatchFrame(NamedTuple):
+    """One step of every world, as the Simulation's Frame reports it: the poses the step started from
+    (worlds, robots, 3; headings unwrapped), the IR distances and raw readings seen there (…, 8), the
+    targets (…, 2), d and e (worlds, robots), d_s and the d_s the leader is shown (worlds), the
+    rewards of the step, the wheel speeds applied, and the contacts the move made (…, 3)."""
+
+    poses: np.ndarray
+    ir_distance: np.ndarray
+    ir_raw: np.ndarray
+    target_points: np.ndarray
+    distance_error: np.ndarray
+    heading_error: np.ndarray
+    d_s: np.ndarray
+    d_s_seen: np.ndarray
+    rewards: np.ndarray
+    wheel_speeds: np.ndarray
+    touching: np.ndarray
+
+
+class BatchedSimulation:
+    """The Simulation's step for N worlds of one family: sense, errors and d_s, the paper's rewards,
+    the commanded wheels through the avoidance layer and the saturation, the move.
+
+    What it leaves out, and so what a scenario must not need: sensor noise and faults, the radio, the
+    shield, the liveness fallback and the wait guard's per-follower state (the leader is shown every
+    follower's error beyond ``slot_tolerance``, as the guard does while no follower is left out). The
+    layer is the additive one without per-robot state (:func:`~khepera_lab.controllers.braitenberg.batch_layer_refusal`).
+    Controllers stay outside: :meth:`step` takes the wheels every robot commands."""
+
+    def __init__(self, scenarios: Sequence[Scenario], **pad: int) -> None:
+        self.world = BatchedWorld.of(scenarios, **pad)
+        first = scenarios[0]
+        for s in scenarios:
+            if s.formation.slot_tolerance != first.formation.slot_tolerance:
+                raise BatchError(f"scenario '{s.name}' has another formation.slot_tolerance than '{first.name}'")
+            if s.avoidance != first.avoidance or s.rewards != first.rewards:
+                raise BatchError(f"scenario '{s.name}' has another avoidance layer or rewards than '{first.name}'")
+            if s.avoidance.enabled and (refusal := batch_layer_refusal(s.avoidance)) is not None:
+                raise BatchError(f"scenario '{s.name}': {refusal}")
+            if (needs := unbatched_needs(s)) is not None:
+                raise BatchError(f"scenario '{s.name}' needs {needs}, which the batched simulation does not have")
+        self.scenario = first
+        per_world = [scenario_slots(s) for s in scenarios]
+        self.slots = BatchSlots(np.stack([p.rho for p in per_world]), np.stack([p.phi for p in per_world]))
+        self.goal = np.array([(s.target.x, s.target.y) for s in scenarios], dtype=float)
+        self.cooperative = np.array([s.formation.cooperative for s in scenarios])
+        self.tolerance = first.formation.slot_tolerance
+        self.response = IRResponse(first.robot.ir_max_reading)
+        self.limit = first.robot.max_wheel_speed
+        self._previous_d: np.ndarray | None = None
+
+    def restart(self, worlds: np.ndarray) -> None:
+        """Worlds whose robots were put somewhere new: their next reward has no previous step."""
+        if self._previous_d is not None:
+            _, d, _, _ = formation_errors_batch(self.world.poses[worlds], self.goal[worlds], self.slots)
+            self._previous_d[worlds] = d
+
+    def step(self, wheels: np.ndarray) -> BatchFrame:
+        """Every robot's commanded (v_left, v_right), (worlds, robots, 2), through one control period."""
+        world, scenario = self.world, self.scenario
+        poses = world.poses.copy()
+        distances = world.ir_distances()
+        targets, d, e, d_s = world.formation_errors(self.goal, self.slots)
+        d_s_seen = np.maximum(0.0, d[:, 1:] - self.tolerance).sum(axis=1)
+        previous = d if self._previous_d is None else self._previous_d
+        rewards = np.empty_like(d)
+        for cooperative in (False, True):  # the reward's d_s term is a plain bool: one call per mode
+            mask = self.cooperative == cooperative
+            if mask.any():
+                rewards[mask] = step_rewards_batch(
+                    e[mask], d[mask], previous[mask], d_s[mask], cooperative, scenario.rewards, scenario.control_period
+                )
+        self._previous_d = d
+        wheels = np.asarray(wheels, dtype=float)
+        v_left, v_right = wheels[..., 0], wheels[..., 1]
+        if scenario.avoidance.enabled:
+            v_left, v_right = apply_batch(scenario.avoidance, v_left, v_right, distances)
+        applied = np.clip(np.stack([v_left, v_right], axis=-1), -self.limit, self.limit)
+        touching = world.step(applied).copy()
+        return BatchFrame(poses, distances, self.response.raw(distances), targets, d, e, d_s, d_s_seen,
+                          rewards, applied, touching)
+
+
+def unbatched_needs(scenario: Scenario) -> str | None:
+    """The first setting of ``scenario`` that :class:`BatchedSimulation` leaves out, or None."""
+    faults = scenario.faults
+    checks = (
+        (scenario.sensors.ir_std > 0, "sensors.ir_std"),
+        (scenario.sensors.position_std > 0 or scenario.sensors.heading_std > 0, "position sensor noise"),
+        (faults.ir_table_noise or faults.ir_dropout > 0 or bool(faults.stuck_sensors), "sensor faults"),
+        (faults.radio, "the radio (faults.packet_loss, latency_steps or blackout)"),
+        (bool(faults.robot_faults), "faults.robot_faults"),
+        (scenario.safety.enabled, "safety.enabled (the shield)"),
+        (scenario.fallback.enabled, "fallback.enabled"),
+        (scenario.robot.limit_acceleration, "robot.limit_acceleration"),
+    )
+    return next((what for needed, what in checks if needed), None)
+
+
+def scenario_slots(scenario: Scenario) -> BatchSlots:
+    """A scenario's follower slots as arrays for :func:`formation_errors_batch`."""
+    return BatchSlots.of(formation_slots(scenario.formation, len(scenario.robots) - 1))
+
+
+def ir_readings(distances: np.ndarray, response: IRResponse) -> np.ndarray:
+    """Raw 10-bit readings from ray distances, any shape (the Webots table, as every robot reads it)."""
+    return response.raw(distances)

@@ -1,0 +1,218 @@
+"""The batched world (``khepera_lab/sim/batch.py``) against the pymunk Simulation: the same poses, IR,
+errors, d_s and rewards in free space (≤ 1e-9), contacts flagged in the same control period and no
+overlap left, and one-line errors for batches that cannot be built."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from khepera_lab.controllers.base import ExternalWheels
+from khepera_lab.controllers.braitenberg import BraitenbergLayer, apply_batch
+from khepera_lab.experiments.layouts import generate_layout
+from khepera_lab.model.scenario import BraitenbergConfig, Scenario
+from khepera_lab.sim.batch import BatchError, BatchedSimulation, BatchedWorld
+from khepera_lab.sim.formation import wrap_angles
+from khepera_lab.sim.simulation import Simulation
+
+from .helpers import scenario
+
+TOLERANCE = 1e-9
+STEPS = 200  # 10 s at Ts = 0.05 s
+
+
+def _bare(layout: Scenario) -> Scenario:
+    """A suite layout without what the batch leaves out (the shield, the fallback)."""
+    return layout.model_copy(
+        update={
+            "safety": layout.safety.model_copy(update={"enabled": False}),
+            "fallback": layout.fallback.model_copy(update={"enabled": False}),
+        }
+    )
+
+
+def _layouts(robots: int, count: int, seed: int = 2025) -> list[Scenario]:
+    found = [s for s in (generate_layout(seed, i) for i in range(200)) if len(s.robots) == robots]
+    assert len(found) >= count, f"the suite has {len(found)} layouts of {robots} robots"
+    return [_bare(s) for s in found[:count]]
+
+
+def _wrapped(angle: np.ndarray) -> np.ndarray:
+    return np.abs(wrap_angles(np.asarray(angle)))
+
+
+@pytest.mark.parametrize("robots", [3, 4])
+def test_in_free_space_every_pose_reading_error_and_reward_is_the_simulations(robots: int) -> None:
+    """Six suite layouts stepped together with the same random wheel commands as six Simulations (the
+    avoidance layer on), compared each step until a world's first contact."""
+    layouts = _layouts(robots, 6)
+    batch = BatchedSimulation(layouts)
+    simulations = [Simulation(s) for s in layouts]
+    agents = [[ExternalWheels() for _ in range(robots)] for _ in layouts]
+    for simulation, own in zip(simulations, agents, strict=True):
+        for index, agent in enumerate(own):
+            simulation.install_controller(index, agent)
+    rng = np.random.default_rng(7)
+    compared = np.zeros(len(layouts), dtype=int)
+    in_contact = np.zeros(len(layouts), dtype=bool)
+    seen = 0
+    for _ in range(STEPS):
+        wheels = rng.uniform(-0.1, 0.1, size=(len(layouts), robots, 2))
+        for own, commands in zip(agents, wheels, strict=True):
+            for agent, command in zip(own, commands, strict=True):
+                agent.action = (float(command[0]), float(command[1]))
+        step = batch.step(wheels)
+        for k, simulation in enumerate(simulations):
+            frame = simulation.step()
+            if in_contact[k]:
+                continue
+            assert np.abs(frame.poses[:, :2] - step.poses[k, :, :2]).max() <= TOLERANCE
+            assert _wrapped(frame.poses[:, 2] - step.poses[k, :, 2]).max() <= TOLERANCE
+            assert np.abs(frame.ir_distance - step.ir_distance[k]).max() <= TOLERANCE
+            assert np.abs(frame.distance_error - step.distance_error[k]).max() <= TOLERANCE
+            assert _wrapped(frame.heading_error - step.heading_error[k]).max() <= TOLERANCE
+            assert abs(frame.d_s - step.d_s[k]) <= TOLERANCE
+            assert abs(frame.d_s_seen - step.d_s_seen[k]) <= TOLERANCE
+            assert np.abs(frame.rewards - step.rewards[k]).max() <= 1e-6  # rewards are O(100): relative 1e-8
+            assert np.abs(frame.wheel_speeds - step.wheel_speeds[k]).max() <= TOLERANCE
+            seen += int((step.ir_distance[k] < simulation.scenario.robot.ir_range).sum())
+            compared[k] += 1
+            in_contact[k] = step.touching[k].any() or any(simulation.world.collisions)
+    assert (compared >= 100).sum() >= 4, f"steps compared per world before a contact: {compared.tolist()}"
+    assert seen > 100, "the rays must have seen obstacles, walls or robots for the IR check to mean anything"
+
+
+def test_the_batched_avoidance_layer_is_the_scalar_one() -> None:
+    rng = np.random.default_rng(3)
+    for config in (BraitenbergConfig(), BraitenbergConfig(front_blend=0.3, scale_with_speed=True, min_side_distance=0.02)):
+        layer = BraitenbergLayer(config, config.speed_scale)
+        distances = np.where(rng.random((500, 8)) < 0.4, rng.uniform(0.0, 0.25, (500, 8)), 0.2)
+        wheels = rng.uniform(-0.1, 0.1, (500, 2))
+        left, right = apply_batch(config, wheels[:, 0], wheels[:, 1], distances)
+        for k in range(500):
+            expected = layer.apply(float(wheels[k, 0]), float(wheels[k, 1]), distances[k].tolist(), k, 0.0)
+            assert (left[k], right[k]) == pytest.approx(expected, abs=1e-15)
+
+
+def test_a_layer_with_per_robot_state_is_refused_in_one_line() -> None:
+    with pytest.raises(ValueError, match="avoidance.side_hold"):
+        apply_batch(BraitenbergConfig(side_hold=True), np.zeros(1), np.zeros(1), np.full((1, 8), 0.2))
+    layout = _layouts(3, 1)[0]
+    held = layout.model_copy(update={"avoidance": layout.avoidance.model_copy(update={"hold_time": 1.0})})
+    with pytest.raises(BatchError, match="avoidance.hold_time"):
+        BatchedSimulation([held])
+
+
+def _first_contact(world: Scenario, wheels: list[tuple[float, float]], steps: int = 400):
+    """The control period of the first contact in the pymunk world and in the batch, the deepest
+    overlap each one leaves after a step, and how far the two trajectories part by the end."""
+    world = world.model_copy(update={"avoidance": world.avoidance.model_copy(update={"enabled": False})})
+    simulation = Simulation(world)
+    for index, command in enumerate(wheels):
+        agent = ExternalWheels()
+        agent.action = command
+        simulation.install_controller(index, agent)
+    batch = BatchedWorld.of([world])
+    first_pymunk = first_batch = None
+    deepest_pymunk = deepest_batch = 0.0
+    radius = world.robot.body_radius
+    for k in range(steps):
+        simulation.step()
+        batch.step(np.array([wheels]))
+        if first_pymunk is None and any(simulation.world._contacts):
+            first_pymunk = k
+        if first_batch is None and batch.touching.any():
+            first_batch = k
+        deepest_pymunk = max(deepest_pymunk, *(simulation.world.penetration(i) for i in range(len(wheels))))
+        deepest_batch = max(deepest_batch, _batch_overlap(batch, world, radius))
+    parted = float(np.abs(simulation.world.poses()[:, :2] - batch.poses[0, :, :2]).max())
+    return first_pymunk, first_batch, deepest_pymunk, deepest_batch, parted
+
+
+def _batch_overlap(batch: BatchedWorld, world: Scenario, radius: float) -> float:
+    """The deepest overlap of any robot of world 0 with a wall, a cylinder, a box or another robot."""
+    xy = batch.poses[0, :, :2]
+    half = np.array([world.arena.width / 2, world.arena.height / 2])
+    deepest = float(np.max(np.abs(xy) + radius - half, initial=0.0))
+    for obstacle in world.obstacles:
+        for x, y in xy:
+            if obstacle.kind == "cylinder":
+                gap = math.hypot(x - obstacle.x, y - obstacle.y) - obstacle.radius
+            else:
+                c, s = math.cos(obstacle.angle), math.sin(obstacle.angle)
+                lx, ly = (x - obstacle.x) * c + (y - obstacle.y) * s, -(x - obstacle.x) * s + (y - obstacle.y) * c
+                ex = max(abs(lx) - obstacle.width / 2, 0.0)
+                ey = max(abs(ly) - obstacle.height / 2, 0.0)
+                gap = math.hypot(ex, ey)
+            deepest = max(deepest, radius - gap)
+    for i in range(len(xy)):
+        for j in range(i + 1, len(xy)):
+            deepest = max(deepest, 2 * radius - float(np.hypot(*(xy[i] - xy[j]))))
+    return deepest
+
+
+ROBOT_AT = {"name": "r", "role": "leader", "x": 0.0, "y": 0.0, "theta": 0.0}
+CONTACTS = {
+    "wall": (scenario(robots=[{**ROBOT_AT, "x": 1.5}]), [(0.1, 0.1)]),
+    "wall at 0.8 m/s, slanted": (
+        scenario(robots=[{**ROBOT_AT, "x": 1.5, "theta": 0.3}], robot={"max_wheel_speed": 0.813}), [(0.8, 0.8)]
+    ),
+    "cylinder": (scenario(obstacles=[{"kind": "cylinder", "name": "c", "x": 0.5, "y": 0.03, "radius": 0.07}]),
+                 [(0.1, 0.1)]),
+    "turned box": (
+        scenario(obstacles=[{"kind": "box", "name": "b", "x": 0.5, "y": 0.02, "width": 0.1, "height": 0.3,
+                             "angle": 0.3}]),
+        [(0.1, 0.1)],
+    ),
+    "robots head-on": (
+        scenario(robots=[ROBOT_AT, {"name": "b", "role": "follower", "x": 0.4, "y": 0.01, "theta": math.pi}]),
+        [(0.1, 0.1), (0.1, 0.1)],
+    ),
+    "a robot into a standing one": (
+        scenario(robots=[ROBOT_AT, {"name": "b", "role": "follower", "x": 0.4, "y": 0.01, "theta": 1.0}]),
+        [(0.1, 0.1), (0.0, 0.0)],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(CONTACTS))
+def test_a_contact_is_flagged_in_the_same_control_period_and_leaves_no_overlap(case: str) -> None:
+    world, wheels = CONTACTS[case]
+    first_pymunk, first_batch, deepest_pymunk, deepest_batch, _ = _first_contact(world, wheels)
+    assert first_pymunk is not None and first_batch == first_pymunk
+    assert deepest_pymunk <= 0.01  # the pymunk world's own bound
+    assert deepest_batch <= 1e-9
+
+
+def test_a_contact_counts_one_collision_per_touch_after_half_a_second_apart() -> None:
+    world = scenario(robots=[{**ROBOT_AT, "x": 1.8}])
+    batch = BatchedWorld.of([world])
+    for _ in range(60):
+        batch.step(np.array([[(0.1, 0.1)]]))  # reaches the east wall after 1.6 s, then pressed into it
+    assert batch.collisions[0, 0].tolist() == [0, 0, 1]
+    assert batch.touching[0, 0, 2]
+    for _ in range(20):
+        batch.step(np.array([[(-0.1, -0.1)]]))  # 1 s away from it
+    for _ in range(40):
+        batch.step(np.array([[(0.1, 0.1)]]))
+    assert batch.collisions[0, 0].tolist() == [0, 0, 2]
+
+
+def test_batches_that_cannot_be_built_are_one_line_naming_what() -> None:
+    three, four = _layouts(3, 1)[0], _layouts(4, 1)[0]
+    with pytest.raises(BatchError, match="differs"):
+        BatchedWorld.of([three, four])
+    with pytest.raises(BatchError, match="safety.enabled"):
+        BatchedSimulation([generate_layout(2025, 0)])
+    with pytest.raises(BatchError, match="at least one"):
+        BatchedWorld.of([])
+    batch = BatchedWorld.of([three])
+    with pytest.raises(BatchError, match="wheels must be"):
+        batch.step(np.zeros((2, 3, 2)))
+    with pytest.raises(BatchError, match="finite"):
+        batch.step(np.full((1, 3, 2), np.nan))
+    assert three.obstacles
+    with pytest.raises(BatchError, match="more obstacles"):
+        BatchedWorld.of([three], cylinders=0, boxes=0)
