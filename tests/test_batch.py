@@ -13,7 +13,7 @@ from khepera_lab.controllers.base import ExternalWheels
 from khepera_lab.controllers.braitenberg import BraitenbergLayer, apply_batch
 from khepera_lab.experiments.layouts import generate_layout
 from khepera_lab.model.scenario import BraitenbergConfig, Scenario
-from khepera_lab.sim.batch import BatchError, BatchedSimulation, BatchedWorld
+from khepera_lab.sim.batch import BatchedSimulation, BatchedWorld, BatchError
 from khepera_lab.sim.formation import wrap_angles
 from khepera_lab.sim.simulation import Simulation
 
@@ -86,7 +86,8 @@ def test_in_free_space_every_pose_reading_error_and_reward_is_the_simulations(ro
 
 def test_the_batched_avoidance_layer_is_the_scalar_one() -> None:
     rng = np.random.default_rng(3)
-    for config in (BraitenbergConfig(), BraitenbergConfig(front_blend=0.3, scale_with_speed=True, min_side_distance=0.02)):
+    blended = BraitenbergConfig(front_blend=0.3, scale_with_speed=True, min_side_distance=0.02)
+    for config in (BraitenbergConfig(), blended):
         layer = BraitenbergLayer(config, config.speed_scale)
         distances = np.where(rng.random((500, 8)) < 0.4, rng.uniform(0.0, 0.25, (500, 8)), 0.2)
         wheels = rng.uniform(-0.1, 0.1, (500, 2))
@@ -97,11 +98,11 @@ def test_the_batched_avoidance_layer_is_the_scalar_one() -> None:
 
 
 def test_a_layer_with_per_robot_state_is_refused_in_one_line() -> None:
-    with pytest.raises(ValueError, match="avoidance.side_hold"):
+    with pytest.raises(ValueError, match=r"avoidance\.side_hold"):
         apply_batch(BraitenbergConfig(side_hold=True), np.zeros(1), np.zeros(1), np.full((1, 8), 0.2))
     layout = _layouts(3, 1)[0]
     held = layout.model_copy(update={"avoidance": layout.avoidance.model_copy(update={"hold_time": 1.0})})
-    with pytest.raises(BatchError, match="avoidance.hold_time"):
+    with pytest.raises(BatchError, match=r"avoidance\.hold_time"):
         BatchedSimulation([held])
 
 
@@ -204,7 +205,7 @@ def test_batches_that_cannot_be_built_are_one_line_naming_what() -> None:
     three, four = _layouts(3, 1)[0], _layouts(4, 1)[0]
     with pytest.raises(BatchError, match="differs"):
         BatchedWorld.of([three, four])
-    with pytest.raises(BatchError, match="safety.enabled"):
+    with pytest.raises(BatchError, match=r"safety\.enabled"):
         BatchedSimulation([generate_layout(2025, 0)])
     with pytest.raises(BatchError, match="at least one"):
         BatchedWorld.of([])

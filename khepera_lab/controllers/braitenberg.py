@@ -173,10 +173,7 @@ def apply_batch(
     away_from_right = scale * (term(RIGHT, config.side_weight) + term(FRONT_RIGHT, config.diagonal_weight))
     side_turn = away_from_left - away_from_right
     front = closeness[..., FRONT]
-    if config.front_blend <= 0:
-        share = np.where(front > 0, 1.0, 0.0)
-    else:
-        share = np.minimum(1.0, front / config.front_blend)
+    share = np.where(front > 0, 1.0, 0.0) if config.front_blend <= 0 else np.minimum(1.0, front / config.front_blend)
     w_fl, w_f, w_fr = config.front_weights
     front_turn = scale * (w_fl * closeness[..., FRONT_LEFT] + w_f * front + w_fr * closeness[..., FRONT_RIGHT])
     turn = np.where(share <= 0.0, side_turn, share * front_turn + (1.0 - share) * side_turn)

@@ -36,10 +36,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
-
-from typing import NamedTuple
 
 from khepera_lab.controllers.braitenberg import apply_batch, batch_layer_refusal
 from khepera_lab.model.robot import KheperaIV
@@ -189,8 +188,8 @@ class BatchedWorld:
         """Advance every world one control period with wheel speeds (worlds, robots, 2) in m/s, already
         saturated. Returns :attr:`touching` (worlds, robots, 3) of this step."""
         wheels = np.asarray(wheels, dtype=float)
-        if wheels.shape != self.poses.shape[:2] + (2,):
-            raise BatchError(f"wheels must be {self.poses.shape[:2] + (2,)}, got {wheels.shape}")
+        if wheels.shape != (*self.poses.shape[:2], 2):
+            raise BatchError(f"wheels must be {(*self.poses.shape[:2], 2)}, got {wheels.shape}")
         if not np.isfinite(wheels).all():
             raise BatchError("wheel speeds must be finite")
         before = self.poses[..., :2].copy()
@@ -485,7 +484,8 @@ class BatchedSimulation:
     What it leaves out, and so what a scenario must not need: sensor noise and faults, the radio, the
     shield, the liveness fallback and the wait guard's per-follower state (the leader is shown every
     follower's error beyond ``slot_tolerance``, as the guard does while no follower is left out). The
-    layer is the additive one without per-robot state (:func:`~khepera_lab.controllers.braitenberg.batch_layer_refusal`).
+    layer is the additive one without per-robot state (see
+    :func:`~khepera_lab.controllers.braitenberg.batch_layer_refusal`).
     Controllers stay outside: :meth:`step` takes the wheels every robot commands."""
 
     def __init__(self, scenarios: Sequence[Scenario], **pad: int) -> None:

@@ -159,7 +159,7 @@ def formation_errors_batch(
     3), ``goal`` (worlds, 2) and the followers' slots. Returns the target points
     (worlds, robots, 2), d and e (worlds, robots) and d_s (worlds)."""
     leader = poses[:, :1, :]
-    targets = np.empty(poses.shape[:2] + (2,))
+    targets = np.empty((*poses.shape[:2], 2))
     targets[:, 0] = goal
     sx, sy = slot_position(leader[..., 0], leader[..., 1], leader[..., 2], slots, ARRAYS)
     targets[:, 1:, 0], targets[:, 1:, 1] = sx, sy
