@@ -67,7 +67,7 @@ class Feature:
 
 def _ir(k: int) -> Feature:
     def read(reading: Reading) -> float:
-        return float(reading.ir[k]) if k < len(reading.ir) else NOTHING_SEEN
+        return reading.ir[k] if k < len(reading.ir) else NOTHING_SEEN
 
     return Feature(
         f"ir_{k}", f"IR sensor {k}'s distance to what it sees", "m", 0.0, lambda x: x.ir_range, "ir_clip", read, True
@@ -78,12 +78,12 @@ FEATURES: dict[str, Feature] = {
     f.name: f
     for f in (
         Feature("e", "heading error wrap(atan2(dy, dx) - theta)", "rad", -math.pi, lambda x: math.pi, None,
-                lambda r: float(r.e)),
-        Feature("d", "distance to the target", "m", 0.0, lambda x: x.diagonal, "d_clip", lambda r: float(r.d)),
+                lambda r: r.e),
+        Feature("d", "distance to the target", "m", 0.0, lambda x: x.diagonal, "d_clip", lambda r: r.d),
         Feature("d_fine", "the distance again, clipped finely (the last centimetres)", "m", 0.0,
-                lambda x: x.diagonal, "d_fine_clip", lambda r: float(r.d)),
+                lambda x: x.diagonal, "d_fine_clip", lambda r: r.d),
         Feature("d_s", "the followers' summed distance error a cooperative leader is told", "m", 0.0,
-                lambda x: 8 * x.diagonal, "d_s_clip", lambda r: float(r.d_s)),
+                lambda x: 8 * x.diagonal, "d_s_clip", lambda r: r.d_s),
         *(_ir(k) for k in range(IR_SENSORS)),
     )
 }  # fmt: skip
@@ -98,7 +98,18 @@ CLIP_SETTINGS = tuple(dict.fromkeys(f.clip for f in FEATURES.values() if f.clip 
 
 def feature_values(names: Sequence[str], reading: Reading) -> list[float]:
     """The named features' values, in order (a name not in :data:`FEATURES` raises KeyError)."""
-    return [FEATURES[name].read(reading) for name in names]
+    return [float(FEATURES[name].read(reading)) for name in names]
+
+
+def feature_columns(
+    names: Sequence[str], e: np.ndarray, d: np.ndarray, d_s: np.ndarray | float, ir: np.ndarray | None
+) -> np.ndarray:
+    """The named features of a batch of robots, read by the same table as :func:`feature_values`: ``e``
+    and ``d`` of shape S, ``ir`` of shape S + (8,) or None; returns S + (len(names),)."""
+    columns = () if ir is None else np.moveaxis(ir, -1, 0)  # sensor k is ir_columns[k]
+    reading = Reading(e, d, d_s, columns)
+    shape = np.shape(e)
+    return np.stack([np.broadcast_to(FEATURES[name].read(reading), shape) for name in names], axis=-1)
 
 
 def uses_ir(names: Sequence[str]) -> bool:

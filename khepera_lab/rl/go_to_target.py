@@ -26,8 +26,8 @@ from khepera_lab.sim.simulation import Simulation
 
 
 def progress_reward(
-    d: float, previous_d: float, full_step: float, config: GoToTargetConfig, effort: float = 0.0
-) -> float:
+    d: Any, previous_d: Any, full_step: float, config: GoToTargetConfig, effort: Any = 0.0
+) -> Any:
     """``reward="progress"``: (d_previous - d) / full_step, the share of a full-speed step gained toward the
     target (-1 to 1), minus ``step_cost``, minus ``effort_cost`` times ``effort`` (the mean squared wheel
     command as a share of the limit, 0 to 1), plus ``goal_bonus`` on the step whose d falls below
@@ -37,9 +37,7 @@ def progress_reward(
     hyperparameters had to fit: with it, SB3 SAC's result at 20k steps depended on the seed (0 % to 100 %).
     """
     reward = (previous_d - d) / full_step - config.step_cost - config.effort_cost * effort
-    if d < config.arrival_tolerance:
-        reward += config.goal_bonus
-    return reward
+    return reward + config.goal_bonus * (d < config.arrival_tolerance)  # floats or arrays alike
 
 
 class GoToTargetEnv(gym.Env):

@@ -12,6 +12,9 @@ trainer, an environment truncates by itself, at its ``max_episode_steps``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import gymnasium
 
 GO_TO_TARGET_ID = "KheperaGoToTarget-v0"
@@ -44,14 +47,28 @@ _ENVIRONMENTS: tuple[tuple[str, str, int, dict], ...] = (
 ``max_episode_steps=None``, the wrapper truncates."""
 
 
+def _vector_creator(steps: int) -> Callable[..., Any]:
+    """The ``vector_entry_point`` of a go-to-target id: a :class:`~khepera_lab.rl.vector.GoToTargetVectorEnv`
+    that truncates at the id's time limit (``gymnasium.make_vec(id, max_episode_steps=N)``: at N)."""
+
+    def create(num_envs: int = 1, max_episode_steps: int | None = None, **settings: Any) -> Any:
+        from khepera_lab.rl.vector import GoToTargetVectorEnv
+
+        return GoToTargetVectorEnv(num_envs, max_episode_steps=max_episode_steps or steps, **settings)
+
+    return create
+
+
 def register_environments() -> None:
-    """Register the Gymnasium ids (idempotent)."""
+    """Register the Gymnasium ids (idempotent). The go-to-target ids also have a vector entry point
+    (``gymnasium.make_vec(id, num_envs=N)``: N sub-environments in one batched world)."""
     registry = gymnasium.envs.registration.registry
     for env_id, entry_point, steps, settings in _ENVIRONMENTS:
         if env_id not in registry:
             gymnasium.register(
                 id=env_id,
                 entry_point=entry_point,
+                vector_entry_point=_vector_creator(steps) if entry_point == _GO_TO_TARGET else None,
                 max_episode_steps=steps,
                 kwargs={"max_episode_steps": None, **settings},
             )

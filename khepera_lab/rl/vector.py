@@ -1,0 +1,215 @@
+"""The go-to-target task as a Gymnasium vector environment over the batched world (issue 23).
+
+``gymnasium.make_vec("KheperaGoToTarget-v0", num_envs=N)`` (``vectorization_mode="vector_entry_point"``,
+the default for these ids) gives a :class:`GoToTargetVectorEnv`: N sub-environments stepped together
+in one :class:`~khepera_lab.sim.batch.BatchedWorld`, with the single env's settings, episodes, actions,
+observations and rewards:
+
+* each sub-environment draws its episodes as ``GoToTargetEnv`` does (the same
+  :class:`~khepera_lab.rl.episodes.EpisodeSampler`, its own generator; ``reset(seed=s)`` seeds
+  sub-environment k with s + k, as Gymnasium's ``SyncVectorEnv`` does);
+* the observation is read by the same feature table, the reward is the same function
+  (``progress_reward`` or ``shaped_reward`` on arrays), the avoidance layer is the batched one;
+* it resets a finished sub-environment on its next step (Gymnasium's ``AutoresetMode.NEXT_STEP``: that
+  step returns the new episode's first observation with reward 0 and neither flag set).
+
+Until a robot touches something, a sub-environment's transitions are the single env's with the same
+seed (a test holds them within 1e-6 in float32 observations); after a contact they part, because the
+batched world resolves contacts by projection, not with pymunk's solver (see ``sim/batch.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from khepera_lab.controllers.braitenberg import apply_batch
+from khepera_lab.controllers.ddpg import unicycle_wheels
+from khepera_lab.controllers.features import Extent, feature_columns, observation_bounds, uses_ir
+from khepera_lab.model.scenario import BraitenbergConfig, RobotConfig
+from khepera_lab.rl.config import GoToTargetConfig, TaskConfig
+from khepera_lab.rl.episodes import EpisodeSampler, episode_scenario
+from khepera_lab.rl.go_to_target import progress_reward
+from khepera_lab.sim.batch import BatchedWorld, BatchLayouts
+from khepera_lab.sim.formation import ARRAYS, position_errors
+from khepera_lab.sim.rewards import follower_reward, shaped_reward
+
+MAX_ENVS = 1_000_000
+
+
+class GoToTargetVectorEnv(VectorEnv):
+    """N go-to-target sub-environments in one batched world (see the module docstring).
+
+    ``GoToTargetVectorEnv(num_envs, config=None, **settings)`` takes what ``GoToTargetEnv`` takes, plus
+    ``max_cylinders`` (the most cylinders an episode may have, for the batch's arrays: the settings'
+    ``max_obstacles`` plus one bystander by default)."""
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}  # noqa: RUF012
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        config: GoToTargetConfig | TaskConfig | None = None,
+        max_cylinders: int | None = None,
+        **settings: Any,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or not 1 <= num_envs <= MAX_ENVS:
+            raise ValueError(f"num_envs must be an integer from 1 to {MAX_ENVS}, got {num_envs!r}")
+        self.config = GoToTargetConfig.of(config, **settings)
+        config = self.config
+        self.num_envs = num_envs
+        self.sampler = EpisodeSampler(config)
+        self.observation_names = config.observation_names
+        self.wheel_limit = config.robot.max_wheel_speed
+        self._unicycle = config.action == "unicycle"
+        bound = 1.0 if self._unicycle else self.wheel_limit
+        self.single_action_space = spaces.Box(-bound, bound, shape=(2,), dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        extent = Extent(math.hypot(config.arena.width, config.arena.height), config.robot.ir_range)
+        low, high = observation_bounds(self.observation_names, extent)
+        self.single_observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self._ir = uses_ir(self.observation_names)
+        self._avoidance = BraitenbergConfig(enabled=config.avoidance)
+        self._shaping = config.shaping
+        cylinders = config.max_obstacles + 2 if max_cylinders is None else max_cylinders
+        self._cylinders = cylinders
+        blank = np.zeros((num_envs, 1, 3))
+        layouts = BatchLayouts(
+            half=np.tile([config.arena.width / 2, config.arena.height / 2], (num_envs, 1)),
+            cylinders=np.zeros((num_envs, cylinders, 3)),
+            cylinder_valid=np.zeros((num_envs, cylinders), dtype=bool),
+            boxes=np.zeros((num_envs, 0, 5)),
+            box_valid=np.zeros((num_envs, 0), dtype=bool),
+        )
+        self.world = BatchedWorld(config.robot, layouts, blank, config.control_period)
+        self._generators: list[np.random.Generator] = [np.random.default_rng() for _ in range(num_envs)]
+        self._target = np.zeros((num_envs, 2))
+        self._velocity = np.zeros((num_envs, 2))
+        self._d = np.zeros(num_envs)
+        self._e = np.zeros(num_envs)
+        self._distances: np.ndarray | None = None
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._done = np.zeros(num_envs, dtype=bool)
+        self._started = False
+
+    # ------------------------------------------------------------------------------ episodes
+    def _start(self, k: int) -> None:
+        """Sub-environment ``k`` draws and places its next episode."""
+        episode = self.sampler.sample(self._generators[k])
+        x, y, theta = episode.poses[0]
+        if episode.obstacles:
+            robots = [RobotConfig(name="robot", role="leader", x=x, y=y, theta=theta)]
+            self.world.layouts.set_world(k, episode_scenario(self.config, episode, "go-to-target", robots))
+        else:
+            self.world.layouts.cylinder_valid[k] = False
+        self.world.set_poses(np.array([k]), np.array([[[x, y, theta]]]))
+        self._target[k] = episode.target
+        self._velocity[k] = episode.target_velocity
+        self._steps[k] = 0
+
+    def _observe(self, worlds: np.ndarray | None = None) -> np.ndarray:
+        """The observation of every sub-environment (the errors and IR at the robots' poses now)."""
+        poses = self.world.poses[:, 0]
+        self._d, self._e = position_errors(
+            poses[:, 0], poses[:, 1], poses[:, 2], self._target[:, 0], self._target[:, 1], ARRAYS
+        )
+        self._distances = self.world.ir_distances()[:, 0] if (self._ir or self._avoidance.enabled) else None
+        values = feature_columns(self.observation_names, self._e, self._d, 0.0, self._distances)
+        low, high = self.single_observation_space.low, self.single_observation_space.high
+        return np.clip(values.astype(np.float32), low, high)
+
+    def _info(self) -> dict[str, Any]:
+        return {"d": self._d.copy(), "e": self._e.copy(), "arrived": self._d < self.config.arrival_tolerance}
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Every sub-environment starts a new episode; ``seed`` s seeds sub-environment k with s + k (a
+        list gives each its own, None leaves it unseeded)."""
+        super().reset(seed=seed if isinstance(seed, int) and not isinstance(seed, bool) else None)
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, int) and not isinstance(seed, bool):
+            seeds = [seed + k for k in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs or any(
+                v is not None and (isinstance(v, bool) or not isinstance(v, int)) for v in seeds
+            ):
+                raise ValueError(f"reset(seed=...) needs {self.num_envs} integer seeds (or None), got {seed!r}")
+        for k, value in enumerate(seeds):
+            if value is not None or not self._started:
+                self._generators[k] = np.random.default_rng(value)
+        for k in range(self.num_envs):
+            self._start(k)
+        self._started = True
+        self._done[:] = False
+        return self._observe(), self._info()
+
+    # ------------------------------------------------------------------------------ stepping
+    def _wheels(self, actions: np.ndarray) -> np.ndarray:
+        values = np.asarray(actions, dtype=np.float64)
+        if values.shape != (self.num_envs, 2):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {values.shape}")
+        if not np.isfinite(values).all():
+            raise ValueError("actions must be finite")
+        if self._unicycle:
+            return self.wheel_limit * unicycle_wheels(values)
+        return np.clip(values, -self.wheel_limit, self.wheel_limit)
+
+    def _move_targets(self, moving: np.ndarray) -> None:
+        """Moving targets advance one period and bounce off the arena's inner margin (as in the env)."""
+        config = self.config
+        half = np.array([config.arena.width / 2 - config.margin, config.arena.height / 2 - config.margin])
+        target = self._target + self._velocity * config.control_period
+        out = (np.abs(target) > half) & moving[:, None]
+        self._velocity = np.where(out, -self._velocity, self._velocity)
+        target = np.where(out, np.copysign(half, target), target)
+        self._target = np.where(moving[:, None], target, self._target)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        wheels = self._wheels(actions)
+        restarting = self._done.copy()
+        running = ~restarting
+        moving = running & ((self._velocity[:, 0] != 0.0) | (self._velocity[:, 1] != 0.0))
+        if moving.any():
+            self._move_targets(moving)
+        applied = wheels
+        if self._avoidance.enabled:
+            assert self._distances is not None  # the IR at the poses this step starts from
+            left, right = apply_batch(self._avoidance, wheels[:, 0], wheels[:, 1], self._distances)
+            applied = np.clip(np.stack([left, right], axis=-1), -self.wheel_limit, self.wheel_limit)
+        commands = np.where(running[:, None], applied, 0.0)[:, None, :]
+        previous = self._d
+        self.world.step(commands)
+        conflict = np.abs(applied - wheels).sum(axis=1)
+        self._steps += running
+        for k in np.flatnonzero(restarting):
+            self._start(int(k))
+        observation = self._observe()
+        d, e = self._d, self._e
+        config = self.config
+        limit = self.wheel_limit
+        if config.reward == "progress":
+            effort = 0.5 * ((wheels[:, 0] / limit) ** 2 + (wheels[:, 1] / limit) ** 2)
+            rewards = progress_reward(d, previous, limit * config.control_period, config, effort)
+        else:
+            paper = follower_reward(e, (d - previous) / config.control_period, config.rewards)
+            rewards = shaped_reward(paper, e, d, conflict, self._shaping, config.rewards.follower_e)
+        arrived = d < config.arrival_tolerance
+        terminated = running & config.terminate_on_arrival & arrived
+        truncated = running & (config.max_episode_steps is not None) & (self._steps >= (config.max_episode_steps or 0))
+        rewards = np.where(running, rewards, 0.0)
+        self._done = terminated | truncated
+        info = self._info()
+        info["conflict"] = np.where(running, conflict, 0.0)
+        info["touching"] = self.world.touching[:, 0].any(axis=1)
+        return observation, rewards.astype(np.float64), terminated, truncated, info

@@ -1,0 +1,118 @@
+"""``gymnasium.make_vec`` on the go-to-target ids: N sub-environments in one batched world that are, until a
+contact, the single env with the same seed, and that behave as a Gymnasium vector env must."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import khepera_lab.rl  # noqa: F401  (registers the ids)
+from khepera_lab.rl.registration import GO_TO_TARGET_ID, GO_TO_TARGET_V4_ID
+from khepera_lab.rl.vector import GoToTargetVectorEnv
+
+ENVS = 5
+CROWDED = {"obstacle_probability": 0.7, "max_obstacles": 2, "avoidance": True, "extras": ("ir",), "target_speed": 0.05}
+
+
+def _make(env_id: str, **settings: object) -> gym.vector.VectorEnv:
+    return gym.make_vec(env_id, num_envs=ENVS, vectorization_mode="vector_entry_point", **settings)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "settings"),
+    [(GO_TO_TARGET_ID, {}), (GO_TO_TARGET_V4_ID, {}), (GO_TO_TARGET_ID, CROWDED)],
+    ids=["v0", "v4", "v0 with obstacles, IR, avoidance and moving targets"],
+)
+def test_each_sub_environment_is_the_single_env_with_its_seed(env_id: str, settings: dict) -> None:
+    """900 random steps (three episodes each, auto-reset on the next step) of the vector env and of
+    gymnasium.make(id) seeded 10 + k, compared until a sub-environment's robot first touches something."""
+    vector = _make(env_id, **settings)
+    singles = [gym.make(env_id, **settings) for _ in range(ENVS)]
+    observation, _ = vector.reset(seed=10)
+    for k, env in enumerate(singles):
+        assert np.array_equal(observation[k], env.reset(seed=10 + k)[0])
+    rng = np.random.default_rng(0)
+    high = vector.single_action_space.high
+    finished = np.zeros(ENVS, dtype=bool)
+    touched = np.zeros(ENVS, dtype=bool)
+    compared, ends, seen = 0, 0, 0
+    for _ in range(900):
+        actions = (rng.uniform(-1.0, 1.0, (ENVS, 2)) * high).astype(np.float32)
+        observation, rewards, terminated, truncated, info = vector.step(actions)
+        touched |= info["touching"]
+        for k, env in enumerate(singles):
+            if finished[k]:
+                expected, reward, end, cut = env.reset()[0], 0.0, False, False
+            else:
+                expected, reward, end, cut, _ = env.step(actions[k])
+            finished[k] = end or cut
+            if touched[k]:
+                continue
+            assert np.allclose(observation[k], expected, rtol=0.0, atol=1e-6)
+            assert rewards[k] == pytest.approx(reward, abs=1e-9)
+            assert (terminated[k], truncated[k]) == (end, cut)
+            compared += 1
+            ends += int(end or cut)
+            if "extras" in settings:
+                seen += int((observation[k][-8:] < 0.2).any())
+    assert compared >= 0.8 * 900 * ENVS and ends >= 2 * ENVS * 0.8
+    if "extras" in settings:
+        assert seen > 50, "obstacles must have been in sight for the IR comparison to mean anything"
+
+
+def test_the_vector_env_passes_the_checks_a_gymnasium_vector_env_must() -> None:
+    vector = _make(GO_TO_TARGET_ID)
+    assert isinstance(vector.unwrapped, GoToTargetVectorEnv)
+    assert vector.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    assert vector.observation_space.shape == (ENVS, *vector.single_observation_space.shape)
+    assert vector.action_space.shape == (ENVS, 2)
+    first, _ = vector.reset(seed=3)
+    again, _ = vector.reset(seed=3)
+    assert np.array_equal(first, again), "reset(seed) must be deterministic"
+    assert vector.observation_space.contains(first)
+    seeded = [vector.reset(seed=[3, None, 5, None, 7])[0]]
+    assert np.array_equal(seeded[0][0], first[0]) and np.array_equal(seeded[0][2], first[2])
+    vector.action_space.seed(0)
+    previous = first
+    for _ in range(50):
+        observation, rewards, terminated, truncated, info = vector.step(vector.action_space.sample())
+        assert vector.observation_space.contains(observation)
+        assert not np.shares_memory(observation, previous), "returned data must not be reused"
+        assert rewards.shape == terminated.shape == truncated.shape == (ENVS,)
+        assert rewards.dtype == np.float64 and terminated.dtype == truncated.dtype == np.bool_
+        assert np.isfinite(rewards).all() and info["d"].shape == (ENVS,)
+        previous = observation
+    wild = np.full((ENVS, 2), 1e6, dtype=np.float32)  # outside the box: clipped, as the single env does
+    assert np.isfinite(vector.step(wild)[1]).all()
+
+
+def test_a_finished_sub_environment_starts_over_on_its_next_step() -> None:
+    vector = _make(GO_TO_TARGET_ID, max_episode_steps=4)
+    vector.reset(seed=0)
+    zeros = np.zeros((ENVS, 2), dtype=np.float32)
+    for _ in range(3):
+        assert not vector.step(zeros)[3].any()
+    _, _, _, truncated, _ = vector.step(zeros)
+    assert truncated.all()  # truncated at the time limit make_vec was given
+    observation, rewards, terminated, truncated, info = vector.step(zeros)
+    assert not terminated.any() and not truncated.any() and (rewards == 0.0).all()
+    assert vector.observation_space.contains(observation)
+
+
+def test_bad_vector_env_inputs_are_one_line_errors() -> None:
+    with pytest.raises(ValueError, match="num_envs"):
+        GoToTargetVectorEnv(0)
+    with pytest.raises(ValueError, match="num_envs"):
+        GoToTargetVectorEnv(True)
+    vector = GoToTargetVectorEnv(2)
+    with pytest.raises(RuntimeError, match="reset"):
+        vector.step(np.zeros((2, 2)))
+    vector.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        vector.step(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="finite"):
+        vector.step(np.array([[np.nan, 0.0], [0.0, 0.0]]))
+    with pytest.raises(ValueError, match="integer seeds"):
+        vector.reset(seed=[1])
