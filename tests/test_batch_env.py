@@ -96,7 +96,7 @@ def test_a_finished_sub_environment_starts_over_on_its_next_step() -> None:
         assert not vector.step(zeros)[3].any()
     _, _, _, truncated, _ = vector.step(zeros)
     assert truncated.all()  # truncated at the time limit make_vec was given
-    observation, rewards, terminated, truncated, info = vector.step(zeros)
+    observation, rewards, terminated, truncated, _ = vector.step(zeros)
     assert not terminated.any() and not truncated.any() and (rewards == 0.0).all()
     assert vector.observation_space.contains(observation)
 
