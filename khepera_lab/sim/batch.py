@@ -51,6 +51,8 @@ from khepera_lab.sim.world import COLLISION_GAP
 ROBOT, OBSTACLE, WALL = 0, 1, 2
 """Columns of :attr:`BatchedWorld.touching` and :attr:`BatchedWorld.collisions` (the pymunk world's order)."""
 _NO_HIT = np.inf
+IR_BLOCK = 512
+"""Worlds whose rays are cast together (the scratch arrays of a step are this many worlds long)."""
 _SEPARATION_PASSES = 3
 """Rounds of robot-robot separation per step (a push can press a robot into a third one)."""
 
@@ -352,27 +354,36 @@ class BatchedWorld:
         ``ir_range`` where it hits nothing within range (the pymunk world's ``ir_distances``).
 
         Only the (robot, shape) pairs close enough for a ray to reach are cast (a few in a hundred in a
-        4 x 3 m arena); the rest cannot be seen, as the pymunk world's nearby-shape check also says."""
+        4 x 3 m arena); the rest cannot be seen, as the pymunk world's nearby-shape check also says. The
+        worlds are cast in blocks of ``IR_BLOCK``, so a step's scratch memory does not grow with N."""
+        n, r = self.poses.shape[:2]
+        out = np.empty((n, r, 8))
+        for start in range(0, n, IR_BLOCK):
+            block = slice(start, min(n, start + IR_BLOCK))
+            out[block] = self._ir_block(block)
+        return out
+
+    def _ir_block(self, block: slice) -> np.ndarray:
         robot = self.robot
         mount, reach = robot.ir_mount_radius, robot.ir_range
-        n, r = self.poses.shape[:2]
-        theta = self.poses[..., 2].reshape(-1, 1)
+        poses = self.poses[block]
+        theta = poses[..., 2].reshape(-1, 1)
         cos_t, sin_t = np.cos(theta), np.sin(theta)
-        ux = cos_t * self._ray_cos - sin_t * self._ray_sin  # (N·R, 8)
+        ux = cos_t * self._ray_cos - sin_t * self._ray_sin  # (W·R, 8)
         uy = sin_t * self._ray_cos + cos_t * self._ray_sin
-        px, py = self.poses[..., 0].reshape(-1, 1), self.poses[..., 1].reshape(-1, 1)
-        best = np.full((n * r, 8), _NO_HIT)
-        self._walls(best, px, py, ux, uy, mount, reach)
-        self._circles(best, px, py, ux, uy, mount, reach)
+        best = np.full(ux.shape, _NO_HIT)
+        self._walls(best, block, poses, ux, uy, mount, reach)
+        self._circles(best, block, poses, ux, uy, mount, reach)
         if self.layouts.boxes.shape[1]:
-            self._boxes(best, px, py, ux, uy, mount, reach)
-        return np.minimum(best, reach).reshape(n, r, 8)
+            self._boxes(best, block, poses, ux, uy, mount, reach)
+        return np.minimum(best, reach).reshape(poses.shape[0], poses.shape[1], 8)
 
-    def _walls(self, best: np.ndarray, px: np.ndarray, py: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+    def _walls(self, best: np.ndarray, block: slice, poses: np.ndarray, ux: np.ndarray, uy: np.ndarray,
                mount: float, reach: float) -> None:
         """The arena's inner faces (the faces of the wall boxes that a ray from inside meets first), for
         the robots within reach of one."""
-        half = np.repeat(self.layouts.half, self.robots, axis=0)  # (N·R, 2)
+        half = np.repeat(self.layouts.half[block], self.robots, axis=0)  # (W·R, 2)
+        px, py = poses[..., 0].reshape(-1, 1), poses[..., 1].reshape(-1, 1)
         margin = mount + reach
         near = np.flatnonzero((np.abs(px[:, 0]) > half[:, 0] - margin) | (np.abs(py[:, 0]) > half[:, 1] - margin))
         if near.size == 0:
@@ -386,23 +397,24 @@ class BatchedWorld:
         t = np.minimum(tx, ty)
         best[near] = np.minimum(best[near], np.where(t >= 0, t, _NO_HIT))
 
-    def _circles(self, best: np.ndarray, px: np.ndarray, py: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+    def _circles(self, best: np.ndarray, block: slice, poses: np.ndarray, ux: np.ndarray, uy: np.ndarray,
                  mount: float, reach: float) -> None:
         """Cylinders and the other robots (Chipmunk's circle query: the nearer root, and none for a ray
         that starts inside the circle), for the pairs within reach."""
-        layouts, n, r = self.layouts, self.worlds, self.robots
-        c = layouts.cylinders.shape[1]
+        layouts, n, r = self.layouts, poses.shape[0], self.robots
+        cylinders, cylinder_valid = layouts.cylinders[block], layouts.cylinder_valid[block]
+        c = cylinders.shape[1]
         centres = np.empty((n, c + r, 2))
         radii = np.empty((n, c + r))
         valid = np.empty((n, r, c + r), dtype=bool)
-        centres[:, :c] = layouts.cylinders[..., :2]
-        radii[:, :c] = layouts.cylinders[..., 2]
-        valid[:, :, :c] = layouts.cylinder_valid[:, None, :]
-        centres[:, c:] = self.poses[..., :2]
+        centres[:, :c] = cylinders[..., :2]
+        radii[:, :c] = cylinders[..., 2]
+        valid[:, :, :c] = cylinder_valid[:, None, :]
+        centres[:, c:] = poses[..., :2]
         radii[:, c:] = self.robot.body_radius
         valid[:, :, c:] = self._not_self
-        gx = self.poses[:, :, None, 0] - centres[:, None, :, 0]  # (N, R, K): robot centre - circle centre
-        gy = self.poses[:, :, None, 1] - centres[:, None, :, 1]
+        gx = poses[:, :, None, 0] - centres[:, None, :, 0]  # (W, R, K): robot centre - circle centre
+        gy = poses[:, :, None, 1] - centres[:, None, :, 1]
         span = mount + reach + radii[:, None, :]
         world, who, shape = np.nonzero(valid & (gx * gx + gy * gy < span * span))
         if world.size == 0:
@@ -418,21 +430,20 @@ class BatchedWorld:
         t = np.where(hit, -b - np.sqrt(np.where(hit, disc, 0.0)), _NO_HIT)
         np.minimum.at(best, ray, t)
 
-    def _boxes(self, best: np.ndarray, px: np.ndarray, py: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+    def _boxes(self, best: np.ndarray, block: slice, poses: np.ndarray, ux: np.ndarray, uy: np.ndarray,
                mount: float, reach: float) -> None:
         """Boxes: a slab test in each box's frame, for the pairs within reach."""
         layouts, r = self.layouts, self.robots
-        boxes = layouts.boxes
-        corner = np.hypot(boxes[..., 2], boxes[..., 3])  # (N, B)
-        gx = self.poses[:, :, None, 0] - boxes[:, None, :, 0]
-        gy = self.poses[:, :, None, 1] - boxes[:, None, :, 1]
-        span = mount + reach + corner[:, None, :]
-        world, who, box = np.nonzero(layouts.box_valid[:, None, :] & (gx * gx + gy * gy < span * span))
+        boxes = layouts.boxes[block]
+        assert layouts.box_corner is not None and layouts.box_cos is not None and layouts.box_sin is not None
+        gx = poses[:, :, None, 0] - boxes[:, None, :, 0]
+        gy = poses[:, :, None, 1] - boxes[:, None, :, 1]
+        span = mount + reach + layouts.box_corner[block][:, None, :]
+        world, who, box = np.nonzero(layouts.box_valid[block][:, None, :] & (gx * gx + gy * gy < span * span))
         if world.size == 0:
             return
         ray = world * r + who
-        angle = boxes[world, box, 4][:, None]
-        cos_a, sin_a = np.cos(angle), np.sin(angle)
+        cos_a, sin_a = layouts.box_cos[block][world, box][:, None], layouts.box_sin[block][world, box][:, None]
         hx, hy = boxes[world, box, 2][:, None], boxes[world, box, 3][:, None]
         dx = gx[world, who, box][:, None] + mount * ux[ray]  # ray start - box centre
         dy = gy[world, who, box][:, None] + mount * uy[ray]
