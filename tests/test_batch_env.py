@@ -116,3 +116,30 @@ def test_bad_vector_env_inputs_are_one_line_errors() -> None:
         vector.step(np.array([[np.nan, 0.0], [0.0, 0.0]]))
     with pytest.raises(ValueError, match="integer seeds"):
         vector.reset(seed=[1])
+
+
+def test_the_trainer_runs_on_the_batched_env_and_counts_transitions_not_steps() -> None:
+    """``ddpg.envs`` > 1: every step of the 4 sub-environments adds 4 transitions (none for the step that
+    starts a finished one over) and is followed by one update; episodes are the sub-environments'."""
+    torch = pytest.importorskip("torch")
+    from khepera_lab.rl.config import DDPGConfig
+    from khepera_lab.rl.ddpg import train_vector
+    from khepera_lab.rl.train import actor_spec, default_task
+
+    task = default_task("follower")
+    spec = actor_spec(task, (16, 16))
+    config = DDPGConfig(total_steps=200, learning_starts=40, batch_size=32, envs=4, actor_hidden=(16, 16),
+                        critic_hidden=(16, 16))
+    runs = []
+    for _ in range(2):
+        envs = GoToTargetVectorEnv(4, task, max_episode_steps=20)
+        runs.append(train_vector(envs, spec, config, progress=False))
+    result = runs[0]
+    assert result.steps == 200
+    assert [row.length for row in result.curve] == [20] * len(result.curve) and len(result.curve) >= 8
+    assert result.curve[-1].step <= 200 and result.curve[0].step == 80  # 4 episodes of 20 end together
+    # 50 steps of 4 transitions and 2 that start the sub-environments over (steps 21 and 42, adding
+    # none): 52 steps; one update follows each step from the 10th (transition 40) on.
+    assert result.agent.updates == 52 - 9
+    same = [torch.cat([p.flatten() for p in r.agent.actor.parameters()]) for r in runs]
+    assert torch.equal(same[0], same[1]), "a seeded run on the batched env must be deterministic"

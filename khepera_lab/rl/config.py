@@ -103,6 +103,11 @@ class DDPGConfig:
     """The spatial term's noise, as a share of each input's scale."""
     reward_scale: Annotated[float, Field(gt=0.0, le=1000.0)] = 0.01
     """Rewards are multiplied by this before they enter the buffer: same optimum, O(1) critic targets."""
+    envs: Annotated[int, Field(ge=1, le=65_536)] = 1
+    """Sub-environments stepped together in the batched world (``khepera_lab.rl.vector``; a follower's
+    go-to-target task only). Each step of them adds ``envs`` transitions and is followed by
+    ``updates_per_step`` updates: ``envs`` times fewer updates per transition than with 1, which runs
+    the single pymunk env."""
     threads: Annotated[int, Field(ge=1, le=64)] = 1
     """torch intra-op threads; 1 is fastest for these small networks and leaves a core free."""
     fast_updates: bool = False

@@ -19,6 +19,8 @@ torch is imported here and only here: the lab runs without it (``pip install khe
 
 from __future__ import annotations
 
+from typing import Any
+
 import copy
 import math
 import time
@@ -166,6 +168,11 @@ class DDPG:
         """The deterministic action in [-1, 1]^2 for one observation."""
         with torch.no_grad():
             return self.actor(torch.from_numpy(np.asarray(observation, dtype=np.float32))[None])[0].numpy()
+
+    def act_batch(self, observations: np.ndarray) -> np.ndarray:
+        """The deterministic actions (n, 2) for n observations (a vector env's)."""
+        with torch.no_grad():
+            return self.actor(torch.from_numpy(np.asarray(observations, dtype=np.float32))).numpy()
 
     def update(self, batch: tuple[torch.Tensor, ...]) -> tuple[float, float | None]:
         """A critic step on the Bellman target; every ``policy_delay`` steps an actor step, soft updates."""
@@ -363,5 +370,91 @@ def train(
     steps_done = step + 1
     result.steps = steps_done
     result.env_steps_per_second = steps_done / env_time if env_time > 0 else 0.0
+    result.updates_per_second = agent.updates / update_time if update_time > 0 else 0.0
+    return result
+
+
+def train_vector(
+    envs: Any,
+    spec: ActorSpec,
+    config: DDPGConfig,
+    *,
+    progress: bool = True,
+    on_episode: EpisodeCallback | None = None,
+    initial_actor: NumpyActor | None = None,
+) -> TrainResult:
+    """:func:`train` on a Gymnasium vector env (``AutoresetMode.NEXT_STEP``, e.g. the batched
+    :class:`~khepera_lab.rl.vector.GoToTargetVectorEnv`): each step of all its n sub-environments adds n
+    transitions and is followed by ``updates_per_step`` gradient updates, so a run of ``total_steps``
+    transitions makes n times fewer updates than :func:`train`'s. Each sub-environment has its own
+    exploration noise; the step that starts a finished sub-environment's next episode adds nothing."""
+    torch.set_num_threads(config.threads)
+    rng = seed_everything(config.seed)
+    count = int(envs.num_envs)
+    agent = DDPG(spec, config)
+    if initial_actor is not None:
+        agent.warm_start(initial_actor)
+    buffer = ReplayBuffer(config.buffer_size, len(spec.observation_names), rng)
+    noises = [ExplorationNoise(config.noise, config.noise_sigma, config.ou_theta, rng) for _ in range(count)]
+    result = TrainResult(agent)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.total_steps, unit="step", dynamic_ncols=True, mininterval=0.5)
+    start = time.perf_counter()
+    env_time = update_time = 0.0
+    observations, _ = envs.reset(seed=config.seed)
+    returns, lengths = np.zeros(count), np.zeros(count, dtype=int)
+    starting = np.zeros(count, dtype=bool)
+    transitions = episode_count = 0
+    stop = False
+    while transitions < config.total_steps and not stop:
+        if transitions < config.learning_starts and initial_actor is None:
+            actions = rng.uniform(-1.0, 1.0, size=(count, 2))
+        else:
+            actions = np.clip(agent.act_batch(observations) + np.stack([n() for n in noises]), -1.0, 1.0)
+        tick = time.perf_counter()
+        following, rewards, terminated, truncated, info = envs.step(spec.wheels(actions).astype(np.float32))
+        env_time += time.perf_counter() - tick
+        for k in np.flatnonzero(~starting):
+            buffer.add(observations[k], actions[k], float(rewards[k]) * config.reward_scale, following[k],
+                       bool(terminated[k]))
+        added = int((~starting).sum())
+        transitions += added
+        returns += np.where(starting, 0.0, rewards)
+        lengths += ~starting
+        if transitions >= config.learning_starts:
+            tick = time.perf_counter()
+            for _ in range(config.updates_per_step):
+                agent.update(buffer.sample(config.batch_size))
+            update_time += time.perf_counter() - tick
+        finished = (terminated | truncated) & ~starting
+        for k in np.flatnonzero(finished):
+            episode_count += 1
+            row = Episode(
+                step=transitions,
+                episode=episode_count,
+                episode_return=float(returns[k]),
+                length=int(lengths[k]),
+                final_d=float(info["d"][k]) if "d" in info else math.nan,
+                arrived=bool(info["arrived"][k]) if "arrived" in info else False,
+                wall_time=time.perf_counter() - start,
+            )
+            result.curve.append(row)
+            stop = bool(on_episode(row, agent)) if on_episode is not None else False
+            noises[k].reset()
+            returns[k], lengths[k] = 0.0, 0
+            if stop:
+                break
+        starting = finished
+        observations = following
+        if bar is not None:
+            bar.update(added)
+    if bar is not None:
+        bar.close()
+    result.wall_time = time.perf_counter() - start
+    result.steps = transitions
+    result.env_steps_per_second = transitions / env_time if env_time > 0 else 0.0
     result.updates_per_second = agent.updates / update_time if update_time > 0 else 0.0
     return result

@@ -427,7 +427,16 @@ def run_training(
         return stop or (stop_at_step is not None and row.step >= stop_at_step)
 
     try:
-        result = train(env, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
+        if config.envs > 1:
+            from khepera_lab.rl.ddpg import train_vector
+            from khepera_lab.rl.vector import GoToTargetVectorEnv
+
+            if role != "follower":
+                raise ValueError(f"ddpg.envs {config.envs}: the batched env is the follower's go-to-target task only")
+            batched = GoToTargetVectorEnv(config.envs, task)
+            result = train_vector(batched, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
+        else:
+            result = train(env, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
         out.mkdir(parents=True, exist_ok=True)
         actor = result.agent.numpy_actor()
         if validating:

@@ -47,7 +47,7 @@ class GoToTargetVectorEnv(VectorEnv):
 
     ``GoToTargetVectorEnv(num_envs, config=None, **settings)`` takes what ``GoToTargetEnv`` takes, plus
     ``max_cylinders`` (the most cylinders an episode may have, for the batch's arrays: the settings'
-    ``max_obstacles`` plus one bystander by default)."""
+    ``max_obstacles`` by default)."""
 
     metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}  # noqa: RUF012
 
@@ -77,7 +77,7 @@ class GoToTargetVectorEnv(VectorEnv):
         self._ir = uses_ir(self.observation_names)
         self._avoidance = BraitenbergConfig(enabled=config.avoidance)
         self._shaping = config.shaping
-        cylinders = config.max_obstacles + 2 if max_cylinders is None else max_cylinders
+        cylinders = config.max_obstacles if max_cylinders is None else max_cylinders
         self._cylinders = cylinders
         blank = np.zeros((num_envs, 1, 3))
         layouts = BatchLayouts(
