@@ -19,13 +19,12 @@ torch is imported here and only here: the lab runs without it (``pip install khe
 
 from __future__ import annotations
 
-from typing import Any
-
 import copy
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
