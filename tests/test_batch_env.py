@@ -143,3 +143,63 @@ def test_the_trainer_runs_on_the_batched_env_and_counts_transitions_not_steps() 
     assert result.agent.updates == 52 - 9
     same = [torch.cat([p.flatten() for p in r.agent.actor.parameters()]) for r in runs]
     assert torch.equal(same[0], same[1]), "a seeded run on the batched env must be deterministic"
+
+
+@pytest.mark.parametrize(
+    "settings", [{}, {"obstacle_probability": 0.6, "max_obstacles": 2, "avoidance": True}], ids=["open", "obstacles"]
+)
+def test_each_cooperative_leader_sub_environment_is_the_single_env_with_its_seed(settings: dict) -> None:
+    """The leader's id: 1,300 random leader actions (two episodes of 600 steps and the auto-reset), the
+    followers driven by the shipped follower policy, against gymnasium.make(id) seeded 10 + k."""
+    from khepera_lab.rl.registration import COOPERATIVE_LEADER_ID
+    from khepera_lab.rl.vector import CooperativeLeaderVectorEnv
+
+    envs = 3
+    vector = gym.make_vec(COOPERATIVE_LEADER_ID, num_envs=envs, vectorization_mode="vector_entry_point", **settings)
+    assert isinstance(vector.unwrapped, CooperativeLeaderVectorEnv)
+    singles = [gym.make(COOPERATIVE_LEADER_ID, **settings) for _ in range(envs)]
+    observation, _ = vector.reset(seed=10)
+    for k, env in enumerate(singles):
+        assert np.array_equal(observation[k], env.reset(seed=10 + k)[0])
+    rng = np.random.default_rng(0)
+    finished = np.zeros(envs, dtype=bool)
+    touched = np.zeros(envs, dtype=bool)
+    compared = truncations = 0
+    for _ in range(1300):
+        actions = rng.uniform(-0.1, 0.1, (envs, 2)).astype(np.float32)
+        observation, rewards, terminated, truncated, info = vector.step(actions)
+        assert vector.observation_space.contains(observation)
+        touched |= info["touching"]
+        for k, env in enumerate(singles):
+            if finished[k]:
+                expected, reward, end, cut = env.reset()[0], 0.0, False, False
+            else:
+                expected, reward, end, cut, _ = env.step(actions[k])
+            finished[k] = end or cut
+            if touched[k]:
+                continue
+            assert np.allclose(observation[k], expected, rtol=0.0, atol=1e-6)
+            assert rewards[k] == pytest.approx(reward, rel=1e-9, abs=1e-9)
+            assert (terminated[k], truncated[k]) == (end, cut)
+            compared += 1
+            truncations += int(cut)
+    assert compared >= 2 * 1300 and truncations >= 2
+
+
+def test_the_formation_batch_gives_one_array_per_role() -> None:
+    from khepera_lab.rl.vector import FormationVectorEnv
+
+    formation = FormationVectorEnv(4, followers=3, cooperative=True, max_episode_steps=30)
+    observations, info = formation.reset(seed=1)
+    assert observations["leader"].shape == (4, 3) and observations["followers"].shape == (4, 3, 2)
+    assert formation.leader_space.contains(observations["leader"][0])
+    actions = {"leader": np.full((4, 2), 0.05), "followers": np.full((4, 3, 2), 0.05)}
+    for _ in range(30):
+        observations, rewards, terminated, truncated, info = formation.step(actions)
+    assert rewards["leader"].shape == (4,) and rewards["followers"].shape == (4, 3)
+    assert truncated.all() and not terminated.any()
+    assert np.allclose(info["d_s_seen"], info["d_s"])  # slot_tolerance 0: every follower's whole error
+    with pytest.raises(ValueError, match="followers"):
+        formation.step({"leader": np.zeros((4, 2)), "followers": np.zeros((4, 2, 2))})
+    with pytest.raises(ValueError, match="follower faults"):
+        FormationVectorEnv(2, follower_fault_probability=0.3)

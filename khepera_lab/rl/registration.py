@@ -31,6 +31,7 @@ COOPERATIVE_LEADER_STEPS = 600
 
 
 _GO_TO_TARGET = "khepera_lab.rl.go_to_target:GoToTargetEnv"
+_LEADER = "khepera_lab.rl.formation_env:CooperativeLeaderEnv"
 _PROGRESS = {"reward": "progress", "terminate_on_arrival": True}
 _V2 = {**_PROGRESS, "step_cost": GO_TO_TARGET_V2_STEP_COST}
 _V3 = {**_V2, "effort_cost": GO_TO_TARGET_V3_EFFORT_COST}
@@ -41,26 +42,29 @@ _ENVIRONMENTS: tuple[tuple[str, str, int, dict], ...] = (
     (GO_TO_TARGET_V2_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, _V2),
     (GO_TO_TARGET_V3_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, _V3),
     (GO_TO_TARGET_V4_ID, _GO_TO_TARGET, GO_TO_TARGET_V1_STEPS, _V4),
-    (COOPERATIVE_LEADER_ID, "khepera_lab.rl.formation_env:CooperativeLeaderEnv", COOPERATIVE_LEADER_STEPS, {}),
+    (COOPERATIVE_LEADER_ID, _LEADER, COOPERATIVE_LEADER_STEPS, {}),
 )
 """(id, entry point, the ``TimeLimit`` length, the settings the id fixes); each env itself is made with
 ``max_episode_steps=None``, the wrapper truncates."""
 
 
-def _vector_creator(steps: int) -> Callable[..., Any]:
-    """The ``vector_entry_point`` of a go-to-target id: a :class:`~khepera_lab.rl.vector.GoToTargetVectorEnv`
-    that truncates at the id's time limit (``gymnasium.make_vec(id, max_episode_steps=N)``: at N)."""
+def _vector_creator(kind: str, steps: int) -> Callable[..., Any]:
+    """An id's ``vector_entry_point``: the batched env ``kind`` of :mod:`khepera_lab.rl.vector`, which
+    truncates at the id's time limit (``gymnasium.make_vec(id, max_episode_steps=N)``: at N)."""
 
     def create(num_envs: int = 1, max_episode_steps: int | None = None, **settings: Any) -> Any:
-        from khepera_lab.rl.vector import GoToTargetVectorEnv
+        from khepera_lab.rl import vector
 
-        return GoToTargetVectorEnv(num_envs, max_episode_steps=max_episode_steps or steps, **settings)
+        return getattr(vector, kind)(num_envs, max_episode_steps=max_episode_steps or steps, **settings)
 
     return create
 
 
+_VECTOR_ENVS = {_GO_TO_TARGET: "GoToTargetVectorEnv", _LEADER: "CooperativeLeaderVectorEnv"}
+
+
 def register_environments() -> None:
-    """Register the Gymnasium ids (idempotent). The go-to-target ids also have a vector entry point
+    """Register the Gymnasium ids (idempotent). Each also has a vector entry point
     (``gymnasium.make_vec(id, num_envs=N)``: N sub-environments in one batched world)."""
     registry = gymnasium.envs.registration.registry
     for env_id, entry_point, steps, settings in _ENVIRONMENTS:
@@ -68,7 +72,7 @@ def register_environments() -> None:
             gymnasium.register(
                 id=env_id,
                 entry_point=entry_point,
-                vector_entry_point=_vector_creator(steps) if entry_point == _GO_TO_TARGET else None,
+                vector_entry_point=_vector_creator(_VECTOR_ENVS[entry_point], steps),
                 max_episode_steps=steps,
                 kwargs={"max_episode_steps": None, **settings},
             )

@@ -37,7 +37,7 @@ from khepera_lab.rl.episodes import EpisodeSampler, episode_scenario
 from khepera_lab.rl.go_to_target import progress_reward
 from khepera_lab.sim.batch import BatchedWorld, BatchLayouts
 from khepera_lab.sim.formation import ARRAYS, position_errors
-from khepera_lab.sim.rewards import follower_reward, shaped_reward
+from khepera_lab.sim.rewards import follower_reward, shaped_reward, step_rewards_batch
 
 MAX_ENVS = 1_000_000
 
@@ -213,3 +213,249 @@ class GoToTargetVectorEnv(VectorEnv):
         info["conflict"] = np.where(running, conflict, 0.0)
         info["touching"] = self.world.touching[:, 0].any(axis=1)
         return observation, rewards.astype(np.float64), terminated, truncated, info
+
+
+def _seeds(seed: int | list[int | None] | None, count: int) -> list[int | None]:
+    """Each sub-environment's seed: s + k for an integer s, a list as given, None for none."""
+    if seed is None:
+        return [None] * count
+    if isinstance(seed, int) and not isinstance(seed, bool):
+        return [seed + k for k in range(count)]
+    seeds = list(seed)
+    if len(seeds) != count or any(v is not None and (isinstance(v, bool) or not isinstance(v, int)) for v in seeds):
+        raise ValueError(f"reset(seed=...) needs {count} integer seeds (or None), got {seed!r}")
+    return seeds
+
+
+class FormationVectorEnv:
+    """N formations in one batched world, for multi-agent trainers: one array per role.
+
+    The episodes, observations and rewards of :class:`~khepera_lab.rl.formation_env.FormationEnv` (the
+    same sampler, feature table and reward functions; ``reset(seed=s)`` seeds formation k with s + k, as
+    ``FormationEnv.reset(seed=s + k)`` would), with the leader's d_s that of the wait guard while it
+    leaves no follower out: every follower's error beyond ``slot_tolerance``. Follower faults are not
+    batched (``follower_fault_probability`` must be 0).
+
+    * ``reset(seed=None)`` -> (observations, info), observations ``{"leader": (N, D_l), "followers":
+      (N, F, D_f)}`` (float32, in :attr:`leader_space` / :attr:`follower_space`);
+    * ``step({"leader": (N, 2), "followers": (N, F, 2)})`` (wheel speeds in m/s, clipped to the limit)
+      -> (observations, rewards ``{"leader": (N,), "followers": (N, F)}``, terminated (N,), truncated
+      (N,), info). A formation whose episode ended starts its next one on the following step (that step
+      gives its first observations, rewards 0, neither flag), as Gymnasium's ``AutoresetMode.NEXT_STEP``.
+    """
+
+    def __init__(self, num_envs: int = 1, config: Any = None, **settings: Any) -> None:
+        from khepera_lab.rl.config import FormationEnvConfig
+
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or not 1 <= num_envs <= MAX_ENVS:
+            raise ValueError(f"num_envs must be an integer from 1 to {MAX_ENVS}, got {num_envs!r}")
+        self.config = FormationEnvConfig.of(config, **settings)
+        config = self.config
+        if config.follower_fault_probability > 0:
+            raise ValueError(
+                f"follower_fault_probability {config.follower_fault_probability}: follower faults are not batched"
+            )
+        self.num_envs = num_envs
+        self.followers = config.followers
+        self.sampler = EpisodeSampler(config)
+        self.cooperative = config.cooperative
+        self.wheel_limit = config.robot.max_wheel_speed
+        self.leader_names, self.follower_names = config.leader_names, config.observation_names
+        extent = Extent(math.hypot(config.arena.width, config.arena.height), config.robot.ir_range)
+        self.leader_space = spaces.Box(*observation_bounds(self.leader_names, extent), dtype=np.float32)
+        self.follower_space = spaces.Box(*observation_bounds(self.follower_names, extent), dtype=np.float32)
+        self.action_space = spaces.Box(-self.wheel_limit, self.wheel_limit, shape=(2,), dtype=np.float32)
+        self._ir = uses_ir(self.leader_names)
+        self._avoidance = BraitenbergConfig(enabled=config.avoidance)
+        self._shaping = config.shaping
+        weights = config.rewards
+        self._heading_weights = np.array([weights.leader_e] + [weights.follower_e] * self.followers)
+        robots = self.followers + 1
+        layouts = BatchLayouts(
+            half=np.tile([config.arena.width / 2, config.arena.height / 2], (num_envs, 1)),
+            cylinders=np.zeros((num_envs, config.max_obstacles, 3)),
+            cylinder_valid=np.zeros((num_envs, config.max_obstacles), dtype=bool),
+            boxes=np.zeros((num_envs, config.max_obstacles, 5)),
+            box_valid=np.zeros((num_envs, config.max_obstacles), dtype=bool),
+        )
+        self.world = BatchedWorld(config.robot, layouts, np.zeros((num_envs, robots, 3)), config.control_period)
+        slots = self.sampler.slots
+        from khepera_lab.sim.formation import BatchSlots
+
+        self.slots = BatchSlots.of(slots)
+        self.tolerance = config.formation.slot_tolerance
+        self.goal = np.zeros((num_envs, 2))
+        self._generators = [np.random.default_rng() for _ in range(num_envs)]
+        self._d = np.zeros((num_envs, robots))
+        self._distances: np.ndarray | None = None
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._done = np.zeros(num_envs, dtype=bool)
+        self._started = False
+        self.d_s = np.zeros(num_envs)
+        self.d_s_seen = np.zeros(num_envs)
+
+    def _start(self, k: int) -> None:
+        episode = self.sampler.sample(self._generators[k])
+        names = ["leader"] + [f"follower_{i}" for i in range(1, self.followers + 1)]
+        roles = ["leader"] + ["follower"] * self.followers
+        if episode.obstacles:
+            robots = [RobotConfig(name=n, role=r, x=x, y=y, theta=t)
+                      for n, r, (x, y, t) in zip(names, roles, episode.poses, strict=True)]
+            self.world.layouts.set_world(k, episode_scenario(self.config, episode, "formation-training", robots))
+        else:
+            self.world.layouts.cylinder_valid[k] = False
+            self.world.layouts.box_valid[k] = False
+        self.world.set_poses(np.array([k]), np.array([episode.poses], dtype=float))
+        self.goal[k] = episode.target
+        self._steps[k] = 0
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        from khepera_lab.sim.formation import formation_errors_batch
+
+        _, d, e, d_s = formation_errors_batch(self.world.poses, self.goal, self.slots)
+        self._d, self._e, self.d_s = d, e, d_s
+        self.d_s_seen = np.maximum(0.0, d[:, 1:] - self.tolerance).sum(axis=1)
+        self._distances = self.world.ir_distances() if (self._ir or self._avoidance.enabled) else None
+        ir = self._distances
+        leader = feature_columns(self.leader_names, e[:, 0], d[:, 0], self.d_s_seen, None if ir is None else ir[:, 0])
+        followers = feature_columns(
+            self.follower_names, e[:, 1:], d[:, 1:], self.d_s_seen[:, None], None if ir is None else ir[:, 1:]
+        )
+        return {
+            "leader": np.clip(leader.astype(np.float32), self.leader_space.low, self.leader_space.high),
+            "followers": np.clip(followers.astype(np.float32), self.follower_space.low, self.follower_space.high),
+        }
+
+    def _info(self) -> dict[str, Any]:
+        return {"d": self._d.copy(), "e": self._e.copy(), "d_s": self.d_s.copy(), "d_s_seen": self.d_s_seen.copy()}
+
+    def reset(self, *, seed: int | list[int | None] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Every formation starts a new episode (formation k seeded with s + k)."""
+        for k, value in enumerate(_seeds(seed, self.num_envs)):
+            if value is not None or not self._started:
+                self._generators[k] = np.random.default_rng(value)
+            self._start(k)
+        self._started = True
+        self._done[:] = False
+        return self._observe(), self._info()
+
+    def _wheels(self, actions: dict[str, np.ndarray]) -> np.ndarray:
+        if not isinstance(actions, dict) or set(actions) != {"leader", "followers"}:
+            raise ValueError("actions must be {'leader': (N, 2), 'followers': (N, F, 2)}")
+        leader = np.asarray(actions["leader"], dtype=np.float64)
+        followers = np.asarray(actions["followers"], dtype=np.float64)
+        if leader.shape != (self.num_envs, 2) or followers.shape != (self.num_envs, self.followers, 2):
+            raise ValueError(
+                f"actions must be leader ({self.num_envs}, 2) and followers ({self.num_envs}, {self.followers}, 2), "
+                f"got {leader.shape} and {followers.shape}"
+            )
+        wheels = np.concatenate([leader[:, None, :], followers], axis=1)
+        if not np.isfinite(wheels).all():
+            raise ValueError("actions must be finite")
+        return np.clip(wheels, -self.wheel_limit, self.wheel_limit)
+
+    def step(self, actions: dict[str, np.ndarray]) -> tuple[Any, ...]:
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        wheels = self._wheels(actions)
+        restarting = self._done.copy()
+        running = ~restarting
+        applied = wheels
+        if self._avoidance.enabled:
+            assert self._distances is not None
+            left, right = apply_batch(self._avoidance, wheels[..., 0], wheels[..., 1], self._distances)
+            applied = np.clip(np.stack([left, right], axis=-1), -self.wheel_limit, self.wheel_limit)
+        previous = self._d
+        self.world.step(np.where(running[:, None, None], applied, 0.0))
+        conflict = np.abs(applied - wheels).sum(axis=-1)
+        self._steps += running
+        for k in np.flatnonzero(restarting):
+            self._start(int(k))
+        observations = self._observe()
+        config = self.config
+        paper = np.empty_like(self._d)
+        paper[:] = step_rewards_batch(self._e, self._d, previous, self.d_s_seen, self.cooperative, config.rewards,
+                                      config.control_period)
+        shown = np.zeros_like(self._d)
+        if self.cooperative:
+            shown[:, 0] = self.d_s_seen
+        reward = shaped_reward(paper, self._e, self._d, conflict, self._shaping, self._heading_weights, shown)
+        reward = np.where(running[:, None], reward, 0.0)
+        limit = config.max_episode_steps
+        truncated = running & (limit is not None) & (self._steps >= (limit or 0))
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        self._done = truncated.copy()
+        info = self._info()
+        info["conflict"] = np.where(running[:, None], conflict, 0.0)
+        info["touching"] = self.world.touching.any(axis=(1, 2))
+        rewards = {"leader": reward[:, 0].astype(np.float64), "followers": reward[:, 1:].astype(np.float64)}
+        return observations, rewards, terminated, truncated, info
+
+
+class CooperativeLeaderVectorEnv(VectorEnv):
+    """``gymnasium.make_vec("KheperaCooperativeLeader-v0", num_envs=N)``: the cooperative leader's task
+    (:class:`~khepera_lab.rl.formation_env.CooperativeLeaderEnv`) for N formations in one batched world,
+    the followers driven by the follower policy (one batched numpy call for all of them). Sub-environment
+    k seeded with s + k draws its episodes as ``CooperativeLeaderEnv`` seeded with s + k does."""
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}  # noqa: RUF012
+
+    def __init__(self, num_envs: int = 1, config: Any = None, follower_policy: str | None = None,
+                 **settings: Any) -> None:
+        from khepera_lab.controllers.ddpg import check_role, load_policy
+
+        name = follower_policy or (config.follower_policy if isinstance(config, TaskConfig) else "follower")
+        self._follower = check_role(load_policy(name), cooperative=False)
+        settings["features"] = tuple(self._follower.observation_names)
+        self.formation = FormationVectorEnv(num_envs, config, **{**settings, "cooperative": True})
+        self.num_envs = num_envs
+        self.single_observation_space = self.formation.leader_space
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.single_action_space = self.formation.action_space
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.arrival_tolerance = self.formation.config.arrival_tolerance
+        self._outer = [np.random.default_rng() for _ in range(num_envs)]
+        self._observations: dict[str, np.ndarray] = {}
+        self._started = False
+        self._done = np.zeros(num_envs, dtype=bool)
+
+    def _reseed(self, k: int) -> None:
+        """Formation k's next episode generator, drawn from its sub-environment's (as the env does)."""
+        self.formation._generators[k] = np.random.default_rng(int(self._outer[k].integers(2**31)))
+
+    def _info(self, info: dict[str, Any]) -> dict[str, Any]:
+        d = info["d"][:, 0]
+        return {"d": d, "e": info["e"][:, 0], "d_s": info["d_s"], "arrived": d < self.arrival_tolerance}
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed if isinstance(seed, int) and not isinstance(seed, bool) else None)
+        for k, value in enumerate(_seeds(seed, self.num_envs)):
+            if value is not None or not self._started:
+                self._outer[k] = np.random.default_rng(value)
+            self._reseed(k)
+        self.formation._started = True  # its generators are set: draw from them
+        self._observations, info = self.formation.reset(seed=None)
+        self._started = True
+        self._done[:] = False
+        return self._observations["leader"], self._info(info)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        leader = np.asarray(actions, dtype=np.float64)
+        if leader.shape != (self.num_envs, 2):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {leader.shape}")
+        followers = self._observations["followers"]
+        wheels = self._follower(followers.reshape(-1, followers.shape[-1])).astype(np.float32)
+        for k in np.flatnonzero(self._done):
+            self._reseed(int(k))
+        observations, rewards, terminated, truncated, info = self.formation.step(
+            {"leader": leader, "followers": wheels.reshape(self.num_envs, -1, 2)}
+        )
+        self._observations = observations
+        self._done = terminated | truncated
+        leader_info = self._info(info)
+        leader_info["touching"] = info["touching"]
+        return observations["leader"], rewards["leader"], terminated, truncated, leader_info
