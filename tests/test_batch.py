@@ -178,13 +178,22 @@ CONTACTS = {
 }
 
 
+PARTED = {"a robot into a standing one": None}
+"""How far the two worlds' robots may part over the 20 s (m): 5 mm unless listed. In the pymunk world a
+standing robot that is pushed rolls along its heading and the pusher gets past (79 cm apart after 10 s,
+measured); in the batch the pusher stops at it (see ``sim/batch.py``)."""
+
+
 @pytest.mark.parametrize("case", list(CONTACTS))
 def test_a_contact_is_flagged_in_the_same_control_period_and_leaves_no_overlap(case: str) -> None:
     world, wheels = CONTACTS[case]
-    first_pymunk, first_batch, deepest_pymunk, deepest_batch, _ = _first_contact(world, wheels)
+    first_pymunk, first_batch, deepest_pymunk, deepest_batch, parted = _first_contact(world, wheels)
     assert first_pymunk is not None and first_batch == first_pymunk
     assert deepest_pymunk <= 0.01  # the pymunk world's own bound
     assert deepest_batch <= 1e-9
+    bound = PARTED.get(case, 0.005)
+    if bound is not None:  # the traction rule: a robot driving into something stops there, as in pymunk
+        assert parted <= bound
 
 
 def test_a_contact_counts_one_collision_per_touch_after_half_a_second_apart() -> None:

@@ -17,16 +17,21 @@ where it differs:
   :func:`~khepera_lab.sim.formation.formation_errors_batch` (the Simulation's formulas on arrays), the
   paper's rewards by :mod:`khepera_lab.sim.rewards`' own functions.
 * **Contacts without a physics engine.** After the move, a robot that overlaps a wall, a box or a
-  cylinder is put back onto its surface along the shortest way out; two robots that overlap are pushed
-  apart along the line between their centres, each by the share of the overlap its own motion towards
-  the other made (both half when neither moved): a robot cannot push another one, as in the pymunk
-  world, whose wheels hold a pushed robot with more force than any robot can push. A contact never
-  turns a robot (its heading follows its wheels only: the pymunk world's infinite moment). The overlap
-  left after a step is 0 up to rounding, where pymunk's solver leaves up to about 1 cm; each robot's
-  contact this step is flagged by kind (robot, obstacle, wall) in :attr:`BatchedWorld.touching`, and a
-  contact that starts after the robot touched nothing of that kind for ``COLLISION_GAP`` s counts as a
-  collision, as in the pymunk world (per kind rather than per pair of shapes). Trajectories after a
-  contact are not the pymunk world's (see the agreement tests for how far they part).
+  cylinder is put back onto its surface; two robots that overlap are pushed apart along the line between
+  their centres, each by the share of the overlap its own motion towards the other made (both half when
+  neither moved). The way back follows the pymunk world's rules: its wheels hold a touching robot across
+  its heading, so it goes back along its heading, no further than it came this step (a robot driving
+  slantwise into a wall stops at it rather than sliding along it); only what that cannot resolve is
+  resolved along the shortest way out. A contact never turns a robot (its heading follows its wheels
+  only: the pymunk world's infinite moment). The overlap left after a step is 0 up to rounding, where
+  pymunk's solver leaves up to about 1 cm; each robot's contact this step is flagged by kind (robot,
+  obstacle, wall) in :attr:`BatchedWorld.touching`, and a contact that starts after the robot touched
+  nothing of that kind for ``COLLISION_GAP`` s counts as a collision, as in the pymunk world (per kind
+  rather than per pair of shapes). Measured against the pymunk world (``tests/test_batch.py``): the
+  contact is flagged in the same control period, and a robot driven into a wall, a cylinder, a turned
+  box or a robot driving at it ends within 1 mm of the pymunk world's robot 10 s later. One case parts:
+  in the pymunk world a standing robot that is pushed rolls along its heading and lets the pusher by;
+  here the pusher stops at it (2.4 cm apart after 1 s, 79 cm after 10 s).
 
 Only numpy; no physics engine, no torch.
 """
@@ -214,16 +219,21 @@ class BatchedWorld:
     def _resolve_contacts(self, before: np.ndarray) -> None:
         """Put every overlapping robot back onto what it overlaps, and flag the contacts. A push can
         press a robot into a third shape, so the worlds with a contact are gone over again (up to
-        ``_SEPARATION_PASSES`` times in all)."""
+        ``_SEPARATION_PASSES`` times in all). Each pass's way out is turned onto the robot's heading
+        (:meth:`_with_traction`), the last pass's is the plain shortest way out, so no overlap is left."""
         touching = np.zeros_like(self.touching)
         radius = self.robot.body_radius
         worlds = np.arange(self.worlds)
-        for _ in range(_SEPARATION_PASSES):
+        moved = self.poses[..., :2] - before
+        for done in range(1, _SEPARATION_PASSES + 1):
             poses = self.poses[worlds]
             xy = poses[..., :2]
+            start = xy.copy()
             robots = self._separate_robots(xy, before[worlds], radius)
             obstacles = self._out_of_cylinders(xy, worlds, radius) | self._out_of_boxes(xy, worlds, radius)
             walls = self._inside_walls(xy, worlds, radius)
+            if done < _SEPARATION_PASSES:
+                xy[...] = start + self._with_traction(xy - start, poses[..., 2], moved[worlds])
             self.poses[worlds] = poses
             touching[worlds, :, ROBOT] |= robots
             touching[worlds, :, OBSTACLE] |= obstacles
@@ -237,6 +247,28 @@ class BatchedWorld:
         self._apart_since = np.where(touching, 0.0, self._apart_since + period)
         self._was_touching = touching
         self.touching = touching
+
+    @staticmethod
+    def _with_traction(correction: np.ndarray, heading: np.ndarray, moved: np.ndarray) -> np.ndarray:
+        """The pymunk world's traction rule on a way out of overlap: a touching robot's wheels hold it
+        across its heading, so it goes back along its heading (no further than it came this step) by as
+        much as resolves the overlap along ``correction``; what that leaves is resolved along
+        ``correction`` itself (a robot that is pushed, not driving). A robot driving slantwise into a
+        wall stops at it, as in the pymunk world, instead of sliding along it."""
+        hx, hy = np.cos(heading), np.sin(heading)
+        size = np.hypot(correction[..., 0], correction[..., 1])
+        safe = np.where(size > 0, size, 1.0)
+        nx, ny = correction[..., 0] / safe, correction[..., 1] / safe
+        along = hx * nx + hy * ny  # cos of the angle between the heading and the way out
+        came = np.abs(moved[..., 0] * hx + moved[..., 1] * hy)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wanted = np.where(np.abs(along) > 1e-9, size / along, 0.0)
+        back = np.clip(wanted, -came, came)
+        left = np.maximum(0.0, size - back * along)
+        out = np.empty_like(correction)
+        out[..., 0] = np.where(size > 0, back * hx + left * nx, 0.0)
+        out[..., 1] = np.where(size > 0, back * hy + left * ny, 0.0)
+        return out
 
     def _inside_walls(self, xy: np.ndarray, worlds: np.ndarray, radius: float) -> np.ndarray:
         """Robots (of ``worlds``, positions ``xy`` changed in place) pressed into a wall, put back."""
