@@ -232,13 +232,17 @@ class BatchedWorld:
             robots = self._separate_robots(xy, before[worlds], radius)
             obstacles = self._out_of_cylinders(xy, worlds, radius) | self._out_of_boxes(xy, worlds, radius)
             walls = self._inside_walls(xy, worlds, radius)
-            if done < _SEPARATION_PASSES:
-                xy[...] = start + self._with_traction(xy - start, poses[..., 2], moved[worlds])
+            pressed = robots | obstacles | walls
+            if done < _SEPARATION_PASSES and pressed.any():
+                world, robot = np.nonzero(pressed)  # the traction rule for the robots that were put back
+                xy[world, robot] = start[world, robot] + self._with_traction(
+                    xy[world, robot] - start[world, robot], poses[world, robot, 2], moved[worlds[world], robot]
+                )
             self.poses[worlds] = poses
             touching[worlds, :, ROBOT] |= robots
             touching[worlds, :, OBSTACLE] |= obstacles
             touching[worlds, :, WALL] |= walls
-            worlds = worlds[(robots | obstacles | walls).any(axis=1)]
+            worlds = worlds[pressed.any(axis=1)]
             if worlds.size == 0:
                 break
         period = self.control_period
@@ -460,7 +464,7 @@ class BatchedWorld:
         disc = b * b - cc
         hit = (disc >= 0) & (cc >= 0) & (b <= 0)
         t = np.where(hit, -b - np.sqrt(np.where(hit, disc, 0.0)), _NO_HIT)
-        np.minimum.at(best, ray, t)
+        _keep_nearest(best, ray, t, shape)
 
     def _boxes(self, best: np.ndarray, block: slice, poses: np.ndarray, ux: np.ndarray, uy: np.ndarray,
                mount: float, reach: float) -> None:
@@ -493,12 +497,21 @@ class BatchedWorld:
         leave_y = np.where(vy != 0, np.maximum(ay, by), np.where(inside_y, _NO_HIT, -_NO_HIT))
         enter, leave = np.maximum(enter_x, enter_y), np.minimum(leave_x, leave_y)
         t = np.where((enter <= leave) & (enter >= 0), enter, _NO_HIT)
-        np.minimum.at(best, ray, t)
+        _keep_nearest(best, ray, t, box)
 
     # ------------------------------------------------------------------------------------ errors
     def formation_errors(self, goal: np.ndarray, slots: BatchSlots) -> tuple[np.ndarray, ...]:
         """(target points, d, e, d_s) of every world at its current poses (the Simulation's formulas)."""
         return formation_errors_batch(self.poses, np.asarray(goal, dtype=float), slots)
+
+
+def _keep_nearest(best: np.ndarray, rows: np.ndarray, t: np.ndarray, shapes: np.ndarray) -> None:
+    """``best[rows] = min(best[rows], t)`` where ``rows`` may repeat (one entry per (robot, shape) pair):
+    one shape at a time, within which each robot's row appears once (faster than ``np.minimum.at``)."""
+    for shape in np.unique(shapes):
+        mine = shapes == shape
+        own = rows[mine]
+        best[own] = np.minimum(best[own], t[mine])
 
 
 class BatchFrame(NamedTuple):
