@@ -202,13 +202,16 @@ class TaskConfig:
 
 
 def default_ddpg(role: Role) -> DDPGConfig:
-    """The DDPG settings the shipped policies were trained with: from scratch for the follower;
-    for the leader, fine-tuning from the follower (critic-only updates first, a smaller actor rate).
-    Both explore with Ornstein-Uhlenbeck noise (the authors' keras-rl choice; θ 0.15, σ 0.3), and both
-    carry CAPS smoothness terms (0.2, 0.2), so that the policies do not flip their wheels step to step."""
+    """The recipe's DDPG settings: from scratch for the follower, on 4 batched worlds (80,000
+    transitions, 20,000 updates: ``envs``); for the leader, fine-tuning from the follower (critic-only
+    updates first, a smaller actor rate) on the single pymunk env. Both explore with Ornstein-Uhlenbeck
+    noise (the authors' keras-rl choice; θ 0.15, σ 0.3), and both carry CAPS smoothness terms (0.2, 0.2),
+    so that the policies do not flip their wheels step to step."""
     smooth = {"smooth_temporal": 0.2, "smooth_spatial": 0.2}
     if role == "follower":
-        return DDPGConfig(total_steps=40_000, learning_starts=3_000, noise="ou", noise_sigma=0.3, **smooth)
+        return DDPGConfig(
+            total_steps=80_000, learning_starts=3_000, noise="ou", noise_sigma=0.3, envs=4, **smooth
+        )
     return DDPGConfig(
         total_steps=30_000,
         learning_starts=2_000,

@@ -48,9 +48,9 @@ LESSON_STEPS = 15_000
 LESSON_TASK = ("features=[e, d, d_fine]", "validate_every=1000", "validation_layouts=4")
 """A lesson's task settings besides the reward: the position inputs without the IR (the Braitenberg
 layer avoids obstacles, as in the paper), a validation every 1,000 steps on 4 layouts."""
-LESSON_DDPG = ("learning_starts=1000", "smooth_temporal=0", "smooth_spatial=0", "fast_updates=true")
+LESSON_DDPG = ("learning_starts=1000", "smooth_temporal=0", "smooth_spatial=0", "fast_updates=true", "envs=1")
 """A lesson's DDPG settings: 1,000 random steps first, no CAPS terms (they cost a fifth of an update),
-fused updates (see ``DDPGConfig.fast_updates``)."""
+fused updates (see ``DDPGConfig.fast_updates``), the single pymunk env (a lesson's steps are its updates)."""
 MAX_LESSON_STEPS = 200_000
 WEIGHT_RANGE = (0.0, 10_000.0)
 
