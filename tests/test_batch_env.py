@@ -16,6 +16,17 @@ ENVS = 5
 CROWDED = {"obstacle_probability": 0.7, "max_obstacles": 2, "avoidance": True, "extras": ("ir",), "target_speed": 0.05}
 
 
+def _single_step(env: gym.Env, finished: np.ndarray, k: int, action: np.ndarray) -> tuple:
+    """What the single env k gives for this step, as a NEXT_STEP vector env does: a finished episode
+    starts over (first observation, reward 0, neither flag) instead of stepping."""
+    if finished[k]:
+        expected, reward, end, cut = env.reset()[0], 0.0, False, False
+    else:
+        expected, reward, end, cut, _ = env.step(action)
+    finished[k] = end or cut
+    return expected, reward, end, cut
+
+
 def _make(env_id: str, **settings: object) -> gym.vector.VectorEnv:
     return gym.make_vec(env_id, num_envs=ENVS, vectorization_mode="vector_entry_point", **settings)
 
@@ -43,11 +54,7 @@ def test_each_sub_environment_is_the_single_env_with_its_seed(env_id: str, setti
         observation, rewards, terminated, truncated, info = vector.step(actions)
         touched |= info["touching"]
         for k, env in enumerate(singles):
-            if finished[k]:
-                expected, reward, end, cut = env.reset()[0], 0.0, False, False
-            else:
-                expected, reward, end, cut, _ = env.step(actions[k])
-            finished[k] = end or cut
+            expected, reward, end, cut = _single_step(env, finished, k, actions[k])
             if touched[k]:
                 continue
             assert np.allclose(observation[k], expected, rtol=0.0, atol=1e-6)
@@ -171,11 +178,7 @@ def test_each_cooperative_leader_sub_environment_is_the_single_env_with_its_seed
         assert vector.observation_space.contains(observation)
         touched |= info["touching"]
         for k, env in enumerate(singles):
-            if finished[k]:
-                expected, reward, end, cut = env.reset()[0], 0.0, False, False
-            else:
-                expected, reward, end, cut, _ = env.step(actions[k])
-            finished[k] = end or cut
+            expected, reward, end, cut = _single_step(env, finished, k, actions[k])
             if touched[k]:
                 continue
             assert np.allclose(observation[k], expected, rtol=0.0, atol=1e-6)

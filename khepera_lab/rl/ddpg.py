@@ -290,6 +290,22 @@ def seed_everything(seed: int) -> np.random.Generator:
     return np.random.default_rng(seed)
 
 
+def _start_run(
+    spec: ActorSpec, config: DDPGConfig, rng: np.random.Generator, progress: bool, initial_actor: NumpyActor | None
+) -> tuple[DDPG, ReplayBuffer, Any]:
+    """A run's agent (warm-started if asked), its replay buffer and its progress bar (or None)."""
+    agent = DDPG(spec, config)
+    if initial_actor is not None:
+        agent.warm_start(initial_actor)
+    buffer = ReplayBuffer(config.buffer_size, len(spec.observation_names), rng)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.total_steps, unit="step", dynamic_ncols=True, mininterval=0.5)
+    return agent, buffer, bar
+
+
 def train(
     env: gym.Env,
     spec: ActorSpec,
@@ -304,18 +320,9 @@ def train(
     torch.set_num_threads(config.threads)
     rng = seed_everything(config.seed)
     env.action_space.seed(config.seed)
-    agent = DDPG(spec, config)
-    if initial_actor is not None:
-        agent.warm_start(initial_actor)
-    buffer = ReplayBuffer(config.buffer_size, len(spec.observation_names), rng)
+    agent, buffer, bar = _start_run(spec, config, rng, progress, initial_actor)
     noise = ExplorationNoise(config.noise, config.noise_sigma, config.ou_theta, rng)
     result = TrainResult(agent)
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.total_steps, unit="step", dynamic_ncols=True, mininterval=0.5)
     start = time.perf_counter()
     env_time = update_time = 0.0
     observation, _ = env.reset(seed=config.seed)
@@ -390,17 +397,9 @@ def train_vector(
     torch.set_num_threads(config.threads)
     rng = seed_everything(config.seed)
     count = int(envs.num_envs)
-    agent = DDPG(spec, config)
-    if initial_actor is not None:
-        agent.warm_start(initial_actor)
-    buffer = ReplayBuffer(config.buffer_size, len(spec.observation_names), rng)
+    agent, buffer, bar = _start_run(spec, config, rng, progress, initial_actor)
     noises = [ExplorationNoise(config.noise, config.noise_sigma, config.ou_theta, rng) for _ in range(count)]
     result = TrainResult(agent)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.total_steps, unit="step", dynamic_ncols=True, mininterval=0.5)
     start = time.perf_counter()
     env_time = update_time = 0.0
     observations, _ = envs.reset(seed=config.seed)
