@@ -3,6 +3,8 @@ contact, the single env with the same seed, and that behave as a Gymnasium vecto
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -206,3 +208,23 @@ def test_the_formation_batch_gives_one_array_per_role() -> None:
         formation.step({"leader": np.zeros((4, 2)), "followers": np.zeros((4, 2, 2))})
     with pytest.raises(ValueError, match="follower faults"):
         FormationVectorEnv(2, follower_fault_probability=0.3)
+
+
+def test_a_leader_trains_on_batched_formations_without_follower_faults() -> None:
+    pytest.importorskip("torch")
+    from khepera_lab.rl.config import DDPGConfig
+    from khepera_lab.rl.ddpg import train_vector
+    from khepera_lab.rl.train import actor_spec, default_task, make_env
+    from khepera_lab.rl.vector import CooperativeLeaderVectorEnv
+
+    recipe = default_task("leader")
+    with pytest.raises(ValueError, match="follower faults are not batched"):
+        CooperativeLeaderVectorEnv(2, recipe)
+    task = dataclasses.replace(recipe, follower_fault_probability=0.0, episode_steps=20)
+    envs = CooperativeLeaderVectorEnv(2, task)
+    assert envs.single_observation_space == make_env(task).observation_space  # the leader's own inputs
+    spec = actor_spec(task, (16, 16))
+    config = DDPGConfig(total_steps=80, learning_starts=20, batch_size=16, envs=2, actor_hidden=(16, 16),
+                        critic_hidden=(16, 16))
+    result = train_vector(envs, spec, config, progress=False)
+    assert result.steps == 80 and [row.length for row in result.curve] == [20] * 4

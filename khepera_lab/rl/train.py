@@ -429,11 +429,16 @@ def run_training(
     try:
         if config.envs > 1:
             from khepera_lab.rl.ddpg import train_vector
-            from khepera_lab.rl.vector import GoToTargetVectorEnv
+            from khepera_lab.rl.vector import CooperativeLeaderVectorEnv, GoToTargetVectorEnv
 
-            if role != "follower":
-                raise ValueError(f"ddpg.envs {config.envs}: the batched env is the follower's go-to-target task only")
-            batched = GoToTargetVectorEnv(config.envs, task)
+            try:
+                batched = (
+                    GoToTargetVectorEnv(config.envs, task)
+                    if role == "follower"
+                    else CooperativeLeaderVectorEnv(config.envs, task)
+                )
+            except ValueError as error:
+                raise ValueError(f"ddpg.envs {config.envs}: {error}") from None
             result = train_vector(batched, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
         else:
             result = train(env, spec, config, progress=progress, initial_actor=initial, on_episode=validate)
