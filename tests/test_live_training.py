@@ -171,7 +171,7 @@ def test_validating_in_a_worker_process_keeps_the_same_actor_as_in_line(tmp_path
         task = default_task("follower")
         task.validate_every, task.validation_layouts = 300, 1
         ddpg = default_ddpg("follower")
-        ddpg.learning_starts = 200
+        ddpg.learning_starts, ddpg.envs = 200, 1  # the single env: an episode (and a validation) every 300 steps
         summaries[workers] = run_training(
             "follower", tmp_path / str(workers), seed=2, steps=900, task=task, ddpg=ddpg, progress=False,
             eval_episodes=0, validation_workers=workers,
