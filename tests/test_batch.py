@@ -226,3 +226,21 @@ def test_batches_that_cannot_be_built_are_one_line_naming_what() -> None:
     assert three.obstacles
     with pytest.raises(BatchError, match="more obstacles"):
         BatchedWorld.of([three], cylinders=0, boxes=0)
+
+
+@pytest.mark.parametrize(
+    "obstacle",
+    [
+        {"kind": "cylinder", "name": "c", "x": 0.09, "y": 0.0, "radius": 0.03},
+        {"kind": "box", "name": "b", "x": 0.1, "y": 0.0, "width": 0.07, "height": 0.2, "angle": 0.2},
+    ],
+    ids=["cylinder", "box"],
+)
+def test_a_ray_that_starts_inside_a_shape_reads_zero_as_in_pymunk(obstacle: dict) -> None:
+    """A robot placed overlapping an obstacle (its front mount point inside it): Chipmunk's segment
+    query answers 0 for a start inside a shape, and so does the batch."""
+    world = scenario(obstacles=[obstacle], robots=[{**ROBOT_AT, "x": 0.0}])
+    pymunk_reading = Simulation(world).world.ir_distances()
+    batch_reading = BatchedWorld.of([world]).ir_distances()[0]
+    assert pymunk_reading[0].min() == 0.0
+    assert np.abs(pymunk_reading - batch_reading).max() <= TOLERANCE

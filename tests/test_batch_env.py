@@ -81,6 +81,7 @@ def test_the_vector_env_passes_the_checks_a_gymnasium_vector_env_must() -> None:
     again, _ = vector.reset(seed=3)
     assert np.array_equal(first, again), "reset(seed) must be deterministic"
     assert vector.observation_space.contains(first)
+    assert np.array_equal(vector.reset(seed=np.int64(3))[0], first), "a numpy integer seeds as an int does"
     seeded = [vector.reset(seed=[3, None, 5, None, 7])[0]]
     assert np.array_equal(seeded[0][0], first[0]) and np.array_equal(seeded[0][2], first[2])
     vector.action_space.seed(0)

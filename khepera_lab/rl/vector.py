@@ -21,6 +21,7 @@ batched world resolves contacts by projection, not with pymunk's solver (see ``s
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -132,17 +133,8 @@ class GoToTargetVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Every sub-environment starts a new episode; ``seed`` s seeds sub-environment k with s + k (a
         list gives each its own, None leaves it unseeded)."""
-        super().reset(seed=seed if isinstance(seed, int) and not isinstance(seed, bool) else None)
-        if seed is None:
-            seeds: list[int | None] = [None] * self.num_envs
-        elif isinstance(seed, int) and not isinstance(seed, bool):
-            seeds = [seed + k for k in range(self.num_envs)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != self.num_envs or any(
-                v is not None and (isinstance(v, bool) or not isinstance(v, int)) for v in seeds
-            ):
-                raise ValueError(f"reset(seed=...) needs {self.num_envs} integer seeds (or None), got {seed!r}")
+        seeds = _seeds(seed, self.num_envs)
+        super().reset(seed=int(seed) if _is_integer(seed) else None)
         for k, value in enumerate(seeds):
             if value is not None or not self._started:
                 self._generators[k] = np.random.default_rng(value)
@@ -215,16 +207,22 @@ class GoToTargetVectorEnv(VectorEnv):
         return observation, rewards.astype(np.float64), terminated, truncated, info
 
 
-def _seeds(seed: int | list[int | None] | None, count: int) -> list[int | None]:
-    """Each sub-environment's seed: s + k for an integer s, a list as given, None for none."""
+def _is_integer(value: object) -> bool:
+    """A seed: an int or a numpy integer, not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool | np.bool_)
+
+
+def _seeds(seed: Any, count: int) -> list[int | None]:
+    """Each sub-environment's seed: s + k for an integer s, a list as given, None for none; anything
+    else is a one-line error."""
     if seed is None:
         return [None] * count
-    if isinstance(seed, int) and not isinstance(seed, bool):
-        return [seed + k for k in range(count)]
-    seeds = list(seed)
-    if len(seeds) != count or any(v is not None and (isinstance(v, bool) or not isinstance(v, int)) for v in seeds):
-        raise ValueError(f"reset(seed=...) needs {count} integer seeds (or None), got {seed!r}")
-    return seeds
+    if _is_integer(seed):
+        return [int(seed) + k for k in range(count)]
+    seeds = list(seed) if isinstance(seed, list | tuple | np.ndarray) else None
+    if seeds is None or len(seeds) != count or any(v is not None and not _is_integer(v) for v in seeds):
+        raise ValueError(f"reset(seed=...) needs an integer or {count} integer seeds (or None), got {seed!r}")
+    return [None if v is None else int(v) for v in seeds]
 
 
 class FormationVectorEnv:
@@ -430,8 +428,9 @@ class CooperativeLeaderVectorEnv(VectorEnv):
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed if isinstance(seed, int) and not isinstance(seed, bool) else None)
-        for k, value in enumerate(_seeds(seed, self.num_envs)):
+        seeds = _seeds(seed, self.num_envs)
+        super().reset(seed=int(seed) if _is_integer(seed) else None)
+        for k, value in enumerate(seeds):
             if value is not None or not self._started:
                 self._outer[k] = np.random.default_rng(value)
             self._reseed(k)

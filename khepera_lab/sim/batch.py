@@ -11,7 +11,7 @@ where it differs:
 * **IR: the same rays, cast analytically.** Each of the 8 rays starts at its mount point and reaches
   ``ir_range``; it is intersected with the arena's inner faces, with every box (slab test in the box's
   frame) and every cylinder and other robot (circle test), as Chipmunk's segment queries do (a ray that
-  starts inside a shape does not see it). Readings go through the same Webots table
+  starts inside a shape reads 0). Readings go through the same Webots table
   (:class:`~khepera_lab.sim.sensors.IRResponse`).
 * **Errors and rewards from the same formulas**: d, e and d_s by
   :func:`~khepera_lab.sim.formation.formation_errors_batch` (the Simulation's formulas on arrays), the
@@ -23,15 +23,17 @@ where it differs:
   its heading, so it goes back along its heading, no further than it came this step (a robot driving
   slantwise into a wall stops at it rather than sliding along it); only what that cannot resolve is
   resolved along the shortest way out. A contact never turns a robot (its heading follows its wheels
-  only: the pymunk world's infinite moment). The overlap left after a step is 0 up to rounding, where
-  pymunk's solver leaves up to about 1 cm; each robot's contact this step is flagged by kind (robot,
-  obstacle, wall) in :attr:`BatchedWorld.touching`, and a contact that starts after the robot touched
-  nothing of that kind for ``COLLISION_GAP`` s counts as a collision, as in the pymunk world (per kind
-  rather than per pair of shapes). Measured against the pymunk world (``tests/test_batch.py``): the
-  contact is flagged in the same control period, and a robot driven into a wall, a cylinder, a turned
-  box or a robot driving at it ends within 1 mm of the pymunk world's robot 10 s later. One case parts:
-  in the pymunk world a standing robot that is pushed rolls along its heading and lets the pusher by;
-  here the pusher stops at it (2.4 cm apart after 1 s, 79 cm after 10 s).
+  only: the pymunk world's infinite moment). The overlap left after a step is 0 up to rounding in the
+  tested cases (a crowded world, a robot pressed by a wall into another, can keep a little after the
+  three passes), where pymunk's solver leaves up to about 1 cm; each robot's contact this step is
+  flagged by kind (robot, obstacle, wall) in :attr:`BatchedWorld.touching`, and a contact that starts
+  after the robot touched nothing of that kind for ``COLLISION_GAP`` s counts as a collision, as in the
+  pymunk world (per kind rather than per pair of shapes). Measured against the pymunk world
+  (``tests/test_batch.py``): the contact is flagged in the same control period, and a robot driven into
+  a wall, a cylinder, a turned box or a robot driving at it ends within 1 mm of the pymunk world's robot
+  10 s later. One case parts: in the pymunk world a standing robot that is pushed rolls along its
+  heading and lets the pusher by; here the pusher stops at it (2.4 cm apart after 1 s, 79 cm after 10
+  s).
 
 Only numpy; no physics engine, no torch.
 """
@@ -224,11 +226,11 @@ class BatchedWorld:
         touching = np.zeros_like(self.touching)
         radius = self.robot.body_radius
         worlds = np.arange(self.worlds)
-        moved = self.poses[..., :2] - before
         for done in range(1, _SEPARATION_PASSES + 1):
             poses = self.poses[worlds]
             xy = poses[..., :2]
             start = xy.copy()
+            moved = start - before[worlds]  # this step's way so far: a second pass goes back no further
             robots = self._separate_robots(xy, before[worlds], radius)
             obstacles = self._out_of_cylinders(xy, worlds, radius) | self._out_of_boxes(xy, worlds, radius)
             walls = self._inside_walls(xy, worlds, radius)
@@ -236,7 +238,7 @@ class BatchedWorld:
             if done < _SEPARATION_PASSES and pressed.any():
                 world, robot = np.nonzero(pressed)  # the traction rule for the robots that were put back
                 xy[world, robot] = start[world, robot] + self._with_traction(
-                    xy[world, robot] - start[world, robot], poses[world, robot, 2], moved[worlds[world], robot]
+                    xy[world, robot] - start[world, robot], poses[world, robot, 2], moved[world, robot]
                 )
             self.poses[worlds] = poses
             touching[worlds, :, ROBOT] |= robots
@@ -431,12 +433,12 @@ class BatchedWorld:
             tx = np.where(vx > 0, (hx - ox) / vx, np.where(vx < 0, (-hx - ox) / vx, _NO_HIT))
             ty = np.where(vy > 0, (hy - oy) / vy, np.where(vy < 0, (-hy - oy) / vy, _NO_HIT))
         t = np.minimum(tx, ty)
-        best[near] = np.minimum(best[near], np.where(t >= 0, t, _NO_HIT))
+        best[near] = np.minimum(best[near], np.maximum(t, 0.0))  # a start beyond a face (in a wall) reads 0
 
     def _circles(self, best: np.ndarray, block: slice, poses: np.ndarray, ux: np.ndarray, uy: np.ndarray,
                  mount: float, reach: float) -> None:
-        """Cylinders and the other robots (Chipmunk's circle query: the nearer root, and none for a ray
-        that starts inside the circle), for the pairs within reach."""
+        """Cylinders and the other robots (Chipmunk's circle query: the nearer root; 0 for a ray that
+        starts inside the circle), for the pairs within reach."""
         layouts, n, r = self.layouts, poses.shape[0], self.robots
         cylinders, cylinder_valid = layouts.cylinders[block], layouts.cylinder_valid[block]
         c = cylinders.shape[1]
@@ -464,6 +466,7 @@ class BatchedWorld:
         disc = b * b - cc
         hit = (disc >= 0) & (cc >= 0) & (b <= 0)
         t = np.where(hit, -b - np.sqrt(np.where(hit, disc, 0.0)), _NO_HIT)
+        t = np.where(cc <= 0, 0.0, t)  # the ray starts inside the circle: it reads 0, as Chipmunk's query
         _keep_nearest(best, ray, t, shape)
 
     def _boxes(self, best: np.ndarray, block: slice, poses: np.ndarray, ux: np.ndarray, uy: np.ndarray,
@@ -497,6 +500,7 @@ class BatchedWorld:
         leave_y = np.where(vy != 0, np.maximum(ay, by), np.where(inside_y, _NO_HIT, -_NO_HIT))
         enter, leave = np.maximum(enter_x, enter_y), np.minimum(leave_x, leave_y)
         t = np.where((enter <= leave) & (enter >= 0), enter, _NO_HIT)
+        t = np.where(inside_x & inside_y, 0.0, t)  # the ray starts inside the box: it reads 0
         _keep_nearest(best, ray, t, box)
 
     # ------------------------------------------------------------------------------------ errors
