@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 
 from khepera_lab.controllers.base import ExternalWheels  # noqa: E402
 from khepera_lab.experiments.layouts import generate_layout  # noqa: E402
-from khepera_lab.model.scenario import Scenario  # noqa: E402
+from khepera_lab.model.scenario import RobotFault, Scenario  # noqa: E402
 from khepera_lab.sim.batch import BatchedSimulation  # noqa: E402
 from khepera_lab.sim.simulation import Simulation  # noqa: E402
 
@@ -74,6 +74,14 @@ def _timed(step, seconds: float, least: int = 3) -> tuple[int, float]:
     return calls, time.perf_counter() - started
 
 
+def _array_bytes(part: object) -> int:
+    """The bytes of every numpy array an object holds as an attribute (None: 0)."""
+    if part is None:
+        return 0
+    values = vars(part).values() if hasattr(part, "__dict__") else part._asdict().values()
+    return sum(value.nbytes for value in values if isinstance(value, np.ndarray))
+
+
 def batched(size: int, pool: list[Scenario], seconds: float) -> dict[str, float]:
     """Env-steps/s and bytes per world of ``size`` worlds (the pool's layouts, cycled)."""
     simulation = BatchedSimulation([pool[k % len(pool)] for k in range(size)])
@@ -90,23 +98,29 @@ def batched(size: int, pool: list[Scenario], seconds: float) -> dict[str, float]
     step()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    world = simulation.world
-    state = sum(
-        a.nbytes
-        for a in (world.poses, world.time, world.touching, world.collisions, world._apart_since,
-                  world._was_touching, simulation.goal, simulation.cooperative, simulation.slots.rho,
-                  simulation.slots.phi, *(getattr(world.layouts, f) for f in
-                                          ("half", "cylinders", "cylinder_valid", "boxes", "box_valid",
-                                           "box_cos", "box_sin", "box_corner")))
-    )
-    if simulation._previous_d is not None:
-        state += simulation._previous_d.nbytes
+    state = sum(_array_bytes(part) for part in (simulation, simulation.world, simulation.world.layouts,
+                                                simulation.slots, simulation.guard, simulation.robot_faults))
     calls, wall = _timed(step, seconds)
     return {
         "env_steps_per_s": round(size * calls / wall, 1),
         "state_bytes_per_world": round(state / size, 1),
         "step_peak_bytes_per_world": round(peak / size, 1),
     }
+
+
+def cooperative_with_faults(pool: list[Scenario]) -> list[Scenario]:
+    """The pool made cooperative (the wait guard runs) with a follower whose motors stop at 5 s and a
+    worn wheel on the other at 8 s in every layout: the batch's guard and robot-fault paths."""
+    changed = []
+    for layout in pool:
+        names = [r.name for r in layout.robots]
+        faults = layout.faults.model_copy(update={"robot_faults": [
+            RobotFault(robot=names[1], kind="stop", at=5.0),
+            RobotFault(robot=names[2], kind="wheel", at=8.0, wheel="left", factor=0.3),
+        ]})
+        formation = layout.formation.model_copy(update={"cooperative": True})
+        changed.append(layout.model_copy(update={"faults": faults, "formation": formation}))
+    return changed
 
 
 def single_world(pool: list[Scenario], seconds: float) -> float:
@@ -181,8 +195,17 @@ def main() -> None:
         ratio = f"{row['times_vmas']:.2f}" if theirs else "-"
         print(f"{size:>6} {ours['env_steps_per_s']:>20,.0f} {row['times_single_world']:>9.1f} {vmas_text:>17} "
               f"{ratio:>7} {ours['state_bytes_per_world']:>14,.0f} {ours['step_peak_bytes_per_world']:>18,.0f}")
+    largest = max(args.sizes)
+    guarded = batched(largest, cooperative_with_faults(pool), args.seconds)
+    plain = next(row for row in rows if row["worlds"] == largest)
+    guarded["times_fault_free"] = round(guarded["env_steps_per_s"] / plain["env_steps_per_s"], 2)
+    guarded["worlds"] = largest
+    print(f"{largest:>6} cooperative (the wait guard), a follower stopped and a wheel worn in every world: "
+          f"{guarded['env_steps_per_s']:,.0f} env-steps/s (x{guarded['times_fault_free']:.2f} of fault-free), "
+          f"{guarded['state_bytes_per_world']:,.0f} + {guarded['step_peak_bytes_per_world']:,.0f} B/world")
     if args.json is not None:
-        result = {"single_world_env_steps_per_s": single, "rows": rows, "seconds": args.seconds,
+        result = {"single_world_env_steps_per_s": single, "rows": rows, "cooperative_with_faults": guarded,
+                  "seconds": args.seconds,
                   "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
                   "cores": os.cpu_count()}
         args.json.write_text(json.dumps(result, indent=2) + "\n")

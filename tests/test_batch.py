@@ -84,6 +84,85 @@ def test_in_free_space_every_pose_reading_error_and_reward_is_the_simulations(ro
     assert seen > 100, "the rays must have seen obstacles, walls or robots for the IR check to mean anything"
 
 
+def _faulty(layout: Scenario, k: int) -> Scenario:
+    """A layout made cooperative, with robot faults on both followers (the second kidnapped back to
+    where it started) and, in turn: the table's IR noise with dropout and a lossy, late radio; a stuck
+    sensor and a radio blackout long enough to drop the followers; IR and position noise."""
+    names = [r.name for r in layout.robots]
+    robot_faults = [
+        {"robot": names[1], "kind": "stop", "at": 1.0 + 0.5 * k},
+        {"robot": names[2], "kind": "wheel", "at": 2.0, "wheel": "left", "factor": 0.3},
+        {"robot": names[1], "kind": "repair", "at": 16.0},
+        {"robot": names[2], "kind": "kidnap", "at": 12.0, "x": layout.robots[2].x, "y": layout.robots[2].y,
+         "theta": layout.robots[2].theta},
+    ]
+    sensors = [{"ir_table_noise": True, "ir_dropout": 0.05, "packet_loss": 0.3, "latency_steps": 2},
+               {"stuck_sensors": [{"robot": names[0], "sensor": 2, "distance": 0.1}], "blackout": (3.0, 9.0),
+                "drop_timeout": 1.0}, {}][k % 3]
+    noise = {"ir_std": 4.0, "position_std": 0.002, "heading_std": 0.01} if k % 3 == 2 else {}
+    return layout.model_copy(update={
+        "faults": layout.faults.model_validate({**layout.faults.model_dump(), **sensors, "robot_faults": robot_faults}),
+        "sensors": layout.sensors.model_copy(update=noise),
+        "formation": layout.formation.model_copy(update={"cooperative": True}),
+    })
+
+
+class _Recording(ExternalWheels):
+    """Drives with ``action`` and keeps the (d, e) its robot worked from last."""
+
+    def wheel_speeds(self, observation):
+        self.seen = (observation.d, observation.e)
+        return self.action
+
+
+def test_robot_faults_sensor_noise_the_radio_and_the_wait_guard_are_the_simulations() -> None:
+    """Six suite layouts with failing followers (motors stopped then repaired, a worn wheel, a kidnap),
+    noisy or faulty IR, position noise, a lossy or blacked-out radio and the wait guard, stepped with the
+    same forward-biased random wheels as six Simulations: the same poses, readings (the same random
+    draws), errors each robot works from, d_s seen, delivered wheels and leave-outs, until a world's
+    first contact."""
+    layouts = [_faulty(layout, k) for k, layout in enumerate(_layouts(3, 6))]
+    batch = BatchedSimulation(layouts)
+    simulations = [Simulation(s) for s in layouts]
+    agents = [[_Recording() for _ in range(3)] for _ in layouts]
+    for simulation, own in zip(simulations, agents, strict=True):
+        for index, agent in enumerate(own):
+            simulation.install_controller(index, agent)
+    rng = np.random.default_rng(11)
+    compared = np.zeros(len(layouts), dtype=int)
+    in_contact = np.zeros(len(layouts), dtype=bool)
+    left_out = differs = 0
+    for _ in range(400):  # 20 s: the guard needs 10 s to leave a stopped follower out
+        wheels = rng.uniform(-0.01, 0.06, size=(len(layouts), 3, 2))
+        for own, commands in zip(agents, wheels, strict=True):
+            for agent, command in zip(own, commands, strict=True):
+                agent.action = (float(command[0]), float(command[1]))
+        step = batch.step(wheels)
+        for k, simulation in enumerate(simulations):
+            frame = simulation.step()
+            if in_contact[k]:
+                continue
+            assert np.abs(frame.poses[:, :2] - step.poses[k, :, :2]).max() <= TOLERANCE
+            assert np.array_equal(frame.ir_raw, step.ir_raw[k])
+            assert np.abs(frame.ir_distance - step.ir_distance[k]).max() <= TOLERANCE
+            assert abs(frame.d_s_seen - step.d_s_seen[k]) <= TOLERANCE
+            assert np.abs(frame.wheel_speeds - step.wheel_speeds[k]).max() <= TOLERANCE
+            assert list(frame.dropped[1:]) == step.left_out[k].tolist()
+            assert np.abs(frame.distance_error - step.distance_error[k]).max() <= TOLERANCE
+            seen = np.array([agent.seen for agent in agents[k]])
+            assert np.abs(seen[:, 0] - step.observed_distance_error[k]).max() <= TOLERANCE
+            assert _wrapped(seen[:, 1] - step.observed_heading_error[k]).max() <= TOLERANCE
+            differs += int(np.abs(seen[:, 0] - frame.distance_error).max() > 1e-6)
+            left_out += int(step.left_out[k].sum())
+            compared[k] += 1
+            in_contact[k] = step.touching[k].any() or any(simulation.world.collisions)
+    assert (compared >= 250).sum() >= 3, f"steps compared per world before a contact: {compared.tolist()}"
+    assert left_out > 0, "a stopped follower must have been left out for the guard check to mean anything"
+    assert differs > 100, "the radio must have made the followers work from stale poses for the check to mean anything"
+    assert not batch.robot_faults.motor_stopped.any()  # repaired at 16 s
+    assert batch.robot_faults.wheel_factor[:, 2, 0].tolist() == [0.3] * 6
+
+
 def test_the_batched_avoidance_layer_is_the_scalar_one() -> None:
     rng = np.random.default_rng(3)
     blended = BraitenbergConfig(front_blend=0.3, scale_with_speed=True, min_side_distance=0.02)
@@ -216,6 +295,9 @@ def test_batches_that_cannot_be_built_are_one_line_naming_what() -> None:
         BatchedWorld.of([three, four])
     with pytest.raises(BatchError, match=r"safety\.enabled"):
         BatchedSimulation([generate_layout(2025, 0)])
+    guarded = three.model_copy(update={"formation": three.formation.model_copy(update={"wait_timeout": 5.0})})
+    with pytest.raises(BatchError, match=r"formation\.wait_timeout"):
+        BatchedSimulation([three, guarded])
     with pytest.raises(BatchError, match="at least one"):
         BatchedWorld.of([])
     batch = BatchedWorld.of([three])

@@ -207,11 +207,51 @@ def test_the_formation_batch_gives_one_array_per_role() -> None:
     assert np.allclose(info["d_s_seen"], info["d_s"])  # slot_tolerance 0: every follower's whole error
     with pytest.raises(ValueError, match="followers"):
         formation.step({"leader": np.zeros((4, 2)), "followers": np.zeros((4, 2, 2))})
-    with pytest.raises(ValueError, match="follower faults"):
-        FormationVectorEnv(2, follower_fault_probability=0.3)
 
 
-def test_a_leader_trains_on_batched_formations_without_follower_faults() -> None:
+@pytest.mark.parametrize("avoidance", [False, True], ids=["open", "obstacles"])
+def test_failing_followers_and_the_wait_guard_are_the_single_envs(avoidance: bool) -> None:
+    """Every episode fails a follower (its motors stop, a wheel wears or it is kidnapped, at a random
+    time): 1,900 random leader actions on 4 formations (three episodes each) against the single env
+    seeded 10 + k, compared until a contact, episode by episode. The guard must have left followers out,
+    and both envs at the same steps (the leader's d_s is one of its inputs)."""
+    from khepera_lab.rl.registration import COOPERATIVE_LEADER_ID
+
+    settings = {"follower_fault_probability": 1.0}
+    if avoidance:
+        settings |= {"obstacle_probability": 0.6, "max_obstacles": 2, "avoidance": True}
+    envs = 4
+    vector = gym.make_vec(COOPERATIVE_LEADER_ID, num_envs=envs, vectorization_mode="vector_entry_point", **settings)
+    singles = [gym.make(COOPERATIVE_LEADER_ID, **settings) for _ in range(envs)]
+    observation, _ = vector.reset(seed=10)
+    for k, env in enumerate(singles):
+        assert np.array_equal(observation[k], env.reset(seed=10 + k)[0])
+    formation = vector.unwrapped.formation
+    kinds = {fault.kind for faults in formation.faults._faults if faults for fault in faults._pending}
+    rng = np.random.default_rng(0)
+    finished = np.zeros(envs, dtype=bool)
+    touched = np.zeros(envs, dtype=bool)
+    compared = left_out = 0
+    for _ in range(1900):
+        actions = rng.uniform(-0.1, 0.1, (envs, 2)).astype(np.float32)
+        observation, rewards, terminated, truncated, info = vector.step(actions)
+        touched |= info["touching"]
+        left_out += int((~formation.guard.waited_for).sum())
+        for k, env in enumerate(singles):
+            expected, reward, end, cut = _single_step(env, finished, k, actions[k])
+            if not touched[k]:
+                assert np.allclose(observation[k], expected, rtol=0.0, atol=1e-6)
+                assert rewards[k] == pytest.approx(reward, rel=1e-9, abs=1e-9)
+                assert (terminated[k], truncated[k]) == (end, cut)
+                compared += 1
+            if cut:
+                touched[k] = False  # the next episode is compared afresh
+    assert compared >= 4000, f"steps compared before contacts: {compared}"
+    assert left_out > 100, "the guard must have left a failed follower out for the test to mean anything"
+    assert len(kinds) >= 2, f"the first episodes' faults were only {kinds}"
+
+
+def test_the_leaders_recipe_trains_on_batched_formations_with_failing_followers() -> None:
     pytest.importorskip("torch")
     from khepera_lab.rl.config import DDPGConfig
     from khepera_lab.rl.ddpg import train_vector
@@ -219,9 +259,8 @@ def test_a_leader_trains_on_batched_formations_without_follower_faults() -> None
     from khepera_lab.rl.vector import CooperativeLeaderVectorEnv
 
     recipe = default_task("leader")
-    with pytest.raises(ValueError, match="follower faults are not batched"):
-        CooperativeLeaderVectorEnv(2, recipe)
-    task = dataclasses.replace(recipe, follower_fault_probability=0.0, episode_steps=20)
+    assert recipe.follower_fault_probability > 0
+    task = dataclasses.replace(recipe, episode_steps=20)
     envs = CooperativeLeaderVectorEnv(2, task)
     assert envs.single_observation_space == make_env(task).observation_space  # the leader's own inputs
     spec = actor_spec(task, (16, 16))

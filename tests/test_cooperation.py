@@ -162,3 +162,57 @@ def test_the_cooperative_leader_ends_at_its_goal_and_stays_with_any_robot_fault(
     assert (d[arrived[0] :] < tolerance).all(), f"the leader left its goal (up to {d[arrived[0]:].max():.3f} m)"
     # No reversing away from the goal: its mean wheel speed never goes below a creep.
     assert min(float(f.wheel_speeds[0].mean()) for f in frames) > -0.02
+
+
+@pytest.mark.parametrize("closing", [None, 8.0], ids=["motion rule", "with the closing rule"])
+def test_the_batched_guard_leaves_out_and_takes_back_what_each_worlds_guard_does(closing: float | None) -> None:
+    """Twelve worlds of three followers that drive, stall, get stuck and move on at random (each with its
+    own clock: worlds start at different steps), and a leader that stops and goes: the batched guard's
+    leave-outs, returns and d_s seen are each world's WaitGuard's, step by step."""
+    from khepera_lab.sim.cooperation import BatchedWaitGuard
+
+    formation = FormationConfig(wait_timeout=4.0, wait_progress=0.02, wait_drive=0.005, closing_timeout=closing,
+                                slot_tolerance=0.03)
+    worlds, followers = 12, 3
+    batched = BatchedWaitGuard(formation, worlds, followers)
+    singles = [WaitGuard(formation, followers) for _ in range(worlds)]
+    rng = np.random.default_rng(3)
+    poses = rng.uniform(-1, 1, (worlds, followers, 3))
+    leader = np.zeros((worlds, 3))
+    d = rng.uniform(0.0, 0.6, (worlds, followers))
+    commanded = np.zeros((worlds, followers, 2))
+    steps = np.zeros(worlds, dtype=np.int64)
+    moving = rng.uniform(size=(worlds, followers)) < 0.5
+    changes = 0
+    reasons: set[str] = set()
+    for step in range(1200):
+        running = np.arange(worlds) * 7 <= step  # world k starts at step 7k
+        flip = rng.uniform(size=(worlds, followers)) < 0.01
+        moving ^= flip
+        speed = np.where(moving, rng.uniform(0.0, 0.002, (worlds, followers)), 0.0)
+        poses[..., 0] += speed
+        poses[..., 2] += np.where(rng.uniform(size=(worlds, followers)) < 0.05, 0.01, 0.0)
+        leader[:, 0] += np.where((step // 200) % 2 == 0, 0.001, 0.0)
+        d = np.clip(d + rng.normal(0.0, 0.002, d.shape) - np.where(moving, 0.0005, 0.0), 0.0, None)
+        time = steps * TS
+        left, back = batched.update(time, d, poses, commanded, leader, running)
+        for k, guard in enumerate(singles):
+            if not running[k]:
+                continue
+            expected = guard.update(float(time[k]), d[k].tolist(), poses[k].tolist(),
+                                    [tuple(c) for c in commanded[k].tolist()], leader[k].tolist())
+            assert [(c.follower, c.left_out) for c in expected] == sorted(
+                [(int(f), True) for f in np.flatnonzero(left[k])] + [(int(f), False) for f in np.flatnonzero(back[k])]
+            )
+            assert batched.waited_for[k].tolist() == guard.waited_for
+            assert batched.d_s_seen(d)[k] == guard.d_s_seen(d[k].tolist())
+            changes += len(expected)
+            reasons.update(c.reason.split(":")[0] for c in expected)
+        commanded = rng.uniform(0.0, 0.05, (worlds, followers, 2))
+        steps += running
+    assert changes >= 10, f"only {changes} leave-outs and returns: the comparison must see the rules act"
+    assert {"cannot move", "moving again (2 cm on its own)"} <= reasons
+    if closing is not None:
+        assert "not closing in" in reasons, reasons
+    batched.reset(np.array([0]))
+    assert batched.waited_for[0].all()

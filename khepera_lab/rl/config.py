@@ -105,8 +105,8 @@ class DDPGConfig:
     """Rewards are multiplied by this before they enter the buffer: same optimum, O(1) critic targets."""
     envs: Annotated[int, Field(ge=1, le=65_536)] = 1
     """Sub-environments stepped together in the batched world (``khepera_lab.rl.vector``: a follower's
-    go-to-target task, or a leader's formations without follower faults, ``--task
-    follower_fault_probability=0``). Each step of them adds ``envs`` transitions and is followed by
+    go-to-target task, or a leader's formations, their failing followers included). Each step of them
+    adds ``envs`` transitions and is followed by
     ``updates_per_step`` updates: ``envs`` times fewer updates per transition than with 1, which runs
     the single pymunk env."""
     threads: Annotated[int, Field(ge=1, le=64)] = 1

@@ -37,7 +37,9 @@ from khepera_lab.rl.config import GoToTargetConfig, TaskConfig
 from khepera_lab.rl.episodes import EpisodeSampler, episode_scenario
 from khepera_lab.rl.go_to_target import progress_reward
 from khepera_lab.sim.batch import BatchedWorld, BatchLayouts
-from khepera_lab.sim.formation import ARRAYS, position_errors
+from khepera_lab.sim.cooperation import BatchedWaitGuard
+from khepera_lab.sim.faults import BatchedRobotFaults
+from khepera_lab.sim.formation import ARRAYS, formation_errors_batch, position_errors
 from khepera_lab.sim.rewards import follower_reward, shaped_reward, step_rewards_batch
 
 MAX_ENVS = 1_000_000
@@ -230,9 +232,11 @@ class FormationVectorEnv:
 
     The episodes, observations and rewards of :class:`~khepera_lab.rl.formation_env.FormationEnv` (the
     same sampler, feature table and reward functions; ``reset(seed=s)`` seeds formation k with s + k, as
-    ``FormationEnv.reset(seed=s + k)`` would), with the leader's d_s that of the wait guard while it
-    leaves no follower out: every follower's error beyond ``slot_tolerance``. Follower faults are not
-    batched (``follower_fault_probability`` must be 0).
+    ``FormationEnv.reset(seed=s + k)`` would), with the leader shown the d_s of the wait guard
+    (:class:`~khepera_lab.sim.cooperation.BatchedWaitGuard`) and the episodes' follower faults
+    (``follower_fault_probability``: a follower's motors stop, a wheel wears or it is kidnapped) applied
+    by :class:`~khepera_lab.sim.faults.BatchedRobotFaults`, both at the steps the Simulation applies
+    them.
 
     * ``reset(seed=None)`` -> (observations, info), observations ``{"leader": (N, D_l), "followers":
       (N, F, D_f)}`` (float32, in :attr:`leader_space` / :attr:`follower_space`);
@@ -249,10 +253,6 @@ class FormationVectorEnv:
             raise ValueError(f"num_envs must be an integer from 1 to {MAX_ENVS}, got {num_envs!r}")
         self.config = FormationEnvConfig.of(config, **settings)
         config = self.config
-        if config.follower_fault_probability > 0:
-            raise ValueError(
-                f"follower_fault_probability {config.follower_fault_probability}: follower faults are not batched"
-            )
         self.num_envs = num_envs
         self.followers = config.followers
         self.sampler = EpisodeSampler(config)
@@ -282,6 +282,11 @@ class FormationVectorEnv:
 
         self.slots = BatchSlots.of(slots)
         self.tolerance = config.formation.slot_tolerance
+        self.guard = BatchedWaitGuard(config.formation, num_envs, self.followers, config.robot.axle_length / 2)
+        self.names = ("leader", *(f"follower_{i}" for i in range(1, self.followers + 1)))
+        self.faults = BatchedRobotFaults(num_envs, self.names)
+        self._commanded = np.zeros((num_envs, robots, 2))
+        """Each robot's wheel command of the last step (what the guard judges motion against)."""
         self.goal = np.zeros((num_envs, 2))
         self._generators = [np.random.default_rng() for _ in range(num_envs)]
         self._d = np.zeros((num_envs, robots))
@@ -294,11 +299,10 @@ class FormationVectorEnv:
 
     def _start(self, k: int) -> None:
         episode = self.sampler.sample(self._generators[k])
-        names = ["leader"] + [f"follower_{i}" for i in range(1, self.followers + 1)]
         roles = ["leader"] + ["follower"] * self.followers
         if episode.obstacles:
             robots = [RobotConfig(name=n, role=r, x=x, y=y, theta=t)
-                      for n, r, (x, y, t) in zip(names, roles, episode.poses, strict=True)]
+                      for n, r, (x, y, t) in zip(self.names, roles, episode.poses, strict=True)]
             self.world.layouts.set_world(k, episode_scenario(self.config, episode, "formation-training", robots))
         else:
             self.world.layouts.cylinder_valid[k] = False
@@ -306,14 +310,20 @@ class FormationVectorEnv:
         self.world.set_poses(np.array([k]), np.array([episode.poses], dtype=float))
         self.goal[k] = episode.target
         self._steps[k] = 0
+        self.faults.set(k, episode.faults)
+        self.guard.reset(np.array([k]))
+        self._commanded[k] = 0.0
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        from khepera_lab.sim.formation import formation_errors_batch
-
+    def _sense(self) -> None:
+        """The errors and IR at the robots' poses now."""
         _, d, e, d_s = formation_errors_batch(self.world.poses, self.goal, self.slots)
         self._d, self._e, self.d_s = d, e, d_s
-        self.d_s_seen = np.maximum(0.0, d[:, 1:] - self.tolerance).sum(axis=1)
         self._distances = self.world.ir_distances() if (self._ir or self._avoidance.enabled) else None
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        self._sense()
+        d, e = self._d, self._e
+        self.d_s_seen = self.guard.d_s_seen(d[:, 1:])  # a non-cooperative leader is shown nothing of it
         ir = self._distances
         leader = feature_columns(self.leader_names, e[:, 0], d[:, 0], self.d_s_seen, None if ir is None else ir[:, 0])
         followers = feature_columns(
@@ -358,14 +368,26 @@ class FormationVectorEnv:
         wheels = self._wheels(actions)
         restarting = self._done.copy()
         running = ~restarting
+        time = self._steps * self.config.control_period  # each formation's clock, as its Simulation's
+        kidnapped = False
+        for world, index, fault in self.faults.due(time, running):
+            if fault.kind == "kidnap":
+                self.world.set_robot_pose(world, index, fault.x, fault.y, fault.theta)
+                kidnapped = True
+        if kidnapped:  # the errors and IR this step works from are those after the kidnap
+            self._sense()
+        previous = self._d
+        poses = self.world.poses
+        self.guard.update(time, self._d[:, 1:], poses[:, 1:], self._commanded[:, 1:], poses[:, 0], running)
         applied = wheels
         if self._avoidance.enabled:
             assert self._distances is not None
             left, right = apply_batch(self._avoidance, wheels[..., 0], wheels[..., 1], self._distances)
             applied = np.clip(np.stack([left, right], axis=-1), -self.wheel_limit, self.wheel_limit)
-        previous = self._d
-        self.world.step(np.where(running[:, None, None], applied, 0.0))
-        conflict = np.abs(applied - wheels).sum(axis=-1)
+        self._commanded = applied
+        delivered = self.faults.wheels(applied)
+        self.world.step(np.where(running[:, None, None], delivered, 0.0))
+        conflict = np.abs(delivered - wheels).sum(axis=-1)
         self._steps += running
         for k in np.flatnonzero(restarting):
             self._start(int(k))

@@ -15,7 +15,10 @@ where it differs:
   (:class:`~khepera_lab.sim.sensors.IRResponse`).
 * **Errors and rewards from the same formulas**: d, e and d_s by
   :func:`~khepera_lab.sim.formation.formation_errors_batch` (the Simulation's formulas on arrays), the
-  paper's rewards by :mod:`khepera_lab.sim.rewards`' own functions.
+  paper's rewards by :mod:`khepera_lab.sim.rewards`' own functions; the d_s a cooperative leader is
+  shown by the wait guard on arrays (:class:`~khepera_lab.sim.cooperation.BatchedWaitGuard`).
+* **The fault models** of the Simulation: robot faults, IR noise and sensor faults, each world's own
+  objects with its Simulation's seeds (see :class:`BatchedSimulation`).
 * **Contacts without a physics engine.** After the move, a robot that overlaps a wall, a box or a
   cylinder is put back onto its surface; two robots that overlap are pushed apart along the line between
   their centres, each by the share of the overlap its own motion towards the other made (both half when
@@ -49,10 +52,12 @@ import numpy as np
 
 from khepera_lab.controllers.braitenberg import apply_batch, batch_layer_refusal
 from khepera_lab.model.robot import KheperaIV
-from khepera_lab.model.scenario import BoxObstacle, CylinderObstacle, Scenario
+from khepera_lab.model.scenario import BoxObstacle, CylinderObstacle, Scenario, Slot
+from khepera_lab.sim.cooperation import BatchedWaitGuard, excess_sum
+from khepera_lab.sim.faults import BatchedRobotFaults, Radio, SensorFaults
 from khepera_lab.sim.formation import BatchSlots, formation_errors_batch, formation_slots
 from khepera_lab.sim.rewards import step_rewards_batch
-from khepera_lab.sim.sensors import IRResponse
+from khepera_lab.sim.sensors import IRNoise, IRResponse, PositionSensor
 from khepera_lab.sim.world import COLLISION_GAP
 
 ROBOT, OBSTACLE, WALL = 0, 1, 2
@@ -386,6 +391,11 @@ class BatchedWorld:
         self.collisions[worlds] = 0
         self.time[worlds] = 0.0
 
+    def set_robot_pose(self, world: int, index: int, x: float, y: float, theta: float) -> None:
+        """Teleport one robot (a kidnap), as the pymunk world's ``set_robot_pose``: its contact
+        history goes on."""
+        self.poses[world, index] = (x, y, theta)
+
     # ------------------------------------------------------------------------------------ sensing
     def ir_distances(self) -> np.ndarray:
         """The distance each IR ray travels from its mount point before it hits a shape, (N, R, 8);
@@ -520,9 +530,12 @@ def _keep_nearest(best: np.ndarray, rows: np.ndarray, t: np.ndarray, shapes: np.
 
 class BatchFrame(NamedTuple):
     """One step of every world, as the Simulation's Frame reports it: the poses the step started from
-    (worlds, robots, 3; headings unwrapped), the IR distances and raw readings seen there (…, 8), the
-    targets (…, 2), d and e (worlds, robots), d_s and the d_s the leader is shown (worlds), the
-    rewards of the step, the wheel speeds applied, and the contacts the move made (…, 3)."""
+    (worlds, robots, 3; headings unwrapped), the IR distances the robots sensed there and their raw
+    readings (…, 8; with IR noise or sensor faults, the distances read back from the faulty readings,
+    as the Frame's), the targets (…, 2), d and e (worlds, robots), d_s and the d_s the leader is shown
+    (worlds), the rewards of the step, the wheel speeds the robots' wheels delivered (after a robot
+    fault), the contacts the move made (…, 3), and which followers the leader's d_s leaves out (worlds,
+    followers: the guard's, or not heard past ``drop_timeout``)."""
 
     poses: np.ndarray
     ir_distance: np.ndarray
@@ -535,16 +548,38 @@ class BatchFrame(NamedTuple):
     rewards: np.ndarray
     wheel_speeds: np.ndarray
     touching: np.ndarray
+    left_out: np.ndarray
+    observed_distance_error: np.ndarray
+    """d as each robot works from it (worlds, robots): with a faulty radio, each follower's slot placed
+    around the leader's pose as it last heard it; otherwise ``distance_error``."""
+    observed_heading_error: np.ndarray
+    """e as each robot works from it, likewise."""
+
+
+GUARD_FIELDS = ("slot_tolerance", "wait_timeout", "wait_progress", "wait_drive", "closing_timeout")
+"""The formation settings every world of a batch shares (the wait guard's)."""
 
 
 class BatchedSimulation:
-    """The Simulation's step for N worlds of one family: sense, errors and d_s, the paper's rewards,
-    the commanded wheels through the avoidance layer and the saturation, the move.
+    """The Simulation's step for N worlds of one family: robot faults, sense (with IR noise and sensor
+    faults), errors, the wait guard and d_s, the paper's rewards, the commanded wheels through the
+    avoidance layer and the saturation, the wheels a fault leaves, the move.
 
-    What it leaves out, and so what a scenario must not need: sensor noise and faults, the radio, the
-    shield, the liveness fallback and the wait guard's per-follower state (the leader is shown every
-    follower's error beyond ``slot_tolerance``, as the guard does while no follower is left out). The
-    layer is the additive one without per-robot state (see
+    The wait guard is :class:`~khepera_lab.sim.cooperation.BatchedWaitGuard` (arrays), run for the
+    cooperative worlds, whose leaders are shown what it decides; a non-cooperative world's leader is
+    shown nothing, so its ``d_s_seen`` counts every follower's excess over ``slot_tolerance`` (where its
+    Simulation's Frame reports what its own guard decides) and ``left_out`` is all False. Robot faults
+    (stop, wheel, kidnap, repair at their scheduled times), IR noise (``sensors.ir_std``) and sensor
+    faults (table noise, dropout, stuck sensors) are each world's own ``RobotFaults``, ``IRNoise`` and
+    ``SensorFaults``, seeded as its Simulation seeds them, so a world draws the same random numbers as
+    its Simulation; so are position noise (``PositionSensor``) and the radio (``Radio``: packet loss,
+    latency, blackout, ``drop_timeout``; each follower works from the leader's pose as it last heard
+    it, the leader from the last reports it received). They are visited only in the worlds that have
+    them (a Python loop over those worlds: a fault-free batch stays whole-array). What it leaves out,
+    and so what a scenario must not need: the shield, the liveness fallback and the acceleration limit
+    (see :func:`unbatched_needs`); faults a lab command throws at a running world (only the scheduled
+    ones).
+    The layer is the additive one without per-robot state (see
     :func:`~khepera_lab.controllers.braitenberg.batch_layer_refusal`).
     Controllers stay outside: :meth:`step` takes the wheels every robot commands."""
 
@@ -552,8 +587,9 @@ class BatchedSimulation:
         self.world = BatchedWorld.of(scenarios, **pad)
         first = scenarios[0]
         for s in scenarios:
-            if s.formation.slot_tolerance != first.formation.slot_tolerance:
-                raise BatchError(f"scenario '{s.name}' has another formation.slot_tolerance than '{first.name}'")
+            for field in GUARD_FIELDS:
+                if getattr(s.formation, field) != getattr(first.formation, field):
+                    raise BatchError(f"scenario '{s.name}' has another formation.{field} than '{first.name}'")
             if s.avoidance != first.avoidance or s.rewards != first.rewards:
                 raise BatchError(f"scenario '{s.name}' has another avoidance layer or rewards than '{first.name}'")
             if s.avoidance.enabled and (refusal := batch_layer_refusal(s.avoidance)) is not None:
@@ -565,10 +601,43 @@ class BatchedSimulation:
         self.slots = BatchSlots(np.stack([p.rho for p in per_world]), np.stack([p.phi for p in per_world]))
         self.goal = np.array([(s.target.x, s.target.y) for s in scenarios], dtype=float)
         self.cooperative = np.array([s.formation.cooperative for s in scenarios])
-        self.tolerance = first.formation.slot_tolerance
         self.response = IRResponse(first.robot.ir_max_reading)
         self.limit = first.robot.max_wheel_speed
         self._previous_d: np.ndarray | None = None
+        n, robots = self.world.worlds, self.world.robots
+        self.tolerance = first.formation.slot_tolerance
+        self.steps = np.zeros(n, dtype=np.int64)
+        """Control periods each world has run (its clock: ``steps · control_period``)."""
+        self.guarded = np.flatnonzero(self.cooperative)
+        """The worlds the wait guard runs for (the cooperative ones)."""
+        guarded = len(self.guarded)
+        self.guard = BatchedWaitGuard(first.formation, guarded, robots - 1, first.robot.axle_length / 2)
+        self._commanded = np.zeros((guarded, robots, 2))
+        """The guarded worlds' wheel commands of the last step (what the guard judges motion against)."""
+        self.robot_faults: BatchedRobotFaults | None = None
+        if any(s.faults.robot_faults for s in scenarios):
+            self.robot_faults = BatchedRobotFaults(n, [r.name for r in first.robots])
+            for k, s in enumerate(scenarios):
+                self.robot_faults.set(k, s.faults.robot_faults, [r.name for r in s.robots])
+        self._noise: dict[int, tuple[IRNoise, SensorFaults]] = {}
+        """Per world with IR noise or sensor faults: its Simulation's generators."""
+        for k, s in enumerate(scenarios):
+            seeds = np.random.SeedSequence(s.seed).spawn(2)
+            noise = IRNoise(s.sensors.ir_std, int(seeds[0].generate_state(1)[0]), s.robot.ir_max_reading)
+            faults = SensorFaults(s.faults, [r.name for r in s.robots], self.response, s.seed)
+            if noise.std > 0 or faults.active:
+                self._noise[k] = (noise, faults)
+        self._positions: dict[int, PositionSensor] = {}
+        """Per world with position noise: its Simulation's position sensor."""
+        self._radios: dict[int, tuple[Radio, tuple[Slot, ...]]] = {}
+        """Per world with a faulty radio: its Simulation's radio and the world's slots."""
+        for k, s in enumerate(scenarios):
+            seeds = np.random.SeedSequence(s.seed).spawn(2)
+            sensor = PositionSensor(s.sensors.position_std, s.sensors.heading_std, int(seeds[1].generate_state(1)[0]))
+            if sensor.noisy:
+                self._positions[k] = sensor
+            if s.faults.radio:
+                self._radios[k] = (Radio(s.faults, robots - 1, s.seed), formation_slots(s.formation, robots - 1))
 
     def restart(self, worlds: np.ndarray) -> None:
         """Worlds whose robots were put somewhere new: their next reward has no previous step."""
@@ -576,13 +645,63 @@ class BatchedSimulation:
             _, d, _, _ = formation_errors_batch(self.world.poses[worlds], self.goal[worlds], self.slots)
             self._previous_d[worlds] = d
 
+    def _sense(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """(sensed distances, raw readings) of every robot: the Webots table's readings, then each noisy
+        world's IR noise and sensor faults, read back into distances where they changed. Without noise
+        the readings are None: the step derives them from the distances after the move (so they do not
+        take memory while the world steps)."""
+        distances = self.world.ir_distances()
+        if not self._noise:
+            return distances, None
+        raw = self.response.raw(distances)
+        sensed = distances.copy()
+        raw = np.array(raw, dtype=float)
+        for k, (noise, faults) in self._noise.items():
+            readings = noise.apply(raw[k])
+            if faults.active:
+                readings = faults.apply(readings, distances[k])
+            raw[k] = readings
+            sensed[k] = self.response.distance_from_raw(readings)
+        return sensed, raw
+
     def step(self, wheels: np.ndarray) -> BatchFrame:
         """Every robot's commanded (v_left, v_right), (worlds, robots, 2), through one control period."""
         world, scenario = self.world, self.scenario
+        time = self.steps * scenario.control_period
+        faults = self.robot_faults
+        if faults is not None:
+            for k, index, fault in faults.due(time):
+                if fault.kind == "kidnap":
+                    world.set_robot_pose(k, index, fault.x, fault.y, fault.theta)
         poses = world.poses.copy()
-        distances = world.ir_distances()
-        targets, d, e, d_s = world.formation_errors(self.goal, self.slots)
-        d_s_seen = np.maximum(0.0, d[:, 1:] - self.tolerance).sum(axis=1)
+        measured = poses
+        if self._positions:
+            measured = poses.copy()
+            for k, sensor in self._positions.items():
+                measured[k] = sensor.measure(poses[k])
+        distances, raw = self._sense()
+        targets, d, e, d_s = formation_errors_batch(measured, self.goal, self.slots)
+        reported, own_d, own_e, silent = d[:, 1:], d, e, None
+        if self._radios:
+            reported, own_d, own_e = reported.copy(), d.copy(), e.copy()
+            silent = np.zeros(reported.shape, dtype=bool)
+            for k, (radio, slots) in self._radios.items():
+                at = float(time[k])
+                errors = ([tuple(t) for t in targets[k].tolist()], d[k].tolist(), e[k].tolist())
+                _, own_d[k], own_e[k], reported[k] = radio.exchange(
+                    int(self.steps[k]), at, measured[k].tolist(), (float(self.goal[k, 0]), float(self.goal[k, 1])),
+                    slots, errors,
+                )
+                silent[k] = radio.silent(at)
+        d_s_seen = excess_sum(reported, self.tolerance, None if silent is None else ~silent)
+        left_out = np.zeros(reported.shape, dtype=bool) if silent is None else silent.copy()
+        guarded = self.guarded
+        if guarded.size:
+            g_poses = measured[guarded]
+            self.guard.update(time[guarded], reported[guarded], g_poses[:, 1:], self._commanded[:, 1:], g_poses[:, 0])
+            lost = None if silent is None else silent[guarded]
+            d_s_seen[guarded] = self.guard.d_s_seen(reported[guarded], exclude=lost)
+            left_out[guarded] |= ~self.guard.waited_for
         previous = d if self._previous_d is None else self._previous_d
         rewards = np.empty_like(d)
         for cooperative in (False, True):  # the reward's d_s term is a plain bool: one call per mode
@@ -596,21 +715,21 @@ class BatchedSimulation:
         v_left, v_right = wheels[..., 0], wheels[..., 1]
         if scenario.avoidance.enabled:
             v_left, v_right = apply_batch(scenario.avoidance, v_left, v_right, distances)
-        applied = np.clip(np.stack([v_left, v_right], axis=-1), -self.limit, self.limit)
-        touching = world.step(applied).copy()
-        return BatchFrame(poses, distances, self.response.raw(distances), targets, d, e, d_s, d_s_seen,
-                          rewards, applied, touching)
+        commanded = np.clip(np.stack([v_left, v_right], axis=-1), -self.limit, self.limit)
+        if guarded.size:
+            self._commanded = commanded[guarded]
+        delivered = commanded if faults is None else faults.wheels(commanded)
+        touching = world.step(delivered).copy()
+        self.steps += 1
+        if raw is None:
+            raw = self.response.raw(distances)
+        return BatchFrame(poses, distances, raw, targets, d, e, d_s, d_s_seen, rewards, delivered, touching,
+                          left_out, own_d, own_e)
 
 
 def unbatched_needs(scenario: Scenario) -> str | None:
     """The first setting of ``scenario`` that :class:`BatchedSimulation` leaves out, or None."""
-    faults = scenario.faults
     checks = (
-        (scenario.sensors.ir_std > 0, "sensors.ir_std"),
-        (scenario.sensors.position_std > 0 or scenario.sensors.heading_std > 0, "position sensor noise"),
-        (faults.ir_table_noise or faults.ir_dropout > 0 or bool(faults.stuck_sensors), "sensor faults"),
-        (faults.radio, "the radio (faults.packet_loss, latency_steps or blackout)"),
-        (bool(faults.robot_faults), "faults.robot_faults"),
         (scenario.safety.enabled, "safety.enabled (the shield)"),
         (scenario.fallback.enabled, "fallback.enabled"),
         (scenario.robot.limit_acceleration, "robot.limit_acceleration"),

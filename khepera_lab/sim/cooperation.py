@@ -39,6 +39,8 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from khepera_lab.model.scenario import FormationConfig
 
 NEAR_SLOT = 0.05
@@ -46,6 +48,15 @@ NEAR_SLOT = 0.05
 evaluation's stall rule uses the same 5 cm)."""
 SAMPLE_PERIOD = 1.0
 """Seconds between the samples of each follower's pose and wheel command that motion is judged on."""
+
+
+def travelled(a: np.ndarray, b: np.ndarray, half_axle: float) -> np.ndarray:
+    """How far a robot moved from pose ``a`` to pose ``b`` (arrays ``(..., 3)``): the distance between
+    the positions, or its wheels' travel Δθ·L/2 in a turn (Δθ wrapped to [-π, π]), whichever is more.
+    The one formula both guards judge motion by."""
+    turn = b[..., 2] - a[..., 2]
+    turn = np.abs(turn - math.tau * np.rint(turn / math.tau)) * half_axle
+    return np.maximum(np.hypot(b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]), turn)
 
 
 @dataclass(frozen=True)
@@ -84,8 +95,7 @@ class WaitGuard:
 
     def _moved(self, a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
         """How far a robot moved from pose ``a`` to ``b``: position, or its wheels' travel in a turn."""
-        turn = abs(math.remainder(b[2] - a[2], math.tau)) * self.half_axle
-        return max(math.hypot(b[0] - a[0], b[1] - a[1]), turn)
+        return float(travelled(np.asarray(a), np.asarray(b), self.half_axle))
 
     def update(
         self,
@@ -182,3 +192,152 @@ class WaitGuard:
             for d, waited, lost in zip(follower_d, self.waited_for, dropped, strict=True)
             if waited and not lost
         )
+
+
+def _push(ring: np.ndarray, count: np.ndarray, worlds: np.ndarray, values: np.ndarray, axis: int) -> None:
+    """Append ``values`` to the rings of ``worlds`` (a ring keeps its newest samples last along
+    ``axis``, of the per-world shape; the oldest falls out when full), counting up to the ring's length."""
+    view = np.moveaxis(ring, axis, 1)  # (worlds, samples, ...)
+    rows = view[worlds]
+    rows[:, :-1] = rows[:, 1:].copy()
+    rows[:, -1] = values
+    view[worlds] = rows
+    count[worlds] = np.minimum(count[worlds] + 1, view.shape[1])
+
+
+class BatchedWaitGuard:
+    """:class:`WaitGuard` for N worlds at once (arrays of shape (worlds, followers)): the same rules, the
+    same constants and motion formula (:func:`travelled`), the same order of decisions and sums, so each
+    world leaves out and takes back the followers its own ``WaitGuard`` would, at the same steps (tested
+    against it). Each world has its own clock (an episode restarts one world: :meth:`reset`)."""
+
+    def __init__(self, formation: FormationConfig, worlds: int, followers: int, half_axle: float = 0.0527) -> None:
+        self.tolerance = formation.slot_tolerance
+        self.timeout = formation.wait_timeout
+        self.progress = formation.wait_progress
+        self.drive = formation.wait_drive
+        self.closing_timeout = formation.closing_timeout
+        self.half_axle = half_axle
+        samples = 1 + round(self.timeout / SAMPLE_PERIOD) if self.timeout is not None else 1
+        closing = 1 + round(self.closing_timeout / SAMPLE_PERIOD) if self.closing_timeout is not None else 1
+        n, f = worlds, followers
+        self._poses = np.zeros((n, f, samples, 3))
+        self._pose_count = np.zeros(n, dtype=np.int64)
+        self._driving = np.zeros((n, f, samples - 1 or 1, 2))
+        self._driving_count = np.zeros(n, dtype=np.int64)
+        self._command_sum = np.zeros((n, f, 2))
+        self._command_count = np.zeros(n, dtype=np.int64)
+        self._left_at = np.zeros((n, f, 3))
+        self._left_moving = np.zeros((n, f), dtype=bool)
+        """Left out for not moving (from ``_left_at``)."""
+        self._errors = np.zeros((n, f, closing))
+        self._error_count = np.zeros(n, dtype=np.int64)
+        self._leader_poses = np.zeros((n, closing, 3))
+        self._leader_count = np.zeros(n, dtype=np.int64)
+        self._left_error = np.zeros((n, f))
+        self._left_closing = np.zeros((n, f), dtype=bool)
+        """Left out for not closing in (at error ``_left_error``)."""
+        self._next_sample = np.zeros(n)
+        self.waited_for = np.ones((n, f), dtype=bool)
+
+    def reset(self, worlds: np.ndarray) -> None:
+        """``worlds`` start again at time 0 with every follower waited for."""
+        for array in (self._pose_count, self._driving_count, self._command_sum, self._command_count,
+                      self._error_count, self._leader_count, self._next_sample):
+            array[worlds] = 0
+        self._left_moving[worlds] = False
+        self._left_closing[worlds] = False
+        self.waited_for[worlds] = True
+
+    def update(
+        self,
+        time: np.ndarray,
+        follower_d: np.ndarray,
+        follower_poses: np.ndarray,
+        commanded: np.ndarray,
+        leader_pose: np.ndarray | None = None,
+        worlds: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`WaitGuard.update` for every world in the mask ``worlds`` (all by default) at its own
+        ``time`` (worlds,): errors (worlds, followers), measured poses (…, 3), the wheel speeds commanded
+        last step (…, 2) and the leader's pose (worlds, 3; None: the closing rule is off). Returns the
+        masks (worlds, followers) of followers left out now and taken back now."""
+        n, f = self.waited_for.shape
+        left_out, back = np.zeros((n, f), dtype=bool), np.zeros((n, f), dtype=bool)
+        if self.timeout is None:
+            return left_out, back
+        active = np.ones(n, dtype=bool) if worlds is None else np.asarray(worlds, dtype=bool)
+        self._command_sum[active] += commanded[active]
+        self._command_count[active] += 1
+        sampling = active & (time >= self._next_sample - 1e-9)
+        if not sampling.any():
+            return left_out, back
+        rows = np.flatnonzero(sampling)
+        self._next_sample[rows] = time[rows] + SAMPLE_PERIOD
+        leader_still = np.zeros(n, dtype=bool)
+        if leader_pose is not None and self.closing_timeout is not None:
+            _push(self._leader_poses, self._leader_count, rows, leader_pose[rows], axis=1)
+            moved = travelled(self._leader_poses, leader_pose[:, None, :], self.half_axle).max(axis=1)
+            leader_still = (self._leader_count == self._leader_poses.shape[1]) & (moved < self.progress)
+        had_poses = rows[self._pose_count[rows] > 0]  # each wheel's mean signed command over the interval
+        if had_poses.size:
+            mean = self._command_sum[had_poses] / np.maximum(1, self._command_count[had_poses])[:, None, None]
+            _push(self._driving, self._driving_count, had_poses, mean, axis=2)
+        self._command_sum[rows] = 0.0
+        self._command_count[rows] = 0
+        pose = np.asarray(follower_poses, dtype=float)
+        d = np.asarray(follower_d, dtype=float)
+        _push(self._poses, self._pose_count, rows, pose[rows], axis=2)
+        _push(self._errors, self._error_count, rows, d[rows], axis=2)
+        return self._judge(sampling, d, pose, leader_still)
+
+    def _judge(
+        self, sampling: np.ndarray, d: np.ndarray, pose: np.ndarray, leader_still: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`WaitGuard._judge` for every follower of the sampling worlds."""
+        sampled = sampling[:, None]
+        closing_left = sampled & self._left_closing
+        back_closing = closing_left & (d <= self._left_error - self.progress)
+        moving_left = sampled & ~self._left_closing & self._left_moving
+        back_moving = moving_left & (travelled(self._left_at, pose, self.half_axle) >= self.progress)
+        judged = sampled & ~self._left_closing & ~self._left_moving & (d > self.tolerance)
+        samples, intervals = self._poses.shape[2], self._driving.shape[2]
+        full = ((self._pose_count == samples) & (self._driving_count == intervals))[:, None]
+        moved = travelled(self._poses, pose[:, :, None, :], self.half_axle).max(axis=2)
+        left_sum = right_sum = np.zeros_like(d)
+        for j in range(intervals):  # in order, as the single guard sums
+            left_sum = left_sum + self._driving[:, :, j, 0]
+            right_sum = right_sum + self._driving[:, :, j, 1]
+        drove = np.maximum(np.abs(left_sum), np.abs(right_sum)) / intervals
+        stuck = judged & full & (moved < self.progress) & (drove >= self.drive)
+        window = self._errors
+        closing_full = (self._error_count == window.shape[2])[:, None] & (window.shape[2] > 1)
+        not_closing = (window[:, :, 1:].min(axis=2, initial=np.inf) > window[:, :, 0] - self.progress) & closing_full
+        astray = judged & ~stuck & leader_still[:, None] & (d > NEAR_SLOT) & not_closing
+        self._left_closing &= ~back_closing
+        self._left_moving &= ~back_moving
+        self._left_moving |= stuck
+        self._left_at[stuck] = pose[stuck]
+        self._left_closing |= astray
+        self._left_error[astray] = d[astray]
+        back = back_closing | back_moving
+        left_out = stuck | astray
+        self.waited_for = (self.waited_for | back) & ~left_out
+        return left_out, back
+
+    def d_s_seen(self, follower_d: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`WaitGuard.d_s_seen` per world (worlds,)."""
+        counted = self.waited_for if exclude is None else self.waited_for & ~np.asarray(exclude, dtype=bool)
+        return excess_sum(follower_d, self.tolerance, counted)
+
+
+def excess_sum(follower_d: np.ndarray, tolerance: float, counted: np.ndarray | None = None) -> np.ndarray:
+    """Per world (rows of ``follower_d``), the followers' errors beyond ``tolerance`` summed in order (as
+    :meth:`WaitGuard.d_s_seen` sums them), those not ``counted`` left out: the d_s a leader is shown."""
+    excess = np.maximum(0.0, np.asarray(follower_d, dtype=float) - tolerance)
+    if counted is not None:
+        excess = np.where(counted, excess, 0.0)
+    total = np.zeros(excess.shape[0])
+    for k in range(excess.shape[1]):
+        total = total + excess[:, k]
+    return total

@@ -18,6 +18,7 @@ with every fault at zero:
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 
@@ -161,6 +162,7 @@ class RobotFaults:
     def __init__(self, config: FaultsConfig, names: Sequence[str]) -> None:
         self.names = tuple(names)
         self._pending = sorted(config.robot_faults, key=lambda fault: fault.at)
+        """Scheduled faults not yet due, earliest first."""
         self.motor_stopped = [False] * len(names)
         self.wheel_factor = [(1.0, 1.0)] * len(names)
 
@@ -170,6 +172,11 @@ class RobotFaults:
         while self._pending and self._pending[0].at <= time + 1e-9:
             due.append(self._pending.pop(0))
         return due
+
+    @property
+    def next_at(self) -> float:
+        """When the next scheduled fault is due (s; infinity when none is left)."""
+        return self._pending[0].at if self._pending else math.inf
 
     def apply(self, fault: RobotFault) -> tuple[int, str]:
         """Record ``fault``'s effect on motors and wheels; returns the robot index and a description
@@ -202,6 +209,53 @@ class RobotFaults:
             left, right = self.wheel_factor[index]
             parts.append(f"{'left' if left < 1 else 'right'} wheel at {min(left, right):.0%}")
         return ", ".join(parts) or None
+
+
+class BatchedRobotFaults:
+    """:class:`RobotFaults` for N worlds: each world's scheduled faults are its own ``RobotFaults`` (the
+    same rules), and what they leave the robots in is kept as arrays for the batched step: motors
+    stopped (worlds, robots) and wheel factors (worlds, robots, 2). Only worlds with a fault due are
+    visited; a world without faults costs nothing."""
+
+    def __init__(self, worlds: int, names: Sequence[str]) -> None:
+        self.names = tuple(names)
+        self._faults: list[RobotFaults | None] = [None] * worlds
+        self._next = np.full(worlds, np.inf)
+        self.motor_stopped = np.zeros((worlds, len(names)), dtype=bool)
+        self.wheel_factor = np.ones((worlds, len(names), 2))
+
+    def set(self, world: int, faults: Sequence[RobotFault], names: Sequence[str] | None = None) -> None:
+        """World ``world`` starts again with these scheduled faults (none: healthy robots), its robots
+        called ``names`` (by default the batch's)."""
+        self.motor_stopped[world] = False
+        self.wheel_factor[world] = 1.0
+        if not faults:
+            self._faults[world], self._next[world] = None, np.inf
+            return
+        self._faults[world] = RobotFaults(FaultsConfig(robot_faults=list(faults)), names or self.names)
+        self._next[world] = min(fault.at for fault in faults)
+
+    def due(self, time: np.ndarray, worlds: np.ndarray | None = None) -> list[tuple[int, int, RobotFault]]:
+        """Apply the faults due by each world's ``time`` (worlds,) in the mask ``worlds``; returns the
+        (world, robot index, fault) of each applied, in order (a kidnap is the caller's to carry out)."""
+        ready = time >= self._next - 1e-9
+        if worlds is not None:
+            ready &= worlds
+        applied = []
+        for world in np.flatnonzero(ready).tolist():
+            faults = self._faults[world]
+            assert faults is not None
+            for fault in faults.due(float(time[world])):
+                index, _ = faults.apply(fault)
+                applied.append((world, index, fault))
+            self.motor_stopped[world] = faults.motor_stopped
+            self.wheel_factor[world] = faults.wheel_factor
+            self._next[world] = faults.next_at
+        return applied
+
+    def wheels(self, commanded: np.ndarray) -> np.ndarray:
+        """What every robot's wheels deliver of the commanded speeds (worlds, robots, 2)."""
+        return np.where(self.motor_stopped[..., None], 0.0, commanded * self.wheel_factor)
 
 
 # ------------------------------------------------------------------------------ command-line options

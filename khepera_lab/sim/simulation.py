@@ -353,14 +353,11 @@ class Simulation:
 
     def _sense(self) -> _Sensed:
         """Due robot faults, then the position sensor and the IR ring as the controllers will read them."""
+        for fault in self.robot_faults.due(self.time):
+            self._robot_fault(fault)
         true_poses = self.world.poses()
         measured = self.position_sensor.measure(true_poses)
         true_distances = self.world.ir_distances(true_poses)
-        for fault in self.robot_faults.due(self.time):
-            self._robot_fault(fault)
-            true_poses = self.world.poses()
-            measured = self.position_sensor.measure(true_poses)
-            true_distances = self.world.ir_distances(true_poses)
         raw = self.ir_noise.apply(self.ir_response.raw(true_distances))
         if self.sensor_faults.active:
             raw = self.sensor_faults.apply(raw, true_distances)
