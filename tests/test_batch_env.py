@@ -268,3 +268,45 @@ def test_the_leaders_recipe_trains_on_batched_formations_with_failing_followers(
                         critic_hidden=(16, 16))
     result = train_vector(envs, spec, config, progress=False)
     assert result.steps == 80 and [row.length for row in result.curve] == [20] * 4
+
+
+def test_every_role_of_the_formation_batch_is_the_parallel_envs_with_failing_followers() -> None:
+    """FormationVectorEnv against PettingZoo's FormationEnv seeded 10 + k, a follower failing in every
+    episode (a kidnap among them: the reward of a kidnapped follower counts its jump as the single env
+    does): every agent's observation and reward, one episode of 400 steps, until a contact."""
+    from khepera_lab.rl.formation_env import FormationEnv
+    from khepera_lab.rl.vector import FormationVectorEnv
+
+    settings = {"follower_fault_probability": 1.0, "cooperative": True, "max_episode_steps": 400}
+    envs = 6
+    batch = FormationVectorEnv(envs, **settings)
+    singles = [FormationEnv(**settings) for _ in range(envs)]
+    observations, _ = batch.reset(seed=10)
+    single_observations = [env.reset(seed=10 + k)[0] for k, env in enumerate(singles)]
+    kinds = [faults._pending[0].kind for faults in batch.faults._faults if faults]
+    assert len(kinds) == envs and "kidnap" in kinds, kinds
+    agents = singles[0].possible_agents
+    rng = np.random.default_rng(5)
+    touched = np.zeros(envs, dtype=bool)
+    compared = 0
+    for _ in range(400):
+        for k in range(envs):
+            if touched[k]:
+                continue
+            leader = single_observations[k]["leader"]
+            followers = np.stack([single_observations[k][a] for a in agents[1:]])
+            assert np.allclose(observations["leader"][k], leader, rtol=0.0, atol=1e-6)
+            assert np.allclose(observations["followers"][k], followers, rtol=0.0, atol=1e-6)
+        actions = rng.uniform(-0.1, 0.1, (envs, len(agents), 2)).astype(np.float32)
+        observations, rewards, _, truncated, info = batch.step({"leader": actions[:, 0], "followers": actions[:, 1:]})
+        touched |= info["touching"]
+        for k, env in enumerate(singles):
+            single_observations[k], reward, _, _, _ = env.step({a: actions[k, i] for i, a in enumerate(agents)})
+            if touched[k]:
+                continue
+            expected = np.array([reward[a] for a in agents])
+            got = np.concatenate([[rewards["leader"][k]], rewards["followers"][k]])
+            assert np.allclose(got, expected, rtol=1e-9, atol=1e-9)
+            compared += 1
+    assert truncated.all()
+    assert compared >= envs * 300, f"steps compared before contacts: {compared}"

@@ -369,6 +369,7 @@ class FormationVectorEnv:
         restarting = self._done.copy()
         running = ~restarting
         time = self._steps * self.config.control_period  # each formation's clock, as its Simulation's
+        previous = self._d  # the errors of the last observation (a kidnap's jump counts as progress, as in the env)
         kidnapped = False
         for world, index, fault in self.faults.due(time, running):
             if fault.kind == "kidnap":
@@ -376,7 +377,6 @@ class FormationVectorEnv:
                 kidnapped = True
         if kidnapped:  # the errors and IR this step works from are those after the kidnap
             self._sense()
-        previous = self._d
         poses = self.world.poses
         self.guard.update(time, self._d[:, 1:], poses[:, 1:], self._commanded[:, 1:], poses[:, 0], running)
         applied = wheels
