@@ -5,6 +5,7 @@ overlap left, and one-line errors for batches that cannot be built."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -13,8 +14,9 @@ from khepera_lab.controllers.base import ExternalWheels
 from khepera_lab.controllers.braitenberg import BraitenbergLayer, apply_batch
 from khepera_lab.experiments.layouts import generate_layout
 from khepera_lab.model.scenario import BraitenbergConfig, Scenario
-from khepera_lab.sim.batch import BatchedSimulation, BatchedWorld, BatchError
+from khepera_lab.sim.batch import BatchedSimulation, BatchedWorld, BatchError, BatchFrame
 from khepera_lab.sim.formation import wrap_angles
+from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.simulation import Simulation
 
 from .helpers import scenario
@@ -43,23 +45,33 @@ def _wrapped(angle: np.ndarray) -> np.ndarray:
     return np.abs(wrap_angles(np.asarray(angle)))
 
 
-@pytest.mark.parametrize("robots", [3, 4])
-def test_in_free_space_every_pose_reading_error_and_reward_is_the_simulations(robots: int) -> None:
-    """Six suite layouts stepped together with the same random wheel commands as six Simulations (the
-    avoidance layer on), compared each step until a world's first contact."""
-    layouts = _layouts(robots, 6)
+def _beside(
+    layouts: list[Scenario], agent: type[ExternalWheels] = ExternalWheels
+) -> tuple[BatchedSimulation, list[Simulation], list[list[ExternalWheels]]]:
+    """The batch of ``layouts`` and a Simulation of each, every robot driven by an agent whose wheels
+    are set from outside."""
     batch = BatchedSimulation(layouts)
     simulations = [Simulation(s) for s in layouts]
-    agents = [[ExternalWheels() for _ in range(robots)] for _ in layouts]
+    agents = [[agent() for _ in s.robots] for s in layouts]
     for simulation, own in zip(simulations, agents, strict=True):
-        for index, agent in enumerate(own):
-            simulation.install_controller(index, agent)
-    rng = np.random.default_rng(7)
-    compared = np.zeros(len(layouts), dtype=int)
-    in_contact = np.zeros(len(layouts), dtype=bool)
-    seen = 0
-    for _ in range(STEPS):
-        wheels = rng.uniform(-0.1, 0.1, size=(len(layouts), robots, 2))
+        for index, robot_agent in enumerate(own):
+            simulation.install_controller(index, robot_agent)
+    return batch, simulations, agents
+
+
+def _until_contact(
+    batch: BatchedSimulation,
+    simulations: list[Simulation],
+    agents: list[list[ExternalWheels]],
+    wheels_of: Callable[[], np.ndarray],
+    steps: int,
+) -> Iterator[tuple[int, Frame, BatchFrame]]:
+    """Step the batch and the Simulations with the same wheels (``wheels_of()`` each step) and yield
+    (world, Frame, batch step) for each world that has not touched anything yet, after checking what
+    every comparison shares: positions, IR distances, the d_s shown and the delivered wheels."""
+    in_contact = np.zeros(len(simulations), dtype=bool)
+    for _ in range(steps):
+        wheels = wheels_of()
         for own, commands in zip(agents, wheels, strict=True):
             for agent, command in zip(own, commands, strict=True):
                 agent.action = (float(command[0]), float(command[1]))
@@ -69,17 +81,31 @@ def test_in_free_space_every_pose_reading_error_and_reward_is_the_simulations(ro
             if in_contact[k]:
                 continue
             assert np.abs(frame.poses[:, :2] - step.poses[k, :, :2]).max() <= TOLERANCE
-            assert _wrapped(frame.poses[:, 2] - step.poses[k, :, 2]).max() <= TOLERANCE
             assert np.abs(frame.ir_distance - step.ir_distance[k]).max() <= TOLERANCE
-            assert np.abs(frame.distance_error - step.distance_error[k]).max() <= TOLERANCE
-            assert _wrapped(frame.heading_error - step.heading_error[k]).max() <= TOLERANCE
-            assert abs(frame.d_s - step.d_s[k]) <= TOLERANCE
             assert abs(frame.d_s_seen - step.d_s_seen[k]) <= TOLERANCE
-            assert np.abs(frame.rewards - step.rewards[k]).max() <= 1e-6  # rewards are O(100): relative 1e-8
             assert np.abs(frame.wheel_speeds - step.wheel_speeds[k]).max() <= TOLERANCE
-            seen += int((step.ir_distance[k] < simulation.scenario.robot.ir_range).sum())
-            compared[k] += 1
+            yield k, frame, step
             in_contact[k] = step.touching[k].any() or any(simulation.world.collisions)
+
+
+@pytest.mark.parametrize("robots", [3, 4])
+def test_in_free_space_every_pose_reading_error_and_reward_is_the_simulations(robots: int) -> None:
+    """Six suite layouts stepped together with the same random wheel commands as six Simulations (the
+    avoidance layer on), compared each step until a world's first contact."""
+    layouts = _layouts(robots, 6)
+    batch, simulations, agents = _beside(layouts)
+    rng = np.random.default_rng(7)
+    compared = np.zeros(len(layouts), dtype=int)
+    seen = 0
+    wheels = lambda: rng.uniform(-0.1, 0.1, size=(len(layouts), robots, 2))  # noqa: E731
+    for k, frame, step in _until_contact(batch, simulations, agents, wheels, STEPS):
+        assert _wrapped(frame.poses[:, 2] - step.poses[k, :, 2]).max() <= TOLERANCE
+        assert np.abs(frame.distance_error - step.distance_error[k]).max() <= TOLERANCE
+        assert _wrapped(frame.heading_error - step.heading_error[k]).max() <= TOLERANCE
+        assert abs(frame.d_s - step.d_s[k]) <= TOLERANCE
+        assert np.abs(frame.rewards - step.rewards[k]).max() <= 1e-6  # rewards are O(100): relative 1e-8
+        seen += int((step.ir_distance[k] < simulations[k].scenario.robot.ir_range).sum())
+        compared[k] += 1
     assert (compared >= 100).sum() >= 4, f"steps compared per world before a contact: {compared.tolist()}"
     assert seen > 100, "the rays must have seen obstacles, walls or robots for the IR check to mean anything"
 
@@ -122,40 +148,21 @@ def test_robot_faults_sensor_noise_the_radio_and_the_wait_guard_are_the_simulati
     draws), errors each robot works from, d_s seen, delivered wheels and leave-outs, until a world's
     first contact."""
     layouts = [_faulty(layout, k) for k, layout in enumerate(_layouts(3, 6))]
-    batch = BatchedSimulation(layouts)
-    simulations = [Simulation(s) for s in layouts]
-    agents = [[_Recording() for _ in range(3)] for _ in layouts]
-    for simulation, own in zip(simulations, agents, strict=True):
-        for index, agent in enumerate(own):
-            simulation.install_controller(index, agent)
+    batch, simulations, agents = _beside(layouts, _Recording)
     rng = np.random.default_rng(11)
     compared = np.zeros(len(layouts), dtype=int)
-    in_contact = np.zeros(len(layouts), dtype=bool)
     left_out = differs = 0
-    for _ in range(400):  # 20 s: the guard needs 10 s to leave a stopped follower out
-        wheels = rng.uniform(-0.01, 0.06, size=(len(layouts), 3, 2))
-        for own, commands in zip(agents, wheels, strict=True):
-            for agent, command in zip(own, commands, strict=True):
-                agent.action = (float(command[0]), float(command[1]))
-        step = batch.step(wheels)
-        for k, simulation in enumerate(simulations):
-            frame = simulation.step()
-            if in_contact[k]:
-                continue
-            assert np.abs(frame.poses[:, :2] - step.poses[k, :, :2]).max() <= TOLERANCE
-            assert np.array_equal(frame.ir_raw, step.ir_raw[k])
-            assert np.abs(frame.ir_distance - step.ir_distance[k]).max() <= TOLERANCE
-            assert abs(frame.d_s_seen - step.d_s_seen[k]) <= TOLERANCE
-            assert np.abs(frame.wheel_speeds - step.wheel_speeds[k]).max() <= TOLERANCE
-            assert list(frame.dropped[1:]) == step.left_out[k].tolist()
-            assert np.abs(frame.distance_error - step.distance_error[k]).max() <= TOLERANCE
-            seen = np.array([agent.seen for agent in agents[k]])
-            assert np.abs(seen[:, 0] - step.observed_distance_error[k]).max() <= TOLERANCE
-            assert _wrapped(seen[:, 1] - step.observed_heading_error[k]).max() <= TOLERANCE
-            differs += int(np.abs(seen[:, 0] - frame.distance_error).max() > 1e-6)
-            left_out += int(step.left_out[k].sum())
-            compared[k] += 1
-            in_contact[k] = step.touching[k].any() or any(simulation.world.collisions)
+    wheels = lambda: rng.uniform(-0.01, 0.06, size=(len(layouts), 3, 2))  # noqa: E731
+    for k, frame, step in _until_contact(batch, simulations, agents, wheels, 400):  # 20 s: the guard needs 10
+        assert np.array_equal(frame.ir_raw, step.ir_raw[k])
+        assert list(frame.dropped[1:]) == step.left_out[k].tolist()
+        assert np.abs(frame.distance_error - step.distance_error[k]).max() <= TOLERANCE
+        seen = np.array([agent.seen for agent in agents[k]])
+        assert np.abs(seen[:, 0] - step.observed_distance_error[k]).max() <= TOLERANCE
+        assert _wrapped(seen[:, 1] - step.observed_heading_error[k]).max() <= TOLERANCE
+        differs += int(np.abs(seen[:, 0] - frame.distance_error).max() > 1e-6)
+        left_out += int(step.left_out[k].sum())
+        compared[k] += 1
     assert (compared >= 250).sum() >= 3, f"steps compared per world before a contact: {compared.tolist()}"
     assert left_out > 0, "a stopped follower must have been left out for the guard check to mean anything"
     assert differs > 100, "the radio must have made the followers work from stale poses for the check to mean anything"

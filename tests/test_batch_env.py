@@ -155,22 +155,30 @@ def test_the_trainer_runs_on_the_batched_env_and_counts_transitions_not_steps() 
     assert torch.equal(same[0], same[1]), "a seeded run on the batched env must be deterministic"
 
 
+def _leader_envs(envs: int, settings: dict) -> tuple[gym.vector.VectorEnv, list[gym.Env]]:
+    """The leader's vector env of ``envs`` formations and as many single envs, reset with seeds 10 and
+    10 + k: their first observations must already be equal."""
+    from khepera_lab.rl.registration import COOPERATIVE_LEADER_ID
+
+    vector = gym.make_vec(COOPERATIVE_LEADER_ID, num_envs=envs, vectorization_mode="vector_entry_point", **settings)
+    singles = [gym.make(COOPERATIVE_LEADER_ID, **settings) for _ in range(envs)]
+    observation, _ = vector.reset(seed=10)
+    for k, env in enumerate(singles):
+        assert np.array_equal(observation[k], env.reset(seed=10 + k)[0])
+    return vector, singles
+
+
 @pytest.mark.parametrize(
     "settings", [{}, {"obstacle_probability": 0.6, "max_obstacles": 2, "avoidance": True}], ids=["open", "obstacles"]
 )
 def test_each_cooperative_leader_sub_environment_is_the_single_env_with_its_seed(settings: dict) -> None:
     """The leader's id: 1,300 random leader actions (two episodes of 600 steps and the auto-reset), the
     followers driven by the shipped follower policy, against gymnasium.make(id) seeded 10 + k."""
-    from khepera_lab.rl.registration import COOPERATIVE_LEADER_ID
     from khepera_lab.rl.vector import CooperativeLeaderVectorEnv
 
     envs = 3
-    vector = gym.make_vec(COOPERATIVE_LEADER_ID, num_envs=envs, vectorization_mode="vector_entry_point", **settings)
+    vector, singles = _leader_envs(envs, settings)
     assert isinstance(vector.unwrapped, CooperativeLeaderVectorEnv)
-    singles = [gym.make(COOPERATIVE_LEADER_ID, **settings) for _ in range(envs)]
-    observation, _ = vector.reset(seed=10)
-    for k, env in enumerate(singles):
-        assert np.array_equal(observation[k], env.reset(seed=10 + k)[0])
     rng = np.random.default_rng(0)
     finished = np.zeros(envs, dtype=bool)
     touched = np.zeros(envs, dtype=bool)
@@ -215,17 +223,12 @@ def test_failing_followers_and_the_wait_guard_are_the_single_envs(avoidance: boo
     time): 1,900 random leader actions on 4 formations (three episodes each) against the single env
     seeded 10 + k, compared until a contact, episode by episode. The guard must have left followers out,
     and both envs at the same steps (the leader's d_s is one of its inputs)."""
-    from khepera_lab.rl.registration import COOPERATIVE_LEADER_ID
 
     settings = {"follower_fault_probability": 1.0}
     if avoidance:
         settings |= {"obstacle_probability": 0.6, "max_obstacles": 2, "avoidance": True}
     envs = 4
-    vector = gym.make_vec(COOPERATIVE_LEADER_ID, num_envs=envs, vectorization_mode="vector_entry_point", **settings)
-    singles = [gym.make(COOPERATIVE_LEADER_ID, **settings) for _ in range(envs)]
-    observation, _ = vector.reset(seed=10)
-    for k, env in enumerate(singles):
-        assert np.array_equal(observation[k], env.reset(seed=10 + k)[0])
+    vector, singles = _leader_envs(envs, settings)
     formation = vector.unwrapped.formation
     kinds = {fault.kind for faults in formation.faults._faults if faults for fault in faults._pending}
     rng = np.random.default_rng(0)

@@ -69,23 +69,40 @@ class GuardChange:
     reason: str
 
 
-class WaitGuard:
-    """Per-follower motion over the last ``wait_timeout`` seconds, and the d_s the leader waits for."""
+class _GuardRules:
+    """The formation's wait-guard rules, as both guards read them."""
 
-    def __init__(self, formation: FormationConfig, followers: int, half_axle: float = 0.0527) -> None:
+    tolerance: float
+    timeout: float | None
+    progress: float
+    drive: float
+    closing_timeout: float | None
+    half_axle: float
+
+    def _take_rules(self, formation: FormationConfig, half_axle: float) -> tuple[int, int]:
+        """Read the rules; returns how many pose samples the motion rule keeps and how many error
+        samples the closing rule keeps (1 when a rule is off)."""
         self.tolerance = formation.slot_tolerance
         self.timeout = formation.wait_timeout
         self.progress = formation.wait_progress
         self.drive = formation.wait_drive
+        self.closing_timeout = formation.closing_timeout
         self.half_axle = half_axle
         samples = 1 + round(self.timeout / SAMPLE_PERIOD) if self.timeout is not None else 1
+        closing = 1 + round(self.closing_timeout / SAMPLE_PERIOD) if self.closing_timeout is not None else 1
+        return samples, closing
+
+
+class WaitGuard(_GuardRules):
+    """Per-follower motion over the last ``wait_timeout`` seconds, and the d_s the leader waits for."""
+
+    def __init__(self, formation: FormationConfig, followers: int, half_axle: float = 0.0527) -> None:
+        samples, closing = self._take_rules(formation, half_axle)
         self._poses: list[deque[tuple[float, float, float]]] = [deque(maxlen=samples) for _ in range(followers)]
         self._driving: list[deque[tuple[float, float]]] = [deque(maxlen=samples - 1 or 1) for _ in range(followers)]
         self._command_sum = [[0.0, 0.0] for _ in range(followers)]
         self._command_count = [0] * followers
         self._left_at: list[tuple[float, float, float] | None] = [None] * followers
-        self.closing_timeout = formation.closing_timeout
-        closing = 1 + round(self.closing_timeout / SAMPLE_PERIOD) if self.closing_timeout is not None else 1
         self._errors: list[deque[float]] = [deque(maxlen=closing) for _ in range(followers)]
         self._leader_poses: deque[tuple[float, float, float]] = deque(maxlen=closing)
         self._left_error: list[float | None] = [None] * followers
@@ -205,21 +222,14 @@ def _push(ring: np.ndarray, count: np.ndarray, worlds: np.ndarray, values: np.nd
     count[worlds] = np.minimum(count[worlds] + 1, view.shape[1])
 
 
-class BatchedWaitGuard:
+class BatchedWaitGuard(_GuardRules):
     """:class:`WaitGuard` for N worlds at once (arrays of shape (worlds, followers)): the same rules, the
     same constants and motion formula (:func:`travelled`), the same order of decisions and sums, so each
     world leaves out and takes back the followers its own ``WaitGuard`` would, at the same steps (tested
     against it). Each world has its own clock (an episode restarts one world: :meth:`reset`)."""
 
     def __init__(self, formation: FormationConfig, worlds: int, followers: int, half_axle: float = 0.0527) -> None:
-        self.tolerance = formation.slot_tolerance
-        self.timeout = formation.wait_timeout
-        self.progress = formation.wait_progress
-        self.drive = formation.wait_drive
-        self.closing_timeout = formation.closing_timeout
-        self.half_axle = half_axle
-        samples = 1 + round(self.timeout / SAMPLE_PERIOD) if self.timeout is not None else 1
-        closing = 1 + round(self.closing_timeout / SAMPLE_PERIOD) if self.closing_timeout is not None else 1
+        samples, closing = self._take_rules(formation, half_axle)
         n, f = worlds, followers
         self._poses = np.zeros((n, f, samples, 3))
         self._pose_count = np.zeros(n, dtype=np.int64)
