@@ -74,17 +74,13 @@ def _timed(step, seconds: float, least: int = 3) -> tuple[int, float]:
     return calls, time.perf_counter() - started
 
 
-def _array_bytes(part: object) -> int:
-    """The bytes of every numpy array an object holds as an attribute (None: 0)."""
-    if part is None:
-        return 0
-    values = vars(part).values() if hasattr(part, "__dict__") else part._asdict().values()
-    return sum(value.nbytes for value in values if isinstance(value, np.ndarray))
-
-
 def batched(size: int, pool: list[Scenario], seconds: float) -> dict[str, float]:
     """Env-steps/s and bytes per world of ``size`` worlds (the pool's layouts, cycled)."""
-    simulation = BatchedSimulation([pool[k % len(pool)] for k in range(size)])
+    scenarios = [pool[k % len(pool)] for k in range(size)]
+    tracemalloc.start()  # what building the batch keeps: its arrays and its per-world Python objects
+    simulation = BatchedSimulation(scenarios)
+    built, _ = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
     rng = np.random.default_rng(0)
     commands = [rng.uniform(-0.1, 0.1, size=(size, 3, 2)) for _ in range(16)]
     counter = iter(range(10**12))
@@ -98,8 +94,7 @@ def batched(size: int, pool: list[Scenario], seconds: float) -> dict[str, float]
     step()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    state = sum(_array_bytes(part) for part in (simulation, simulation.world, simulation.world.layouts,
-                                                simulation.slots, simulation.guard, simulation.robot_faults))
+    state = built + (simulation._previous_d.nbytes if simulation._previous_d is not None else 0)
     calls, wall = _timed(step, seconds)
     return {
         "env_steps_per_s": round(size * calls / wall, 1),

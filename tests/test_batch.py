@@ -161,13 +161,52 @@ def test_robot_faults_sensor_noise_the_radio_and_the_wait_guard_are_the_simulati
         assert np.abs(seen[:, 0] - step.observed_distance_error[k]).max() <= TOLERANCE
         assert _wrapped(seen[:, 1] - step.observed_heading_error[k]).max() <= TOLERANCE
         differs += int(np.abs(seen[:, 0] - frame.distance_error).max() > 1e-6)
-        left_out += int(step.left_out[k].sum())
+        left_out += int((~batch.guard.waited_for[k]).sum())  # every world is cooperative: row k is world k
         compared[k] += 1
     assert (compared >= 250).sum() >= 3, f"steps compared per world before a contact: {compared.tolist()}"
-    assert left_out > 0, "a stopped follower must have been left out for the guard check to mean anything"
+    assert left_out > 0, "the guard must have left a stopped follower out for the check to mean anything"
     assert differs > 100, "the radio must have made the followers work from stale poses for the check to mean anything"
     assert not batch.robot_faults.motor_stopped.any()  # repaired at 16 s
     assert batch.robot_faults.wheel_factor[:, 2, 0].tolist() == [0.3] * 6
+
+
+def test_a_restarted_world_runs_on_as_a_new_simulation_of_its_scenario() -> None:
+    """Six faulty worlds run 8 s (a follower stopped, the radio lossy, ...); worlds 1 and 3 are put
+    back at their starts and restarted: from then on they are new Simulations of their scenarios (the
+    clock, the robot faults, the guard, the noise and the radio all start over), the others run on."""
+    layouts = [_faulty(layout, k) for k, layout in enumerate(_layouts(3, 6))]
+    batch = BatchedSimulation(layouts)
+    rng = np.random.default_rng(2)
+    for _ in range(160):
+        batch.step(rng.uniform(-0.01, 0.06, size=(6, 3, 2)))
+    assert batch.robot_faults.motor_stopped[:, 1].all()
+    again = np.array([1, 3])
+    starts = np.array([[[r.x, r.y, r.theta] for r in layouts[k].robots] for k in again])
+    batch.world.set_poses(again, starts)
+    batch.restart(again)
+    assert batch.steps[again].tolist() == [0, 0] and not batch.robot_faults.motor_stopped[again].any()
+    fresh = [Simulation(layouts[k]) for k in again]
+    agents = [[ExternalWheels() for _ in range(3)] for _ in again]
+    for simulation, own in zip(fresh, agents, strict=True):
+        for index, agent in enumerate(own):
+            simulation.install_controller(index, agent)
+    compared = 0
+    for _ in range(300):
+        wheels = rng.uniform(-0.01, 0.06, size=(6, 3, 2))
+        step = batch.step(wheels)
+        for row, (k, simulation) in enumerate(zip(again.tolist(), fresh, strict=True)):
+            for agent, command in zip(agents[row], wheels[k], strict=True):
+                agent.action = (float(command[0]), float(command[1]))
+            frame = simulation.step()
+            if any(simulation.world.collisions) or step.touching[k].any():
+                continue
+            assert np.abs(frame.poses[:, :2] - step.poses[k, :, :2]).max() <= TOLERANCE
+            assert np.array_equal(frame.ir_raw, step.ir_raw[k])
+            assert abs(frame.d_s_seen - step.d_s_seen[k]) <= TOLERANCE
+            assert list(frame.dropped[1:]) == step.left_out[k].tolist()
+            assert np.abs(frame.rewards - step.rewards[k]).max() <= 1e-6
+            compared += 1
+    assert compared >= 400, f"steps compared before a contact: {compared}"
 
 
 def test_the_batched_avoidance_layer_is_the_scalar_one() -> None:

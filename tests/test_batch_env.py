@@ -313,3 +313,42 @@ def test_every_role_of_the_formation_batch_is_the_parallel_envs_with_failing_fol
             compared += 1
     assert truncated.all()
     assert compared >= envs * 300, f"steps compared before contacts: {compared}"
+
+
+@pytest.mark.parametrize("env_id", ["KheperaGoToTarget-v4", "KheperaCooperativeLeader-v0"])
+def test_sb3_runs_on_the_batched_worlds_and_sees_each_finished_episode_reset_at_once(env_id: str) -> None:
+    """The SB3 adapter: a sub-environment that finishes is started again in the same step, its last
+    observation in ``terminal_observation``, and the first observation of its next episode is the one
+    Gymnasium's NEXT_STEP env gives one step later (the same draws). SAC then learns on it."""
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import SAC
+
+    from khepera_lab.rl.sb3 import BatchedVecEnv
+
+    settings = {"max_episode_steps": 15}
+    adapter = BatchedVecEnv(gym.make_vec(env_id, num_envs=3, **settings))
+    reference = gym.make_vec(env_id, num_envs=3, **settings)
+    adapter.seed(21)
+    observations = adapter.reset()
+    expected, _ = reference.reset(seed=21)
+    assert np.array_equal(observations, expected)
+    rng = np.random.default_rng(4)
+    for step in range(15):
+        actions = rng.uniform(-0.1, 0.1, (3, 2)).astype(np.float32)
+        observations, rewards, dones, infos = adapter.step(actions)
+        expected, expected_rewards, terminated, truncated, _ = reference.step(actions)
+        assert np.allclose(rewards, expected_rewards, atol=1e-5) and rewards.dtype == np.float32
+        assert np.array_equal(dones, terminated | truncated)
+        if step < 14:
+            assert not dones.any() and np.array_equal(observations, expected)
+    assert dones.all() and all(info["TimeLimit.truncated"] for info in infos)
+    assert all(np.array_equal(info["terminal_observation"], expected[k]) for k, info in enumerate(infos))
+    started, *_ = reference.step(np.zeros((3, 2), np.float32))  # NEXT_STEP: this step starts them over
+    assert np.array_equal(observations, started)
+    with pytest.raises(TypeError, match="batched vector envs"):
+        BatchedVecEnv(gym.vector.SyncVectorEnv([lambda: gym.make("KheperaGoToTarget-v4")]))
+
+    model = SAC("MlpPolicy", BatchedVecEnv(gym.make_vec(env_id, num_envs=4)), learning_starts=40, batch_size=32,
+                seed=0)
+    model.learn(200)
+    assert model.num_timesteps >= 200 and model.replay_buffer.size() >= 40

@@ -146,6 +146,16 @@ class GoToTargetVectorEnv(VectorEnv):
         self._done[:] = False
         return self._observe(), self._info()
 
+    def start_finished(self) -> np.ndarray:
+        """Start the next episode of every sub-environment whose episode just ended now, rather than on
+        the next step (the same draws ``AutoresetMode.NEXT_STEP`` would give), and return every
+        sub-environment's observation: for learners whose vector API resets at once (SB3's ``VecEnv``,
+        :mod:`khepera_lab.rl.sb3`)."""
+        for k in np.flatnonzero(self._done):
+            self._start(int(k))
+        self._done[:] = False
+        return self._observe()
+
     # ------------------------------------------------------------------------------ stepping
     def _wheels(self, actions: np.ndarray) -> np.ndarray:
         values = np.asarray(actions, dtype=np.float64)
@@ -461,6 +471,17 @@ class CooperativeLeaderVectorEnv(VectorEnv):
         self._started = True
         self._done[:] = False
         return self._observations["leader"], self._info(info)
+
+    def start_finished(self) -> np.ndarray:
+        """:meth:`GoToTargetVectorEnv.start_finished` for the leader's formations."""
+        finished = np.flatnonzero(self._done)
+        for k in finished:
+            self._reseed(int(k))
+            self.formation._start(int(k))
+        self.formation._done[finished] = False
+        self._done[:] = False
+        self._observations = self.formation._observe()
+        return self._observations["leader"]
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if not self._started:

@@ -172,7 +172,7 @@ class BatchedWorld:
         self._not_self = ~np.eye(r, dtype=bool)
         self.touching = np.zeros((n, r, 3), dtype=bool)
         """Per world and robot: whether it touched another robot, an obstacle, a wall this step."""
-        self.collisions = np.zeros((n, r, 3), dtype=np.int64)
+        self.collisions = np.zeros((n, r, 3), dtype=np.int32)  # counts: int32 is plenty (36 B a world less)
         """Per world and robot: collisions so far by kind (a touch after ``COLLISION_GAP`` s apart)."""
         self._apart_since = np.full((n, r, 3), np.inf)  # never touched: a first touch counts
         self._was_touching = np.zeros((n, r, 3), dtype=bool)
@@ -535,7 +535,10 @@ class BatchFrame(NamedTuple):
     as the Frame's), the targets (…, 2), d and e (worlds, robots), d_s and the d_s the leader is shown
     (worlds), the rewards of the step, the wheel speeds the robots' wheels delivered (after a robot
     fault), the contacts the move made (…, 3), and which followers the leader's d_s leaves out (worlds,
-    followers: the guard's, or not heard past ``drop_timeout``)."""
+    followers: the guard's, or not heard past ``drop_timeout``). One difference from the Frame: the
+    guard runs for the cooperative worlds only, so a non-cooperative world's ``d_s_seen`` and
+    ``left_out`` leave out only the followers not heard (its Frame reports what its guard decides,
+    which nothing there acts on)."""
 
     poses: np.ndarray
     ir_distance: np.ndarray
@@ -614,35 +617,53 @@ class BatchedSimulation:
         self.guard = BatchedWaitGuard(first.formation, guarded, robots - 1, first.robot.axle_length / 2)
         self._commanded = np.zeros((guarded, robots, 2))
         """The guarded worlds' wheel commands of the last step (what the guard judges motion against)."""
+        self.scenarios = list(scenarios)
         self.robot_faults: BatchedRobotFaults | None = None
         if any(s.faults.robot_faults for s in scenarios):
             self.robot_faults = BatchedRobotFaults(n, [r.name for r in first.robots])
-            for k, s in enumerate(scenarios):
-                self.robot_faults.set(k, s.faults.robot_faults, [r.name for r in s.robots])
         self._noise: dict[int, tuple[IRNoise, SensorFaults]] = {}
         """Per world with IR noise or sensor faults: its Simulation's generators."""
-        for k, s in enumerate(scenarios):
-            seeds = np.random.SeedSequence(s.seed).spawn(2)
-            noise = IRNoise(s.sensors.ir_std, int(seeds[0].generate_state(1)[0]), s.robot.ir_max_reading)
-            faults = SensorFaults(s.faults, [r.name for r in s.robots], self.response, s.seed)
-            if noise.std > 0 or faults.active:
-                self._noise[k] = (noise, faults)
         self._positions: dict[int, PositionSensor] = {}
         """Per world with position noise: its Simulation's position sensor."""
         self._radios: dict[int, tuple[Radio, tuple[Slot, ...]]] = {}
         """Per world with a faulty radio: its Simulation's radio and the world's slots."""
-        for k, s in enumerate(scenarios):
-            seeds = np.random.SeedSequence(s.seed).spawn(2)
-            sensor = PositionSensor(s.sensors.position_std, s.sensors.heading_std, int(seeds[1].generate_state(1)[0]))
-            if sensor.noisy:
-                self._positions[k] = sensor
-            if s.faults.radio:
-                self._radios[k] = (Radio(s.faults, robots - 1, s.seed), formation_slots(s.formation, robots - 1))
+        for k in range(n):
+            self._start_world(k)
+
+    def _start_world(self, k: int) -> None:
+        """World ``k``'s faults, noise and radio as a new Simulation of its scenario has them: its robot
+        faults scheduled, its generators seeded from the scenario's seed."""
+        s = self.scenarios[k]
+        names = [r.name for r in s.robots]
+        if self.robot_faults is not None:
+            self.robot_faults.set(k, s.faults.robot_faults, names)
+        seeds = np.random.SeedSequence(s.seed).spawn(2)
+        noise = IRNoise(s.sensors.ir_std, int(seeds[0].generate_state(1)[0]), s.robot.ir_max_reading)
+        faults = SensorFaults(s.faults, names, self.response, s.seed)
+        if noise.std > 0 or faults.active:
+            self._noise[k] = (noise, faults)
+        sensor = PositionSensor(s.sensors.position_std, s.sensors.heading_std, int(seeds[1].generate_state(1)[0]))
+        if sensor.noisy:
+            self._positions[k] = sensor
+        if s.faults.radio:
+            followers = len(s.robots) - 1
+            self._radios[k] = (Radio(s.faults, followers, s.seed), formation_slots(s.formation, followers))
 
     def restart(self, worlds: np.ndarray) -> None:
-        """Worlds whose robots were put somewhere new: their next reward has no previous step."""
+        """Worlds (indices) whose robots were put somewhere new (``world.set_poses``) start again as new
+        Simulations of their scenarios would: the clock at 0, the robot faults rescheduled, the guard
+        waiting for every follower, noise and radio seeded anew; their next reward has no previous step."""
+        worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
+        self.steps[worlds] = 0
+        for k in worlds.tolist():
+            self._start_world(k)
+        guarded = np.flatnonzero(np.isin(self.guarded, worlds))  # their rows in the guard's arrays
+        self.guard.reset(guarded)
+        self._commanded[guarded] = 0.0
         if self._previous_d is not None:
-            _, d, _, _ = formation_errors_batch(self.world.poses[worlds], self.goal[worlds], self.slots)
+            slots = BatchSlots(self.slots.rho[worlds], self.slots.phi[worlds])
+            _, d, _, _ = formation_errors_batch(self.world.poses[worlds], self.goal[worlds], slots)
+            self._previous_d = self._previous_d.copy()  # the last Frame's d stays as it was
             self._previous_d[worlds] = d
 
     def _sense(self) -> tuple[np.ndarray, np.ndarray | None]:
@@ -710,6 +731,7 @@ class BatchedSimulation:
                 rewards[mask] = step_rewards_batch(
                     e[mask], d[mask], previous[mask], d_s[mask], cooperative, scenario.rewards, scenario.control_period
                 )
+        d.flags.writeable = False  # kept as the next step's previous d: the Frame's copy must not change it
         self._previous_d = d
         wheels = np.asarray(wheels, dtype=float)
         v_left, v_right = wheels[..., 0], wheels[..., 1]

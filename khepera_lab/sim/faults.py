@@ -236,11 +236,15 @@ class BatchedRobotFaults:
         self._next[world] = min(fault.at for fault in faults)
 
     def due(self, time: np.ndarray, worlds: np.ndarray | None = None) -> list[tuple[int, int, RobotFault]]:
-        """Apply the faults due by each world's ``time`` (worlds,) in the mask ``worlds``; returns the
-        (world, robot index, fault) of each applied, in order (a kidnap is the caller's to carry out)."""
+        """Apply the faults due by each world's ``time`` (worlds,) in the boolean mask ``worlds``;
+        returns the (world, robot index, fault) of each applied, in order (a kidnap is the caller's to
+        carry out)."""
         ready = time >= self._next - 1e-9
         if worlds is not None:
-            ready &= worlds
+            mask = np.asarray(worlds)
+            if mask.dtype != bool or mask.shape != ready.shape:
+                raise ValueError(f"worlds must be a boolean mask of shape {ready.shape}")
+            ready &= mask
         applied = []
         for world in np.flatnonzero(ready).tolist():
             faults = self._faults[world]
