@@ -17,8 +17,8 @@ where it differs:
   :func:`~khepera_lab.sim.formation.formation_errors_batch` (the Simulation's formulas on arrays), the
   paper's rewards by :mod:`khepera_lab.sim.rewards`' own functions; the d_s a cooperative leader is
   shown by the wait guard on arrays (:class:`~khepera_lab.sim.cooperation.BatchedWaitGuard`).
-* **The fault models** of the Simulation: robot faults, IR noise and sensor faults, each world's own
-  objects with its Simulation's seeds (see :class:`BatchedSimulation`).
+* **The fault models** of the Simulation: robot faults, IR and position noise, sensor faults and the
+  radio, each world's own objects with its Simulation's seeds (see :class:`BatchedSimulation`).
 * **Contacts without a physics engine.** After the move, a robot that overlaps a wall, a box or a
   cylinder is put back onto its surface; two robots that overlap are pushed apart along the line between
   their centres, each by the share of the overlap its own motion towards the other made (both half when
@@ -570,8 +570,9 @@ class BatchedSimulation:
 
     The wait guard is :class:`~khepera_lab.sim.cooperation.BatchedWaitGuard` (arrays), run for the
     cooperative worlds, whose leaders are shown what it decides; a non-cooperative world's leader is
-    shown nothing, so its ``d_s_seen`` counts every follower's excess over ``slot_tolerance`` (where its
-    Simulation's Frame reports what its own guard decides) and ``left_out`` is all False. Robot faults
+    shown nothing, so its ``d_s_seen`` counts the excess over ``slot_tolerance`` of every follower it
+    hears (where its Simulation's Frame reports what its own guard decides) and ``left_out`` only the
+    followers not heard. Robot faults
     (stop, wheel, kidnap, repair at their scheduled times), IR noise (``sensors.ir_std``) and sensor
     faults (table noise, dropout, stuck sensors) are each world's own ``RobotFaults``, ``IRNoise`` and
     ``SensorFaults``, seeded as its Simulation seeds them, so a world draws the same random numbers as
@@ -650,10 +651,12 @@ class BatchedSimulation:
             self._radios[k] = (Radio(s.faults, followers, s.seed), formation_slots(s.formation, followers))
 
     def restart(self, worlds: np.ndarray) -> None:
-        """Worlds (indices) whose robots were put somewhere new (``world.set_poses``) start again as new
-        Simulations of their scenarios would: the clock at 0, the robot faults rescheduled, the guard
-        waiting for every follower, noise and radio seeded anew; their next reward has no previous step."""
-        worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
+        """Worlds (indices or a mask) whose robots were put somewhere new (``world.set_poses``) start
+        over as a new Simulation of their scenario would: the clock at 0, the robot faults rescheduled,
+        the guard waiting for every follower, noise and radio seeded anew, no previous step for the
+        next reward."""
+        worlds = np.atleast_1d(np.asarray(worlds))
+        worlds = np.flatnonzero(worlds) if worlds.dtype == bool else worlds.astype(np.int64)
         self.steps[worlds] = 0
         for k in worlds.tolist():
             self._start_world(k)
