@@ -357,6 +357,14 @@ class FormationVectorEnv:
         self._done[:] = False
         return self._observe(), self._info()
 
+    def start_finished(self) -> dict[str, np.ndarray]:
+        """:meth:`GoToTargetVectorEnv.start_finished` for the formations: each that just ended starts its
+        next episode now; returns every role's observations."""
+        for k in np.flatnonzero(self._done):
+            self._start(int(k))
+        self._done[:] = False
+        return self._observe()
+
     def _wheels(self, actions: dict[str, np.ndarray]) -> np.ndarray:
         if not isinstance(actions, dict) or set(actions) != {"leader", "followers"}:
             raise ValueError("actions must be {'leader': (N, 2), 'followers': (N, F, 2)}")
@@ -474,13 +482,10 @@ class CooperativeLeaderVectorEnv(VectorEnv):
 
     def start_finished(self) -> np.ndarray:
         """:meth:`GoToTargetVectorEnv.start_finished` for the leader's formations."""
-        finished = np.flatnonzero(self._done)
-        for k in finished:
+        for k in np.flatnonzero(self._done):
             self._reseed(int(k))
-            self.formation._start(int(k))
-        self.formation._done[finished] = False
         self._done[:] = False
-        self._observations = self.formation._observe()
+        self._observations = self.formation.start_finished()
         return self._observations["leader"]
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:

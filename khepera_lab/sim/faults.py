@@ -232,8 +232,8 @@ class BatchedRobotFaults:
         if not faults:
             self._faults[world], self._next[world] = None, np.inf
             return
-        self._faults[world] = RobotFaults(FaultsConfig(robot_faults=list(faults)), names or self.names)
-        self._next[world] = min(fault.at for fault in faults)
+        scheduled = RobotFaults(FaultsConfig(robot_faults=list(faults)), names or self.names)
+        self._faults[world], self._next[world] = scheduled, scheduled.next_at
 
     def due(self, time: np.ndarray, worlds: np.ndarray | None = None) -> list[tuple[int, int, RobotFault]]:
         """Apply the faults due by each world's ``time`` (worlds,) in the boolean mask ``worlds``;
