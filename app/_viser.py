@@ -326,10 +326,16 @@ class SceneScope:
                     yield window
         finally:
             for task in (pending, woken):
-                if task is not None and not task.done():
+                if task is None:
+                    continue
+                if not task.done():
                     task.cancel()
                     with contextlib.suppress(BaseException):
                         await task
+                elif not task.cancelled():
+                    # Closed while it was finishing (the connection ended): read its end, so that asyncio
+                    # does not log "Task exception was never retrieved" for a StopAsyncIteration.
+                    task.exception()
             await inner.aclose()
 
 
