@@ -38,7 +38,7 @@ import numpy as np  # noqa: E402
 from khepera_lab.controllers.base import ExternalWheels  # noqa: E402
 from khepera_lab.experiments.layouts import generate_layout  # noqa: E402
 from khepera_lab.model.scenario import RobotFault, Scenario  # noqa: E402
-from khepera_lab.sim.batch import BatchedSimulation  # noqa: E402
+from khepera_lab.sim.batch import BatchedSimulation, batch_ready  # noqa: E402
 from khepera_lab.sim.simulation import Simulation  # noqa: E402
 
 SUITE_SEED = 2025
@@ -54,14 +54,7 @@ def layouts(count: int = 50) -> list[Scenario]:
         index += 1
         if len(layout.robots) != 3:
             continue
-        found.append(
-            layout.model_copy(
-                update={
-                    "safety": layout.safety.model_copy(update={"enabled": False}),
-                    "fallback": layout.fallback.model_copy(update={"enabled": False}),
-                }
-            )
-        )
+        found.append(batch_ready(layout))
     return found
 
 

@@ -14,7 +14,7 @@ from khepera_lab.controllers.base import ExternalWheels
 from khepera_lab.controllers.braitenberg import BraitenbergLayer, apply_batch
 from khepera_lab.experiments.layouts import generate_layout
 from khepera_lab.model.scenario import BraitenbergConfig, Scenario
-from khepera_lab.sim.batch import BatchedSimulation, BatchedWorld, BatchError, BatchFrame
+from khepera_lab.sim.batch import BatchedSimulation, BatchedWorld, BatchError, BatchFrame, batch_ready
 from khepera_lab.sim.formation import wrap_angles
 from khepera_lab.sim.frame import Frame
 from khepera_lab.sim.simulation import Simulation
@@ -25,20 +25,10 @@ TOLERANCE = 1e-9
 STEPS = 200  # 10 s at Ts = 0.05 s
 
 
-def _bare(layout: Scenario) -> Scenario:
-    """A suite layout without what the batch leaves out (the shield, the fallback)."""
-    return layout.model_copy(
-        update={
-            "safety": layout.safety.model_copy(update={"enabled": False}),
-            "fallback": layout.fallback.model_copy(update={"enabled": False}),
-        }
-    )
-
-
 def _layouts(robots: int, count: int, seed: int = 2025) -> list[Scenario]:
     found = [s for s in (generate_layout(seed, i) for i in range(200)) if len(s.robots) == robots]
     assert len(found) >= count, f"the suite has {len(found)} layouts of {robots} robots"
-    return [_bare(s) for s in found[:count]]
+    return [batch_ready(s) for s in found[:count]]
 
 
 def _wrapped(angle: np.ndarray) -> np.ndarray:

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from khepera_lab.deploy.bridge import SPEED_UNIT, BridgeError, SimulatorBridge, bridge_scenario
-from khepera_lab.deploy.sil import build_program, run_in_the_loop
-from khepera_lab.experiments.runs import with_overrides
+from khepera_lab.deploy.sil import build_program, ddpg_scenario, run_in_the_loop
+from khepera_lab.experiments.runs import run_scenario, with_overrides
 from khepera_lab.model.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None or shutil.which("make") is None, reason="needs cc and make")
@@ -60,6 +60,17 @@ def test_three_programs_in_cooperative_formation_match_the_python_controllers(tm
     assert len(comparison.programs[0].names) == 3
     waited = max(f.d_s_seen for f in comparison.programs)
     assert waited > 0.3  # the leader was told its followers' error: the radio and d_s ran
+
+
+def test_the_programs_hold_wheel_reversals_as_the_lab_does(tmp_path: Path) -> None:
+    held = scenario("formation", True).model_dump()
+    held["smoothing"]["reversal_hold"] = 0.25
+    comparison = run_in_the_loop(Scenario.model_validate(held), tmp_path, wait=DEADLINE)
+    check(comparison)
+    unheld = run_scenario(ddpg_scenario(scenario("formation", True), "follower", "leader")).frames
+    pairs = zip(unheld, comparison.reference, strict=True)
+    moved = max(float(np.abs(a.poses[:, :2] - b.poses[:, :2]).max()) for a, b in pairs)
+    assert moved > 0.01  # the hold changed this run, in the lab and on the robots alike
 
 
 def test_radio_messages_with_non_finite_or_garbled_values_are_ignored(tmp_path: Path) -> None:
@@ -168,6 +179,7 @@ def test_the_robot_program_refuses_bad_options_in_one_line(tmp_path: Path) -> No
         (["--role", "wheel", "--name", "r"], "--role must be leader or follower"),
         (["--role", "follower", "--name", "f"], "needs --index"),
         (["--role", "leader", "--name", "r", "--pose", "1,2"], "--pose takes 3 numbers"),
+        (["--role", "leader", "--name", "r", "--reversal-hold", "nan"], "--reversal-hold must be a number in [0, 5]"),
         (["--role", "leader", "--name", "r", "--bridge", "127.0.0.1:1"], "cannot connect"),
     ):
         done = subprocess.run([str(program), *arguments], capture_output=True, text=True, timeout=DEADLINE)

@@ -26,6 +26,7 @@ void settings_defaults(settings_t *s) {
     s->shield = 1;
     s->min_gap = 0.025;
     s->decay = 0.3;
+    s->reversal_hold = 0.0;
 }
 
 double wrap_angle(double angle) { /* model/robot.py wrap_angle */
@@ -104,6 +105,24 @@ void shield(const settings_t *s, const double r[IR_COUNT], double *v_left, doubl
     if (clamped == forward) return;
     *v_left += clamped - forward;
     *v_right += clamped - forward;
+}
+
+void hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right) {
+    /* sim/simulation.py Simulation._hold_reversal, min_speed 0.1 of the limit */
+    const double least = 0.1 * s->wheel_limit;
+    const long steps = s->reversal_hold > 0 ? lround(s->reversal_hold / s->period) : 0;
+    double now[2];
+    int k, reverses = 0;
+    if (steps == 0) return;
+    now[0] = *v_left, now[1] = *v_right;
+    for (k = 0; k < 2; ++k)
+        if (now[k] * state->obeyed[k] < 0 && fabs(now[k]) >= least && fabs(state->obeyed[k]) >= least) reverses = 1;
+    if (reverses && ++state->asked <= steps) {
+        *v_left = state->obeyed[0], *v_right = state->obeyed[1];
+        return;
+    }
+    state->asked = 0;
+    state->obeyed[0] = now[0], state->obeyed[1] = now[1];
 }
 
 int guard_init(guard_t *g, int followers, double tolerance, double timeout, double progress, double drive,

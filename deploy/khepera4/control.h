@@ -2,7 +2,8 @@
  * same defaults, so that the program on the robot does what the simulation's controller did:
  * odometry (the world's exact unicycle arc), errors (khepera_lab/sim/formation.py), the authors' additive
  * Braitenberg layer (controllers/braitenberg.py, mode "add"), saturation (model/robot.py), the IR shield
- * (controllers/shield.py, without the obstacle map) and the leader's wait guard (sim/cooperation.py:
+ * (controllers/shield.py, without the obstacle map), the wheel-reversal hysteresis (sim/simulation.py
+ * _hold_reversal) and the leader's wait guard (sim/cooperation.py:
  * slot tolerance, the "cannot move" rule, the radio's drop_timeout; not the optional closing rule). */
 #ifndef CONTROL_H
 #define CONTROL_H
@@ -26,7 +27,14 @@ typedef struct {
     int shield;           /* the IR shield on */
     double min_gap;       /* m the shield keeps */
     double decay;         /* share of a gap's excess one step may close */
+    double reversal_hold; /* s a wheel reversal must persist before it is obeyed (0: off) */
 } settings_t;
+
+/* The wheel-reversal hysteresis's memory (model/scenario.py SmoothingConfig, sim/simulation.py). */
+typedef struct {
+    double obeyed[2]; /* the last command let through, m/s */
+    int asked;        /* control periods in a row a reversal of it has been asked for */
+} reversal_t;
 
 void settings_defaults(settings_t *s);
 
@@ -50,6 +58,11 @@ void saturate(double limit, double *v_left, double *v_right);
 
 /* The forward speed bounded so that no seen gap closes below min_gap faster than `decay` per step. */
 void shield(const settings_t *s, const double distance[IR_COUNT], double *v_left, double *v_right);
+
+/* The reversal hysteresis (after saturation, before the shield): a command that would reverse a wheel,
+ * old and new both at least a tenth of the wheel limit, is replaced by the last obeyed command until
+ * the reversal has been asked for in every period for longer than reversal_hold. */
+void hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right);
 
 /* The leader's wait guard over its followers. */
 typedef struct {

@@ -50,6 +50,7 @@ static void usage(void) {
             "  radio:    --listen PORT [--bind HOST] [--radio-wait-ms MS]\n"
             "  control:  [--period S] [--wheel-limit M_S] [--no-avoidance] [--no-shield] [--slot-tolerance M]\n"
             "            [--wait-timeout S] [--wait-progress M] [--wait-drive M_S] [--drop-timeout S]\n"
+            "            [--reversal-hold S]\n"
             "  run:      [--steps N] [--log FILE.csv]\n");
 }
 
@@ -144,6 +145,7 @@ static int parse(int argc, char **argv, options_t *o) {
                 {"--wait-progress", 1e-6, 1.0, &o->wait_progress},
                 {"--wait-drive", 0.0, 10.0, &o->wait_drive},
                 {"--drop-timeout", 0.0, 3600.0, &o->drop_timeout},
+                {"--reversal-hold", 0.0, 5.0, &o->settings.reversal_hold},
             };
             size_t f;
             int found = 0;
@@ -279,6 +281,7 @@ int main(int argc, char **argv) {
     guard_t *guard = NULL;
     report_t reports[MAX_FOLLOWERS];
     double reported_d[MAX_FOLLOWERS], commands[MAX_FOLLOWERS][2], last_command[2] = {0.0, 0.0};
+    reversal_t reversal = {{0.0, 0.0}, 0};
     int heard[MAX_FOLLOWERS];
     pose_t pose, poses[MAX_FOLLOWERS], leader = {0.0, 0.0, 0.0};
     long step, last_left = 0, last_right = 0, leader_step = -1;
@@ -359,6 +362,7 @@ int main(int argc, char **argv) {
         v[0] = wheels[0], v[1] = wheels[1];
         if (o.settings.avoidance) avoidance(&o.settings, distance, &v[0], &v[1]);
         saturate(o.settings.wheel_limit, &v[0], &v[1]);
+        hold_reversal(&o.settings, &reversal, &v[0], &v[1]);
         if (o.settings.shield) {
             shield(&o.settings, distance, &v[0], &v[1]);
             saturate(o.settings.wheel_limit, &v[0], &v[1]);

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from khepera_lab.cli.options import SEED, CliError, fault_arguments, faults_from, policy_controllers
+from khepera_lab.experiments.layouts import REVERSAL_HOLD
 from khepera_lab.model.validation import cli_int, cli_path
 
 
@@ -68,12 +69,35 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "law; the controllers alone, as the recipe's validations judge them)",
     )
     parser.add_argument(
+        "--reversal-hold",
+        type=_hold_seconds,
+        default=None,
+        metavar="S",
+        help=f"the wheel-reversal hysteresis of every layout, seconds (default: {REVERSAL_HOLD}; 0: off, the "
+        "controllers' own commands; see SmoothingConfig)",
+    )
+    parser.add_argument(
         "--robustness",
         action="store_true",
         help="instead: sweep packet loss (0, 0.1, 0.3, 0.5, 0.8) and IR noise (off, the Webots table, the "
         "table plus 10%% dropout), cooperative, and write DIR/robustness.csv, .json, .md and .png",
     )
     parser.set_defaults(handler=_evaluate)
+
+
+def _hold_seconds(text: str) -> float:
+    """``--reversal-hold``: seconds in [0, 5] (argparse turns the ValueError into one line)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text[:40]!r}") from None
+    if not 0.0 <= value <= 5.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be between 0 and 5 seconds, got {text[:40]!r}")
+    return value
+
+
+def _hold(args: argparse.Namespace) -> float:
+    return REVERSAL_HOLD if args.reversal_hold is None else args.reversal_hold
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -118,7 +142,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
             rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(),
-                                  fallback=not args.no_fallback)
+                                  fallback=not args.no_fallback, reversal_hold=_hold(args))
         paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, fallback=not args.no_fallback)
         print(paths["md"].read_text())
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
@@ -130,7 +154,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         return _evaluate_seeds(args, sets[0], modes, faults_from(args, FaultsConfig()))
 
     config = SuiteConfig(
-        seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()), fallback=not args.no_fallback
+        seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()), fallback=not args.no_fallback,
+        reversal_hold=_hold(args),
     )
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
@@ -163,7 +188,9 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
 
     if args.out.exists() and not args.out.is_dir():
         raise CliError(f"--out {args.out} exists and is not a folder")
-    config = SuiteConfig(seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback)
+    config = SuiteConfig(
+        seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback, reversal_hold=_hold(args)
+    )
     total = args.layouts * len(modes) * (1 + len(args.seeds))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
         on_ray = args.workers is not None or args.address is not None

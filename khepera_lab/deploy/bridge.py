@@ -51,12 +51,13 @@ class BridgeError(RuntimeError):
 
 
 def bridge_scenario(scenario: Scenario, *, duration: float | None = None, cooperative: bool | None = None) -> Scenario:
-    """The scenario as the bridge's world runs it: avoidance and the shield off (the programs run their
-    own), no liveness fallback (the robot program drives, whatever happens), with the given duration and
-    cooperation."""
+    """The scenario as the bridge's world runs it: avoidance, the reversal hysteresis and the shield off
+    (the programs run their own), no liveness fallback (the robot program drives, whatever happens),
+    with the given duration and cooperation."""
     data = scenario.model_dump()
     data["avoidance"]["enabled"] = False
     data["safety"]["enabled"] = False
+    data["smoothing"]["reversal_hold"] = 0.0
     data["fallback"]["enabled"] = False
     if duration is not None:
         data["duration"] = duration

@@ -31,6 +31,7 @@ from khepera_lab.model.scenario import (
     DDPGControllerConfig,
     SafetyConfig,
     Scenario,
+    SmoothingConfig,
 )
 from khepera_lab.sim.formation import formation_slots
 from khepera_lab.sim.frame import Frame
@@ -45,7 +46,7 @@ def program_folder() -> Path:
 def check_portable(scenario: Scenario) -> None:
     """Refuse a scenario whose settings the robot program does not port (one line naming them): it runs
     the authors' additive avoidance layer with its default weights, the IR shield with its default gap,
-    and the wait guard without the closing rule."""
+    the reversal hysteresis with its default speed, and the wait guard without the closing rule."""
     problems = []
     avoidance = scenario.avoidance.model_dump(exclude={"enabled"})
     if avoidance != BraitenbergConfig().model_dump(exclude={"enabled"}):
@@ -58,6 +59,8 @@ def check_portable(scenario: Scenario) -> None:
         problems.append("formation.closing_timeout (the closing rule is not ported)")
     if scenario.robot.limit_acceleration:
         problems.append("robot.limit_acceleration")
+    if scenario.smoothing.min_speed != SmoothingConfig().min_speed:
+        problems.append("smoothing.min_speed other than the default")
     if problems:
         raise ExportError(f"scenario '{scenario.name}': the robot program does not port {', '.join(problems)}")
 
@@ -107,6 +110,8 @@ def program_commands(
         common.append("--no-avoidance")
     if not scenario.safety.enabled:
         common.append("--no-shield")
+    if scenario.smoothing.reversal_hold > 0:
+        common += ["--reversal-hold", repr(scenario.smoothing.reversal_hold)]
     radio = ["--bind", "127.0.0.1", "--radio-wait-ms", "10000"]
 
     def log(name: str) -> list[str]:
@@ -132,7 +137,7 @@ def program_commands(
     return commands
 
 
-def _ddpg(scenario: Scenario, follower_policy: str, leader_policy: str) -> Scenario:
+def ddpg_scenario(scenario: Scenario, follower_policy: str, leader_policy: str) -> Scenario:
     """The scenario with every robot on the DDPG policies the programs were built with."""
     data = scenario.model_dump()
     leader: ControllerConfig = DDPGControllerConfig(policy=follower_policy, cooperative_policy=leader_policy)
@@ -179,7 +184,7 @@ def run_in_the_loop(
     ``intruder``, when given, runs in a thread beside the programs with their radio ports and an event
     set when the run is over: a test sends hostile radio traffic through it."""
     check_portable(scenario)
-    scenario = _ddpg(scenario, follower_policy, leader_policy)
+    scenario = ddpg_scenario(scenario, follower_policy, leader_policy)
     follower_program = build_program(follower_policy, build / "follower")
     leader_program = (
         build_program(leader_policy, build / "leader") if scenario.formation.cooperative else follower_program

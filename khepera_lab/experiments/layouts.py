@@ -32,6 +32,8 @@ ROBOT_CLEARANCE = 0.25
 PASSAGE = 0.3
 """Narrowest gap left between two obstacles, or an obstacle and a wall (m)."""
 BODY = 0.0704
+REVERSAL_HOLD = 0.25
+"""The suite's wheel-reversal hysteresis (s): 5 control periods (README, "Chatter")."""
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,9 @@ class SuiteConfig:
     fallback: bool = True
     """Run the liveness fallback (``FallbackConfig``) in every layout: the suite measures the lab as it
     is deployed. Training validations turn it off, so a policy is chosen on its own behaviour."""
+    reversal_hold: float = REVERSAL_HOLD
+    """The wheel-reversal hysteresis of every layout (``SmoothingConfig.reversal_hold``, s; 0: off), as
+    deployed; training validations turn it off too."""
 
 
 def _inside(x: float, y: float, half_w: float, half_h: float, margin: float) -> bool:
@@ -144,6 +149,7 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                 "duration": float(duration),
                 "safety": {"enabled": True},
                 "fallback": {"enabled": config.fallback},
+                "smoothing": {"reversal_hold": config.reversal_hold},
                 "seed": int(rng.integers(2**31)),
                 **({"faults": config.faults.model_dump()} if config.faults is not None else {}),
             }

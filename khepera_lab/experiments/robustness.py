@@ -19,7 +19,7 @@ from pathlib import Path
 
 from khepera_lab.controllers.sets import ControllerSet
 from khepera_lab.experiments.evaluation import run_layout
-from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
+from khepera_lab.experiments.layouts import REVERSAL_HOLD, SuiteConfig, generate_layout
 from khepera_lab.model.scenario import FaultsConfig
 
 PACKET_LOSS = (0.0, 0.1, 0.3, 0.5, 0.8)
@@ -59,10 +59,12 @@ def run_robustness(
     *,
     on_run: Callable[[], None] | None = None,
     fallback: bool = True,
+    reversal_hold: float = REVERSAL_HOLD,
 ) -> list[RobustnessRow]:
     """Every layout, cooperative, under every set at every level (the no-fault runs of both families are
-    the same runs and are run once); ``fallback`` runs the liveness fallback, as the suite does."""
-    base = SuiteConfig(seed=seed, layouts=layouts, fallback=fallback)
+    the same runs and are run once); ``fallback`` runs the liveness fallback and ``reversal_hold`` the
+    wheel-reversal hysteresis, as the suite does."""
+    base = SuiteConfig(seed=seed, layouts=layouts, fallback=fallback, reversal_hold=reversal_hold)
     scenarios = [generate_layout(seed, index, base) for index in range(layouts)]
     cache: dict[tuple[str, str], list] = {}
     rows = []

@@ -220,6 +220,32 @@ class SafetyConfig(_Model):
     )
 
 
+class SmoothingConfig(_Model):
+    """A hysteresis on wheel reversals, after avoidance and saturation, before the shield.
+
+    A learned controller, or a controller and the avoidance layer together, can sit on a boundary where
+    the command flips from one pivot to the other every step (±0.1 m/s) while the robot stays where it
+    is: a two-step limit cycle, not a decision. With ``reversal_hold`` > 0 a command that would reverse
+    a wheel (the old and the new command both at least ``min_speed`` of the wheel limit) is replaced by
+    the previous command until the reversal has been asked for in every step for longer than
+    ``reversal_hold`` seconds. A reversal that persists is delayed by that long; one that alternates
+    never takes effect, so the robot goes on turning the way it was and leaves the boundary. The shield
+    acts after it, so a held command cannot close an IR-seen gap. Off by default (the paper's pipeline);
+    on in the evaluation suite's layouts.
+    """
+
+    reversal_hold: float = Field(
+        0.0, ge=0.0, le=5.0, description="seconds a wheel reversal must persist before it is obeyed (0: off)"
+    )
+    min_speed: float = Field(
+        0.1, ge=0.0, le=1.0, description="share of the wheel limit below which a command reverses nothing"
+    )
+
+    def held_steps(self, control_period: float) -> int:
+        """How many control periods a reversal is held (0: off)."""
+        return round(self.reversal_hold / control_period) if self.reversal_hold > 0 else 0
+
+
 class FallbackConfig(_Model):
     """The liveness fallback: a robot that is stuck is driven by Villela's law until it has made progress.
 
@@ -421,6 +447,7 @@ class Scenario(_Model):
     avoidance: BraitenbergConfig = Field(default_factory=BraitenbergConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     fallback: FallbackConfig = Field(default_factory=FallbackConfig)
+    smoothing: SmoothingConfig = Field(default_factory=SmoothingConfig)
     sensors: SensorNoise = Field(default_factory=SensorNoise)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
     rewards: RewardWeights = Field(default_factory=RewardWeights)

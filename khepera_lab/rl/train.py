@@ -136,11 +136,13 @@ class _Drive:
 
 
 def validation_layout(index: int) -> Scenario:
-    """Formation layout ``index`` of the validation seed, without the liveness fallback: a policy is
-    chosen on its own behaviour (and the recipe's validations are the ones its weights were kept by)."""
+    """Formation layout ``index`` of the validation seed, without the liveness fallback and the reversal
+    hysteresis: a policy is chosen on its own behaviour (and the recipe's validations are the ones its
+    weights were kept by)."""
     from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
 
-    return generate_layout(VALIDATION_LAYOUT_SEED, index, SuiteConfig(seed=VALIDATION_LAYOUT_SEED, fallback=False))
+    own = SuiteConfig(seed=VALIDATION_LAYOUT_SEED, fallback=False, reversal_hold=0.0)
+    return generate_layout(VALIDATION_LAYOUT_SEED, index, own)
 
 
 def validate_in_formations(

@@ -117,6 +117,8 @@ class Simulation:
         self.cooperative = scenario.formation.cooperative
         self.wait_guard = WaitGuard(scenario.formation, self.followers, robot.axle_length / 2)
         self._commanded: list[tuple[float, float]] = [(0.0, 0.0)] * len(scenario.robots)
+        self._held: list[tuple[float, float]] = [(0.0, 0.0)] * len(scenario.robots)
+        self._reversal_asked: list[int] = [0] * len(scenario.robots)
         self.avoidance_enabled = scenario.avoidance.enabled
         self.avoidance_layer = BraitenbergLayer(scenario.avoidance, scenario.avoidance.speed_scale)
         fallback = scenario.fallback
@@ -409,6 +411,8 @@ class Simulation:
         mapped = self._obstacles_cache if shielded and scenario.safety.known_obstacles else ()
         radius = scenario.robot.body_radius
         fallback = self.fallback
+        hold_steps = scenario.smoothing.held_steps(scenario.control_period)
+        hold_speed = scenario.smoothing.min_speed * limit
         for i in range(n):
             x, y, theta = pose_rows[i]
             leader_cooperates = cooperative and i == 0
@@ -434,6 +438,8 @@ class Simulation:
             if self.avoidance_enabled:
                 v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
             v_left, v_right = saturate_wheels(v_left, v_right, limit)
+            if hold_steps:
+                v_left, v_right = self._hold_reversal(i, v_left, v_right, hold_steps, hold_speed)
             if shielded:
                 known = map_gaps(pose_rows[i], mapped, radius) if mapped else ()
                 v_left, v_right = saturate_wheels(
@@ -527,6 +533,24 @@ class Simulation:
             **self._fault_fields(),
             commands_applied=self.commands_applied,
         )
+
+    def _hold_reversal(
+        self, index: int, v_left: float, v_right: float, steps: int, least: float
+    ) -> tuple[float, float]:
+        """Robot ``index``'s command after the reversal hysteresis (:class:`SmoothingConfig`): its last
+        obeyed command while a reversal has been asked for ``steps`` control periods or fewer."""
+        last_left, last_right = self._held[index]
+        reverses = any(
+            new * old < 0 and abs(new) >= least and abs(old) >= least
+            for new, old in ((v_left, last_left), (v_right, last_right))
+        )
+        if reverses:
+            self._reversal_asked[index] += 1
+            if self._reversal_asked[index] <= steps:
+                return last_left, last_right
+        self._reversal_asked[index] = 0
+        self._held[index] = (v_left, v_right)
+        return v_left, v_right
 
     def _ramp(self, wheels: list[tuple[float, float]], most: float) -> list[tuple[float, float]]:
         """Each wheel moved from its last applied speed towards its command by at most ``most`` (m/s)."""
