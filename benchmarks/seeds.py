@@ -117,7 +117,8 @@ def main() -> int:
     table = seed_table(report)
     result = {
         "seeds": args.seeds,
-        "suite": {"layouts": args.layouts, "seed": args.suite_seed, "fallback": not args.no_fallback},
+        "suite": {"layouts": args.layouts, "seed": args.suite_seed, "fallback": not args.no_fallback,
+                  "reversal_hold": suite.reversal_hold},
         "per_seed": {name: {mode: asdict(s) for mode, s in modes.items()} for name, modes in report.per_seed.items()},
         "aggregate": report.aggregate,
         "median_seed": report.median_seed,
