@@ -13,8 +13,9 @@ Run: ``.venv/bin/python benchmarks/seeds.py --seeds 0 1 2 3 4 --layouts 20 --out
 (``--jobs 2`` trainings at once, one torch thread each; about 5 minutes of CPU per seed to train, and the
 evaluation; ``--workers 2`` evaluates on a local Ray). ``--evaluate-only`` re-evaluates folders
 trained before. Writes ``OUT/seeds.json`` and
-``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds.json`` (``seeds_no_fallback.json``
-with ``--no-fallback``).
+``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds_hold.json`` (with the suite's
+reversal hysteresis; ``seeds.json`` with ``--reversal-hold 0``, ``seeds_no_fallback*.json`` with
+``--no-fallback``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
-from khepera_lab.experiments.layouts import SuiteConfig
+from khepera_lab.experiments.layouts import REVERSAL_HOLD, SuiteConfig
 from khepera_lab.experiments.seeds import seed_report, seed_table
 
 
@@ -85,9 +86,12 @@ def main() -> int:
                         help="evaluate on a local Ray with this many workers (default: in this process)")
     parser.add_argument("--evaluate-only", action="store_true")
     parser.add_argument("--train-only", action="store_true")
-    parser.add_argument("--results", action="store_true", help="also write benchmarks/results/seeds.json")
+    parser.add_argument("--results", action="store_true",
+                        help="also write benchmarks/results/seeds.json (seeds_hold.json with the hold on)")
     parser.add_argument("--no-fallback", action="store_true",
                         help="evaluate without the liveness fallback (the policies alone)")
+    parser.add_argument("--reversal-hold", type=float, default=REVERSAL_HOLD,
+                        help=f"the suite's wheel-reversal hysteresis, s (default {REVERSAL_HOLD}; 0: off)")
     parser.add_argument("train_args", nargs="*", help="extra arguments for both train commands (after --)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -101,7 +105,8 @@ def main() -> int:
         if args.train_only:
             return 0
     train_times = {s: train_times.get(s) or recorded_train_seconds(s, args.out) for s in args.seeds}
-    suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed, fallback=not args.no_fallback)
+    suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed, fallback=not args.no_fallback,
+                        reversal_hold=args.reversal_hold)
     folders = [args.out / f"seed{s}" for s in args.seeds]
     if args.workers is None:
         report = seed_report(folders, suite)
@@ -129,7 +134,8 @@ def main() -> int:
     (args.out / "seeds.md").write_text(table)
     print(table)
     if args.results:
-        name = "seeds_no_fallback.json" if args.no_fallback else "seeds.json"
+        name = ("seeds_no_fallback" if args.no_fallback else "seeds") + ("_hold" if args.reversal_hold > 0 else "")
+        name += ".json"
         Path(__file__).with_name("results").joinpath(name).write_text(json.dumps(result, indent=2))
     return 0
 

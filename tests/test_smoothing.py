@@ -10,9 +10,16 @@ import pytest
 from khepera_lab.cli import main
 from khepera_lab.controllers.base import ExternalWheels
 from khepera_lab.experiments.layouts import REVERSAL_HOLD, SuiteConfig, generate_layout
-from khepera_lab.model.scenario import Scenario, ScenarioError, scenario_from_text
+from khepera_lab.model.scenario import (
+    ConstantControllerConfig,
+    Scenario,
+    ScenarioError,
+    SmoothingConfig,
+    scenario_from_text,
+)
 from khepera_lab.rl.train import validation_layout
 from khepera_lab.sim.batch import BatchedSimulation, unbatched_needs
+from khepera_lab.sim.commands import SetController
 from khepera_lab.sim.simulation import Simulation
 
 from .helpers import scenario
@@ -54,6 +61,26 @@ def test_a_lasting_reversal_is_obeyed_after_the_hold() -> None:
     assert (applied[15:] == PIVOT_LEFT).all()
     forward, _ = driven(0.25, [(0.1, 0.1)] * 4 + [(-0.1, -0.1)] * 10)  # a reversal of both wheels alike
     assert (forward[:9] > 0).all() and (forward[9:] < 0).all()
+
+
+def test_the_hold_is_a_whole_number_of_periods_halves_rounded_up_at_least_one() -> None:
+    steps = [SmoothingConfig(reversal_hold=h).held_steps(0.05) for h in (0.0, 0.01, 0.025, 0.125, 0.225, 0.25)]
+    assert steps == [0, 1, 1, 3, 5, 5]
+
+
+def test_a_new_controller_is_obeyed_at_once() -> None:
+    sim = Simulation(scenario(smoothing={"reversal_hold": 0.25}))
+    wheels = ExternalWheels()
+    sim.install_controller(0, wheels)
+    wheels.action = PIVOT_RIGHT
+    for _ in range(3):
+        sim.step()
+    fresh = ExternalWheels()
+    fresh.action = PIVOT_LEFT
+    sim.install_controller(0, fresh)
+    assert sim.step().wheel_speeds[0].tolist() == list(PIVOT_LEFT)  # not held at the old one's pivot
+    sim.submit(SetController("robot", ConstantControllerConfig(v_left=0.1, v_right=-0.1)))
+    assert sim.step().wheel_speeds[0].tolist() == list(PIVOT_RIGHT)
 
 
 def test_small_commands_reverse_nothing() -> None:

@@ -62,9 +62,10 @@ def test_three_programs_in_cooperative_formation_match_the_python_controllers(tm
     assert waited > 0.3  # the leader was told its followers' error: the radio and d_s ran
 
 
-def test_the_programs_hold_wheel_reversals_as_the_lab_does(tmp_path: Path) -> None:
+@pytest.mark.parametrize("hold", [0.25, 0.125])  # 5 periods; 2.5, which both round up to 3
+def test_the_programs_hold_wheel_reversals_as_the_lab_does(tmp_path: Path, hold: float) -> None:
     held = scenario("formation", True).model_dump()
-    held["smoothing"]["reversal_hold"] = 0.25
+    held["smoothing"]["reversal_hold"] = hold
     comparison = run_in_the_loop(Scenario.model_validate(held), tmp_path, wait=DEADLINE)
     check(comparison)
     unheld = run_scenario(ddpg_scenario(scenario("formation", True), "follower", "leader")).frames

@@ -110,7 +110,9 @@ void shield(const settings_t *s, const double r[IR_COUNT], double *v_left, doubl
 void hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right) {
     /* sim/simulation.py Simulation._hold_reversal, min_speed 0.1 of the limit */
     const double least = 0.1 * s->wheel_limit;
-    const long steps = s->reversal_hold > 0 ? lround(s->reversal_hold / s->period) : 0;
+    /* SmoothingConfig.held_steps: halves rounded up, at least one period when the hold is on */
+    const long rounded = lround(s->reversal_hold / s->period);
+    const long steps = s->reversal_hold > 0 ? (rounded < 1 ? 1 : rounded) : 0;
     double now[2];
     int k, reverses = 0;
     if (steps == 0) return;

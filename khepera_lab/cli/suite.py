@@ -143,7 +143,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
             rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(),
                                   fallback=not args.no_fallback, reversal_hold=_hold(args))
-        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, fallback=not args.no_fallback)
+        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, fallback=not args.no_fallback,
+                                 reversal_hold=_hold(args))
         print(paths["md"].read_text())
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
         return 0
@@ -183,7 +184,7 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
 
     from tqdm import tqdm
 
-    from khepera_lab.experiments.evaluation import SuiteConfig, run_suite, write_evaluation
+    from khepera_lab.experiments.evaluation import SuiteConfig, run_suite, suite_record, write_evaluation
     from khepera_lab.experiments.seeds import seed_report, seed_table
 
     if args.out.exists() and not args.out.is_dir():
@@ -217,7 +218,11 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
     paths["seeds_json"] = args.out / "seeds.json"
     per_seed = {name: {mode: asdict(s) for mode, s in by.items()} for name, by in report.per_seed.items()}
     paths["seeds_json"].write_text(
-        json.dumps({"per_seed": per_seed, "aggregate": report.aggregate, "median_seed": report.median_seed}, indent=2)
+        json.dumps(
+            {"suite": suite_record(config), "per_seed": per_seed, "aggregate": report.aggregate,
+             "median_seed": report.median_seed},
+            indent=2,
+        )
         + "\n"
     )
     print(table)

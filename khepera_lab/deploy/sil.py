@@ -59,7 +59,7 @@ def check_portable(scenario: Scenario) -> None:
         problems.append("formation.closing_timeout (the closing rule is not ported)")
     if scenario.robot.limit_acceleration:
         problems.append("robot.limit_acceleration")
-    if scenario.smoothing.min_speed != SmoothingConfig().min_speed:
+    if scenario.smoothing.reversal_hold > 0 and scenario.smoothing.min_speed != SmoothingConfig().min_speed:
         problems.append("smoothing.min_speed other than the default")
     if problems:
         raise ExportError(f"scenario '{scenario.name}': the robot program does not port {', '.join(problems)}")

@@ -114,7 +114,13 @@ HEADER = (
 
 
 def write_robustness(
-    rows: Sequence[RobustnessRow], out: str | Path, *, layouts: int, seed: int, fallback: bool = True
+    rows: Sequence[RobustnessRow],
+    out: str | Path,
+    *,
+    layouts: int,
+    seed: int,
+    fallback: bool = True,
+    reversal_hold: float = REVERSAL_HOLD,
 ) -> dict[str, Path]:
     """robustness.csv, .json, .md and .png in ``out``."""
     from khepera_lab.experiments.plotting import plot_robustness
@@ -128,8 +134,8 @@ def write_robustness(
         writer.writerow(list(asdict(rows[0]).keys()))
         writer.writerows(list(asdict(row).values()) for row in rows)
     paths["json"].write_text(
-        json.dumps({"seed": seed, "layouts": layouts, "fallback": fallback, "rows": [asdict(r) for r in rows]},
-                   indent=2) + "\n"
+        json.dumps({"seed": seed, "layouts": layouts, "fallback": fallback, "reversal_hold": reversal_hold,
+                    "rows": [asdict(r) for r in rows]}, indent=2) + "\n"
     )
     table = markdown_table(
         HEADER,

@@ -227,11 +227,15 @@ class SmoothingConfig(_Model):
     the command flips from one pivot to the other every step (±0.1 m/s) while the robot stays where it
     is: a two-step limit cycle, not a decision. With ``reversal_hold`` > 0 a command that would reverse
     a wheel (the old and the new command both at least ``min_speed`` of the wheel limit) is replaced by
-    the previous command until the reversal has been asked for in every step for longer than
-    ``reversal_hold`` seconds. A reversal that persists is delayed by that long; one that alternates
-    never takes effect, so the robot goes on turning the way it was and leaves the boundary. The shield
-    acts after it, so a held command cannot close an IR-seen gap. Off by default (the paper's pipeline);
-    on in the evaluation suite's layouts.
+    the last command obeyed until the reversal has been asked for in every step for longer than
+    ``reversal_hold`` (a whole number of control periods, at least one: see :meth:`held_steps`). A
+    reversal that persists is obeyed that much later; one that alternates never is, so the robot goes
+    on turning the way it was and leaves the boundary. It acts on whatever drives the robot (its
+    controller or the liveness fallback's law) and forgets a robot's command when its controller
+    changes. The avoidance layer's reversals wait too: with the shield on (as in the suite) a held
+    command still cannot close a gap the rays see; without it nothing bounds what a held command
+    drives into for the length of the hold. Off by default (the paper's pipeline); on in the
+    evaluation suite's layouts.
     """
 
     reversal_hold: float = Field(
@@ -242,8 +246,11 @@ class SmoothingConfig(_Model):
     )
 
     def held_steps(self, control_period: float) -> int:
-        """How many control periods a reversal is held (0: off)."""
-        return round(self.reversal_hold / control_period) if self.reversal_hold > 0 else 0
+        """How many control periods a reversal is held: ``reversal_hold`` in periods, halves rounded up
+        (as the robot program's ``lround``), at least 1 when the hold is on; 0 when it is off."""
+        if self.reversal_hold <= 0:
+            return 0
+        return max(1, math.floor(self.reversal_hold / control_period + 0.5))
 
 
 class FallbackConfig(_Model):

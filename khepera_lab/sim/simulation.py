@@ -228,7 +228,7 @@ class Simulation:
                     self.controllers[index] = make_controller(config, self.scenario.robot)
                     self._controller_configs[index] = config
                     self._controller_failures[index] = None
-                    self._release_fallback(index)
+                    self._controller_changed(index)
             case SetCooperative(cooperative=cooperative):
                 self.cooperative = bool(cooperative)
             case SetAvoidance(enabled=enabled):
@@ -260,7 +260,7 @@ class Simulation:
         self.controllers[index] = controller
         self._controller_configs[index] = None
         self._controller_failures[index] = None
-        self._release_fallback(index)
+        self._controller_changed(index)
 
     def _resolve(self, who: int | str) -> list[int]:
         if isinstance(who, int):
@@ -580,10 +580,13 @@ class Simulation:
         law = self._fallback_law.wheel_speeds(observation)
         return law if fallback.decide(index, self.time, position, target, observation.d, command, law) else None
 
-    def _release_fallback(self, index: int) -> None:
-        """Robot ``index`` got a new controller (or was stopped): the fallback lets go of it at once."""
+    def _controller_changed(self, index: int) -> None:
+        """Robot ``index`` got a new controller (or was stopped): the fallback lets go of it at once, and
+        the reversal hysteresis forgets the old controller's command (the new one is obeyed at once)."""
         if self.fallback is not None:
             self.fallback.release(index, "its controller changed")
+        self._held[index] = (0.0, 0.0)
+        self._reversal_asked[index] = 0
 
     def _control(self, index: int, observation: Observation) -> tuple[float, float]:
         """The controller's wheel speeds; a controller that raises or returns non-finite stops its robot."""
@@ -601,7 +604,7 @@ class Simulation:
         message = f"robot '{name}' stopped: controller '{self.controllers[index].name}' {why}"
         self._controller_failures[index] = message
         self.controllers[index] = StoppedController()
-        self._release_fallback(index)
+        self._controller_changed(index)
         self._events.append(Event("robot_stopped", message, robot=name))
         return 0.0, 0.0
 
@@ -624,7 +627,7 @@ class Simulation:
         message = f"{why}: put back and stopped"
         self._controller_failures[index] = message
         self.controllers[index] = StoppedController()
-        self._release_fallback(index)
+        self._controller_changed(index)
         self._events.append(Event("robot_stopped", message, robot=name))
 
     def run(self, steps: int | None = None) -> list[Frame]:
