@@ -2,9 +2,10 @@
 
 Per step, for every robot (paper Fig. 3-4): position sensor → errors (d, e) → position controller →
 Braitenberg layer → saturation → motors, with the optional liveness fallback after the controller and
-the optional reversal hysteresis and shield after saturation. Commands (:mod:`khepera_lab.sim.commands`) queued from any thread
-are applied between steps, by the thread that calls ``step()``; nothing else touches the world. Each
-step hands out an immutable :class:`~khepera_lab.sim.frame.Frame`, the only thing readers look at.
+the optional reversal hysteresis and shield after saturation. Commands (:mod:`khepera_lab.sim.commands`)
+queued from any thread are applied between steps, by the thread that calls ``step()``; nothing else
+touches the world. Each step hands out an immutable :class:`~khepera_lab.sim.frame.Frame`, the only
+thing readers look at.
 """
 
 from __future__ import annotations
