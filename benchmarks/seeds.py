@@ -13,8 +13,9 @@ Run: ``.venv/bin/python benchmarks/seeds.py --seeds 0 1 2 3 4 --layouts 20 --out
 (``--jobs 2`` trainings at once, one torch thread each; about 5 minutes of CPU per seed to train, and the
 evaluation; ``--workers 2`` evaluates on a local Ray). ``--evaluate-only`` re-evaluates folders
 trained before. Writes ``OUT/seeds.json`` and
-``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds_hold.json`` (with the suite's
-reversal hysteresis; ``seeds.json`` with ``--reversal-hold 0``, ``seeds_no_fallback*.json`` with
+``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds_hold_tolerance.json`` (the suite
+as shipped: its reversal hysteresis and slot tolerance; ``seeds.json`` with ``--reversal-hold 0
+--slot-tolerance 0``, ``seeds_hold.json`` with ``--slot-tolerance 0``, ``seeds_no_fallback*.json`` with
 ``--no-fallback``).
 """
 
@@ -30,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
-from khepera_lab.experiments.layouts import REVERSAL_HOLD, SuiteConfig
+from khepera_lab.experiments.layouts import REVERSAL_HOLD, SLOT_TOLERANCE, SuiteConfig
 from khepera_lab.experiments.seeds import seed_report, seed_table
 
 
@@ -90,6 +91,8 @@ def main() -> int:
                         help="also write benchmarks/results/seeds.json (seeds_hold.json with the hold on)")
     parser.add_argument("--no-fallback", action="store_true",
                         help="evaluate without the liveness fallback (the policies alone)")
+    parser.add_argument("--slot-tolerance", type=float, default=SLOT_TOLERANCE,
+                        help=f"the suite's formation.slot_tolerance, m (default {SLOT_TOLERANCE}; 0: eq. 7's d_s)")
     parser.add_argument("--reversal-hold", type=float, default=REVERSAL_HOLD,
                         help=f"the suite's wheel-reversal hysteresis, s (default {REVERSAL_HOLD}; 0: off)")
     parser.add_argument("train_args", nargs="*", help="extra arguments for both train commands (after --)")
@@ -106,7 +109,7 @@ def main() -> int:
             return 0
     train_times = {s: train_times.get(s) or recorded_train_seconds(s, args.out) for s in args.seeds}
     suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed, fallback=not args.no_fallback,
-                        reversal_hold=args.reversal_hold)
+                        reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance)
     folders = [args.out / f"seed{s}" for s in args.seeds]
     if args.workers is None:
         report = seed_report(folders, suite)
@@ -123,7 +126,7 @@ def main() -> int:
     result = {
         "seeds": args.seeds,
         "suite": {"layouts": args.layouts, "seed": args.suite_seed, "fallback": not args.no_fallback,
-                  "reversal_hold": suite.reversal_hold},
+                  "reversal_hold": suite.reversal_hold, "slot_tolerance": suite.slot_tolerance},
         "per_seed": {name: {mode: asdict(s) for mode, s in modes.items()} for name, modes in report.per_seed.items()},
         "aggregate": report.aggregate,
         "median_seed": report.median_seed,
@@ -135,7 +138,7 @@ def main() -> int:
     print(table)
     if args.results:
         name = ("seeds_no_fallback" if args.no_fallback else "seeds") + ("_hold" if args.reversal_hold > 0 else "")
-        name += ".json"
+        name += ("_tolerance" if args.slot_tolerance > 0 else "") + ".json"
         Path(__file__).with_name("results").joinpath(name).write_text(json.dumps(result, indent=2))
     return 0
 

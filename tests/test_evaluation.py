@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 
 from khepera_lab.cli import main
-from khepera_lab.experiments.evaluation import STALL_WINDOW, count_stalls, run_layout
-from khepera_lab.experiments.layouts import ROBOT_CLEARANCE, SuiteConfig, generate_layout
+from khepera_lab.experiments.evaluation import STALL_DISTANCE, STALL_WINDOW, count_stalls, run_layout
+from khepera_lab.experiments.layouts import ROBOT_CLEARANCE, SLOT_TOLERANCE, SuiteConfig, generate_layout
+from khepera_lab.rl.train import validation_layout
 from khepera_lab.sim.formation import shape_slots, slot_position
 from khepera_lab.sim.simulation import Simulation
 
@@ -110,7 +111,26 @@ def test_evaluate_writes_its_table_files_and_repeats_exactly(tmp_path: Path, cap
     assert [r["layout"] for r in rows] == ["0", "1"]
     summary = json.loads((outs[0] / "summary.json").read_text())
     assert summary["suite"]["layouts"] == 2 and summary["summary"][0]["controllers"] == "villela"
+    assert summary["suite"]["slot_tolerance"] == SLOT_TOLERANCE and summary["suite"]["reversal_hold"] > 0
     assert (outs[0] / "evaluation.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_suite_waits_for_a_follower_until_it_is_where_the_suite_counts_it_arrived() -> None:
+    assert SLOT_TOLERANCE == STALL_DISTANCE
+    assert generate_layout(2025, 0).formation.slot_tolerance == SLOT_TOLERANCE
+    assert generate_layout(2025, 0, SuiteConfig(slot_tolerance=0.0)).formation.slot_tolerance == 0.0
+    assert validation_layout(0).formation.slot_tolerance == 0.0  # the recipe is chosen as it was trained
+    sim = Simulation(generate_layout(2025, 1))  # the guard gets it: d_s_seen leaves out what is within it
+    assert sim.wait_guard.tolerance == SLOT_TOLERANCE
+
+
+@pytest.mark.parametrize("value", ["-0.01", "nan", "2", "near"])
+def test_a_hostile_slot_tolerance_option_gets_one_line(value: str, capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as stopped:
+        main(["evaluate", "--layouts", "1", "--slot-tolerance", value])
+    assert stopped.value.code == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "--slot-tolerance" in error
 
 
 def test_evaluate_takes_a_controller_set_file(tmp_path: Path, capsys) -> None:

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from khepera_lab.cli.options import SEED, CliError, fault_arguments, faults_from, policy_controllers
-from khepera_lab.experiments.layouts import REVERSAL_HOLD
+from khepera_lab.experiments.layouts import REVERSAL_HOLD, SLOT_TOLERANCE
 from khepera_lab.model.validation import cli_int, cli_path
 
 
@@ -77,6 +77,14 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "controllers' own commands; see SmoothingConfig)",
     )
     parser.add_argument(
+        "--slot-tolerance",
+        type=_tolerance_metres,
+        default=SLOT_TOLERANCE,
+        metavar="M",
+        help=f"every layout's formation.slot_tolerance, metres (default: {SLOT_TOLERANCE}, the distance the "
+        "suite counts as arrived; 0: the leader is told eq. 7's d_s exactly)",
+    )
+    parser.add_argument(
         "--robustness",
         action="store_true",
         help="instead: sweep packet loss (0, 0.1, 0.3, 0.5, 0.8) and IR noise (off, the Webots table, the "
@@ -93,6 +101,17 @@ def _hold_seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text[:40]!r}") from None
     if not 0.0 <= value <= 5.0:  # also refuses nan
         raise argparse.ArgumentTypeError(f"must be between 0 and 5 seconds, got {text[:40]!r}")
+    return value
+
+
+def _tolerance_metres(text: str) -> float:
+    """``--slot-tolerance``: metres in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of metres, got {text[:40]!r}") from None
+    if not 0.0 <= value <= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1 m, got {text[:40]!r}")
     return value
 
 
@@ -142,9 +161,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
             rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(),
-                                  fallback=not args.no_fallback, reversal_hold=_hold(args))
+                                  fallback=not args.no_fallback, reversal_hold=_hold(args),
+                                  slot_tolerance=args.slot_tolerance)
         paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, fallback=not args.no_fallback,
-                                 reversal_hold=_hold(args))
+                                 reversal_hold=_hold(args), slot_tolerance=args.slot_tolerance)
         print(paths["md"].read_text())
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
         return 0
@@ -156,7 +176,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     config = SuiteConfig(
         seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()), fallback=not args.no_fallback,
-        reversal_hold=_hold(args),
+        reversal_hold=_hold(args), slot_tolerance=args.slot_tolerance,
     )
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
@@ -190,7 +210,8 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
     if args.out.exists() and not args.out.is_dir():
         raise CliError(f"--out {args.out} exists and is not a folder")
     config = SuiteConfig(
-        seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback, reversal_hold=_hold(args)
+        seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback, reversal_hold=_hold(args),
+        slot_tolerance=args.slot_tolerance,
     )
     total = args.layouts * len(modes) * (1 + len(args.seeds))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:

@@ -34,6 +34,10 @@ PASSAGE = 0.3
 BODY = 0.0704
 REVERSAL_HOLD = 0.25
 """The suite's wheel-reversal hysteresis (s): 5 control periods (README, "Chatter")."""
+SLOT_TOLERANCE = 0.05
+"""The suite's ``formation.slot_tolerance`` (m): a follower this close to its slot is where the suite
+counts a robot as arrived (``evaluation.STALL_DISTANCE``), so its cooperative leader does not wait for
+the rest of it."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +56,9 @@ class SuiteConfig:
     reversal_hold: float = REVERSAL_HOLD
     """The wheel-reversal hysteresis of every layout (``SmoothingConfig.reversal_hold``, s; 0: off), as
     deployed; training validations turn it off too."""
+    slot_tolerance: float = SLOT_TOLERANCE
+    """Every layout's ``formation.slot_tolerance`` (m; 0: eq. 7's d_s exactly). Training validations
+    keep 0, as the recipe was trained and chosen with."""
 
 
 def _inside(x: float, y: float, half_w: float, half_h: float, margin: float) -> bool:
@@ -139,7 +146,9 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                 f"{len(obstacles)} obstacles, goal {distance:.2f} m away",
                 "arena": {"width": width, "height": height},
                 "robots": robots,
-                "formation": {"shape": shape, "spacing": spacing, "cooperative": False},
+                "formation": {
+                    "shape": shape, "spacing": spacing, "cooperative": False, "slot_tolerance": config.slot_tolerance
+                },
                 "target": {"x": goal[0], "y": goal[1]},
                 "obstacles": obstacles,
                 "controllers": {
