@@ -9,7 +9,7 @@ from pathlib import Path
 
 from khepera_lab.cli.options import SEED, CliError, fault_arguments, faults_from, policy_controllers
 from khepera_lab.experiments.layouts import REVERSAL_HOLD, SLOT_TOLERANCE
-from khepera_lab.model.validation import cli_int, cli_path
+from khepera_lab.model.validation import cli_float, cli_int, cli_path
 
 
 def add_evaluate(sub: argparse._SubParsersAction) -> None:
@@ -70,7 +70,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--reversal-hold",
-        type=_hold_seconds,
+        type=cli_float("--reversal-hold", 0.0, 5.0),
         default=None,
         metavar="S",
         help=f"the wheel-reversal hysteresis of every layout, seconds (default: {REVERSAL_HOLD}; 0: off, the "
@@ -78,7 +78,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--slot-tolerance",
-        type=_tolerance_metres,
+        type=cli_float("--slot-tolerance", 0.0, 1.0),
         default=SLOT_TOLERANCE,
         metavar="M",
         help=f"every layout's formation.slot_tolerance, metres (default: {SLOT_TOLERANCE}, the distance the "
@@ -91,28 +91,6 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "table plus 10%% dropout), cooperative, and write DIR/robustness.csv, .json, .md and .png",
     )
     parser.set_defaults(handler=_evaluate)
-
-
-def _hold_seconds(text: str) -> float:
-    """``--reversal-hold``: seconds in [0, 5] (argparse turns the ValueError into one line)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text[:40]!r}") from None
-    if not 0.0 <= value <= 5.0:  # also refuses nan
-        raise argparse.ArgumentTypeError(f"must be between 0 and 5 seconds, got {text[:40]!r}")
-    return value
-
-
-def _tolerance_metres(text: str) -> float:
-    """``--slot-tolerance``: metres in [0, 1]."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of metres, got {text[:40]!r}") from None
-    if not 0.0 <= value <= 1.0:  # also refuses nan
-        raise argparse.ArgumentTypeError(f"must be between 0 and 1 m, got {text[:40]!r}")
-    return value
 
 
 def _hold(args: argparse.Namespace) -> float:
