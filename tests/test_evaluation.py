@@ -124,13 +124,17 @@ def test_the_suite_waits_for_a_follower_until_it_is_where_the_suite_counts_it_ar
     assert sim.wait_guard.tolerance == SLOT_TOLERANCE
 
 
-@pytest.mark.parametrize("value", ["-0.01", "nan", "2", "near"])
-def test_a_hostile_slot_tolerance_option_gets_one_line(value: str, capsys: pytest.CaptureFixture) -> None:
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [(o, v) for o, values in (("--slot-tolerance", ("-0.01", "nan", "2", "near")),
+                              ("--reversal-hold", ("-0.1", "nan", "9", "soon"))) for v in values],
+)
+def test_a_hostile_suite_option_gets_one_line(option: str, value: str, capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(SystemExit) as stopped:
-        main(["evaluate", "--layouts", "1", "--slot-tolerance", value])
+        main(["evaluate", "--layouts", "1", option, value])
     assert stopped.value.code == 2
     error = capsys.readouterr().err
-    assert error.count("\n") == 1 and "--slot-tolerance" in error
+    assert error.count("\n") == 1 and option in error and "Traceback" not in error
 
 
 def test_evaluate_takes_a_controller_set_file(tmp_path: Path, capsys) -> None:

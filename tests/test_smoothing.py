@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from khepera_lab.cli import main
 from khepera_lab.controllers.base import ExternalWheels
 from khepera_lab.experiments.layouts import REVERSAL_HOLD, SuiteConfig, generate_layout
 from khepera_lab.model.scenario import (
@@ -119,11 +118,3 @@ def test_a_hostile_hold_is_refused_in_one_line_naming_the_field(value: str) -> N
     message = str(refused.value)
     assert "\n" not in message and "reversal_hold" in message
 
-
-@pytest.mark.parametrize("value", ["-0.1", "nan", "9", "soon"])
-def test_a_hostile_reversal_hold_option_gets_one_line(value: str, capsys: pytest.CaptureFixture) -> None:
-    with pytest.raises(SystemExit) as stopped:
-        main(["evaluate", "--layouts", "1", "--reversal-hold", value])
-    assert stopped.value.code == 2
-    error = capsys.readouterr().err
-    assert error.count("\n") == 1 and "--reversal-hold" in error and "Traceback" not in error
