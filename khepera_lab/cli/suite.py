@@ -71,7 +71,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--reversal-hold",
         type=cli_float("--reversal-hold", 0.0, 5.0),
-        default=None,
+        default=REVERSAL_HOLD,
         metavar="S",
         help=f"the wheel-reversal hysteresis of every layout, seconds (default: {REVERSAL_HOLD}; 0: off, the "
         "controllers' own commands; see SmoothingConfig)",
@@ -91,10 +91,6 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "table plus 10%% dropout), cooperative, and write DIR/robustness.csv, .json, .md and .png",
     )
     parser.set_defaults(handler=_evaluate)
-
-
-def _hold(args: argparse.Namespace) -> float:
-    return REVERSAL_HOLD if args.reversal_hold is None else args.reversal_hold
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -139,10 +135,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
             rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(),
-                                  fallback=not args.no_fallback, reversal_hold=_hold(args),
+                                  fallback=not args.no_fallback, reversal_hold=args.reversal_hold,
                                   slot_tolerance=args.slot_tolerance)
         paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, fallback=not args.no_fallback,
-                                 reversal_hold=_hold(args), slot_tolerance=args.slot_tolerance)
+                                 reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance)
         print(paths["md"].read_text())
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
         return 0
@@ -154,7 +150,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     config = SuiteConfig(
         seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()), fallback=not args.no_fallback,
-        reversal_hold=_hold(args), slot_tolerance=args.slot_tolerance,
+        reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
     )
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
@@ -188,8 +184,8 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
     if args.out.exists() and not args.out.is_dir():
         raise CliError(f"--out {args.out} exists and is not a folder")
     config = SuiteConfig(
-        seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback, reversal_hold=_hold(args),
-        slot_tolerance=args.slot_tolerance,
+        seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback,
+        reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
     )
     total = args.layouts * len(modes) * (1 + len(args.seeds))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
