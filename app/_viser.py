@@ -200,6 +200,21 @@ def share_prop_hints() -> None:
     base._prop_hints = property(shared)
 
 
+DEAD_WRITE_WARNING = r"Queued a \w+ on a closed connection"
+"""viser's warning (once per browser) when a message is queued for a browser that has gone."""
+
+
+def quiet_dead_writes() -> None:
+    """Ignore viser's warning that a message was queued on a closed connection.
+
+    A leaving browser's last drawings are already on viser's loop when the lab learns it has gone: they
+    are dropped with its buffer, as the warning says, and nothing is lost. In a lesson that was one
+    warning per leaving student on the teacher's terminal (40 at the end of a class). Idempotent."""
+    import warnings
+
+    warnings.filterwarnings("ignore", message=DEAD_WRITE_WARNING, category=UserWarning)
+
+
 def websocket_subprotocol() -> str:
     """The websocket subprotocol a viser client asks for (the server refuses other versions)."""
     return f"viser-v{viser.__version__}"

@@ -198,6 +198,7 @@ class Lab:
         self.class_scope = _viser.SceneScope(self.server, CLASS_ROOT)
         """Which browsers are sent the class world: not a student in a sandbox, nor a hidden tab."""
         _viser.share_prop_hints()  # one dict of type hints per props class, not per handle
+        _viser.quiet_dead_writes()
         self._class_thread = RunnerThread("khepera-lab-class")
         self.class_world.run_on(self._class_thread)
         self.classroom_worlds = Classroom(self)

@@ -201,3 +201,30 @@ def test_guard_incoming_refuses_a_viser_without_a_consumer(monkeypatch: pytest.M
     monkeypatch.delattr(infra, "_message_consumer")
     with pytest.raises(RuntimeError, match="no message consumer"):
         _viser.guard_incoming(original)
+
+
+def test_quiet_dead_writes_silences_only_viser_s_closed_connection_warning(server: viser.ViserServer) -> None:
+    """The lab ignores viser's once-per-browser warning that a message was queued for a browser that has
+    gone (a leaving student's last drawings): the warning's text must still match, other warnings pass."""
+    import re
+    import warnings
+
+    def departed_client() -> viser.ClientHandle:
+        client = WireClient(server.get_port())
+        clients = wait_for(lambda: server.get_clients(), what="the wire client to connect")
+        handle = next(iter(clients.values()))
+        client.close()
+        wait_for(lambda: not server.get_clients(), what="the wire client to leave")
+        return handle
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        departed_client().scene.add_frame("/probe")
+        assert any(re.search(_viser.DEAD_WRITE_WARNING, str(w.message)) for w in seen), [
+            str(w.message) for w in seen
+        ]  # viser warns, in the words the filter expects
+        seen.clear()
+        _viser.quiet_dead_writes()
+        departed_client().scene.add_frame("/probe")
+        warnings.warn("another warning", UserWarning, stacklevel=1)
+        assert [str(w.message) for w in seen] == ["another warning"]
