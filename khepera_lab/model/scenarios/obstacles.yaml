@@ -17,7 +17,9 @@ controllers:
   # times the leader's arrival tolerance, or the leader never arrives.
   follower: {type: villela, stop_radius: 0.005}
 # The authors' additive avoidance layer (the default): the shipped DDPG follower was trained with it in
-# the loop, so it no longer deadlocks against it (see assets/policies/README.md).
+# the loop (see assets/policies/README.md). It still meets a limit cycle with it at obstacle_1: from
+# 17 s to 28 s (cooperative) follower_1 pivots away from the cylinder (the layer) and back to its slot
+# behind it (the policy) without driving forward, and then gets round (the README's Table 1 notes).
 target: {x: 1.2, y: 0.0}
 obstacles:
   - {kind: cylinder, name: obstacle_1, x: -0.3, y: 0.40, radius: 0.07}
