@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
-from khepera_lab.experiments.layouts import REVERSAL_HOLD, SLOT_TOLERANCE, SuiteConfig
+from khepera_lab.experiments.layouts import FORMATION_FRAME, REVERSAL_HOLD, SLOT_TOLERANCE, SuiteConfig
 from khepera_lab.experiments.seeds import seed_report, seed_table
 
 
@@ -95,6 +95,8 @@ def main() -> int:
                         help=f"the suite's formation.slot_tolerance, m (default {SLOT_TOLERANCE}; 0: eq. 7's d_s)")
     parser.add_argument("--reversal-hold", type=float, default=REVERSAL_HOLD,
                         help=f"the suite's wheel-reversal hysteresis, s (default {REVERSAL_HOLD}; 0: off)")
+    parser.add_argument("--formation-frame", choices=("route", "leader"), default=FORMATION_FRAME,
+                        help=f"the suite's formation.frame (default {FORMATION_FRAME}; leader: the paper's)")
     parser.add_argument("train_args", nargs="*", help="extra arguments for both train commands (after --)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -109,7 +111,8 @@ def main() -> int:
             return 0
     train_times = {s: train_times.get(s) or recorded_train_seconds(s, args.out) for s in args.seeds}
     suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed, fallback=not args.no_fallback,
-                        reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance)
+                        reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
+                        formation_frame=args.formation_frame)
     folders = [args.out / f"seed{s}" for s in args.seeds]
     if args.workers is None:
         report = seed_report(folders, suite)
@@ -126,7 +129,8 @@ def main() -> int:
     result = {
         "seeds": args.seeds,
         "suite": {"layouts": args.layouts, "seed": args.suite_seed, "fallback": not args.no_fallback,
-                  "reversal_hold": suite.reversal_hold, "slot_tolerance": suite.slot_tolerance},
+                  "reversal_hold": suite.reversal_hold, "slot_tolerance": suite.slot_tolerance,
+                  "formation_frame": suite.formation_frame},
         "per_seed": {name: {mode: asdict(s) for mode, s in modes.items()} for name, modes in report.per_seed.items()},
         "aggregate": report.aggregate,
         "median_seed": report.median_seed,
@@ -138,7 +142,8 @@ def main() -> int:
     print(table)
     if args.results:
         name = ("seeds_no_fallback" if args.no_fallback else "seeds") + ("_hold" if args.reversal_hold > 0 else "")
-        name += ("_tolerance" if args.slot_tolerance > 0 else "") + ".json"
+        name += "_tolerance" if args.slot_tolerance > 0 else ""
+        name += ("_route" if args.formation_frame == "route" else "") + ".json"
         Path(__file__).with_name("results").joinpath(name).write_text(json.dumps(result, indent=2))
     return 0
 

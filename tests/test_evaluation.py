@@ -112,6 +112,7 @@ def test_evaluate_writes_its_table_files_and_repeats_exactly(tmp_path: Path, cap
     summary = json.loads((outs[0] / "summary.json").read_text())
     assert summary["suite"]["layouts"] == 2 and summary["summary"][0]["controllers"] == "villela"
     assert summary["suite"]["slot_tolerance"] == SLOT_TOLERANCE and summary["suite"]["reversal_hold"] > 0
+    assert summary["suite"]["formation_frame"] == "route"
     assert (outs[0] / "evaluation.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -127,7 +128,8 @@ def test_the_suite_waits_for_a_follower_until_it_is_where_the_suite_counts_it_ar
 @pytest.mark.parametrize(
     ("option", "value"),
     [(o, v) for o, values in (("--slot-tolerance", ("-0.01", "nan", "2", "near")),
-                              ("--reversal-hold", ("-0.1", "nan", "9", "soon"))) for v in values],
+                              ("--reversal-hold", ("-0.1", "nan", "9", "soon")),
+                              ("--formation-frame", ("sideways", "", "ROUTE"))) for v in values],
 )
 def test_a_hostile_suite_option_gets_one_line(option: str, value: str, capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(SystemExit) as stopped:

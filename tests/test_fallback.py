@@ -224,9 +224,12 @@ def test_the_suite_runs_the_fallback_and_training_validations_do_not() -> None:
 def test_a_shipped_ddpg_follower_that_stalled_at_an_obstacle_now_gets_on() -> None:
     """Suite layout 13, non-cooperative: the shipped follower_1 pivots towards its slot while the
     avoidance layer turns it back by as much (its front-left sensor sees an obstacle at 10 cm), and it
-    stood there for the rest of the run (measured). With the fallback it is not stalled."""
-    layout = generate_layout(2025, 13)
-    without = run_layout(generate_layout(2025, 13, SuiteConfig(fallback=False)), 13, "ddpg", False)
+    stood there for the rest of the run (measured, with the slots in the leader's frame: in the route
+    frame it does not get there). With the fallback it is not stalled."""
+    layout = generate_layout(2025, 13, SuiteConfig(formation_frame="leader"))
+    without = run_layout(
+        generate_layout(2025, 13, SuiteConfig(fallback=False, formation_frame="leader")), 13, "ddpg", False
+    )
     with_fallback = run_layout(layout, 13, "ddpg", False)
     assert "follower_1" in without.stalled
     assert with_fallback.stalled == ()

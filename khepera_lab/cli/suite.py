@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from khepera_lab.cli.options import SEED, CliError, fault_arguments, faults_from, policy_controllers
-from khepera_lab.experiments.layouts import REVERSAL_HOLD, SLOT_TOLERANCE
+from khepera_lab.experiments.layouts import FORMATION_FRAME, REVERSAL_HOLD, SLOT_TOLERANCE
 from khepera_lab.model.validation import cli_float, cli_int, cli_path
 
 
@@ -85,6 +85,13 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "suite counts as arrived; 0: the leader is told eq. 7's d_s exactly)",
     )
     parser.add_argument(
+        "--formation-frame",
+        choices=("route", "leader"),
+        default=FORMATION_FRAME,
+        help=f"every layout's formation.frame (default: {FORMATION_FRAME}, the slots face the route to the "
+        "goal; leader: the paper's, they turn with the leader)",
+    )
+    parser.add_argument(
         "--robustness",
         action="store_true",
         help="instead: sweep packet loss (0, 0.1, 0.3, 0.5, 0.8) and IR noise (off, the Webots table, the "
@@ -136,9 +143,10 @@ def _evaluate(args: argparse.Namespace) -> int:
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
             rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(),
                                   fallback=not args.no_fallback, reversal_hold=args.reversal_hold,
-                                  slot_tolerance=args.slot_tolerance)
+                                  slot_tolerance=args.slot_tolerance, formation_frame=args.formation_frame)
         paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, fallback=not args.no_fallback,
-                                 reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance)
+                                 reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
+                                 formation_frame=args.formation_frame)
         print(paths["md"].read_text())
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
         return 0
@@ -151,6 +159,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     config = SuiteConfig(
         seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()), fallback=not args.no_fallback,
         reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
+        formation_frame=args.formation_frame,
     )
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
@@ -186,6 +195,7 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
     config = SuiteConfig(
         seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback,
         reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
+        formation_frame=args.formation_frame,
     )
     total = args.layouts * len(modes) * (1 + len(args.seeds))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:

@@ -46,7 +46,8 @@ def program_folder() -> Path:
 def check_portable(scenario: Scenario) -> None:
     """Refuse a scenario whose settings the robot program does not port (one line naming them): it runs
     the authors' additive avoidance layer with its default weights, the IR shield with its default gap,
-    the reversal hysteresis with its default speed, and the wait guard without the closing rule."""
+    the reversal hysteresis with its default speed, the wait guard without the closing rule, and slots
+    in the leader's frame."""
     problems = []
     avoidance = scenario.avoidance.model_dump(exclude={"enabled"})
     if avoidance != BraitenbergConfig().model_dump(exclude={"enabled"}):
@@ -57,6 +58,8 @@ def check_portable(scenario: Scenario) -> None:
         problems.append("safety.min_gap or safety.decay other than the defaults")
     if scenario.formation.closing_timeout is not None:
         problems.append("formation.closing_timeout (the closing rule is not ported)")
+    if scenario.formation.frame != "leader":
+        problems.append("formation.frame 'route' (the robot program places slots in the leader's frame)")
     if scenario.robot.limit_acceleration:
         problems.append("robot.limit_acceleration")
     if scenario.smoothing.reversal_hold > 0 and scenario.smoothing.min_speed != SmoothingConfig().min_speed:

@@ -38,6 +38,11 @@ SLOT_TOLERANCE = 0.05
 """The suite's ``formation.slot_tolerance`` (m): a follower this close to its slot is where the suite
 counts a robot as arrived (``evaluation.STALL_DISTANCE``), so its cooperative leader does not wait for
 the rest of it."""
+FORMATION_FRAME = "route"
+"""The suite's ``formation.frame``: the slots face the route from the leader's start to its goal, the
+heading the layouts' final slots are checked at (inside the arena, off every obstacle); in the leader's
+frame (the paper's) they swing round with every turn of the leader, and the final ones can land in a
+wall or an obstacle (README, "The formation's frame")."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,9 @@ class SuiteConfig:
     slot_tolerance: float = SLOT_TOLERANCE
     """Every layout's ``formation.slot_tolerance`` (m; 0: eq. 7's d_s exactly). Training validations
     keep 0, as the recipe was trained and chosen with."""
+    formation_frame: str = FORMATION_FRAME
+    """Every layout's ``formation.frame`` (``route`` or ``leader``). Training validations keep
+    ``leader``, as the recipe was trained and chosen with."""
 
 
 def _inside(x: float, y: float, half_w: float, half_h: float, margin: float) -> bool:
@@ -147,7 +155,8 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                 "arena": {"width": width, "height": height},
                 "robots": robots,
                 "formation": {
-                    "shape": shape, "spacing": spacing, "cooperative": False, "slot_tolerance": config.slot_tolerance
+                    "shape": shape, "spacing": spacing, "cooperative": False, "slot_tolerance": config.slot_tolerance,
+                    "frame": config.formation_frame,
                 },
                 "target": {"x": goal[0], "y": goal[1]},
                 "obstacles": obstacles,

@@ -19,7 +19,13 @@ from pathlib import Path
 
 from khepera_lab.controllers.sets import ControllerSet
 from khepera_lab.experiments.evaluation import run_layout
-from khepera_lab.experiments.layouts import REVERSAL_HOLD, SLOT_TOLERANCE, SuiteConfig, generate_layout
+from khepera_lab.experiments.layouts import (
+    FORMATION_FRAME,
+    REVERSAL_HOLD,
+    SLOT_TOLERANCE,
+    SuiteConfig,
+    generate_layout,
+)
 from khepera_lab.model.scenario import FaultsConfig
 
 PACKET_LOSS = (0.0, 0.1, 0.3, 0.5, 0.8)
@@ -61,12 +67,15 @@ def run_robustness(
     fallback: bool = True,
     reversal_hold: float = REVERSAL_HOLD,
     slot_tolerance: float = SLOT_TOLERANCE,
+    formation_frame: str = FORMATION_FRAME,
 ) -> list[RobustnessRow]:
     """Every layout, cooperative, under every set at every level (the no-fault runs of both families are
     the same runs and are run once); ``fallback`` runs the liveness fallback, ``reversal_hold`` the
-    wheel-reversal hysteresis and ``slot_tolerance`` the formations' slot tolerance, as the suite does."""
+    wheel-reversal hysteresis, ``slot_tolerance`` the formations' slot tolerance and ``formation_frame``
+    their frame, as the suite does."""
     base = SuiteConfig(
-        seed=seed, layouts=layouts, fallback=fallback, reversal_hold=reversal_hold, slot_tolerance=slot_tolerance
+        seed=seed, layouts=layouts, fallback=fallback, reversal_hold=reversal_hold, slot_tolerance=slot_tolerance,
+        formation_frame=formation_frame,
     )
     scenarios = [generate_layout(seed, index, base) for index in range(layouts)]
     cache: dict[tuple[str, str], list] = {}
@@ -125,6 +134,7 @@ def write_robustness(
     fallback: bool = True,
     reversal_hold: float = REVERSAL_HOLD,
     slot_tolerance: float = SLOT_TOLERANCE,
+    formation_frame: str = FORMATION_FRAME,
 ) -> dict[str, Path]:
     """robustness.csv, .json, .md and .png in ``out``."""
     from khepera_lab.experiments.plotting import plot_robustness
@@ -139,7 +149,8 @@ def write_robustness(
         writer.writerows(list(asdict(row).values()) for row in rows)
     paths["json"].write_text(
         json.dumps({"seed": seed, "layouts": layouts, "fallback": fallback, "reversal_hold": reversal_hold,
-                    "slot_tolerance": slot_tolerance, "rows": [asdict(r) for r in rows]}, indent=2) + "\n"
+                    "slot_tolerance": slot_tolerance, "formation_frame": formation_frame,
+                    "rows": [asdict(r) for r in rows]}, indent=2) + "\n"
     )
     table = markdown_table(
         HEADER,

@@ -336,6 +336,12 @@ class FormationConfig(_Model):
     arrivals from 25 to 29 of 50, and tripled the shipped DDPG pair's collisions, 5 to 15).
     ``wait_timeout: null`` and ``slot_tolerance: 0`` give eq. 7 exactly. The Frames' ``d_s`` is always
     eq. 7's; what the leader was told is ``d_s_seen``.
+
+    ``frame`` is the frame the slots are placed in. ``leader`` (the paper's): around the leader's pose,
+    turning as it turns. ``route``: around the leader's position, facing its goal as seen from where the
+    leader stood when the goal was set (the run's start, a reset, or a new target), so a leader that
+    pivots at an obstacle, or on the spot at its start, does not swing every slot round with it; the
+    slots move only as the leader moves (a virtual structure on the route, not on the leader's body).
     """
 
     shape: FormationShape | None = "wedge"
@@ -353,6 +359,9 @@ class FormationConfig(_Model):
     closing_timeout: float | None = Field(
         None, gt=0.0, le=3600.0,
         description="s a moving follower may come no closer to a slot that stands still before it is not waited for",
+    )
+    frame: Literal["leader", "route"] = Field(
+        "leader", description="the slots' frame: the leader's heading, or the route to its goal"
     )
 
     @model_validator(mode="after")

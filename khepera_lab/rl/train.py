@@ -137,11 +137,13 @@ class _Drive:
 
 def validation_layout(index: int) -> Scenario:
     """Formation layout ``index`` of the validation seed, without the liveness fallback, the reversal
-    hysteresis and the suite's slot tolerance: a policy is chosen on its own behaviour (and the recipe's
-    validations are the ones its weights were kept by)."""
+    hysteresis and the suite's slot tolerance, and in the leader's frame: a policy is chosen on its own
+    behaviour (and the recipe's validations are the ones its weights were kept by)."""
     from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
 
-    own = SuiteConfig(seed=VALIDATION_LAYOUT_SEED, fallback=False, reversal_hold=0.0, slot_tolerance=0.0)
+    own = SuiteConfig(
+        seed=VALIDATION_LAYOUT_SEED, fallback=False, reversal_hold=0.0, slot_tolerance=0.0, formation_frame="leader"
+    )
     return generate_layout(VALIDATION_LAYOUT_SEED, index, own)
 
 

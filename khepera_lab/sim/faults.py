@@ -124,11 +124,13 @@ class Radio:
         goal: tuple[float, float],
         slots: Sequence[Slot],
         errors: tuple[list, list, list],
+        frame_heading: float | None = None,
     ) -> tuple[list, list, list, list[float]]:
         """One control period of radio traffic (paper §3): a follower's slot is placed around the leader's
         pose as it last heard it, each follower reports its distance to that slot, and the leader gets the
-        last reports it received. ``errors`` are the true (targets, d, e); returns what each robot works
-        from (targets, d, e) and the followers' distances as the leader knows them."""
+        last reports it received. ``errors`` are the true (targets, d, e); ``frame_heading`` is the slots'
+        heading in the ``route`` frame (None: the leader's, as heard). Returns what each robot works from
+        (targets, d, e) and the followers' distances as the leader knows them."""
         targets, d, e = errors
         if not self.followers:
             return targets, d, e, []
@@ -136,7 +138,7 @@ class Radio:
             self.downlink(step, time, tuple(pose_rows[0]))  # type: ignore[arg-type]
             return targets, d, e, self.uplink(step, time, d[1:])
         leader_views = self.downlink(step, time, tuple(pose_rows[0]))  # type: ignore[arg-type]
-        own_targets, own_d, own_e, _ = formation_errors(pose_rows, goal, slots, leader_views)
+        own_targets, own_d, own_e, _ = formation_errors(pose_rows, goal, slots, leader_views, frame_heading)
         return own_targets, own_d, own_e, self.uplink(step, time, own_d[1:])
 
     @staticmethod

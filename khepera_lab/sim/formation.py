@@ -86,6 +86,13 @@ def formation_slots(config: FormationConfig, followers: int) -> tuple[Slot, ...]
     return tuple(shape_slots(config.shape, config.spacing, followers))
 
 
+def route_heading(leader: Sequence[float], goal: tuple[float, float]) -> float:
+    """The ``route`` frame's heading: from the leader's position towards ``goal`` (its own heading when it
+    stands on the goal)."""
+    dx, dy = goal[0] - leader[0], goal[1] - leader[1]
+    return math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-9 else float(leader[2])
+
+
 def slot_position(x: float, y: float, theta: float, slot: Slot, maths: Maths = FLOATS) -> tuple[Any, Any]:
     """World position of a slot relative to a leader pose (floats, or arrays with ``maths=ARRAYS`` and
     a slot whose ``rho`` and ``phi`` are arrays too)."""
@@ -117,20 +124,22 @@ def formation_errors(
     goal: tuple[float, float],
     slots: Sequence[Slot],
     leader_views: Sequence[Sequence[float]] | None = None,
+    frame_heading: float | None = None,
 ) -> FormationErrors:
     """The leader's errors to ``goal`` and each follower's to its slot in the leader's frame.
 
     This is the one place d, e and d_s are computed: the Simulation's Frames and the environments'
     observations and rewards both come from here. ``leader_views`` (one pose per follower) places each
     follower's slot around the leader's pose as that follower last heard it (a faulty radio); by default
-    around the leader's pose in ``poses``.
+    around the leader's pose in ``poses``. With ``frame_heading`` (a formation in the ``route`` frame,
+    :class:`~khepera_lab.model.scenario.FormationConfig`) the slots face that heading instead of the
+    leader's.
     """
     lx, ly, lt = poses[0]
     targets = [goal]
-    if leader_views is None:
-        targets.extend(slot_position(lx, ly, lt, slot) for slot in slots)
-    else:
-        targets.extend(slot_position(*view, slot) for view, slot in zip(leader_views, slots, strict=True))
+    views = [(lx, ly, lt)] * len(slots) if leader_views is None else leader_views
+    for (vx, vy, vt), slot in zip(views, slots, strict=True):
+        targets.append(slot_position(vx, vy, vt if frame_heading is None else frame_heading, slot))
     n = len(poses)
     d = [0.0] * n
     e = [0.0] * n

@@ -44,7 +44,7 @@ from khepera_lab.sim.commands import (
 from khepera_lab.sim.cooperation import WaitGuard
 from khepera_lab.sim.fallback import LivenessFallback
 from khepera_lab.sim.faults import Radio, RobotFaults, SensorFaults
-from khepera_lab.sim.formation import formation_errors, formation_slots, shape_slots
+from khepera_lab.sim.formation import formation_errors, formation_slots, route_heading, shape_slots
 from khepera_lab.sim.frame import Event, FormationState, Frame, PhysicsError, StepProfile, WorldView, frozen
 from khepera_lab.sim.rewards import step_rewards
 from khepera_lab.sim.sensors import IRNoise, IRResponse, PositionSensor
@@ -129,6 +129,8 @@ class Simulation:
         )
         self._fallback_law = VillelaController(fallback.controller, robot.axle_length)
         self.goal = (scenario.target.x, scenario.target.y)
+        start = scenario.robots[0]
+        self.frame_heading = self._route_heading((start.x, start.y, start.theta))
         self.ir_response = IRResponse(robot.ir_max_reading)
         seeds = np.random.SeedSequence(scenario.seed).spawn(2)
         self.ir_noise = IRNoise(
@@ -216,6 +218,7 @@ class Simulation:
                 if not self.scenario.arena.contains(x, y):
                     raise CommandError(f"target ({x:.3f}, {y:.3f}) is outside the arena")
                 self.goal = (float(x), float(y))
+                self.frame_heading = self._route_heading(self.world.poses()[0].tolist())
             case MoveObstacle(name=name, x=x, y=y, angle=angle):
                 self.world.move_obstacle(name, x, y, angle)
                 self._obstacles_cache = tuple(self.world.obstacles)
@@ -285,7 +288,7 @@ class Simulation:
         path as the Frames (:func:`khepera_lab.sim.formation.formation_errors`).
         """
         poses = self.world.poses()
-        errors = formation_errors(poses.tolist(), self.goal, self._formation.slots)
+        errors = formation_errors(poses.tolist(), self.goal, self._formation.slots, frame_heading=self.frame_heading)
         d_s_seen = self.wait_guard.d_s_seen(errors.d[1:])
         return WorldView(poses, errors, d_s_seen, self.world.ir_distances(poses) if ir else None)
 
@@ -301,7 +304,9 @@ class Simulation:
         self._apply_pending()
         poses = self.world.poses()
         distances = self.world.ir_distances(poses)
-        targets, d, e, d_s = formation_errors(poses.tolist(), self.goal, self._formation.slots)
+        targets, d, e, d_s = formation_errors(
+            poses.tolist(), self.goal, self._formation.slots, frame_heading=self.frame_heading
+        )
         n = len(self.names)
         poses[:, 2] = [wrap_angle(t) for t in poses[:, 2].tolist()]
         frame = self._frame(
@@ -376,11 +381,11 @@ class Simulation:
         # Errors: the leader to the goal, each follower to its slot in the leader's measured frame.
         pose_rows = sensed.pose_rows
         slots = self._formation.slots
-        targets, d, e, d_s = formation_errors(pose_rows, self.goal, slots)
+        targets, d, e, d_s = formation_errors(pose_rows, self.goal, slots, frame_heading=self.frame_heading)
         radio = self.radio
         assert radio is not None
         own_targets, own_d, own_e, reported_d = radio.exchange(self.step_index, self.time, pose_rows, self.goal,
-                                                               slots, (targets, d, e))
+                                                               slots, (targets, d, e), self.frame_heading)
         silent = radio.silent(self.time)
         for k, now in radio.changes(silent, self._silent):
             name = self.names[k + 1]
@@ -581,6 +586,11 @@ class Simulation:
         target = (observation.target_x, observation.target_y)
         law = self._fallback_law.wheel_speeds(observation)
         return law if fallback.decide(index, self.time, position, target, observation.d, command, law) else None
+
+    def _route_heading(self, leader: list[float] | tuple[float, float, float]) -> float | None:
+        """The slots' heading from the leader at ``leader`` (x, y, theta) to the goal in the ``route``
+        frame; None in the leader's frame (the slots turn with it)."""
+        return route_heading(leader, self.goal) if self.scenario.formation.frame == "route" else None
 
     def _controller_changed(self, index: int) -> None:
         """Robot ``index`` got a new controller (or was stopped): the fallback lets go of it at once, and
