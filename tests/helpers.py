@@ -8,7 +8,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
-from khepera_lab.model.scenario import Scenario
+import pytest
+
+from khepera_lab.model.scenario import Scenario, ScenarioError, scenario_from_text
 
 DATA = Path(__file__).parent / "data"
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,6 +27,14 @@ def scenario(**fields) -> Scenario:
     }
     data.update(fields)
     return Scenario.model_validate(data)
+
+
+def refusal_of(section: str) -> str:
+    """The error a one-robot scenario file with the YAML line ``section`` gets (it must be refused)."""
+    text = f"name: x\nrobots: [{{name: r, role: leader, x: 0, y: 0}}]\ntarget: {{x: 1, y: 0}}\n{section}\n"
+    with pytest.raises(ScenarioError) as refused:
+        scenario_from_text(text, "hostile.yaml")
+    return str(refused.value)
 
 
 def free_port() -> int:

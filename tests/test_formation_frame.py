@@ -15,14 +15,14 @@ from khepera_lab.controllers.base import ExternalWheels
 from khepera_lab.deploy.policy import ExportError
 from khepera_lab.deploy.sil import check_portable
 from khepera_lab.experiments.layouts import FORMATION_FRAME, SuiteConfig, generate_layout
-from khepera_lab.model.scenario import ScenarioError, builtin_names, load_scenario, scenario_from_text
+from khepera_lab.model.scenario import builtin_names, load_scenario
 from khepera_lab.rl.train import validation_layout
 from khepera_lab.sim.batch import BatchedSimulation, batch_ready, unbatched_needs
 from khepera_lab.sim.commands import SetTarget
 from khepera_lab.sim.formation import route_heading, slot_position
 from khepera_lab.sim.simulation import Simulation
 
-from .helpers import scenario
+from .helpers import refusal_of, scenario
 
 LEADER = {"name": "leader", "role": "leader", "x": 0.0, "y": 0.0, "theta": 0.0}
 FOLLOWERS = [
@@ -111,9 +111,5 @@ def test_the_batch_and_the_robot_program_refuse_the_route_frame_by_name() -> Non
 
 @pytest.mark.parametrize("value", ["'sideways'", "1", "[route]", "''"])
 def test_a_hostile_frame_is_refused_in_one_line_naming_the_field(value: str) -> None:
-    robot = "{name: r, role: leader, x: 0, y: 0}"
-    text = f"name: x\nrobots: [{robot}]\ntarget: {{x: 1, y: 0}}\nformation: {{shape: wedge, frame: {value}}}\n"
-    with pytest.raises(ScenarioError) as refused:
-        scenario_from_text(text, "hostile.yaml")
-    message = str(refused.value)
+    message = refusal_of(f"formation: {{shape: wedge, frame: {value}}}")
     assert "\n" not in message and "frame" in message

@@ -12,16 +12,14 @@ from khepera_lab.experiments.layouts import REVERSAL_HOLD, SuiteConfig, generate
 from khepera_lab.model.scenario import (
     ConstantControllerConfig,
     Scenario,
-    ScenarioError,
     SmoothingConfig,
-    scenario_from_text,
 )
 from khepera_lab.rl.train import validation_layout
 from khepera_lab.sim.batch import BatchedSimulation, unbatched_needs
 from khepera_lab.sim.commands import SetController
 from khepera_lab.sim.simulation import Simulation
 
-from .helpers import scenario
+from .helpers import refusal_of, scenario
 
 PIVOT_RIGHT, PIVOT_LEFT = (0.1, -0.1), (-0.1, 0.1)
 
@@ -111,10 +109,6 @@ def test_the_batched_world_refuses_the_hold_by_name() -> None:
 
 @pytest.mark.parametrize("value", ["-1", "6", ".nan", "'soon'"])
 def test_a_hostile_hold_is_refused_in_one_line_naming_the_field(value: str) -> None:
-    robot = "{name: r, role: leader, x: 0, y: 0}"
-    text = f"name: x\nrobots: [{robot}]\ntarget: {{x: 1, y: 0}}\nsmoothing: {{reversal_hold: {value}}}\n"
-    with pytest.raises(ScenarioError) as refused:
-        scenario_from_text(text, "hostile.yaml")
-    message = str(refused.value)
+    message = refusal_of(f"smoothing: {{reversal_hold: {value}}}")
     assert "\n" not in message and "reversal_hold" in message
 
