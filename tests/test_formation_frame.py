@@ -57,8 +57,8 @@ def test_route_slots_stay_put_while_the_leader_turns_on_the_spot() -> None:
     route, on_route = turn_on_the_spot("route", 40)
     _, on_leader = turn_on_the_spot("leader", 40)
     turned = abs(route.latest.poses[0, 2])
-    assert turned > 0.5  # the leader really turned (about 0.9 rad)
-    assert np.abs(on_route[-1] - on_route[1]).max() < 2e-3  # only the pivot's centre drift
+    assert turned > 1.5  # the leader really turned (1.85 rad)
+    assert np.abs(on_route[-1] - on_route[1]).max() < 2e-3  # a pure pivot moves no route slot
     assert np.abs(on_leader[-1] - on_leader[1]).max() > 0.1  # the paper's slots swing round
 
 
