@@ -1,7 +1,9 @@
 """Leader-follower formation (paper §2.4): slots in the leader's frame, errors d and e, and d_s.
 
 A follower's target point is its slot, ``p_leader + rho·(cos(theta_leader + phi), sin(theta_leader + phi))``;
-``d_s`` is the sum of the followers' distance errors (paper eq. 7).
+``d_s`` is the sum of the followers' distance errors (paper eq. 7). In the ``route`` frame
+(``formation.frame``) ``theta_leader`` is replaced by the bearing from where the leader stood when its goal
+was set to the goal (:func:`route_heading`), so the slots do not turn when the leader does.
 """
 
 from __future__ import annotations
