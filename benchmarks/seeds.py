@@ -31,7 +31,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
-from khepera_lab.experiments.layouts import FORMATION_FRAME, REVERSAL_HOLD, SLOT_TOLERANCE, SuiteConfig
+from khepera_lab.cli.suite import suite_arguments, suite_settings
+from khepera_lab.experiments.layouts import SuiteConfig
 from khepera_lab.experiments.seeds import seed_report, seed_table
 
 
@@ -89,14 +90,7 @@ def main() -> int:
     parser.add_argument("--train-only", action="store_true")
     parser.add_argument("--results", action="store_true",
                         help="also write benchmarks/results/seeds.json (seeds_hold.json with the hold on)")
-    parser.add_argument("--no-fallback", action="store_true",
-                        help="evaluate without the liveness fallback (the policies alone)")
-    parser.add_argument("--slot-tolerance", type=float, default=SLOT_TOLERANCE,
-                        help=f"the suite's formation.slot_tolerance, m (default {SLOT_TOLERANCE}; 0: eq. 7's d_s)")
-    parser.add_argument("--reversal-hold", type=float, default=REVERSAL_HOLD,
-                        help=f"the suite's wheel-reversal hysteresis, s (default {REVERSAL_HOLD}; 0: off)")
-    parser.add_argument("--formation-frame", choices=("route", "leader"), default=FORMATION_FRAME,
-                        help=f"the suite's formation.frame (default {FORMATION_FRAME}; leader: the paper's)")
+    suite_arguments(parser)
     parser.add_argument("train_args", nargs="*", help="extra arguments for both train commands (after --)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -110,9 +104,7 @@ def main() -> int:
         if args.train_only:
             return 0
     train_times = {s: train_times.get(s) or recorded_train_seconds(s, args.out) for s in args.seeds}
-    suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed, fallback=not args.no_fallback,
-                        reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
-                        formation_frame=args.formation_frame)
+    suite = SuiteConfig(layouts=args.layouts, seed=args.suite_seed, **suite_settings(args))
     folders = [args.out / f"seed{s}" for s in args.seeds]
     if args.workers is None:
         report = seed_report(folders, suite)

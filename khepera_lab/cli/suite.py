@@ -62,6 +62,21 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     fault_arguments(parser, robots=False)
     _ray_options(parser, what="layouts")
+    suite_arguments(parser)
+    parser.add_argument(
+        "--robustness",
+        action="store_true",
+        help="instead: sweep packet loss (0, 0.1, 0.3, 0.5, 0.8) and IR noise (off, the Webots table, the "
+        "table plus 10%% dropout), cooperative, and write DIR/robustness.csv, .json, .md and .png",
+    )
+    parser.set_defaults(handler=_evaluate)
+
+
+
+def suite_arguments(parser: argparse.ArgumentParser) -> None:
+    """The suite's settings as options (``evaluate`` and ``benchmarks/seeds.py``): the liveness fallback,
+    the reversal hysteresis, the slot tolerance and the formation's frame; :func:`suite_settings` reads
+    them back."""
     parser.add_argument(
         "--no-fallback",
         action="store_true",
@@ -91,13 +106,16 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         help=f"every layout's formation.frame (default: {FORMATION_FRAME}, the slots face the route to the "
         "goal; leader: the paper's, they turn with the leader)",
     )
-    parser.add_argument(
-        "--robustness",
-        action="store_true",
-        help="instead: sweep packet loss (0, 0.1, 0.3, 0.5, 0.8) and IR noise (off, the Webots table, the "
-        "table plus 10%% dropout), cooperative, and write DIR/robustness.csv, .json, .md and .png",
-    )
-    parser.set_defaults(handler=_evaluate)
+
+
+def suite_settings(args: argparse.Namespace) -> dict:
+    """The :class:`~khepera_lab.experiments.layouts.SuiteConfig` fields :func:`suite_arguments` set."""
+    return {
+        "fallback": not args.no_fallback,
+        "reversal_hold": args.reversal_hold,
+        "slot_tolerance": args.slot_tolerance,
+        "formation_frame": args.formation_frame,
+    }
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -141,12 +159,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         from khepera_lab.experiments.robustness import run_robustness, write_robustness
 
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
-            rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(),
-                                  fallback=not args.no_fallback, reversal_hold=args.reversal_hold,
-                                  slot_tolerance=args.slot_tolerance, formation_frame=args.formation_frame)
-        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, fallback=not args.no_fallback,
-                                 reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
-                                 formation_frame=args.formation_frame)
+            rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(), **suite_settings(args))
+        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, **suite_settings(args))
         print(paths["md"].read_text())
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
         return 0
@@ -157,9 +171,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         return _evaluate_seeds(args, sets[0], modes, faults_from(args, FaultsConfig()))
 
     config = SuiteConfig(
-        seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()), fallback=not args.no_fallback,
-        reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
-        formation_frame=args.formation_frame,
+        seed=args.seed, layouts=args.layouts, faults=faults_from(args, FaultsConfig()), **suite_settings(args)
     )
     total = len(layout_jobs(config, sets, modes))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
@@ -193,9 +205,7 @@ def _evaluate_seeds(args: argparse.Namespace, baseline: object, modes: list[bool
     if args.out.exists() and not args.out.is_dir():
         raise CliError(f"--out {args.out} exists and is not a folder")
     config = SuiteConfig(
-        seed=args.seed, layouts=args.layouts, faults=faults, fallback=not args.no_fallback,
-        reversal_hold=args.reversal_hold, slot_tolerance=args.slot_tolerance,
-        formation_frame=args.formation_frame,
+        seed=args.seed, layouts=args.layouts, faults=faults, **suite_settings(args)
     )
     total = args.layouts * len(modes) * (1 + len(args.seeds))
     with tqdm(total=total, desc="evaluate", unit="run", disable=args.no_progress) as bar:
