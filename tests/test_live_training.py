@@ -314,9 +314,9 @@ def test_use_this_policy_reaches_a_students_sandbox_and_download_runs(classroom:
     assert job.state == "finished", job.why
     # The class world's surfaces are the last snapshot's, and stay until the world is reset.
     tracker = classroom.class_world.surface_tracker
-    wait_for(lambda: tracker.override is not None and f"step {job.snapshots[-1].step:,}" in tracker.override[0],
-             what="the last snapshot's surfaces")
-    assert tracker.override_until_reset
+    # The job's end reaches viser's loop as its own message, after the last snapshot may have been drawn.
+    wait_for(lambda: tracker.override is not None and f"step {job.snapshots[-1].step:,}" in tracker.override[0]
+             and tracker.override_until_reset, what="the last snapshot's surfaces, kept until a reset")
     panel = teacher.session.training_panel
     wait_for(lambda: not panel.use.disabled, what="Use this policy to be enabled")
     gui_set(teacher, "Name", "lesson-1")
