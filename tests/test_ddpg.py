@@ -283,6 +283,36 @@ def test_caps_smoothness_penalises_an_actor_whose_actions_jump_and_is_off_by_def
     assert temporal > 0.1 and penalty >= temporal  # the temporal term, plus a non-negative spatial one
 
 
+def test_the_anchor_pulls_a_warm_started_actor_towards_its_start_and_is_off_by_default() -> None:
+    """anchor_weight: 0 right after the warm start, growing as the actor moves away from it; no anchor
+    without the weight (the default) or without a warm start."""
+    import torch
+
+    from khepera_lab.rl.config import DDPGConfig
+    from khepera_lab.rl.ddpg import DDPG
+
+    torch.manual_seed(0)
+    start = DDPG(_spec(2), DDPGConfig()).numpy_actor()  # a position actor, as the follower
+    obs = torch.tensor([[-1.0, 0.5, 0.2], [0.5, 0.9, 0.8]], dtype=torch.float32)
+    plain = DDPG(_spec(3), DDPGConfig())
+    plain.warm_start(start)
+    assert plain.anchor is None and float(plain._anchoring(obs, plain.actor(obs))) == 0.0
+    assert DDPG(_spec(3), DDPGConfig(anchor_weight=1.0)).anchor is None  # no warm start, nothing to hold to
+    anchored = DDPG(_spec(3), DDPGConfig(anchor_weight=2.0))
+    anchored.warm_start(start)
+    assert float(anchored._anchoring(obs, anchored.actor(obs))) == pytest.approx(0.0, abs=1e-12)
+    penalties = []
+    for shift in (0.5, 1.0):
+        with torch.no_grad():
+            anchored.actor.net[0].bias.copy_(anchored.anchor.net[0].bias + shift)
+        action = anchored.actor(obs)
+        expected = 2.0 * float(((action - anchored.anchor(obs)) ** 2).sum(dim=1).mean())
+        penalties.append(float(anchored._anchoring(obs, action)))
+        assert penalties[-1] == pytest.approx(expected, rel=1e-6)
+    assert 0 < penalties[0] < penalties[1]
+    assert not any(p.requires_grad for p in anchored.anchor.parameters())  # the start itself stays put
+
+
 def test_a_leader_validation_can_weigh_the_leaders_own_iae_less() -> None:
     """validation_leader_weight 1 scores the total IAE (the default, as before); 0 only the followers',
     so that a leader that waits for them is not ranked down for its own longer drive."""

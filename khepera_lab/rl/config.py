@@ -101,6 +101,11 @@ class DDPGConfig:
     Gaussian noise of ``smooth_sigma`` (in the actor's normalised inputs)."""
     smooth_sigma: Annotated[float, Field(ge=0.0, le=10.0)] = 0.05
     """The spatial term's noise, as a share of each input's scale."""
+    anchor_weight: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.0
+    """With a warm start (``init_policy``): the actor's loss adds this times the mean squared distance
+    between its actions and the warm start's (in [-1, 1]²), so that fine-tuning learns a change of the
+    initial behaviour instead of losing it (policy regularisation towards a reference, as TD3+BC,
+    Fujimoto & Gu, NeurIPS 2021, pulls towards the data's actions); 0: off."""
     reward_scale: Annotated[float, Field(gt=0.0, le=1000.0)] = 0.01
     """Rewards are multiplied by this before they enter the buffer: same optimum, O(1) critic targets."""
     envs: Annotated[int, Field(ge=1, le=65_536)] = 1

@@ -162,6 +162,8 @@ class DDPG:
             for net, target in ((self.actor, self.actor_target), (self.critic, self.critic_target))
         ]
         self.updates = 0
+        self.anchor: Actor | None = None
+        """The warm start's actor, frozen, when ``config.anchor_weight`` pulls the actor towards it."""
 
     def act(self, observation: np.ndarray) -> np.ndarray:
         """The deterministic action in [-1, 1]^2 for one observation."""
@@ -190,6 +192,8 @@ class DDPG:
         if actor_due and self.updates > self.config.critic_warmup_updates:
             action = self.actor(obs)
             actor_loss = -self.critic(obs, action).mean() + self._smoothness(obs, next_obs, action)
+            if self.anchor is not None:  # only then: another term in the graph changes the gradients' rounding
+                actor_loss = actor_loss + self._anchoring(obs, action)
             self.actor_optimizer.zero_grad()
             actor_loss.backward()
             self.actor_optimizer.step()
@@ -219,6 +223,15 @@ class DDPG:
                 action - self.actor(nearby), dim=1
             ).mean()
         return penalty
+
+    def _anchoring(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``anchor_weight`` times the mean squared distance between ``action`` and the warm start's
+        action at ``obs``; 0 without a warm start or with the weight 0."""
+        if self.anchor is None:
+            return torch.zeros(())
+        with torch.no_grad():
+            anchored = self.anchor(obs)
+        return self.config.anchor_weight * ((action - anchored) ** 2).sum(dim=1).mean()
 
     def numpy_actor(self) -> NumpyActor:
         return NumpyActor(self.spec, self.actor.layers(), "training actor")
@@ -253,6 +266,8 @@ class DDPG:
                     module.weight.copy_(torch.from_numpy(weight).float())
                 module.bias.copy_(torch.from_numpy(bias).float())
         self.actor_target.load_state_dict(self.actor.state_dict())
+        if self.config.anchor_weight > 0:
+            self.anchor = copy.deepcopy(self.actor).requires_grad_(False)
 
 
 # ------------------------------------------------------------------------------------ training loop
