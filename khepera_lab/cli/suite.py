@@ -72,7 +72,6 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_evaluate)
 
 
-
 def suite_arguments(parser: argparse.ArgumentParser) -> None:
     """The suite's settings as options (``evaluate`` and ``benchmarks/seeds.py``): the liveness fallback,
     the reversal hysteresis, the slot tolerance and the formation's frame; :func:`suite_settings` reads
