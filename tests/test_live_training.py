@@ -28,6 +28,7 @@ from app.server import TOKEN_FIELD, Lab
 from app.training import evaluation_line
 from khepera_lab.cli.command import build_parser
 from khepera_lab.cli.train import training_plan
+from khepera_lab.rl.config import default_ddpg, default_task
 from khepera_lab.rl.live import (
     LessonSettings,
     Snapshot,
@@ -98,6 +99,12 @@ def test_a_lesson_is_a_train_command_line_and_nothing_else() -> None:
     assert again["command_line"] == plan["command_line"] and again["task"] == task and again["ddpg"] == ddpg
     shaped = reward_weights("leader", "shaped")
     assert {"leader_e", "leader_vd", "leader_ds", "d_s_weight"} <= set(shaped)
+    # A leader lesson starts from the follower as it is: the recipe's waiting prior and anchor are off,
+    # so what the leader learns is the reward's doing.
+    leader_words = lesson_command(lesson_settings({"role": "leader"}), Path("/tmp/l"))
+    leader = training_plan(build_parser().parse_args(leader_words[1:]))
+    assert leader["task"].init_wait_gain == 0.0 and leader["ddpg"].anchor_weight == 0.0
+    assert default_task("leader").init_wait_gain > 0 and default_ddpg("leader").anchor_weight > 0
 
 
 def validated(iae: list[float], arrivals: float = 1.0, stalls: float = 0.0, collisions: float = 0.0) -> Snapshot:

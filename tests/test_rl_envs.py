@@ -120,6 +120,29 @@ def test_formation_rewards_include_d_s_only_when_cooperative() -> None:
         assert not any(truncations.values())
 
 
+def test_the_wait_term_charges_a_cooperative_leader_for_driving_on_while_the_formation_is_apart() -> None:
+    """-wait_weight·d_s·max(0, v/v_max) on the leader alone: forward speed while d_s > 0 costs at once,
+    reversing or standing costs nothing more, and the followers' rewards are untouched."""
+    plain, waiting = FormationEnv(max_episode_steps=30), FormationEnv(max_episode_steps=30, wait_weight=20.0)
+    observations, _ = plain.reset(seed=4)
+    waiting.reset(seed=4)
+    rng = np.random.default_rng(2)
+    charged = 0
+    for _ in range(30):
+        actions = {a: rng.uniform(-0.1, 0.1, 2).astype(np.float32) for a in plain.possible_agents}
+        d_s_seen = float(observations["leader"][2])
+        observations, rewards, *_ = plain.step(actions)
+        _, with_wait, *_ = waiting.step(actions)
+        seen_after = float(observations["leader"][2])
+        forward = max(0.0, float(np.mean(actions["leader"])) / 0.1)
+        assert with_wait["leader"] == pytest.approx(rewards["leader"] - 20.0 * seen_after * forward, rel=1e-5)
+        assert [with_wait[a] for a in plain.possible_agents[1:]] == [rewards[a] for a in plain.possible_agents[1:]]
+        charged += forward > 0 and d_s_seen > 0
+    assert charged > 5
+    with pytest.raises(ValueError, match="wait_weight"):
+        FormationEnv(wait_weight=-1.0)
+
+
 @pytest.mark.parametrize(
     "env_id",
     [

@@ -178,6 +178,10 @@ class TaskConfig:
     init_policy: PolicyName | None = None
     """Start the actor from this trained policy (shipped name or path); inputs it lacks (d_s) start
     with zero weights."""
+    init_wait_gain: Annotated[float, Field(ge=0.0, le=100.0)] = 0.0
+    """Leader, with ``init_policy``: the warm start waits, its wheel speeds divided by
+    ``1 + init_wait_gain·d_s`` (1/m), fitted into the network before training
+    (:mod:`khepera_lab.rl.prior`); 0 starts from ``init_policy`` as it is, ignoring d_s."""
     rewards: dict[str, float] = field(default_factory=lambda: RewardWeights().model_dump())
     """The paper's reward weights (SPEC §5)."""
     distance_weight: Annotated[float, Field(ge=0.0, le=1e4)] = 10.0
@@ -191,6 +195,9 @@ class TaskConfig:
     """Added term -conflict_weight·(the wheel-speed change the avoidance layer made, m/s)."""
     d_s_weight: Annotated[float, Field(ge=0.0, le=1e4)] = 0.0
     """Leader: added term -d_s_weight·d_s, beside the paper's -w_ds·d_s²."""
+    wait_weight: Annotated[float, Field(ge=0.0, le=1e4)] = 0.0
+    """Leader: added term -wait_weight·d_s·max(0, v/v_max) (v its commanded forward speed), the cost of
+    driving on while the formation is apart, charged in the step it happens."""
     follower_fault_probability: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0
     """Leader: the share of episodes in which one follower fails (stops, wears a wheel, or is
     kidnapped) at a random time, so the leader learns to go on without it."""
@@ -210,7 +217,8 @@ class TaskConfig:
 def default_ddpg(role: Role) -> DDPGConfig:
     """The recipe's DDPG settings: from scratch for the follower, on 4 batched worlds (80,000
     transitions, 20,000 updates: ``envs``); for the leader, fine-tuning from the follower (critic-only
-    updates first, a smaller actor rate) on the single pymunk env. Both explore with Ornstein-Uhlenbeck
+    updates first, a smaller actor rate, the actor anchored to its start so that fine-tuning does not
+    drop the start's waiting) on the single pymunk env. Both explore with Ornstein-Uhlenbeck
     noise (the authors' keras-rl choice; θ 0.15, σ 0.3), and both carry CAPS smoothness terms (0.2, 0.2),
     so that the policies do not flip their wheels step to step."""
     smooth = {"smooth_temporal": 0.2, "smooth_spatial": 0.2}
@@ -225,6 +233,7 @@ def default_ddpg(role: Role) -> DDPGConfig:
         actor_lr=1e-4,
         noise="ou",
         noise_sigma=0.2,
+        anchor_weight=5.0,
         **smooth,
     )
 
@@ -234,8 +243,10 @@ def default_task(role: Role) -> TaskConfig:
 
     * ``follower``: the go-to-target env with IR inputs and the avoidance layer on, obstacles and
       robot-sized bystanders in 70 % of the episodes, half of the targets moving like slots;
-    * ``leader``: started from the follower; formation episodes with followers (driven by the
-      follower) up to 0.8 m off their slots and obstacles across their lanes.
+    * ``leader``: started from the follower with the waiting prior fitted in (wheel speeds divided by
+      1 + 4·d_s, :mod:`khepera_lab.rl.prior`); formation episodes with followers (driven by the
+      follower) up to 0.8 m off their slots, one failing in 30 % of them, and obstacles across their
+      lanes; the actor anchored to that start (``anchor_weight`` 5).
     """
     if role == "follower":
         return TaskConfig(role="follower")
@@ -249,6 +260,7 @@ def default_task(role: Role) -> TaskConfig:
         distance_weight=10.0,
         d_s_weight=0.0,
         init_policy="follower",
+        init_wait_gain=4.0,
         follower_fault_probability=0.3,
     )
 
@@ -439,6 +451,8 @@ class FormationEnvConfig(EnvConfig):
     """No two robots start closer than this (m)."""
     d_s_weight: float = 0.0
     """A cooperative leader's added term -d_s_weight·d_s."""
+    wait_weight: float = 0.0
+    """A cooperative leader's added term -wait_weight·d_s·max(0, v/v_max), v its commanded forward speed."""
     follower_fault_probability: float = 0.0
     """The share of episodes in which one follower fails at a random time in the first half of the
     episode: its motors stop, a wheel wears to 0-40 % of its speed, or it is kidnapped to a random place
@@ -454,6 +468,8 @@ class FormationEnvConfig(EnvConfig):
             raise ValueError("a formation needs at least one follower")
         if not 0.0 <= self.follower_fault_probability <= 1.0:
             raise ValueError(f"follower_fault_probability must be in [0, 1], got {self.follower_fault_probability}")
+        if not (math.isfinite(self.wait_weight) and self.wait_weight >= 0.0):
+            raise ValueError(f"wait_weight must be a finite number >= 0, got {self.wait_weight}")
 
     @property
     def leader_names(self) -> tuple[str, ...]:
@@ -462,7 +478,7 @@ class FormationEnvConfig(EnvConfig):
 
     @property
     def shaping(self) -> RewardShaping:
-        return dataclasses.replace(super().shaping, d_s_weight=self.d_s_weight)
+        return dataclasses.replace(super().shaping, d_s_weight=self.d_s_weight, wait_weight=self.wait_weight)
 
 
 def env_config(task: TaskConfig) -> GoToTargetConfig | FormationEnvConfig:
@@ -496,6 +512,7 @@ def env_config(task: TaskConfig) -> GoToTargetConfig | FormationEnvConfig:
         cooperative=True,
         follower_offset=task.follower_offset,
         d_s_weight=task.d_s_weight,
+        wait_weight=task.wait_weight,
         follower_fault_probability=task.follower_fault_probability,
         **shared,
     )

@@ -70,6 +70,26 @@ class Actor(nn.Module):
         return [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for m in linear]
 
 
+def copy_matching(actor: Actor, spec: ActorSpec, initial: NumpyActor) -> None:
+    """Copy ``initial``'s weights into ``actor`` (of ``spec``, the same hidden sizes), inputs matched by
+    name: an input ``initial`` lacks gets zero weights, so ``actor`` computes exactly what it does."""
+    linear = [m for m in actor.net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for k, (module, (weight, bias)) in enumerate(zip(linear, initial.layers, strict=True)):
+            if k == 0:
+                first = torch.zeros_like(module.weight)
+                for column, name in enumerate(spec.observation_names):
+                    if name in initial.observation_names:
+                        source = initial.observation_names.index(name)
+                        # The same physical input may be scaled differently: fold the ratio in.
+                        ratio = spec.observation_scale[column] / initial.spec.observation_scale[source]
+                        first[:, column] = torch.from_numpy(weight[:, source] * ratio).float()
+                module.weight.copy_(first)
+            else:
+                module.weight.copy_(torch.from_numpy(weight).float())
+            module.bias.copy_(torch.from_numpy(bias).float())
+
+
 class Critic(nn.Module):
     """Q(s, a) from the normalised observation and the action in [-1, 1]."""
 
@@ -249,22 +269,7 @@ class DDPG:
                 f"cannot warm-start hidden sizes {list(self.spec.hidden_sizes)} from "
                 f"{list(initial.spec.hidden_sizes)}"
             )
-        linear = [m for m in self.actor.net if isinstance(m, nn.Linear)]
-        with torch.no_grad():
-            for k, (module, (weight, bias)) in enumerate(zip(linear, initial.layers, strict=True)):
-                if k == 0:
-                    first = torch.zeros_like(module.weight)
-                    for column, name in enumerate(self.spec.observation_names):
-                        if name in initial.observation_names:
-                            source = initial.observation_names.index(name)
-                            # The same physical input may be scaled differently: fold the ratio in.
-                            new_scale = self.spec.observation_scale[column]
-                            ratio = new_scale / initial.spec.observation_scale[source]
-                            first[:, column] = torch.from_numpy(weight[:, source] * ratio).float()
-                    module.weight.copy_(first)
-                else:
-                    module.weight.copy_(torch.from_numpy(weight).float())
-                module.bias.copy_(torch.from_numpy(bias).float())
+        copy_matching(self.actor, self.spec, initial)
         self.actor_target.load_state_dict(self.actor.state_dict())
         if self.config.anchor_weight > 0:
             self.anchor = copy.deepcopy(self.actor).requires_grad_(False)

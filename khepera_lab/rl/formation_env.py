@@ -50,7 +50,8 @@ class FormationEnv(ParallelEnv):
 
     ## Rewards (SPEC §5, computed after the actions are applied)
     * leader: ``R_l = -w_e·e_l² - w_vd·v_dl - w_ds·d_s²`` (the last term only when cooperative), minus
-      ``d_s_weight·d_s`` when cooperative; d_s here is what the leader is shown (``d_s_seen``: followers
+      ``d_s_weight·d_s`` and ``wait_weight·d_s·max(0, v/v_max)`` (v its commanded forward speed) when
+      cooperative; d_s here is what the leader is shown (``d_s_seen``: followers
       that made no progress for ``wait_timeout`` drop out, see :mod:`khepera_lab.sim.cooperation`), so a
       stuck follower does not teach the leader to wait forever; ``infos`` report both;
     * follower_i: ``R_f = -w_e·e_fi² - w_vd·v_dfi``; paper weights 10, 12, 10 and 10, 36;
@@ -103,6 +104,7 @@ class FormationEnv(ParallelEnv):
     | ``arrival_radius``     | 0.02                 | (m)                                                  |
     | ``conflict_weight``    | 0.0                  | added term -conflict_weight·(avoidance correction)   |
     | ``d_s_weight``         | 0.0                  | the cooperative leader's added term -d_s_weight·d_s  |
+    | ``wait_weight``        | 0.0                  | its -wait_weight·d_s·max(0, v/v_max), v its command  |
 
     ## Version History
     * v0: the paper's rewards by default, the added terms opt-in.
@@ -228,7 +230,8 @@ class FormationEnv(ParallelEnv):
         shown_d_s = np.zeros(len(self.possible_agents))
         if self.cooperative:
             shown_d_s[0] = d_s_seen
-        reward = shaped_reward(paper, e, self._d, conflict, self._shaping, self._heading_weights, shown_d_s)
+        speed = wheels.mean(axis=1) / self.wheel_limit
+        reward = shaped_reward(paper, e, self._d, conflict, self._shaping, self._heading_weights, shown_d_s, speed)
         rewards = {agent: float(reward[i]) for i, agent in enumerate(self.possible_agents)}
         observations = self._observations(ir_distance, self._d, e, d_s_seen)
         limit = self.config.max_episode_steps

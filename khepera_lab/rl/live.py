@@ -51,6 +51,9 @@ layer avoids obstacles, as in the paper), a validation every 1,000 steps on 4 la
 LESSON_DDPG = ("learning_starts=1000", "smooth_temporal=0", "smooth_spatial=0", "fast_updates=true", "envs=1")
 """A lesson's DDPG settings: 1,000 random steps first, no CAPS terms (they cost a fifth of an update),
 fused updates (see ``DDPGConfig.fast_updates``), the single pymunk env (a lesson's steps are its updates)."""
+LEADER_LESSON = ("--task", "init_wait_gain=0.0", "--ddpg", "anchor_weight=0.0")
+"""A leader lesson starts from the follower as it is, without the recipe's waiting prior and anchor
+(:mod:`khepera_lab.rl.prior`): what the class sees the leader learn is what the reward taught it."""
 MAX_LESSON_STEPS = 200_000
 WEIGHT_RANGE = (0.0, 10_000.0)
 
@@ -156,6 +159,8 @@ def lesson_command(settings: LessonSettings, out: Path) -> list[str]:
         words += ["--task", setting]
     for setting in LESSON_DDPG:
         words += ["--ddpg", setting]
+    if settings.role == "leader":
+        words += [*LEADER_LESSON]
     return words
 
 

@@ -420,6 +420,13 @@ def run_training(
     env = make_env(task)
     spec = actor_spec(task, config.actor_hidden)
     initial = check_role(load_policy(task.init_policy), cooperative=False) if task.init_policy else None
+    prior: dict[str, float] = {}
+    if task.init_wait_gain > 0:
+        if role != "leader" or initial is None:
+            raise ValueError(f"task.init_wait_gain {task.init_wait_gain}: only a leader started from init_policy waits")
+        from khepera_lab.rl.prior import fit_waiting_prior
+
+        initial, prior = fit_waiting_prior(initial, spec, make_env(task), task.init_wait_gain, seed)
     validating = task.validate_every > 0 and task.validation_layouts > 0
     runs = Validations(task, out, workers=validation_workers, observer=observer, nice=validation_nice)
 
@@ -469,6 +476,7 @@ def run_training(
         "updates_per_s": round(result.updates_per_second, 1),
         "steps_done": result.steps,
         "kept_step": best.get("step", result.steps),
+        "prior": prior,
         "validations": validations,
         "evaluation": evaluation,
         "machine": f"{platform.machine()} {platform.processor() or platform.system()}",

@@ -417,7 +417,8 @@ class FormationVectorEnv:
         shown = np.zeros_like(self._d)
         if self.cooperative:
             shown[:, 0] = self.d_s_seen
-        reward = shaped_reward(paper, self._e, self._d, conflict, self._shaping, self._heading_weights, shown)
+        speed = wheels.mean(axis=-1) / self.wheel_limit
+        reward = shaped_reward(paper, self._e, self._d, conflict, self._shaping, self._heading_weights, shown, speed)
         reward = np.where(running[:, None], reward, 0.0)
         limit = config.max_episode_steps
         truncated = running & (limit is not None) & (self._steps >= (limit or 0))

@@ -85,6 +85,12 @@ class RewardShaping:
     a policy learns to move so that the layer need not fight it."""
     d_s_weight: float = 0.0
     """A cooperative leader's -d_s_weight·d_s, beside the paper's -w_ds·d_s²."""
+    wait_weight: float = 0.0
+    """A cooperative leader's -wait_weight·d_s·max(0, v/v_max), v its commanded forward speed: driving on
+    while the formation is apart costs in the step it happens. The paper's -w_ds·d_s² charges it only
+    through d_s's later rise, a credit that the critic has to carry over many steps and that, in the
+    recipe's episodes, d_s's fall towards an episode's end (followers catching up as the leader slows near
+    its target) confounds."""
 
 
 Value = TypeVar("Value", float, np.ndarray)
@@ -98,18 +104,22 @@ def shaped_reward(
     shaping: RewardShaping,
     heading_weight: Value | float,
     d_s: Value | float = 0.0,
+    speed: Value | float = 0.0,
 ) -> Value:
     """The shaped reward of one step, for one robot (floats) or several (arrays, one entry a robot):
 
         R = paper + w_e·(1 - g(d))·e² - distance_weight·d - conflict_weight·conflict - d_s_weight·d_s
-            + arrival_bonus·[d < arrival_radius]
+            - wait_weight·d_s·max(0, speed) + arrival_bonus·[d < arrival_radius]
 
     ``paper`` is the robot's paper reward (:func:`follower_reward`, :func:`leader_reward`), whose heading
     term is -w_e·e² with w_e = ``heading_weight``: the second term gives back the share of it that fades
     near the target, leaving -w_e·g(d)·e². ``d_s`` is what a cooperative leader is shown (0 for everyone
-    else). Every term at zero (``RewardShaping()``) leaves ``paper`` as it is."""
+    else), ``speed`` its commanded forward speed over the wheel limit (only the wait term reads it).
+    Every term at zero (``RewardShaping()``) leaves ``paper`` as it is."""
     reward = paper
     if shaping.heading_fade > 0:
         reward = reward + heading_weight * (1.0 - np.minimum(1.0, d / shaping.heading_fade)) * e * e
     reward = reward - (shaping.distance_weight * d + shaping.conflict_weight * conflict + shaping.d_s_weight * d_s)
+    if shaping.wait_weight > 0:
+        reward = reward - shaping.wait_weight * d_s * np.maximum(speed, 0.0)
     return reward + shaping.arrival_bonus * (d < shaping.arrival_radius)
