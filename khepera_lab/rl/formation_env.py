@@ -51,9 +51,9 @@ class FormationEnv(ParallelEnv):
     ## Rewards (SPEC §5, computed after the actions are applied)
     * leader: ``R_l = -w_e·e_l² - w_vd·v_dl - w_ds·d_s²`` (the last term only when cooperative), minus
       ``d_s_weight·d_s`` and ``wait_weight·d_s·max(0, v/v_max)`` (v its commanded forward speed) when
-      cooperative; d_s here is what the leader is shown (``d_s_seen``: followers
-      that made no progress for ``wait_timeout`` drop out, see :mod:`khepera_lab.sim.cooperation`), so a
-      stuck follower does not teach the leader to wait forever; ``infos`` report both;
+      cooperative; d_s here is what the leader is shown (``d_s_seen``: a follower that cannot move
+      drops out, see :mod:`khepera_lab.sim.cooperation`), so a stuck follower does not teach the
+      leader to wait forever; ``infos`` report both;
     * follower_i: ``R_f = -w_e·e_fi² - w_vd·v_dfi``; paper weights 10, 12, 10 and 10, 36;
     * each minus ``distance_weight·d`` of its own distance and ``conflict_weight`` times the wheel-speed
       change its avoidance layer made, plus ``arrival_bonus`` within ``arrival_radius`` of its target;
