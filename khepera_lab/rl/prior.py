@@ -76,8 +76,10 @@ def fit_waiting_prior(
     learning_rate: float = 1e-3,
 ) -> tuple[NumpyActor, dict[str, float]]:
     """The leader network (``spec``, the follower's hidden sizes) fitted to the prior; and the fit's
-    report: states, and the RMS wheel-speed error (m/s) on held-out states, overall and where d_s = 0
-    (where the prior is the follower itself).
+    report: states, and the RMS wheel-speed error (m/s) on a tenth of the rows held out of the fit,
+    overall and with their d_s set to 0 (where the prior is the follower itself). A held-out row's
+    other copies (the same state with another d_s) may be in the fit: the figure says how well the
+    network represents the prior, not how it generalises to new places.
 
     The states are the leader task's (``env``, a :class:`~khepera_lab.rl.formation_env.
     CooperativeLeaderEnv`) under the prior, each also with d_s redrawn uniformly up to its clip (so the
