@@ -5,11 +5,19 @@ from __future__ import annotations
 
 import pytest
 
+from khepera_lab.controllers.braitenberg import FRONT_LEFT, FRONT_RIGHT, BraitenbergLayer
 from khepera_lab.experiments.evaluation import count_stalls, run_layout
 from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
 from khepera_lab.experiments.metrics import compute_metrics, format_metrics
-from khepera_lab.model.scenario import FallbackConfig, ScenarioError, scenario_from_text
-from khepera_lab.sim.fallback import LivenessFallback
+from khepera_lab.experiments.runs import run_scenario, with_overrides
+from khepera_lab.model.scenario import (
+    BraitenbergConfig,
+    FallbackConfig,
+    ScenarioError,
+    load_scenario,
+    scenario_from_text,
+)
+from khepera_lab.sim.fallback import PASS_NEAR, PASS_RELEASE, LivenessFallback, PassBy
 from khepera_lab.sim.simulation import Simulation
 
 from .helpers import scenario
@@ -237,3 +245,94 @@ def test_a_shipped_ddpg_follower_that_stalled_at_an_obstacle_now_gets_on() -> No
     assert without.fallback_handovers == 0
     frames_stalls = count_stalls(Simulation(layout).run())  # Villela's own layout: not stalled either
     assert frames_stalls[0] == ()
+
+
+NOTHING = (0.25,) * 8
+"""Eight IR readings beyond the layer's 0.2 m range."""
+
+
+def _sees(index: int, distance: float) -> tuple[float, ...]:
+    readings = list(NOTHING)
+    readings[index] = distance
+    return tuple(readings)
+
+
+def _pass_by() -> tuple[PassBy, BraitenbergLayer]:
+    layer = BraitenbergLayer(BraitenbergConfig(), 0.05)
+    return PassBy(layer, 0.1), layer
+
+
+def _step(pass_by: PassBy, layer: BraitenbergLayer, time: float, command, distances, *, d=0.5, driving=True):
+    layered = layer.apply(*command, distances, 0, time)
+    return layered, pass_by.wheels(0, time, command, layered, distances, d, driving)
+
+
+TURN_LEFT = (-0.1, 0.1)
+
+
+def test_pass_by_drives_a_robot_the_law_pivots_into_an_obstacle_round_it_instead() -> None:
+    pass_by, layer = _pass_by()
+    # The law turns left, towards what the front-left sensor sees 6 cm away: the layer alone pivots.
+    layered, wheels = _step(pass_by, layer, 0.0, TURN_LEFT, _sees(FRONT_LEFT, 0.06))
+    assert abs(layered[0] + layered[1]) < 0.05  # the authors' layer: a pivot on the spot
+    assert pass_by.passing(0)
+    assert wheels[0] > wheels[1] > 0.0  # forward, turning right: away from the obstacle
+    # It no longer sees it: it curls back towards it (left), still forward, to follow its boundary.
+    _, wheels = _step(pass_by, layer, 0.05, TURN_LEFT, NOTHING)
+    assert wheels[1] > wheels[0] > 0.0 and pass_by.passing(0)
+    # Unseen for longer than PASS_RELEASE: the pass ends and the layer's output passes unchanged.
+    layered, wheels = _step(pass_by, layer, 0.05 + PASS_RELEASE + 0.05, TURN_LEFT, NOTHING)
+    assert wheels == layered and not pass_by.passing(0)
+
+
+def test_a_pass_ends_as_soon_as_the_law_turns_away_from_the_obstacle() -> None:
+    pass_by, layer = _pass_by()
+    _step(pass_by, layer, 0.0, TURN_LEFT, _sees(FRONT_LEFT, 0.06))
+    layered, wheels = _step(pass_by, layer, 0.05, (0.1, -0.1), _sees(FRONT_LEFT, 0.06))
+    assert wheels == layered and not pass_by.passing(0)
+
+
+@pytest.mark.parametrize(
+    ("what", "command", "distances", "d", "driving"),
+    [
+        ("its own controller drives it", TURN_LEFT, _sees(FRONT_LEFT, 0.06), 0.5, False),
+        ("it is near its target", TURN_LEFT, _sees(FRONT_LEFT, 0.06), PASS_NEAR / 2, True),
+        ("the obstacle is on the side it turns from", TURN_LEFT, _sees(FRONT_RIGHT, 0.06), 0.5, True),
+        ("nothing is seen", TURN_LEFT, NOTHING, 0.5, True),
+    ],
+)
+def test_no_pass_starts_when(what: str, command, distances, d: float, driving: bool) -> None:
+    pass_by, layer = _pass_by()
+    layered, wheels = _step(pass_by, layer, 0.0, command, distances, d=d, driving=driving)
+    assert wheels == layered and not pass_by.passing(0), what
+
+
+def _obstacles_with_fallback(pass_by: bool):
+    variant = with_overrides(load_scenario("obstacles"), cooperative=True, controller_set="ddpg")
+    fallback = variant.fallback.model_copy(update={"enabled": True, "pass_by": pass_by})
+    return run_scenario(variant.model_copy(update={"fallback": fallback})).metrics
+
+
+def test_with_pass_by_the_fallback_gets_the_ddpg_follower_round_its_cylinder_sooner() -> None:
+    """`obstacles`, cooperative, DDPG, with the fallback: follower_1 pivots at obstacle_1 (policy and
+    layer cancel) until the fallback takes it; Villela's law then pivots too, and with the pass it drives
+    round (measured: follower_1's IAE 18.34 without, 13.84 with; no collision either way)."""
+    without, with_pass = _obstacles_with_fallback(False), _obstacles_with_fallback(True)
+    assert without.fallback_handovers >= 1 and with_pass.fallback_handovers >= 1
+    assert with_pass.robots[1].iae < 0.85 * without.robots[1].iae
+    assert with_pass.collisions == 0 and with_pass.leader_arrival_time is not None
+
+
+def test_with_pass_by_the_suites_last_stall_is_gone() -> None:
+    """Suite layout 40, cooperative, the shipped pair: follower_1 pivoted beside a cylinder between it and
+    its slot, the fallback's law pivoted there too, and the leader stood for it over 10 s while d_s
+    grew (a stall by the suite's rule). With the pass the follower drives round and no robot stalls."""
+
+    def run(pass_by: bool):
+        layout = generate_layout(2025, 40)
+        fallback = layout.fallback.model_copy(update={"pass_by": pass_by})
+        return run_layout(layout.model_copy(update={"fallback": fallback}), 40, "ddpg", True)
+
+    without, with_pass = run(False), run(True)
+    assert without.stalled == ("leader",)
+    assert with_pass.stalled == () and with_pass.arrived and with_pass.collisions == 0

@@ -273,6 +273,10 @@ class FallbackConfig(_Model):
     outside (an environment's agent, a robot program on the bridge), a stopped controller and a robot
     whose motors a fault stopped are left alone; a robot given another controller is let go at once.
 
+    With ``pass_by`` (the default) the law does not pivot a robot at an obstacle between it and its
+    target: :class:`khepera_lab.sim.fallback.PassBy` drives it round the obstacle's boundary instead
+    (the hand-back rules are the same).
+
     Standing still by choice is never overruled. With ``standing: law`` (the default) a robot stands by
     choice when both its controller and the fallback law command less than ``min_command``: a
     cooperative leader whose followers are far enough from their slots that eq. 6 waits, or a robot
@@ -297,6 +301,9 @@ class FallbackConfig(_Model):
     controller: VillelaControllerConfig = Field(default_factory=VillelaControllerConfig)
     standing: Literal["law", "own"] = Field(
         "law", description="who says a robot stands still by choice: the fallback law too, or its own controller"
+    )
+    pass_by: bool = Field(
+        True, description="drive a robot the law turns into an obstacle past it, along its boundary (PassBy)"
     )
 
 

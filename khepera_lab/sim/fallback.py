@@ -12,7 +12,25 @@ import math
 from collections import deque
 from typing import NamedTuple
 
+from khepera_lab.controllers.braitenberg import (
+    BACK_LEFT,
+    BACK_RIGHT,
+    FRONT,
+    FRONT_LEFT,
+    FRONT_RIGHT,
+    LEFT,
+    RIGHT,
+    BraitenbergLayer,
+)
 from khepera_lab.model.scenario import FallbackConfig
+
+PASS_CURL = 0.4
+"""While passing, the turn towards an obstacle no sensor of its side sees any more (half the wheel-speed
+difference, as a share of the wheel limit): it curls the robot round the obstacle's far side."""
+PASS_RELEASE = 1.5
+"""Seconds an obstacle being passed may stay unseen before the pass ends."""
+PASS_NEAR = 0.15
+"""A robot this close to its target (m) is never driven past anything: it could be driven off it."""
 
 SAMPLE_PERIOD = 0.05
 """Seconds between two positions kept for the stuck test (at most ``after / SAMPLE_PERIOD`` + 1 of them
@@ -129,3 +147,85 @@ class LivenessFallback:
         """The handovers since the last call, oldest first."""
         changes, self._changes = self._changes, []
         return changes
+
+
+class _Pass(NamedTuple):
+    side: int
+    """+1: the obstacle is on the robot's left (it is passed clockwise), -1: on its right."""
+    last_seen: float
+
+
+class PassBy:
+    """Boundary following for the fallback law: a robot it drives is driven past an obstacle, not pivoted.
+
+    The fallback takes over a robot that stands while it commands, and at an obstacle between a robot and
+    its target that is nearly always one pattern: the position law turns the robot towards the target,
+    the avoidance layer turns it away by as much, and the robot pivots on the spot (the authors' additive
+    layer adds turns, never forward speed). Villela's law meets that point as well as a policy does. A
+    *pass* starts when the law turns the robot towards the side on which a side or diagonal sensor sees
+    something (and the robot is more than ``PASS_NEAR`` from its target); while it lasts the robot
+    drives forward at the wheel limit and turns away from the obstacle while a front or diagonal sensor
+    of that side sees it, straight on while only the side sensor does, and towards it
+    (``PASS_CURL``) once neither does, so that it follows the obstacle's boundary round to the far side
+    (the boundary-following mode of the Bug algorithms: Lumelsky and Stepanov, Algorithmica 1987). The
+    pass ends when the law turns the robot the other way (the target is clear), when nothing of that
+    side has been seen for ``PASS_RELEASE`` s, near the target, or when the fallback hands the robot
+    back. It reads what the robot knows (its IR, its distance to its target, the law's command).
+    """
+
+    def __init__(self, layer: BraitenbergLayer, wheel_limit: float) -> None:
+        self.layer = layer
+        self.wheel_limit = wheel_limit
+        self._passes: dict[int, _Pass] = {}
+
+    def passing(self, robot: int) -> bool:
+        """Whether ``robot`` is being driven past an obstacle now."""
+        return robot in self._passes
+
+    def wheels(
+        self,
+        robot: int,
+        time: float,
+        command: tuple[float, float],
+        layered: tuple[float, float],
+        distances,
+        d: float,
+        driving: bool,
+    ) -> tuple[float, float]:
+        """The wheel speeds of ``robot`` at ``time`` (s): ``layered`` (the avoidance layer's output for the
+        law's ``command``) unless the fallback is ``driving`` it and it is passing an obstacle."""
+        if not driving or d < PASS_NEAR:
+            self._passes.pop(robot, None)
+            return layered
+        closeness = self.layer.closeness
+        turn = command[1] - command[0]  # > 0: the law turns the robot left
+        current = self._passes.get(robot)
+        if current is None:
+            left = max(closeness(distances[LEFT]), closeness(distances[FRONT_LEFT]))
+            right = max(closeness(distances[RIGHT]), closeness(distances[FRONT_RIGHT]))
+            if left > 0 and turn > 0 and left >= right:
+                current = _Pass(+1, time)
+            elif right > 0 and turn < 0 and right > left:
+                current = _Pass(-1, time)
+            else:
+                return layered
+        side = current.side
+        diagonal = closeness(distances[FRONT_LEFT if side > 0 else FRONT_RIGHT])
+        beside = closeness(distances[LEFT if side > 0 else RIGHT])
+        behind = closeness(distances[BACK_LEFT if side > 0 else BACK_RIGHT])
+        front = closeness(distances[FRONT])
+        last_seen = time if max(diagonal, beside, behind, front) > 0 else current.last_seen
+        if turn * side <= 0 or time - last_seen > PASS_RELEASE:
+            self._passes.pop(robot, None)
+            return layered
+        self._passes[robot] = _Pass(side, last_seen)
+        config = self.layer.config
+        if front > 0 or diagonal > 0:  # away from it, as the layer's side and front laws weigh it
+            away = config.diagonal_weight * diagonal + config.front_weights[1] * front
+            towards = -self.layer.speed_scale * away / 2
+        elif beside > 0:
+            towards = 0.0
+        else:
+            towards = PASS_CURL * self.wheel_limit
+        forward = self.wheel_limit
+        return forward - side * towards, forward + side * towards

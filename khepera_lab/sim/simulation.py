@@ -42,7 +42,7 @@ from khepera_lab.sim.commands import (
     precheck,
 )
 from khepera_lab.sim.cooperation import WaitGuard
-from khepera_lab.sim.fallback import LivenessFallback
+from khepera_lab.sim.fallback import LivenessFallback, PassBy
 from khepera_lab.sim.faults import Radio, RobotFaults, SensorFaults
 from khepera_lab.sim.formation import formation_errors, formation_slots, route_heading, shape_slots
 from khepera_lab.sim.frame import Event, FormationState, Frame, PhysicsError, StepProfile, WorldView, frozen
@@ -128,6 +128,9 @@ class Simulation:
             LivenessFallback(fallback, len(self.names), scenario.control_period) if fallback.enabled else None
         )
         self._fallback_law = VillelaController(fallback.controller, robot.axle_length)
+        self.pass_by = (
+            PassBy(self.avoidance_layer, robot.max_wheel_speed) if fallback.enabled and fallback.pass_by else None
+        )
         self.goal = (scenario.target.x, scenario.target.y)
         start = scenario.robots[0]
         self.frame_heading = self._route_heading((start.x, start.y, start.theta))
@@ -438,12 +441,16 @@ class Simulation:
                 ir_distance=tuple(sensed_rows[i]),
             )
             v_left, v_right = self._control(i, observation)
-            if fallback is not None:
-                law = self._fallback_drives(i, observation, (v_left, v_right))
-                if law is not None:
-                    v_left, v_right = law
+            law = self._fallback_drives(i, observation, (v_left, v_right)) if fallback is not None else None
+            if law is not None:
+                v_left, v_right = law
             if self.avoidance_enabled:
-                v_left, v_right = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
+                layered = self.avoidance_layer.apply(v_left, v_right, sensed_rows[i], i, self.time)
+                if self.pass_by is not None:
+                    layered = self.pass_by.wheels(
+                        i, self.time, (v_left, v_right), layered, sensed_rows[i], observation.d, law is not None
+                    )
+                v_left, v_right = layered
             v_left, v_right = saturate_wheels(v_left, v_right, limit)
             if hold_steps:
                 v_left, v_right = self._hold_reversal(i, v_left, v_right, hold_steps, hold_speed)
