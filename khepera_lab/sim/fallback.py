@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from typing import NamedTuple
 
 from khepera_lab.controllers.braitenberg import (
@@ -168,9 +169,10 @@ class PassBy:
     of that side sees it, straight on while only the side sensor does, and towards it
     (``PASS_CURL``) once neither does, so that it follows the obstacle's boundary round to the far side
     (the boundary-following mode of the Bug algorithms: Lumelsky and Stepanov, Algorithmica 1987). The
-    pass ends when the law turns the robot the other way (the target is clear), when nothing of that
-    side has been seen for ``PASS_RELEASE`` s, near the target, or when the fallback hands the robot
-    back. It reads what the robot knows (its IR, its distance to its target, the law's command).
+    pass ends when the law turns the robot the other way (the target is clear), when neither that side's
+    sensors nor the front one have seen anything for ``PASS_RELEASE`` s, near the target, or when the
+    fallback hands the robot back. It reads what the robot knows (its IR, its distance to its target,
+    the law's command).
     """
 
     def __init__(self, layer: BraitenbergLayer, wheel_limit: float) -> None:
@@ -188,7 +190,7 @@ class PassBy:
         time: float,
         command: tuple[float, float],
         layered: tuple[float, float],
-        distances,
+        distances: Sequence[float],
         d: float,
         driving: bool,
     ) -> tuple[float, float]:
