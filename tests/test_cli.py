@@ -98,6 +98,17 @@ def test_evaluate_runs_with_the_fallback_and_without_it_when_asked(tmp_path: Pat
             assert summary["runs"][0]["fallback_handovers"] == 0
 
 
+def test_evaluate_runs_the_fallback_without_its_pass_by_when_asked(tmp_path: Path) -> None:
+    for flag, expected in (([], True), (["--no-pass-by"], False)):
+        out = tmp_path / str(expected)
+        assert main(["evaluate", "--layouts", "1", "--sets", "villela", "--modes", "off", *flag,
+                     "--out", str(out), "--no-progress"]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["suite"]["fallback"] is True and summary["suite"]["pass_by"] is expected
+        header = (out / "summary.md").read_text().splitlines()[0]
+        assert ("without pass-by" in header) is (not expected)
+
+
 @pytest.mark.parametrize(
     ("extra", "named"),
     [(["--robustness", "--fault", "packet_loss=nan"], "--fault"), (["--robustness", "--workers", "2"], "--workers"),

@@ -329,9 +329,7 @@ def test_with_pass_by_the_suites_last_stall_is_gone() -> None:
     grew (a stall by the suite's rule). With the pass the follower drives round and no robot stalls."""
 
     def run(pass_by: bool):
-        layout = generate_layout(2025, 40)
-        fallback = layout.fallback.model_copy(update={"pass_by": pass_by})
-        return run_layout(layout.model_copy(update={"fallback": fallback}), 40, "ddpg", True)
+        return run_layout(generate_layout(2025, 40, SuiteConfig(pass_by=pass_by)), 40, "ddpg", True)
 
     without, with_pass = run(False), run(True)
     assert without.stalled == ("leader",)

@@ -83,6 +83,12 @@ def suite_arguments(parser: argparse.ArgumentParser) -> None:
         "law; the controllers alone, as the recipe's validations judge them)",
     )
     parser.add_argument(
+        "--no-pass-by",
+        action="store_true",
+        help="the fallback without its pass-by (its law pivots a robot at an obstacle as the layer makes it; "
+        "see FallbackConfig.pass_by)",
+    )
+    parser.add_argument(
         "--reversal-hold",
         type=cli_float("--reversal-hold", 0.0, 5.0),
         default=REVERSAL_HOLD,
@@ -111,6 +117,7 @@ def suite_settings(args: argparse.Namespace) -> dict:
     """The :class:`~khepera_lab.experiments.layouts.SuiteConfig` fields :func:`suite_arguments` set."""
     return {
         "fallback": not args.no_fallback,
+        "pass_by": not args.no_pass_by,
         "reversal_hold": args.reversal_hold,
         "slot_tolerance": args.slot_tolerance,
         "formation_frame": args.formation_frame,

@@ -403,7 +403,8 @@ def write_evaluation(
     )
     paths["table"].write_text(
         f"# Evaluation: {config.layouts} layouts, seed {config.seed}, liveness fallback "
-        f"{'on' if config.fallback else 'off'}, reversal hold {config.reversal_hold:g} s, "
+        f"{('on' if config.pass_by else 'on without pass-by') if config.fallback else 'off'}, "
+        f"reversal hold {config.reversal_hold:g} s, "
         f"slot tolerance {config.slot_tolerance:g} m, formation frame {config.formation_frame}\n\n"
         + markdown_table(SUMMARY_HEADER, summary_rows(summaries))
         + "\n"

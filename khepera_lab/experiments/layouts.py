@@ -58,6 +58,9 @@ class SuiteConfig:
     fallback: bool = True
     """Run the liveness fallback (``FallbackConfig``) in every layout: the suite measures the lab as it
     is deployed. Training validations turn it off, so a policy is chosen on its own behaviour."""
+    pass_by: bool = True
+    """With the fallback, its pass-by (``FallbackConfig.pass_by``): a robot the fallback's law turns into
+    an obstacle is driven round it instead of pivoting."""
     reversal_hold: float = REVERSAL_HOLD
     """The wheel-reversal hysteresis of every layout (``SmoothingConfig.reversal_hold``, s; 0: off), as
     deployed; training validations turn it off too."""
@@ -166,7 +169,7 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                 },
                 "duration": float(duration),
                 "safety": {"enabled": True},
-                "fallback": {"enabled": config.fallback},
+                "fallback": {"enabled": config.fallback, "pass_by": config.pass_by},
                 "smoothing": {"reversal_hold": config.reversal_hold},
                 "seed": int(rng.integers(2**31)),
                 **({"faults": config.faults.model_dump()} if config.faults is not None else {}),
