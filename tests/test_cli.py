@@ -109,6 +109,14 @@ def test_evaluate_runs_the_fallback_without_its_pass_by_when_asked(tmp_path: Pat
         assert ("without pass-by" in header) is (not expected)
 
 
+def test_the_robustness_sweep_takes_the_suite_settings_the_pass_by_included(tmp_path: Path) -> None:
+    out = tmp_path / "robust"
+    assert main(["evaluate", "--robustness", "--layouts", "1", "--sets", "villela", "--no-pass-by",
+                 "--out", str(out), "--no-progress"]) == 0
+    record = json.loads((out / "robustness.json").read_text())
+    assert record["fallback"] is True and record["pass_by"] is False and record["rows"]
+
+
 @pytest.mark.parametrize(
     ("extra", "named"),
     [(["--robustness", "--fault", "packet_loss=nan"], "--fault"), (["--robustness", "--workers", "2"], "--workers"),

@@ -65,17 +65,18 @@ def run_robustness(
     *,
     on_run: Callable[[], None] | None = None,
     fallback: bool = True,
+    pass_by: bool = True,
     reversal_hold: float = REVERSAL_HOLD,
     slot_tolerance: float = SLOT_TOLERANCE,
     formation_frame: str = FORMATION_FRAME,
 ) -> list[RobustnessRow]:
     """Every layout, cooperative, under every set at every level (the no-fault runs of both families are
-    the same runs and are run once); ``fallback`` runs the liveness fallback, ``reversal_hold`` the
-    wheel-reversal hysteresis, ``slot_tolerance`` the formations' slot tolerance and ``formation_frame``
-    their frame, as the suite does."""
+    the same runs and are run once); ``fallback`` runs the liveness fallback (``pass_by`` with its pass-by),
+    ``reversal_hold`` the wheel-reversal hysteresis, ``slot_tolerance`` the formations' slot tolerance
+    and ``formation_frame`` their frame, as the suite does."""
     base = SuiteConfig(
-        seed=seed, layouts=layouts, fallback=fallback, reversal_hold=reversal_hold, slot_tolerance=slot_tolerance,
-        formation_frame=formation_frame,
+        seed=seed, layouts=layouts, fallback=fallback, pass_by=pass_by, reversal_hold=reversal_hold,
+        slot_tolerance=slot_tolerance, formation_frame=formation_frame,
     )
     scenarios = [generate_layout(seed, index, base) for index in range(layouts)]
     cache: dict[tuple[str, str], list] = {}
@@ -132,6 +133,7 @@ def write_robustness(
     layouts: int,
     seed: int,
     fallback: bool = True,
+    pass_by: bool = True,
     reversal_hold: float = REVERSAL_HOLD,
     slot_tolerance: float = SLOT_TOLERANCE,
     formation_frame: str = FORMATION_FRAME,
@@ -148,7 +150,8 @@ def write_robustness(
         writer.writerow(list(asdict(rows[0]).keys()))
         writer.writerows(list(asdict(row).values()) for row in rows)
     paths["json"].write_text(
-        json.dumps({"seed": seed, "layouts": layouts, "fallback": fallback, "reversal_hold": reversal_hold,
+        json.dumps({"seed": seed, "layouts": layouts, "fallback": fallback, "pass_by": pass_by,
+                    "reversal_hold": reversal_hold,
                     "slot_tolerance": slot_tolerance, "formation_frame": formation_frame,
                     "rows": [asdict(r) for r in rows]}, indent=2) + "\n"
     )
