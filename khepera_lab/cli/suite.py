@@ -164,9 +164,10 @@ def _evaluate(args: argparse.Namespace) -> int:
             raise CliError(f"--robustness sweeps its own faults in one process; it takes no {', '.join(ignored)}")
         from khepera_lab.experiments.robustness import run_robustness, write_robustness
 
+        suite = SuiteConfig(seed=args.seed, layouts=args.layouts, **suite_settings(args))
         with tqdm(desc="robustness", unit="run", disable=args.no_progress) as bar:
-            rows = run_robustness(args.seed, args.layouts, sets, on_run=lambda: bar.update(), **suite_settings(args))
-        paths = write_robustness(rows, args.out, layouts=args.layouts, seed=args.seed, **suite_settings(args))
+            rows = run_robustness(suite, sets, on_run=lambda: bar.update())
+        paths = write_robustness(rows, args.out, suite)
         print(paths["md"].read_text())
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
         return 0

@@ -19,13 +19,7 @@ from pathlib import Path
 
 from khepera_lab.controllers.sets import ControllerSet
 from khepera_lab.experiments.evaluation import run_layout
-from khepera_lab.experiments.layouts import (
-    FORMATION_FRAME,
-    REVERSAL_HOLD,
-    SLOT_TOLERANCE,
-    SuiteConfig,
-    generate_layout,
-)
+from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
 from khepera_lab.model.scenario import FaultsConfig
 
 PACKET_LOSS = (0.0, 0.1, 0.3, 0.5, 0.8)
@@ -59,26 +53,16 @@ def fault_levels() -> list[tuple[str, str, float, FaultsConfig]]:
 
 
 def run_robustness(
-    seed: int,
-    layouts: int,
+    suite: SuiteConfig,
     controller_sets: Sequence[str | ControllerSet],
     *,
     on_run: Callable[[], None] | None = None,
-    fallback: bool = True,
-    pass_by: bool = True,
-    reversal_hold: float = REVERSAL_HOLD,
-    slot_tolerance: float = SLOT_TOLERANCE,
-    formation_frame: str = FORMATION_FRAME,
 ) -> list[RobustnessRow]:
-    """Every layout, cooperative, under every set at every level (the no-fault runs of both families are
-    the same runs and are run once); ``fallback`` runs the liveness fallback (``pass_by`` with its pass-by),
-    ``reversal_hold`` the wheel-reversal hysteresis, ``slot_tolerance`` the formations' slot tolerance
-    and ``formation_frame`` their frame, as the suite does."""
-    base = SuiteConfig(
-        seed=seed, layouts=layouts, fallback=fallback, pass_by=pass_by, reversal_hold=reversal_hold,
-        slot_tolerance=slot_tolerance, formation_frame=formation_frame,
-    )
-    scenarios = [generate_layout(seed, index, base) for index in range(layouts)]
+    """Every layout of ``suite`` (its seed, count and settings: the fallback, the reversal hysteresis, the
+    slot tolerance, the formation's frame, as the suite runs them; its own faults are replaced by the
+    sweep's), cooperative, under every set at every level (the no-fault runs of both families are the
+    same runs and are run once)."""
+    scenarios = [generate_layout(suite.seed, index, suite) for index in range(suite.layouts)]
     cache: dict[tuple[str, str], list] = {}
     rows = []
     for family, label, x, faults in fault_levels():
@@ -126,19 +110,8 @@ HEADER = (
 )
 
 
-def write_robustness(
-    rows: Sequence[RobustnessRow],
-    out: str | Path,
-    *,
-    layouts: int,
-    seed: int,
-    fallback: bool = True,
-    pass_by: bool = True,
-    reversal_hold: float = REVERSAL_HOLD,
-    slot_tolerance: float = SLOT_TOLERANCE,
-    formation_frame: str = FORMATION_FRAME,
-) -> dict[str, Path]:
-    """robustness.csv, .json, .md and .png in ``out``."""
+def write_robustness(rows: Sequence[RobustnessRow], out: str | Path, suite: SuiteConfig) -> dict[str, Path]:
+    """robustness.csv, .json, .md and .png in ``out``, for the sweep over ``suite``."""
     from khepera_lab.experiments.plotting import plot_robustness
     from khepera_lab.experiments.tables import markdown_table
 
@@ -150,9 +123,9 @@ def write_robustness(
         writer.writerow(list(asdict(rows[0]).keys()))
         writer.writerows(list(asdict(row).values()) for row in rows)
     paths["json"].write_text(
-        json.dumps({"seed": seed, "layouts": layouts, "fallback": fallback, "pass_by": pass_by,
-                    "reversal_hold": reversal_hold,
-                    "slot_tolerance": slot_tolerance, "formation_frame": formation_frame,
+        json.dumps({"seed": suite.seed, "layouts": suite.layouts, "fallback": suite.fallback,
+                    "pass_by": suite.pass_by, "reversal_hold": suite.reversal_hold,
+                    "slot_tolerance": suite.slot_tolerance, "formation_frame": suite.formation_frame,
                     "rows": [asdict(r) for r in rows]}, indent=2) + "\n"
     )
     table = markdown_table(
@@ -174,7 +147,8 @@ def write_robustness(
         right_aligned=(3, 4, 5, 6, 7, 8),
     )
     paths["md"].write_text(
-        f"# Robustness: {layouts} layouts of seed {seed}, cooperative\n\n{table}\n\n![robustness](robustness.png)\n"
+        f"# Robustness: {suite.layouts} layouts of seed {suite.seed}, cooperative\n\n{table}\n\n"
+        "![robustness](robustness.png)\n"
     )
     plot_robustness(rows, paths["png"])
     return paths
