@@ -9,6 +9,7 @@ as the class world's.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Protocol
 
 from khepera_lab.sim.frame import Frame
@@ -174,6 +175,41 @@ class Classroom:
             f"{action}: {counted(len(worlds), 'sandbox', 'sandboxes')}.", title="Classroom", clients=[session.client],
             info=True,
         )
+
+
+LEAN_ALLOCATOR = {"PYTHONMALLOC": "malloc", "MALLOC_ARENA_MAX": "1"}
+"""The allocator the lab's process runs on under glibc: Python's objects straight from glibc's malloc, in
+one arena. Python's own small-object allocator keeps a 1 MiB arena while any object made during a lesson
+lives in it, and a thread arena of glibc's gives back less to ``malloc_trim``; so after a lesson of 40
+students the lab's process had grown 24.9 MB with the default allocator and 16.8 MB with this one (one
+120-s run each of ``benchmarks/classroom.py``; the README's classroom section)."""
+RELAUNCHED = "KHEPERA_LAB_RELAUNCHED"
+"""Set in the environment of a lab restarted on :data:`LEAN_ALLOCATOR`, so that it restarts once at most."""
+
+
+def lean_allocator_environment(environ: Mapping[str, str], libc: str) -> dict[str, str] | None:
+    """The environment to restart the lab's process in, so that a lesson's memory can go back to the
+    system (:data:`LEAN_ALLOCATOR`); None where that cannot help or was not wanted: the C library
+    (``platform.libc_ver()[0]``) is not glibc, the user chose an allocator (``PYTHONMALLOC`` is set), or
+    this process is the restarted one. A ``MALLOC_ARENA_MAX`` the user set is kept."""
+    if libc != "glibc" or "PYTHONMALLOC" in environ or RELAUNCHED in environ:
+        return None
+    return {**LEAN_ALLOCATOR, **environ, RELAUNCHED: "1"}
+
+
+def restart_on_lean_allocator() -> None:
+    """Restart this process (same PID, same command line) on :data:`LEAN_ALLOCATOR` when
+    :func:`lean_allocator_environment` says so; otherwise return at once."""
+    import os
+    import platform
+    import sys
+
+    environment = lean_allocator_environment(os.environ, platform.libc_ver()[0])
+    if environment is None or not sys.executable:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], environment)
 
 
 def release_memory() -> None:

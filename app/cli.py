@@ -9,6 +9,7 @@ import ipaddress
 import os
 import signal
 import socket
+import sys
 import threading
 
 from khepera_lab.model.validation import InputError, cli_float, cli_int, cli_path, shown
@@ -170,6 +171,10 @@ def serve_host(args: argparse.Namespace) -> str:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    if sys.argv[1:2] == ["serve"]:  # started as `khepera-lab serve` (not a serve called from other code)
+        from .classroom import restart_on_lean_allocator
+
+        restart_on_lean_allocator()
     from .server import Lab
 
     host = serve_host(args)

@@ -17,6 +17,9 @@ messages, press "My sandbox" and then receive everything, as a browser tab would
 * after the kill: how long until the killed worker's sandboxes stepped again, and whether the class
   world noticed.
 
+The lab's process runs on the allocator ``khepera-lab serve`` restarts itself on under glibc
+(``app.classroom.LEAN_ALLOCATOR``); ``--python-allocator`` keeps Python's own, as before.
+
 Run: ``.venv/bin/python benchmarks/classroom.py`` (defaults: 40 students, 120 s, one worker per core).
 Figures are printed and written to ``benchmarks/results/classroom.json`` (``--out``). Network traffic
 stays on 127.0.0.1.
@@ -38,6 +41,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.classroom import LEAN_ALLOCATOR, restart_on_lean_allocator
 from app.server import Lab
 
 STUDENTS_SCRIPT = textwrap.dedent(
@@ -246,7 +250,11 @@ def main() -> None:
     parser.add_argument("--kill-at", type=float, default=60.0,
                         help="seconds into the first lesson at which a sandbox worker is SIGKILLed (negative: never)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "classroom.json"))
+    parser.add_argument("--python-allocator", action="store_true",
+                        help="keep Python's own allocator in the lab's process (serve's before this turn)")
     args = parser.parse_args()
+    if not args.python_allocator:
+        restart_on_lean_allocator()  # as `khepera-lab serve` does
 
     lab = Lab("formation", port=free_port(), speed=1.0, classroom=True, max_sandboxes=args.students,
               sandboxes_per_address=args.students, world_workers=args.world_workers).start()
@@ -287,6 +295,7 @@ def main() -> None:
             },
             "recycled_workers": lab.pool.recycled if lab.pool is not None else 0,
             "machine": f"{os.cpu_count()} cores",
+            "allocator": {name: os.environ.get(name, "(unset)") for name in LEAN_ALLOCATOR},
         }
     finally:
         lab.stop()

@@ -4,17 +4,21 @@ robot meshes, the CLI."""
 from __future__ import annotations
 
 import math
+import os
+import platform
 import queue
 import socket
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import viser
 
+from app.classroom import RELAUNCHED, lean_allocator_environment
 from app.cli import lan_addresses, serve_host, usable_addresses
 from app.look import khepera_meshes, yaw_from_quaternion, yaw_quaternions
 from app.plots import RingHistory
@@ -219,6 +223,11 @@ def test_serve_prints_the_port_it_really_bound_and_stops_on_ctrl_c() -> None:
             assert url_line, f"serve printed no URL in 60 s; it printed: {''.join(before)[-2000:]!r}"
             bound = int(url_line.rsplit(":", 1)[1].strip().strip("/"))
             assert bound != port
+            assert sum("is busy" in line for line in before) == 1  # the restart below printed nothing twice
+            # Under glibc serve restarted itself (same PID) on the lean allocator before it started the lab.
+            if platform.libc_ver()[0] == "glibc" and "PYTHONMALLOC" not in os.environ:
+                environment = Path(f"/proc/{process.pid}/environ").read_bytes().split(b"\0")
+                assert b"PYTHONMALLOC=malloc" in environment and b"MALLOC_ARENA_MAX=1" in environment
             with socket.create_connection(("127.0.0.1", bound), timeout=5):
                 pass
             process.send_signal(2)  # SIGINT, as Ctrl-C
@@ -229,3 +238,22 @@ def test_serve_prints_the_port_it_really_bound_and_stops_on_ctrl_c() -> None:
                 process.kill()
     assert process.returncode == 0
     assert stopped, f"serve did not say it stopped; it printed: {''.join(after)[-2000:]!r}"
+
+
+@pytest.mark.parametrize(
+    ("environ", "libc", "expected"),
+    [
+        ({"HOME": "/h"}, "glibc", {"HOME": "/h", "PYTHONMALLOC": "malloc", "MALLOC_ARENA_MAX": "1"}),
+        ({"MALLOC_ARENA_MAX": "4"}, "glibc", {"PYTHONMALLOC": "malloc", "MALLOC_ARENA_MAX": "4"}),
+        ({"PYTHONMALLOC": "pymalloc"}, "glibc", None),
+        ({RELAUNCHED: "1"}, "glibc", None),
+        ({}, "", None),
+    ],
+)
+def test_serve_restarts_on_the_lean_allocator_only_under_glibc_and_once(environ, libc, expected) -> None:
+    """The user's own allocator choice and arena count are kept; a restarted lab never restarts again."""
+    environment = lean_allocator_environment(environ, libc)
+    if expected is None:
+        assert environment is None
+    else:
+        assert environment == {**expected, RELAUNCHED: "1"}
