@@ -3,6 +3,8 @@ progress, every handover is an event, and the suite counts how long the fallback
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from khepera_lab.controllers.braitenberg import FRONT_LEFT, FRONT_RIGHT, BraitenbergLayer
@@ -129,6 +131,73 @@ def test_a_follower_whose_slot_moved_away_is_not_handed_back_for_a_retreat_it_di
     _stand(fallback, 21)
     # The slot moved 0.3 m on with the leader; the robot stayed where it was: 0.8 m from the slot now.
     assert fallback.decide(0, 1.1, ORIGIN, (0.8, 0.0), 0.8, PIVOT)
+
+
+def _drive(fallback: LivenessFallback, steps: int, speed: float, *, slot_speed: float = 0.0) -> list[bool]:
+    """Robot 0 driving straight along x from the origin at ``speed`` (m/s), its target 0.5 m ahead and
+    moving on at ``slot_speed``; whether the fallback drove it each step."""
+    driven = []
+    for k in range(steps):
+        t = k * PERIOD
+        position, target = (speed * t, 0.0), (0.5 + slot_speed * t, 0.0)
+        driven.append(fallback.decide(0, t, position, target, math.dist(position, target), (0.05, 0.05)))
+    return driven
+
+
+def test_a_robot_that_drives_away_from_a_target_that_waits_for_it_is_handed_over() -> None:
+    """Seed 2's follower_3 in layout 10 of the suite: it drove along the south wall away from its slot
+    for two minutes (1.4 -> 3.4 m) while its leader waited for it, and moved the whole time."""
+    fallback = LivenessFallback(FallbackConfig(enabled=True, drift=0.25, drift_after=10.0), robots=1, period=PERIOD)
+    driven = _drive(fallback, 201, -0.03)  # 3 cm/s away: 0.30 m a window of 10 s
+    assert driven.index(True) == 200  # 201 samples: a whole window of 10 s behind the newest
+    (change,) = fallback.changes()
+    assert change.engaged and "drove 0.30 m farther from its target in 10 s" in change.reason
+
+
+def test_after_a_drift_progress_counts_from_before_it_and_a_retreat_does_not_hand_back() -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, drift=0.25, drift_after=10.0), robots=1, period=PERIOD)
+    driven = _drive(fallback, 201, -0.03)
+    assert driven[-1]
+    # Turned round by the law, driving forward: 0.15 m farther first is its turn, not a retreat.
+    assert fallback.decide(0, 10.1, (-0.45, 0.0), TARGET, 0.95, (0.05, 0.05))
+    # 0.80 m from its target when handed over, 0.50 before it drifted: 0.75 is not yet progress.
+    assert fallback.decide(0, 10.15, (-0.25, 0.0), TARGET, 0.75, (0.05, 0.05))
+    assert not fallback.decide(0, 10.2, (0.11, 0.0), TARGET, 0.39, (0.05, 0.05))
+    assert "0.11 m closer to its target" in fallback.changes()[-1].reason
+
+
+@pytest.mark.parametrize(
+    ("what", "speed", "slot_speed", "drift"),
+    [
+        ("it lags a target that drives on", 0.05, 0.1, 0.25),  # 0.5 m farther in 10 s, not by its own motion
+        ("it drives away more slowly than the drift", -0.02, 0.0, 0.25),
+        ("the drift test is off", -0.05, 0.0, 0.0),
+    ],
+)
+def test_a_robot_is_not_drifting_when(what: str, speed: float, slot_speed: float, drift: float) -> None:
+    fallback = LivenessFallback(FallbackConfig(enabled=True, drift=drift, drift_after=10.0), robots=1, period=PERIOD)
+    assert not any(_drive(fallback, 400, speed, slot_speed=slot_speed)), what
+    assert fallback.changes() == []
+
+
+def _reversing(**fallback: object):
+    """A robot whose controller backs away from its target, 1 m ahead, at 3 cm/s: it moves all the time."""
+    return scenario(
+        controllers={"leader": {"type": "constant", "v_left": -0.03, "v_right": -0.03}},
+        fallback={"enabled": True, **fallback},
+        duration=60.0,
+    )
+
+
+def test_in_a_world_a_robot_that_drives_away_is_brought_back_each_time_and_says_so() -> None:
+    frames = Simulation(_reversing()).run()
+    farthest = max(float(f.distance_error[0]) for f in frames)
+    assert farthest < 1.4  # without the drift test it ends 1 + 0.03 x 60 = 2.8 m away (below)
+    drifts = [e for f in frames for e in f.events if e.kind == "fallback_on" and "farther" in e.message]
+    assert len(drifts) >= 2 and "'robot'" in drifts[0].message
+    never = Simulation(_reversing(drift=0.0)).run()
+    assert never[-1].distance_error[0] > 2.5
+    assert not any(e.kind.startswith("fallback") for f in never for e in f.events)
 
 
 def test_release_hands_back_at_once_and_says_why() -> None:

@@ -262,7 +262,13 @@ class FallbackConfig(_Model):
     the layer turns it back by as much) and stand there for the rest of the run. A robot is *stuck* when
     its own measured position has moved less than ``move`` within the last ``after`` seconds while it is
     more than ``arrived`` from its target and its controller still commands at least ``min_command``
-    on a wheel, or the fallback law would (``standing: law``; see below).
+    on a wheel, or the fallback law would (``standing: law``; see below). A robot is *drifting* away
+    when, within the last ``drift_after`` seconds, its own motion took it ``drift`` farther from where
+    its target was and it is ``drift`` farther from its target than it was (a follower steering along a
+    wall away from a slot that waits for it; a robot merely lagging a target that moves is neither);
+    it is handed over as a stuck one is, and counts its ``progress`` from where it was before it drifted;
+    it is not handed back for a ``retreat`` (facing away from its target, the law turns it round driving
+    forward, which first takes it farther).
     Then ``controller`` (Villela's law, which drives forward while it turns, so that the avoidance layer
     slides it along what it meets) drives the robot, until it is ``progress`` closer to its target than
     when it got stuck, reaches ``arrived``, is ``retreat`` farther from where its target was when it got
@@ -305,6 +311,11 @@ class FallbackConfig(_Model):
     pass_by: bool = Field(
         True, description="drive a robot the law turns into an obstacle past it, along its boundary (PassBy)"
     )
+    drift: float = Field(
+        0.25, ge=0.0, le=10.0,
+        description="driving this much farther from its target within 'drift_after' is drifting away (m; 0: never)",
+    )
+    drift_after: float = Field(10.0, gt=0.0, le=120.0, description="the window of the drift test (s)")
 
 
 class RobotConfig(_Model):

@@ -50,6 +50,18 @@ class _Engagement(NamedTuple):
     since: float
     d_at_start: float
     target_at_start: tuple[float, float]
+    progress_from: float
+    """The distance ``progress`` is counted from: ``d_at_start``, or for a robot that drifted away, its
+    distance before it drifted."""
+    drifted: bool
+    """Handed over for drifting away: it faces away from its target, and the law turns it round driving
+    forward, so a retreat is its turn, not the law driving it the wrong way (no hand-back for it)."""
+
+
+class _Sample(NamedTuple):
+    position: tuple[float, float]
+    target: tuple[float, float]
+    d: float
 
 
 class LivenessFallback:
@@ -60,6 +72,8 @@ class LivenessFallback:
         self._every = max(1, round(SAMPLE_PERIOD / period))
         self._window = max(1, round(config.after / (period * self._every)))
         self._positions: list[deque[tuple[float, float]]] = [deque(maxlen=self._window + 1) for _ in range(robots)]
+        self._drift_window = max(1, round(config.drift_after / (period * self._every)))
+        self._samples: list[deque[_Sample]] = [deque(maxlen=self._drift_window + 1) for _ in range(robots)]
         self._steps = [0] * robots
         self._engaged: list[_Engagement | None] = [None] * robots
         self._changes: list[Handover] = []
@@ -90,20 +104,39 @@ class LivenessFallback:
             if reason is None:
                 return True
             self.release(robot, reason)
-        positions = self._positions[robot]
+        positions, samples = self._positions[robot], self._samples[robot]
         if d <= config.arrived or self._stands_by_choice(command, law_command):
             positions.clear()  # standing still by choice: a whole window of commanded motion must follow
+            samples.clear()
             self._steps[robot] = 0
             return False
         if self._steps[robot] % self._every == 0:
             positions.append(position)
+            samples.append(_Sample(position, target, d))
         self._steps[robot] += 1
-        if len(positions) <= self._window or not self._still(positions, position):
+        if len(positions) > self._window and self._still(positions, position):
+            why = f"moved under {config.move:g} m in {config.after:g} s, {d:.2f} m from its target"
+            return self._engage(robot, _Engagement(time, d, target, d, False), why)
+        drifted = self._drifted(samples, position, d)
+        if drifted is None:
             return False
-        self._engaged[robot] = _Engagement(time, d, target)
-        why = f"moved under {config.move:g} m in {config.after:g} s, {d:.2f} m from its target"
+        why = f"drove {drifted:.2f} m farther from its target in {config.drift_after:g} s, now {d:.2f} m from it"
+        return self._engage(robot, _Engagement(time, d, target, samples[0].d, True), why)
+
+    def _engage(self, robot: int, engagement: _Engagement, why: str) -> bool:
+        self._engaged[robot] = engagement
         self._changes.append(Handover(robot, True, why))
         return True
+
+    def _drifted(self, samples: deque[_Sample], position: tuple[float, float], d: float) -> float | None:
+        """How far a robot's own motion took it from where its target was a whole drift window ago, when
+        that and its distance to its target now both grew by ``drift``; None otherwise."""
+        drift = self.config.drift
+        if drift <= 0 or len(samples) <= self._drift_window:
+            return None
+        then = samples[0]
+        away = math.dist(position, then.target) - math.dist(then.position, then.target)
+        return away if away >= drift and d - then.d >= drift else None
 
     def _stands_by_choice(self, command: tuple[float, float], law_command: tuple[float, float] | None) -> bool:
         least = self.config.min_command
@@ -120,6 +153,7 @@ class LivenessFallback:
             self._engaged[robot] = None
             self._changes.append(Handover(robot, False, reason))
         self._positions[robot].clear()
+        self._samples[robot].clear()
         self._steps[robot] = 0
 
     def _hand_back_reason(
@@ -129,11 +163,11 @@ class LivenessFallback:
         config = self.config
         if d <= config.arrived:
             return f"within {config.arrived:g} m of its target"
-        if engagement.d_at_start - d >= config.progress:
-            return f"{engagement.d_at_start - d:.2f} m closer to its target"
+        if engagement.progress_from - d >= config.progress:
+            return f"{engagement.progress_from - d:.2f} m closer to its target"
         # A follower's target moves with its leader: a retreat is judged from where the target was.
         away = math.dist(position, engagement.target_at_start) - engagement.d_at_start
-        if config.retreat > 0 and away >= config.retreat:
+        if config.retreat > 0 and away >= config.retreat and not engagement.drifted:
             return f"{away:.2f} m farther from where its target was when it got stuck"
         if time - engagement.since >= config.hold - 1e-9:
             return f"{config.hold:g} s passed"
