@@ -32,6 +32,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from khepera_lab.cli.suite import suite_arguments, suite_settings
+from khepera_lab.experiments.evaluation import suite_record
 from khepera_lab.experiments.layouts import SuiteConfig
 from khepera_lab.experiments.seeds import seed_report, seed_table
 
@@ -120,9 +121,7 @@ def main() -> int:
     table = seed_table(report)
     result = {
         "seeds": args.seeds,
-        "suite": {"layouts": args.layouts, "seed": args.suite_seed, "fallback": not args.no_fallback,
-                  "reversal_hold": suite.reversal_hold, "slot_tolerance": suite.slot_tolerance,
-                  "formation_frame": suite.formation_frame},
+        "suite": suite_record(suite),
         "per_seed": {name: {mode: asdict(s) for mode, s in modes.items()} for name, modes in report.per_seed.items()},
         "aggregate": report.aggregate,
         "median_seed": report.median_seed,

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from khepera_lab.cli import main
+from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
 from khepera_lab.experiments.recorder import COLUMNS
 
 
@@ -107,6 +108,17 @@ def test_evaluate_runs_the_fallback_without_its_pass_by_when_asked(tmp_path: Pat
         assert summary["suite"]["fallback"] is True and summary["suite"]["pass_by"] is expected
         header = (out / "summary.md").read_text().splitlines()[0]
         assert ("without pass-by" in header) is (not expected)
+
+
+def test_evaluate_runs_the_fallback_without_its_drift_test_when_asked(tmp_path: Path) -> None:
+    out = tmp_path / "no_drift"
+    assert main(["evaluate", "--layouts", "1", "--sets", "villela", "--modes", "off", "--no-drift",
+                 "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["suite"]["drift"] is False and summary["suite"]["pass_by"] is True
+    assert "on without drift test" in (out / "summary.md").read_text().splitlines()[0]
+    assert generate_layout(2025, 0, SuiteConfig(drift=False)).fallback.drift == 0.0
+    assert generate_layout(2025, 0, SuiteConfig()).fallback.drift == 0.25
 
 
 def test_the_robustness_sweep_takes_the_suite_settings_the_pass_by_included(tmp_path: Path) -> None:

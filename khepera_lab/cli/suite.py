@@ -89,6 +89,12 @@ def suite_arguments(parser: argparse.ArgumentParser) -> None:
         "see FallbackConfig.pass_by)",
     )
     parser.add_argument(
+        "--no-drift",
+        action="store_true",
+        help="the fallback without its drift test (a robot that drives away from its target is left to its "
+        "controller; see FallbackConfig.drift)",
+    )
+    parser.add_argument(
         "--reversal-hold",
         type=cli_float("--reversal-hold", 0.0, 5.0),
         default=REVERSAL_HOLD,
@@ -118,6 +124,7 @@ def suite_settings(args: argparse.Namespace) -> dict:
     return {
         "fallback": not args.no_fallback,
         "pass_by": not args.no_pass_by,
+        "drift": not args.no_drift,
         "reversal_hold": args.reversal_hold,
         "slot_tolerance": args.slot_tolerance,
         "formation_frame": args.formation_frame,

@@ -382,6 +382,14 @@ def suite_record(config: SuiteConfig) -> dict:
     return record
 
 
+def fallback_words(config: SuiteConfig) -> str:
+    """How the suite ran the liveness fallback, for a table's title: off, on, or on without a part."""
+    if not config.fallback:
+        return "off"
+    missing = [name for name, on in (("pass-by", config.pass_by), ("drift test", config.drift)) if not on]
+    return "on" if not missing else "on without " + " and ".join(missing)
+
+
 def write_evaluation(
     runs: Sequence[LayoutRun], config: SuiteConfig, out: Path, *, figure: bool = True
 ) -> dict[str, Path]:
@@ -403,7 +411,7 @@ def write_evaluation(
     )
     paths["table"].write_text(
         f"# Evaluation: {config.layouts} layouts, seed {config.seed}, liveness fallback "
-        f"{('on' if config.pass_by else 'on without pass-by') if config.fallback else 'off'}, "
+        f"{fallback_words(config)}, "
         f"reversal hold {config.reversal_hold:g} s, "
         f"slot tolerance {config.slot_tolerance:g} m, formation frame {config.formation_frame}\n\n"
         + markdown_table(SUMMARY_HEADER, summary_rows(summaries))

@@ -61,6 +61,9 @@ class SuiteConfig:
     pass_by: bool = True
     """With the fallback, its pass-by (``FallbackConfig.pass_by``): a robot the fallback's law turns into
     an obstacle is driven round it instead of pivoting."""
+    drift: bool = True
+    """With the fallback, its drift test (``FallbackConfig.drift``): a robot that drives away from its
+    target is handed to the fallback's law too."""
     reversal_hold: float = REVERSAL_HOLD
     """The wheel-reversal hysteresis of every layout (``SmoothingConfig.reversal_hold``, s; 0: off), as
     deployed; training validations turn it off too."""
@@ -169,7 +172,9 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                 },
                 "duration": float(duration),
                 "safety": {"enabled": True},
-                "fallback": {"enabled": config.fallback, "pass_by": config.pass_by},
+                "fallback": {
+                    "enabled": config.fallback, "pass_by": config.pass_by, **({} if config.drift else {"drift": 0.0})
+                },
                 "smoothing": {"reversal_hold": config.reversal_hold},
                 "seed": int(rng.integers(2**31)),
                 **({"faults": config.faults.model_dump()} if config.faults is not None else {}),

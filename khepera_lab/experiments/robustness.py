@@ -124,7 +124,7 @@ def write_robustness(rows: Sequence[RobustnessRow], out: str | Path, suite: Suit
         writer.writerows(list(asdict(row).values()) for row in rows)
     paths["json"].write_text(
         json.dumps({"seed": suite.seed, "layouts": suite.layouts, "fallback": suite.fallback,
-                    "pass_by": suite.pass_by, "reversal_hold": suite.reversal_hold,
+                    "pass_by": suite.pass_by, "drift": suite.drift, "reversal_hold": suite.reversal_hold,
                     "slot_tolerance": suite.slot_tolerance, "formation_frame": suite.formation_frame,
                     "rows": [asdict(r) for r in rows]}, indent=2) + "\n"
     )
