@@ -65,7 +65,7 @@ class _Sample(NamedTuple):
 
 
 class LivenessFallback:
-    """Per-robot stuck detection with a hand-back on progress (one instance per simulation run)."""
+    """Per-robot stuck and drift detection with a hand-back on progress (one instance per simulation run)."""
 
     def __init__(self, config: FallbackConfig, robots: int, period: float) -> None:
         self.config = config
