@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
+from itertools import islice
 from typing import NamedTuple
 
 from khepera_lab.controllers.braitenberg import (
@@ -34,8 +35,8 @@ PASS_NEAR = 0.15
 """A robot this close to its target (m) is never driven past anything: it could be driven off it."""
 
 SAMPLE_PERIOD = 0.05
-"""Seconds between two positions kept for the stuck test (at most ``after / SAMPLE_PERIOD`` + 1 of them
-per robot, whatever the control period)."""
+"""Seconds between two samples kept for the stuck and drift tests (at most ``max(after, drift_after) /
+SAMPLE_PERIOD`` + 1 of them per robot, whatever the control period)."""
 
 
 class Handover(NamedTuple):
@@ -71,9 +72,9 @@ class LivenessFallback:
         self.config = config
         self._every = max(1, round(SAMPLE_PERIOD / period))
         self._window = max(1, round(config.after / (period * self._every)))
-        self._positions: list[deque[tuple[float, float]]] = [deque(maxlen=self._window + 1) for _ in range(robots)]
         self._drift_window = max(1, round(config.drift_after / (period * self._every)))
-        self._samples: list[deque[_Sample]] = [deque(maxlen=self._drift_window + 1) for _ in range(robots)]
+        kept = max(self._window, self._drift_window) + 1
+        self._samples: list[deque[_Sample]] = [deque(maxlen=kept) for _ in range(robots)]
         self._steps = [0] * robots
         self._engaged: list[_Engagement | None] = [None] * robots
         self._changes: list[Handover] = []
@@ -104,39 +105,41 @@ class LivenessFallback:
             if reason is None:
                 return True
             self.release(robot, reason)
-        positions, samples = self._positions[robot], self._samples[robot]
+        samples = self._samples[robot]
         if d <= config.arrived or self._stands_by_choice(command, law_command):
-            positions.clear()  # standing still by choice: a whole window of commanded motion must follow
-            samples.clear()
+            samples.clear()  # standing still by choice: a whole window of commanded motion must follow
             self._steps[robot] = 0
             return False
         if self._steps[robot] % self._every == 0:
-            positions.append(position)
             samples.append(_Sample(position, target, d))
         self._steps[robot] += 1
-        if len(positions) > self._window and self._still(positions, position):
+        if len(samples) > self._window and self._still(samples, position):
             why = f"moved under {config.move:g} m in {config.after:g} s, {d:.2f} m from its target"
             return self._engage(robot, _Engagement(time, d, target, d, False), why)
         drifted = self._drifted(samples, position, d)
         if drifted is None:
             return False
-        why = f"drove {drifted:.2f} m farther from its target in {config.drift_after:g} s, now {d:.2f} m from it"
-        return self._engage(robot, _Engagement(time, d, target, samples[0].d, True), why)
+        away, d_before = drifted
+        why = f"drove {away:.2f} m farther from its target in {config.drift_after:g} s, now {d:.2f} m from it"
+        return self._engage(robot, _Engagement(time, d, target, d_before, True), why)
 
     def _engage(self, robot: int, engagement: _Engagement, why: str) -> bool:
         self._engaged[robot] = engagement
         self._changes.append(Handover(robot, True, why))
         return True
 
-    def _drifted(self, samples: deque[_Sample], position: tuple[float, float], d: float) -> float | None:
-        """How far a robot's own motion took it from where its target was a whole drift window ago, when
-        that and its distance to its target now both grew by ``drift``; None otherwise."""
+    def _drifted(
+        self, samples: deque[_Sample], position: tuple[float, float], d: float
+    ) -> tuple[float, float] | None:
+        """How far a robot's own motion took it from where its target was a whole drift window ago, and
+        its distance to its target then, when that and its distance now both grew by ``drift``; None
+        otherwise."""
         drift = self.config.drift
         if drift <= 0 or len(samples) <= self._drift_window:
             return None
-        then = samples[0]
+        then = samples[-1 - self._drift_window]
         away = math.dist(position, then.target) - math.dist(then.position, then.target)
-        return away if away >= drift and d - then.d >= drift else None
+        return (away, then.d) if away >= drift and d - then.d >= drift else None
 
     def _stands_by_choice(self, command: tuple[float, float], law_command: tuple[float, float] | None) -> bool:
         least = self.config.min_command
@@ -152,7 +155,6 @@ class LivenessFallback:
         if self._engaged[robot] is not None:
             self._engaged[robot] = None
             self._changes.append(Handover(robot, False, reason))
-        self._positions[robot].clear()
         self._samples[robot].clear()
         self._steps[robot] = 0
 
@@ -173,10 +175,12 @@ class LivenessFallback:
             return f"{config.hold:g} s passed"
         return None
 
-    def _still(self, positions: deque[tuple[float, float]], position: tuple[float, float]) -> bool:
-        """Whether every position of the window is within ``move`` of ``position``."""
+    def _still(self, samples: deque[_Sample], position: tuple[float, float]) -> bool:
+        """Whether every position of the stuck test's window (the newest ``after`` seconds of samples) is
+        within ``move`` of ``position``."""
         move = self.config.move
-        return all(math.dist(p, position) < move for p in positions)
+        newest = islice(reversed(samples), self._window + 1)
+        return all(math.dist(sample.position, position) < move for sample in newest)
 
     def changes(self) -> list[Handover]:
         """The handovers since the last call, oldest first."""
