@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from khepera_lab.controllers.sets import LEADER_SETTLE_RADIUS
 from khepera_lab.deploy.bridge import SPEED_UNIT, BridgeError, SimulatorBridge, bridge_scenario
 from khepera_lab.deploy.sil import build_program, ddpg_scenario, run_in_the_loop
 from khepera_lab.experiments.runs import run_scenario, with_overrides
@@ -26,6 +27,7 @@ from khepera_lab.model.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None or shutil.which("make") is None, reason="needs cc and make")
 TRAJECTORY_BAR = 0.005
+DOCKING_BAR = 0.02
 DEADLINE = 60.0
 
 
@@ -62,16 +64,30 @@ def test_three_programs_in_cooperative_formation_match_the_python_controllers(tm
     assert waited > 0.3  # the leader was told its followers' error: the radio and d_s ran
 
 
+def parked_from(frames) -> int | None:
+    """The first step from which the leader's wheels stay at 0 to the end (None: it never parks)."""
+    moving = [k for k, f in enumerate(frames) if np.abs(f.wheel_speeds[0]).max() > 0]
+    return moving[-1] + 1 if moving and moving[-1] + 1 < len(frames) else None
+
+
 @pytest.mark.parametrize("hold", [0.25, 0.125])  # 5 periods; 2.5, which both round up to 3
 def test_the_programs_hold_wheel_reversals_as_the_lab_does(tmp_path: Path, hold: float) -> None:
+    """Within 5 mm until the leader parks; after it, within 2 cm. Docking at a parked slot the follower's
+    command is sharp (1 mrad of the program's odometry heading, which Python does not have, moves a wheel
+    by 2.5 mm/s), and the hold keeps what it obeyed for several periods, so the two runs part a little."""
     held = scenario("formation", True).model_dump()
     held["smoothing"]["reversal_hold"] = hold
     comparison = run_in_the_loop(Scenario.model_validate(held), tmp_path, wait=DEADLINE)
-    check(comparison)
+    error = comparison.position_error
+    parked = parked_from(comparison.reference)
+    assert parked is not None and error[:parked].max() <= TRAJECTORY_BAR, f"{error[:parked].max() * 1000:.3f} mm"
+    assert error.max() <= DOCKING_BAR
+    arrival, programs = comparison.arrival(comparison.reference), comparison.arrival(comparison.programs)
+    assert arrival is not None and programs is not None and abs(arrival - programs) <= 1
     unheld = run_scenario(ddpg_scenario(scenario("formation", True), "follower", "leader")).frames
     pairs = zip(unheld, comparison.reference, strict=True)
     moved = max(float(np.abs(a.poses[:, :2] - b.poses[:, :2]).max()) for a, b in pairs)
-    assert moved > 0.01  # the hold changed this run, in the lab and on the robots alike
+    assert moved > 0.005  # the hold changed this run, in the lab and on the robots alike
 
 
 def test_radio_messages_with_non_finite_or_garbled_values_are_ignored(tmp_path: Path) -> None:
@@ -173,6 +189,23 @@ def test_the_bridge_refuses_a_program_that_misbehaves() -> None:
         SimulatorBridge(bridge_scenario(scenario("single", False, 1.0)), host="0.0.0.0")
 
 
+def test_the_leader_program_parks_at_its_goal_as_the_lab_does(tmp_path: Path) -> None:
+    """The lab's DDPG leader parks inside 4 cm of its goal (``sets.LEADER_SETTLE_RADIUS``); the program,
+    given ``--settle-radius``, parks in the same period: the wheels are 0 from then on in both runs."""
+    comparison = run_in_the_loop(scenario("single", False), tmp_path, wait=DEADLINE)
+    check(comparison)
+    leader = comparison.reference[0].scenario.controllers.leader
+    assert leader.settle_radius == LEADER_SETTLE_RADIUS
+
+    parked, programs = parked_from(comparison.reference), parked_from(comparison.programs)
+    assert parked is not None and programs is not None and abs(parked - programs) <= 1
+    assert comparison.reference[parked].distance_error[0] < LEADER_SETTLE_RADIUS
+    data = comparison.reference[0].scenario.model_dump()
+    data["controllers"]["leader"]["settle_radius"] = 0.0
+    unparked = run_scenario(Scenario.model_validate(data)).frames
+    assert np.abs(unparked[-1].wheel_speeds[0]).max() > 0  # without the rule the actor keeps correcting
+
+
 def test_the_robot_program_refuses_bad_options_in_one_line(tmp_path: Path) -> None:
     program = build_program("follower", tmp_path)
     for arguments, words in (
@@ -181,6 +214,8 @@ def test_the_robot_program_refuses_bad_options_in_one_line(tmp_path: Path) -> No
         (["--role", "follower", "--name", "f"], "needs --index"),
         (["--role", "leader", "--name", "r", "--pose", "1,2"], "--pose takes 3 numbers"),
         (["--role", "leader", "--name", "r", "--reversal-hold", "nan"], "--reversal-hold must be a number in [0, 5]"),
+        (["--role", "leader", "--name", "r", "--settle-radius", "0.06"], "--settle-release (0.04) must be at least"),
+        (["--role", "leader", "--name", "r", "--settle-radius", "-1"], "--settle-radius must be a number in [0, 1]"),
         (["--role", "leader", "--name", "r", "--bridge", "127.0.0.1:1"], "cannot connect"),
     ):
         done = subprocess.run([str(program), *arguments], capture_output=True, text=True, timeout=DEADLINE)

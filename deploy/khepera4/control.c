@@ -107,6 +107,18 @@ void shield(const settings_t *s, const double r[IR_COUNT], double *v_left, doubl
     *v_right += clamped - forward;
 }
 
+int settle_update(settle_t *s, double tx, double ty, double t, double d) {
+    /* controllers/ddpg.py DDPGController._settles */
+    double elapsed;
+    int still;
+    if (s->radius <= 0.0) return 0;
+    elapsed = s->have_last ? t - s->last_t : 0.0;
+    still = elapsed > 0 && hypot(tx - s->last_x, ty - s->last_y) <= STILL_TARGET_SPEED * elapsed;
+    s->last_x = tx, s->last_y = ty, s->last_t = t, s->have_last = 1;
+    s->settled = s->settled ? (still && d <= s->release) : (still && d < s->radius);
+    return s->settled;
+}
+
 void hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right) {
     /* sim/simulation.py Simulation._hold_reversal, min_speed 0.1 of the limit */
     const double least = 0.1 * s->wheel_limit;

@@ -3,7 +3,8 @@
  * odometry (the world's exact unicycle arc), errors (khepera_lab/sim/formation.py), the authors' additive
  * Braitenberg layer (controllers/braitenberg.py, mode "add"), saturation (model/robot.py), the IR shield
  * (controllers/shield.py, without the obstacle map), the wheel-reversal hysteresis (sim/simulation.py
- * _hold_reversal) and the leader's wait guard (sim/cooperation.py:
+ * _hold_reversal), the DDPG controller's parking at a still target (controllers/ddpg.py settle_radius)
+ * and the leader's wait guard (sim/cooperation.py:
  * slot tolerance, the "cannot move" rule, the radio's drop_timeout; not the optional closing rule). */
 #ifndef CONTROL_H
 #define CONTROL_H
@@ -63,6 +64,19 @@ void shield(const settings_t *s, const double distance[IR_COUNT], double *v_left
  * old and new both at least a tenth of the wheel limit, is replaced by the last obeyed command until
  * the reversal has been asked for in every period for longer than reversal_hold. */
 void hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right);
+
+/* Parking at a target that stands still (controllers/ddpg.py DDPGController._settles): inside `radius`
+ * of a target that moved at most STILL_TARGET_SPEED since the last period the robot stops, and stays
+ * stopped until the target moves or the robot is beyond `release`. */
+#define STILL_TARGET_SPEED 0.002 /* m/s */
+typedef struct {
+    double radius, release; /* m; radius 0: off */
+    int have_last, settled;
+    double last_x, last_y, last_t;
+} settle_t;
+
+/* Record the target (tx, ty) at time t and the robot's distance d to it; 1 when the robot stops. */
+int settle_update(settle_t *s, double tx, double ty, double t, double d);
 
 /* The leader's wait guard over its followers. */
 typedef struct {

@@ -1,8 +1,9 @@
 /* main.c: the Khepera IV robot program. Every control period Ts (paper Fig. 3-4):
  *
  *   encoders -> odometry -> radio (leader: its pose out, the followers' reports in; follower: the leader's
- *   pose in, its report out) -> errors e, d (and d_s for a cooperative leader) -> the exported policy ->
- *   the Braitenberg layer -> saturation -> the shield -> the wheels.
+ *   pose in, its report out) -> errors e, d (and d_s for a cooperative leader) -> the exported policy (or
+ *   0 while parked at a still target) -> the Braitenberg layer -> saturation -> the reversal hysteresis ->
+ *   the shield -> the wheels.
  *
  * Hardware goes through robot_io.h: built with robot_io_khepera.c it drives a real robot, with
  * robot_io_sim.c a `khepera-lab bridge` world (software in the loop). Options: see usage() and README.md. */
@@ -40,6 +41,7 @@ typedef struct {
     double target_x, target_y, rho, phi;
     double tolerance, wait_timeout, wait_progress, wait_drive, drop_timeout;
     settings_t settings;
+    settle_t settle;
 } options_t;
 
 static void usage(void) {
@@ -50,7 +52,7 @@ static void usage(void) {
             "  radio:    --listen PORT [--bind HOST] [--radio-wait-ms MS]\n"
             "  control:  [--period S] [--wheel-limit M_S] [--no-avoidance] [--no-shield] [--slot-tolerance M]\n"
             "            [--wait-timeout S] [--wait-progress M] [--wait-drive M_S] [--drop-timeout S]\n"
-            "            [--reversal-hold S]\n"
+            "            [--reversal-hold S] [--settle-radius M] [--settle-release M]\n"
             "  run:      [--steps N] [--log FILE.csv]\n");
 }
 
@@ -100,6 +102,7 @@ static int parse(int argc, char **argv, options_t *o) {
     o->wait_progress = 0.02;
     o->wait_drive = 0.005;
     o->drop_timeout = 2.0;
+    o->settle.release = 0.04;
     for (k = 1; k < argc; ++k) {
         const char *key = argv[k], *value = k + 1 < argc ? argv[k + 1] : NULL;
         double x;
@@ -146,6 +149,8 @@ static int parse(int argc, char **argv, options_t *o) {
                 {"--wait-drive", 0.0, 10.0, &o->wait_drive},
                 {"--drop-timeout", 0.0, 3600.0, &o->drop_timeout},
                 {"--reversal-hold", 0.0, 5.0, &o->settings.reversal_hold},
+                {"--settle-radius", 0.0, 1.0, &o->settle.radius},
+                {"--settle-release", 0.0, 2.0, &o->settle.release},
             };
             size_t f;
             int found = 0;
@@ -190,6 +195,11 @@ static int parse(int argc, char **argv, options_t *o) {
     }
     if (o->leader && KHEPERA_POLICY_TAKES_D_S && !o->cooperative) {
         fprintf(stderr, "khepera4: this policy takes d_s: run it with --cooperative, or build with a follower policy\n");
+        return -1;
+    }
+    if (o->settle.release < o->settle.radius) {
+        fprintf(stderr, "khepera4: --settle-release (%g) must be at least --settle-radius (%g)\n", o->settle.release,
+                o->settle.radius);
         return -1;
     }
     o->followers = o->leader ? o->peer_count : 0;
@@ -357,8 +367,13 @@ int main(int argc, char **argv) {
             radio_send(&radio, line);
         }
         position_errors(&pose, tx, ty, &d, &e);
-        khepera_policy_observe((float)e, (float)d, (float)d_s, raw, obs);
-        if (khepera_policy_forward(obs, wheels) != 0) fprintf(stderr, "khepera4: a non-finite input at step %ld\n", step);
+        if (settle_update(&o.settle, tx, ty, t, d)) {
+            wheels[0] = wheels[1] = 0.0f;
+        } else {
+            khepera_policy_observe((float)e, (float)d, (float)d_s, raw, obs);
+            if (khepera_policy_forward(obs, wheels) != 0)
+                fprintf(stderr, "khepera4: a non-finite input at step %ld\n", step);
+        }
         v[0] = wheels[0], v[1] = wheels[1];
         if (o.settings.avoidance) avoidance(&o.settings, distance, &v[0], &v[1]);
         saturate(o.settings.wheel_limit, &v[0], &v[1]);

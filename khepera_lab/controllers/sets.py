@@ -27,6 +27,27 @@ from khepera_lab.model.validation import InputError, read_text_file
 CONTROLLER_SETS = ("villela", "ddpg")
 """The named sets, the paper's classical law first (ratios are taken against the first)."""
 
+LEADER_SETTLE_RADIUS = 0.04
+"""A DDPG leader parks inside this distance of its goal (m; ``DDPGControllerConfig.settle_radius``).
+
+Villela's leader stops inside its stop radius; a DDPG actor alone keeps correcting a few centimetres
+from the goal, and beside an obstacle the avoidance layer and the actor then take turns, reversing the
+wheels about once a second (seed 2's pair in the suite's layout 19). 4 cm is inside the 5 cm the suite
+counts as arrived; the robot program on the Khepera applies the same rule (``--settle-radius``)."""
+LEADER_SETTLE_RELEASE = 0.05
+"""A parked DDPG leader pushed beyond this distance of its goal drives again (m): the arrival tolerance."""
+
+
+def ddpg_leader(policy: str = "follower", cooperative_policy: str | None = "leader") -> DDPGControllerConfig:
+    """The DDPG config a leader gets when the user has not configured one: the given policies, and it
+    parks at its goal (:data:`LEADER_SETTLE_RADIUS`)."""
+    return DDPGControllerConfig(
+        policy=policy,
+        cooperative_policy=cooperative_policy,
+        settle_radius=LEADER_SETTLE_RADIUS,
+        settle_release=LEADER_SETTLE_RELEASE,
+    )
+
 
 def role_controller(scenario: Scenario, role: str, controller_set: str) -> ControllerConfig:
     """The config that drives ``role`` (``leader`` or ``follower``) under ``controller_set``.
@@ -42,8 +63,8 @@ def role_controller(scenario: Scenario, role: str, controller_set: str) -> Contr
     kind = VillelaControllerConfig if controller_set == "villela" else DDPGControllerConfig
     if isinstance(configured, kind):
         return configured
-    if kind is DDPGControllerConfig and role == "follower":
-        return DDPGControllerConfig(cooperative_policy=None)
+    if kind is DDPGControllerConfig:
+        return DDPGControllerConfig(cooperative_policy=None) if role == "follower" else ddpg_leader()
     return kind()
 
 
@@ -78,12 +99,12 @@ def policy_set(policy: str | Path, name: str = "ddpg") -> ControllerSet:
     if "d_s" in actor.observation_names:
         return ControllerSet(
             name=name,
-            leader=DDPGControllerConfig(policy="follower", cooperative_policy=path),
+            leader=ddpg_leader(cooperative_policy=path),
             follower=DDPGControllerConfig(cooperative_policy=None),
         )
     return ControllerSet(
         name=name,
-        leader=DDPGControllerConfig(policy=path, cooperative_policy=None),
+        leader=ddpg_leader(policy=path, cooperative_policy=None),
         follower=DDPGControllerConfig(policy=path, cooperative_policy=None),
     )
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from khepera_lab.controllers.sets import ddpg_leader
 from khepera_lab.deploy.bridge import BridgeError, SimulatorBridge, bridge_scenario
 from khepera_lab.deploy.c_source import write_c
 from khepera_lab.deploy.policy import ExportError, load_exportable, output_folder
@@ -131,6 +132,10 @@ def program_commands(
         leader += ["--wait-timeout", repr(formation.wait_timeout or 0.0)]
         leader += ["--wait-progress", repr(formation.wait_progress), "--wait-drive", repr(formation.wait_drive)]
         leader += ["--drop-timeout", repr(scenario.faults.drop_timeout)]
+    leader_config = scenario.controllers.leader
+    if isinstance(leader_config, DDPGControllerConfig) and leader_config.settle_radius > 0:
+        leader += ["--settle-radius", repr(leader_config.settle_radius)]
+        leader += ["--settle-release", repr(leader_config.settle_release)]
     commands = [leader]
     for k, slot in enumerate(formation_slots(formation, followers)):
         follower = [str(follower_program), "--role", "follower", "--name", names[k + 1], *common]
@@ -141,9 +146,10 @@ def program_commands(
 
 
 def ddpg_scenario(scenario: Scenario, follower_policy: str, leader_policy: str) -> Scenario:
-    """The scenario with every robot on the DDPG policies the programs were built with."""
+    """The scenario with every robot on the DDPG policies the programs were built with (the leader as
+    the lab drives a DDPG leader: parked at its goal, :func:`~khepera_lab.controllers.sets.ddpg_leader`)."""
     data = scenario.model_dump()
-    leader: ControllerConfig = DDPGControllerConfig(policy=follower_policy, cooperative_policy=leader_policy)
+    leader: ControllerConfig = ddpg_leader(policy=follower_policy, cooperative_policy=leader_policy)
     follower: ControllerConfig = DDPGControllerConfig(policy=follower_policy, cooperative_policy=None)
     data["controllers"] = {"leader": leader.model_dump(), "follower": follower.model_dump()}
     for robot in data["robots"]:

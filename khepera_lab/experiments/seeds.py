@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from khepera_lab.controllers.sets import ControllerSet
+from khepera_lab.controllers.sets import ControllerSet, ddpg_leader
 from khepera_lab.experiments.evaluation import LayoutRun, SetSummary, run_suite, summarise
 from khepera_lab.experiments.layouts import SuiteConfig
 from khepera_lab.experiments.tables import markdown_table
@@ -50,9 +50,7 @@ def seed_set(folder: Path, name: str | None = None) -> ControllerSet:
     follower_name = str(follower) if follower.is_file() else "follower"
     return ControllerSet(
         name=name or f"ddpg_{folder.name}",
-        leader=DDPGControllerConfig(
-            policy=follower_name, cooperative_policy=str(leader) if leader.is_file() else "leader"
-        ),
+        leader=ddpg_leader(follower_name, str(leader) if leader.is_file() else "leader"),
         follower=DDPGControllerConfig(policy=follower_name, cooperative_policy=None),
     )
 

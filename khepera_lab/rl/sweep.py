@@ -32,7 +32,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from khepera_lab.controllers.sets import ControllerSet
+from khepera_lab.controllers.sets import ControllerSet, ddpg_leader
 from khepera_lab.model.scenario import DDPGControllerConfig, ScenarioError, format_validation_error, parse_document
 from khepera_lab.model.validation import read_text_file
 
@@ -210,10 +210,10 @@ def candidate_set(spec: SweepSpec, policy: Path) -> ControllerSet:
     the non-cooperative leader), beside the shipped cooperative leader; a trained leader is the
     cooperative leader, beside the shipped follower."""
     if spec.role == "follower":
-        leader = DDPGControllerConfig(policy=str(policy), cooperative_policy="leader")
+        leader = ddpg_leader(policy=str(policy), cooperative_policy="leader")
         follower = DDPGControllerConfig(policy=str(policy), cooperative_policy=None)
     else:
-        leader = DDPGControllerConfig(policy="follower", cooperative_policy=str(policy))
+        leader = ddpg_leader(cooperative_policy=str(policy))
         follower = DDPGControllerConfig(policy="follower", cooperative_policy=None)
     return ControllerSet(name=CANDIDATE, leader=leader, follower=follower)
 
