@@ -57,3 +57,22 @@ def wait_for(condition: Callable[[], T], timeout: float = 30.0, what: str = "con
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         time.sleep(0.02)
+
+
+EARLIER_PAIR = DATA / "policies" / "earlier_pair"
+"""The DDPG pair shipped until commit d0edb5e (``tests/data/README.md``): regression tests of the liveness
+fallback replay the situations in which its follower got stuck."""
+
+
+def earlier_pair():
+    """The ``ddpg`` controller set with the earlier pair's policies (its leader parks, as every DDPG
+    leader the lab builds)."""
+    from khepera_lab.controllers.sets import ControllerSet, ddpg_leader
+    from khepera_lab.model.scenario import DDPGControllerConfig
+
+    follower = str(EARLIER_PAIR / "follower" / "policy.safetensors")
+    return ControllerSet(
+        name="ddpg",
+        leader=ddpg_leader(follower, str(EARLIER_PAIR / "leader" / "policy.safetensors")),
+        follower=DDPGControllerConfig(policy=follower, cooperative_policy=None),
+    )

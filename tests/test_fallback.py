@@ -22,7 +22,7 @@ from khepera_lab.model.scenario import (
 from khepera_lab.sim.fallback import PASS_NEAR, PASS_RELEASE, LivenessFallback, PassBy
 from khepera_lab.sim.simulation import Simulation
 
-from .helpers import scenario
+from .helpers import earlier_pair, scenario
 
 PERIOD = 0.05
 PIVOT = (-0.05, 0.05)
@@ -298,16 +298,16 @@ def test_the_suite_runs_the_fallback_and_training_validations_do_not() -> None:
     assert not validation_layout(0).fallback.enabled
 
 
-def test_a_shipped_ddpg_follower_that_stalled_at_an_obstacle_now_gets_on() -> None:
-    """Suite layout 13, non-cooperative: the shipped follower_1 pivots towards its slot while the
+def test_a_ddpg_follower_that_stalled_at_an_obstacle_now_gets_on() -> None:
+    """Suite layout 13, non-cooperative, the earlier pair: its follower_1 pivots towards its slot while the
     avoidance layer turns it back by as much (its front-left sensor sees an obstacle at 10 cm), and it
     stood there for the rest of the run (measured, with the slots in the leader's frame: in the route
     frame it does not get there). With the fallback it is not stalled."""
     layout = generate_layout(2025, 13, SuiteConfig(formation_frame="leader"))
     without = run_layout(
-        generate_layout(2025, 13, SuiteConfig(fallback=False, formation_frame="leader")), 13, "ddpg", False
+        generate_layout(2025, 13, SuiteConfig(fallback=False, formation_frame="leader")), 13, earlier_pair(), False
     )
-    with_fallback = run_layout(layout, 13, "ddpg", False)
+    with_fallback = run_layout(layout, 13, earlier_pair(), False)
     assert "follower_1" in without.stalled
     assert with_fallback.stalled == ()
     assert with_fallback.fallback_handovers >= 1 and with_fallback.fallback_time > 0
@@ -377,13 +377,13 @@ def test_no_pass_starts_when(what: str, command, distances, d: float, driving: b
 
 
 def _obstacles_with_fallback(pass_by: bool):
-    variant = with_overrides(load_scenario("obstacles"), cooperative=True, controller_set="ddpg")
+    variant = with_overrides(load_scenario("obstacles"), cooperative=True, controller_set=earlier_pair())
     fallback = variant.fallback.model_copy(update={"enabled": True, "pass_by": pass_by})
     return run_scenario(variant.model_copy(update={"fallback": fallback})).metrics
 
 
 def test_with_pass_by_the_fallback_gets_the_ddpg_follower_round_its_cylinder_sooner() -> None:
-    """`obstacles`, cooperative, DDPG, with the fallback: follower_1 pivots at obstacle_1 (policy and
+    """`obstacles`, cooperative, the earlier DDPG pair, with the fallback: follower_1 pivots at obstacle_1 (policy and
     layer cancel) until the fallback takes it; Villela's law then pivots too, and with the pass it drives
     round (measured: follower_1's IAE 18.34 without, 13.84 with; no collision either way)."""
     without, with_pass = _obstacles_with_fallback(False), _obstacles_with_fallback(True)
@@ -393,12 +393,12 @@ def test_with_pass_by_the_fallback_gets_the_ddpg_follower_round_its_cylinder_soo
 
 
 def test_with_pass_by_the_suites_last_stall_is_gone() -> None:
-    """Suite layout 40, cooperative, the shipped pair: follower_1 pivoted beside a cylinder between it and
+    """Suite layout 40, cooperative, the earlier pair: follower_1 pivoted beside a cylinder between it and
     its slot, the fallback's law pivoted there too, and the leader stood for it over 10 s while d_s
     grew (a stall by the suite's rule). With the pass the follower drives round and no robot stalls."""
 
     def run(pass_by: bool):
-        return run_layout(generate_layout(2025, 40, SuiteConfig(pass_by=pass_by)), 40, "ddpg", True)
+        return run_layout(generate_layout(2025, 40, SuiteConfig(pass_by=pass_by)), 40, earlier_pair(), True)
 
     without, with_pass = run(False), run(True)
     assert without.stalled == ("leader",)
