@@ -66,13 +66,14 @@ fallback replay the situations in which its follower got stuck."""
 
 def earlier_pair():
     """The ``ddpg`` controller set with the earlier pair's policies (its leader parks, as every DDPG
-    leader the lab builds)."""
-    from khepera_lab.controllers.sets import ControllerSet, ddpg_leader
-    from khepera_lab.model.scenario import DDPGControllerConfig
+    leader the lab builds): the folder is laid out as a trained seed's."""
+    from khepera_lab.experiments.seeds import seed_set
 
-    follower = str(EARLIER_PAIR / "follower" / "policy.safetensors")
-    return ControllerSet(
-        name="ddpg",
-        leader=ddpg_leader(follower, str(EARLIER_PAIR / "leader" / "policy.safetensors")),
-        follower=DDPGControllerConfig(policy=follower, cooperative_policy=None),
-    )
+    return seed_set(EARLIER_PAIR, name="ddpg")
+
+
+def parked_from(frames) -> int | None:
+    """The first step from which the leader's wheels stay at 0 to the end of ``frames`` (None: it never
+    parks)."""
+    moving = [k for k, f in enumerate(frames) if any(abs(v) > 0 for v in f.wheel_speeds[0])]
+    return moving[-1] + 1 if moving and moving[-1] + 1 < len(frames) else None

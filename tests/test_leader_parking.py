@@ -21,6 +21,8 @@ from khepera_lab.model.assets import resolve_policy
 from khepera_lab.model.scenario import DDPGControllerConfig, Scenario, load_scenario
 from khepera_lab.rl.sweep import SweepSpec, candidate_set
 
+from .helpers import parked_from
+
 
 def _parks(config: object) -> bool:
     return (
@@ -59,9 +61,8 @@ def test_the_parked_leader_stands_still_where_the_actor_alone_keeps_correcting()
     parked = run_scenario(with_overrides(load_scenario("single"), controller_set="ddpg", duration=40.0)).frames
     leader = parked[0].controller_configs[0]
     assert _parks(leader)
-    moving = [k for k, f in enumerate(parked) if np.abs(f.wheel_speeds[0]).max() > 0]
-    assert moving and moving[-1] + 1 < len(parked), "the leader never parked"
-    at = moving[-1] + 1
+    at = parked_from(parked)
+    assert at is not None, "the leader never parked"
     assert parked[at].distance_error[0] < LEADER_SETTLE_RADIUS
     assert all(f.distance_error[0] == parked[at].distance_error[0] for f in parked[at:])
     data = parked[0].scenario.model_dump()

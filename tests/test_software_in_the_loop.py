@@ -25,6 +25,8 @@ from khepera_lab.deploy.sil import build_program, ddpg_scenario, run_in_the_loop
 from khepera_lab.experiments.runs import run_scenario, with_overrides
 from khepera_lab.model.scenario import Scenario, load_scenario
 
+from .helpers import parked_from
+
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None or shutil.which("make") is None, reason="needs cc and make")
 TRAJECTORY_BAR = 0.005
 DEADLINE = 60.0
@@ -61,12 +63,6 @@ def test_three_programs_in_cooperative_formation_match_the_python_controllers(tm
     assert len(comparison.programs[0].names) == 3
     waited = max(f.d_s_seen for f in comparison.programs)
     assert waited > 0.3  # the leader was told its followers' error: the radio and d_s ran
-
-
-def parked_from(frames) -> int | None:
-    """The first step from which the leader's wheels stay at 0 to the end (None: it never parks)."""
-    moving = [k for k, f in enumerate(frames) if np.abs(f.wheel_speeds[0]).max() > 0]
-    return moving[-1] + 1 if moving and moving[-1] + 1 < len(frames) else None
 
 
 @pytest.mark.parametrize("hold", [0.25, 0.125])  # 5 periods; 2.5, which both round up to 3
