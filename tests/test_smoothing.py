@@ -93,6 +93,26 @@ def test_the_shield_still_acts_after_a_held_command() -> None:
     assert (applied[:, 0] <= 0.1).all() and applied[-1, 0] < 0.1  # held forward, bounded by the shield
 
 
+def test_turns_the_shield_makes_opposite_pivots_are_held_like_any_reversal() -> None:
+    # At a wall the shield stops forward motion and keeps the turn: a left and a right turn, which
+    # reverse no wheel, become opposite pivots. The hold sees the shielded command (seed 11's layout
+    # 12, where a flickering IR reading flipped both wheels of a follower every step).
+    wall = {"obstacles": [{"kind": "box", "name": "wall", "x": 0.16, "y": 0.0, "width": 0.05, "height": 1.0}],
+            "safety": {"enabled": True}, "avoidance": {"enabled": False}}  # fmt: skip
+    turns = [(0.1, 0.1)] * 30 + [(0.06, 0.1), (0.1, 0.04)] * 20  # to the wall, then left, right, left…
+
+    def flips(applied: np.ndarray) -> int:
+        return int((np.sign(applied[1:]) * np.sign(applied[:-1]) < 0).any(axis=1).sum())
+
+    free, _ = driven(0.0, turns, **wall)
+    assert (np.abs(free[25:30]) < 0.005).all()  # at the wall: the shield lets (almost) no speed through
+    assert flips(free[30:]) == 39  # without the hold: a pivot each way in turn
+    held, headings = driven(0.25, turns, **wall)
+    assert flips(held[30:]) == 0
+    assert (held[30:, 0] < 0).all() and headings[-1] - headings[30] > 0.5  # it pivots on to the left
+    assert (held[30:].mean(axis=1) < 0.02).all()  # the shield still bounds its forward speed (0.07–0.08 asked)
+
+
 def test_the_suite_runs_with_the_hold_and_the_recipe_validates_without_it() -> None:
     assert generate_layout(2025, 0, SuiteConfig()).smoothing.reversal_hold == REVERSAL_HOLD > 0
     assert generate_layout(2025, 0, SuiteConfig(reversal_hold=0.0)).smoothing.reversal_hold == 0.0

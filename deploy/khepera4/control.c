@@ -119,7 +119,7 @@ int settle_update(settle_t *s, double tx, double ty, double t, double d) {
     return s->settled;
 }
 
-void hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right) {
+int hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right) {
     /* sim/simulation.py Simulation._hold_reversal, min_speed 0.1 of the limit */
     const double least = 0.1 * s->wheel_limit;
     /* SmoothingConfig.held_steps: halves rounded up, at least one period when the hold is on */
@@ -127,16 +127,17 @@ void hold_reversal(const settings_t *s, reversal_t *state, double *v_left, doubl
     const long steps = s->reversal_hold > 0 ? (rounded < 1 ? 1 : rounded) : 0;
     double now[2];
     int k, reverses = 0;
-    if (steps == 0) return;
+    if (steps == 0) return 0;
     now[0] = *v_left, now[1] = *v_right;
     for (k = 0; k < 2; ++k)
         if (now[k] * state->obeyed[k] < 0 && fabs(now[k]) >= least && fabs(state->obeyed[k]) >= least) reverses = 1;
     if (reverses && ++state->asked <= steps) {
         *v_left = state->obeyed[0], *v_right = state->obeyed[1];
-        return;
+        return 1;
     }
     state->asked = 0;
     state->obeyed[0] = now[0], state->obeyed[1] = now[1];
+    return 0;
 }
 
 int guard_init(guard_t *g, int followers, double tolerance, double timeout, double progress, double drive,

@@ -60,10 +60,11 @@ void saturate(double limit, double *v_left, double *v_right);
 /* The forward speed bounded so that no seen gap closes below min_gap faster than `decay` per step. */
 void shield(const settings_t *s, const double distance[IR_COUNT], double *v_left, double *v_right);
 
-/* The reversal hysteresis (after saturation, before the shield): a command that would reverse a wheel,
+/* The reversal hysteresis (after saturation and the shield): a command that would reverse a wheel,
  * old and new both at least a tenth of the wheel limit, is replaced by the last obeyed command until
- * the reversal has been asked for in every period for longer than reversal_hold. */
-void hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right);
+ * the reversal has been asked for in every period for longer than reversal_hold. Returns 1 when it
+ * replaced the command (the caller shields the held command again), else 0. */
+int hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right);
 
 /* Parking at a target that stands still (controllers/ddpg.py DDPGController._settles): inside `radius`
  * of a target that moved at most STILL_TARGET_SPEED since the last period the robot stops, and stays

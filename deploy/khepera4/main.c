@@ -2,8 +2,8 @@
  *
  *   encoders -> odometry -> radio (leader: its pose out, the followers' reports in; follower: the leader's
  *   pose in, its report out) -> errors e, d (and d_s for a cooperative leader) -> the exported policy (or
- *   0 while parked at a still target) -> the Braitenberg layer -> saturation -> the reversal hysteresis ->
- *   the shield -> the wheels.
+ *   0 while parked at a still target) -> the Braitenberg layer -> saturation -> the shield -> the reversal
+ *   hysteresis (a held command shielded again) -> the wheels.
  *
  * Hardware goes through robot_io.h: built with robot_io_khepera.c it drives a real robot, with
  * robot_io_sim.c a `khepera-lab bridge` world (software in the loop). Options: see usage() and README.md. */
@@ -377,8 +377,11 @@ int main(int argc, char **argv) {
         v[0] = wheels[0], v[1] = wheels[1];
         if (o.settings.avoidance) avoidance(&o.settings, distance, &v[0], &v[1]);
         saturate(o.settings.wheel_limit, &v[0], &v[1]);
-        hold_reversal(&o.settings, &reversal, &v[0], &v[1]);
         if (o.settings.shield) {
+            shield(&o.settings, distance, &v[0], &v[1]);
+            saturate(o.settings.wheel_limit, &v[0], &v[1]);
+        }
+        if (hold_reversal(&o.settings, &reversal, &v[0], &v[1]) && o.settings.shield) {
             shield(&o.settings, distance, &v[0], &v[1]);
             saturate(o.settings.wheel_limit, &v[0], &v[1]);
         }

@@ -221,7 +221,7 @@ class SafetyConfig(_Model):
 
 
 class SmoothingConfig(_Model):
-    """A hysteresis on wheel reversals, after avoidance and saturation, before the shield.
+    """A hysteresis on wheel reversals, after avoidance, saturation and the shield.
 
     A learned controller, or a controller and the avoidance layer together, can sit on a boundary where
     the command flips from one pivot to the other every step (±0.1 m/s) while the robot stays where it
@@ -232,10 +232,12 @@ class SmoothingConfig(_Model):
     reversal that persists is obeyed that much later; one that alternates never is, so the robot goes
     on turning the way it was and leaves the boundary. It acts on whatever drives the robot (its
     controller or the liveness fallback's law) and forgets a robot's command when its controller
-    changes. The avoidance layer's reversals wait too: with the shield on (as in the suite) a held
-    command still cannot close a gap the rays see; without it nothing bounds what a held command
-    drives into for the length of the hold. Off by default (the paper's pipeline); on in the
-    evaluation suite's layouts.
+    changes. The avoidance layer's and the shield's reversals wait too. The shield acts first: where it
+    stops a robot's forward motion it turns a left and a right turn into opposite pivots, and a
+    flickering IR reading then flips both wheels every step, a reversal only the shielded command
+    shows. A held command is shielded again with the step's gaps, so it still cannot close a gap the
+    rays see; without the shield nothing bounds what a held command drives into for the length of
+    the hold. Off by default (the paper's pipeline); on in the evaluation suite's layouts.
     """
 
     reversal_hold: float = Field(

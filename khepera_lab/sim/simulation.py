@@ -2,7 +2,7 @@
 
 Per step, for every robot (paper Fig. 3-4): position sensor → errors (d, e) → position controller →
 Braitenberg layer → saturation → motors, with the optional liveness fallback after the controller and
-the optional reversal hysteresis and shield after saturation. Commands (:mod:`khepera_lab.sim.commands`)
+the optional shield and reversal hysteresis (in that order) after saturation. Commands (:mod:`khepera_lab.sim.commands`)
 queued from any thread are applied between steps, by the thread that calls ``step()``; nothing else
 touches the world. Each step hands out an immutable :class:`~khepera_lab.sim.frame.Frame`, the only
 thing readers look at.
@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from time import perf_counter
 
@@ -411,7 +411,8 @@ class Simulation:
         )
         self._previous_d = d
 
-        # Control: position controller, then Braitenberg, then saturation, then the shield (when on).
+        # Control: position controller, then Braitenberg, then saturation, then the shield and the
+        # reversal hold (when on).
         sensed_rows = sensed.distances.tolist()
         wheels: list[tuple[float, float]] = []
         commanded: list[tuple[float, float]] = []
@@ -423,6 +424,12 @@ class Simulation:
         fallback = self.fallback
         hold_steps = scenario.smoothing.held_steps(scenario.control_period)
         hold_speed = scenario.smoothing.min_speed * limit
+
+        def shield(v_left: float, v_right: float, row: list[float], known: Sequence) -> tuple[float, float]:
+            return saturate_wheels(
+                *shield_wheels(v_left, v_right, row, angles, period, scenario.safety, known), limit
+            )
+
         for i in range(n):
             x, y, theta = pose_rows[i]
             leader_cooperates = cooperative and i == 0
@@ -452,14 +459,17 @@ class Simulation:
                     )
                 v_left, v_right = layered
             v_left, v_right = saturate_wheels(v_left, v_right, limit)
-            if hold_steps:
-                v_left, v_right = self._hold_reversal(i, v_left, v_right, hold_steps, hold_speed)
             if shielded:
                 known = map_gaps(pose_rows[i], mapped, radius) if mapped else ()
-                v_left, v_right = saturate_wheels(
-                    *shield_wheels(v_left, v_right, sensed_rows[i], angles, period, scenario.safety, known),
-                    limit,
-                )
+                v_left, v_right = shield(v_left, v_right, sensed_rows[i], known)
+            if hold_steps:
+                # After the shield: the shield's clamp of the forward speed turns a left and a right
+                # turn into opposite pivots, a reversal only the shielded command shows. A held
+                # command is shielded again with this step's gaps (a pivot closes none).
+                held = self._hold_reversal(i, v_left, v_right, hold_steps, hold_speed)
+                if shielded and held != (v_left, v_right):
+                    held = shield(*held, sensed_rows[i], known)
+                v_left, v_right = held
             commanded.append((v_left, v_right))
             wheels.append(self.robot_faults.wheels(i, commanded[-1]))
         self._commanded = commanded
