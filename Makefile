@@ -1,6 +1,10 @@
 # Entry points: `make serve` (install the lab, run it), `make test-all` (install everything, run the whole
 # suite, as CI does) and `make test` (the same without the tests marked slow: a developer's quick run).
+# Both run the tests on PYTEST_WORKERS processes (pytest-xdist), each test file whole in one of them so a
+# module's fixtures are built once; PYTEST_WORKERS=0 runs them in this process.
 PYTHON ?= python3.11
+PYTEST_WORKERS ?= 2
+PYTEST_PARALLEL := -n $(PYTEST_WORKERS) --dist loadfile
 VENV := .venv
 BIN := $(VENV)/bin
 
@@ -21,12 +25,12 @@ serve: $(VENV)/.base
 
 test: $(VENV)/.dev
 	$(BIN)/ruff check .
-	$(BIN)/pytest -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/pytest -m "not slow" $(PYTEST_PARALLEL) $(PYTEST_ARGS)
 
 test-all: $(VENV)/.dev
 	bash scripts/ensure-chromium.sh
 	$(BIN)/ruff check .
-	$(BIN)/pytest $(PYTEST_ARGS)
+	$(BIN)/pytest $(PYTEST_PARALLEL) $(PYTEST_ARGS)
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check .
