@@ -140,6 +140,20 @@ int hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double
     return 0;
 }
 
+void command_wheels(const settings_t *s, reversal_t *reversal, const double distance[IR_COUNT], double *v_left,
+                    double *v_right) {
+    if (s->avoidance) avoidance(s, distance, v_left, v_right);
+    saturate(s->wheel_limit, v_left, v_right);
+    if (s->shield) {
+        shield(s, distance, v_left, v_right);
+        saturate(s->wheel_limit, v_left, v_right);
+    }
+    if (hold_reversal(s, reversal, v_left, v_right) && s->shield) {
+        shield(s, distance, v_left, v_right);
+        saturate(s->wheel_limit, v_left, v_right);
+    }
+}
+
 int guard_init(guard_t *g, int followers, double tolerance, double timeout, double progress, double drive,
                double drop_timeout, double half_axle) {
     int k;

@@ -66,6 +66,12 @@ void shield(const settings_t *s, const double distance[IR_COUNT], double *v_left
  * replaced the command (the caller shields the held command again), else 0. */
 int hold_reversal(const settings_t *s, reversal_t *state, double *v_left, double *v_right);
 
+/* What the wheels get from the controller's (v_left, v_right), in the lab's order (sim/simulation.py
+ * Simulation._decide): the Braitenberg layer (if on), saturation, the shield (if on) and saturation, the
+ * reversal hysteresis, and a held command shielded and saturated again. */
+void command_wheels(const settings_t *s, reversal_t *reversal, const double distance[IR_COUNT], double *v_left,
+                    double *v_right);
+
 /* Parking at a target that stands still (controllers/ddpg.py DDPGController._settles): inside `radius`
  * of a target that moved at most STILL_TARGET_SPEED since the last period the robot stops, and stays
  * stopped until the target moves or the robot is beyond `release`. */

@@ -375,16 +375,7 @@ int main(int argc, char **argv) {
                 fprintf(stderr, "khepera4: a non-finite input at step %ld\n", step);
         }
         v[0] = wheels[0], v[1] = wheels[1];
-        if (o.settings.avoidance) avoidance(&o.settings, distance, &v[0], &v[1]);
-        saturate(o.settings.wheel_limit, &v[0], &v[1]);
-        if (o.settings.shield) {
-            shield(&o.settings, distance, &v[0], &v[1]);
-            saturate(o.settings.wheel_limit, &v[0], &v[1]);
-        }
-        if (hold_reversal(&o.settings, &reversal, &v[0], &v[1]) && o.settings.shield) {
-            shield(&o.settings, distance, &v[0], &v[1]);
-            saturate(o.settings.wheel_limit, &v[0], &v[1]);
-        }
+        command_wheels(&o.settings, &reversal, distance, &v[0], &v[1]);
         last_command[0] = v[0], last_command[1] = v[1];
         if (robot_io_set_speeds(io, v[0], v[1]) != 0) {
             fprintf(stderr, "khepera4: cannot set the wheel speeds at step %ld\n", step);
