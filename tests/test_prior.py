@@ -1,14 +1,34 @@
-"""The waiting prior of a cooperative leader's warm start (khepera_lab.rl.prior)."""
+"""The priors of the warm starts (khepera_lab.rl.prior): a cooperative leader's waiting, in both forms, and
+a follower's law (Villela's at the wheel limit)."""
 
 from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from khepera_lab.controllers.base import Observation
 from khepera_lab.controllers.ddpg import load_policy
+from khepera_lab.controllers.villela import VillelaController
+from khepera_lab.model.robot import KheperaIV, saturate_wheels
+from khepera_lab.model.scenario import VillelaControllerConfig
 from khepera_lab.rl.config import default_task
-from khepera_lab.rl.prior import fit_waiting_prior, waiting_actions
+from khepera_lab.rl.prior import (
+    LAW_DOCKING_RADIUS,
+    LAW_STOP_RADIUS,
+    LAW_TURN_RATE,
+    fit_law_prior,
+    fit_waiting_prior,
+    villela_actions,
+    waiting_actions,
+)
 from khepera_lab.rl.train import actor_spec, make_env
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_prior_is_the_follower_at_zero_d_s_and_slows_along_its_path_as_d_s_grows() -> None:
@@ -54,3 +74,71 @@ def test_the_prior_is_refused_where_nothing_waits() -> None:
     spec = actor_spec(default_task("follower"), (64, 64))
     with pytest.raises(ValueError, match=r"init_wait_gain.*d_s"):
         fit_waiting_prior(follower, spec, make_env(default_task("leader")), 3.0, seed=0)
+
+
+def test_the_subtractive_form_is_eq_6_driving_on_far_from_the_goal_and_waiting_near_it() -> None:
+    follower = load_policy("follower")
+    spec = actor_spec(default_task("leader"), (64, 64))
+    names = tuple(spec.observation_names)
+    rng = np.random.default_rng(1)
+    states = rng.uniform(spec.observation_low, spec.observation_high, (6, len(names)))
+    # K_p = 0.1 / 0.05 = 2 per second; gain K_f = 3.2.
+    states[:, names.index("d")] = [1.0, 1.0, 0.05, 0.05, 0.04, 0.5]
+    states[:, names.index("d_s")] = [0.0, 0.5, 0.0, 0.5, 0.01, 0.3]
+    plain = follower(states[:, [names.index(n) for n in follower.observation_names]])
+    waited = waiting_actions(follower, names, states, 3.2, "subtract")
+    factors = [1.0, 1.0, 1.0, 0.0, (0.08 - 0.032) / 0.08, (1.0 - 0.96) / 0.1]
+    assert np.allclose(waited, plain * np.array(factors)[:, None])
+    with pytest.raises(ValueError, match="init_wait_form"):
+        waiting_actions(follower, names, states, 3.2, "sideways")
+
+
+def test_villela_actions_are_the_lab_controller_at_the_wheel_limit() -> None:
+    spec = actor_spec(default_task("follower"), (64, 64))
+    names = tuple(spec.observation_names)
+    robot = KheperaIV()
+    config = VillelaControllerConfig(
+        v_max=0.1, k_r=LAW_DOCKING_RADIUS, omega_max=LAW_TURN_RATE, stop_radius=LAW_STOP_RADIUS
+    )
+    law = VillelaController(config, robot.axle_length)
+    rng = np.random.default_rng(2)
+    states = rng.uniform(spec.observation_low, spec.observation_high, (300, len(names)))
+    states[:10, names.index("d")] = 0.004  # inside the stop radius
+    ours = villela_actions(names, states, 0.1, robot.axle_length)
+    for row, wheels in zip(states, ours, strict=True):
+        e, d = row[names.index("e")], row[names.index("d")]
+        expected = saturate_wheels(*law.wheel_speeds(Observation(d=d, e=e)), 0.1)
+        assert np.allclose(wheels, expected, atol=1e-12)
+    assert (ours[:10] == 0.0).all() and np.abs(ours).max() <= 0.1
+
+
+def test_the_law_prior_drives_a_follower_network_as_villela_at_the_wheel_limit() -> None:
+    task = default_task("follower")
+    spec = actor_spec(task, (64, 64))
+    axle = KheperaIV().axle_length
+    fitted, report = fit_law_prior(spec, make_env(task), seed=3, axle_length=axle, episodes=2, updates=1500)
+    assert report["law"] == "villela" and report["v_max_m_s"] == 0.1
+    assert report["states"] == 2 * task.episode_steps and 0.0 < report["fit_rms_m_s"] < 0.015
+    values = {"e": 0.0, "d": 0.5, "d_fine": 0.1}
+    x = np.array([values.get(n, spec.observation_high[i]) for i, n in enumerate(spec.observation_names)])
+    assert float(fitted(x).mean()) > 0.09  # it drives at (nearly) the wheel limit towards a far slot
+    again, _ = fit_law_prior(spec, make_env(task), seed=3, axle_length=axle, episodes=2, updates=1500)
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(fitted.layers, again.layers, strict=True))
+    with pytest.raises(ValueError, match="init_law"):
+        fit_law_prior(actor_spec(default_task("leader"), (64, 64)), make_env(task), seed=0, axle_length=axle)
+
+
+@pytest.mark.parametrize(
+    ("role", "extra"),
+    [("leader", ["--task", "init_law=villela"]), ("follower", ["--task", "init_law=villela", "--init", "follower"]),
+     ("follower", ["--task", "init_law=everything"]), ("leader", ["--task", "init_wait_form=sideways"])],
+)  # fmt: skip
+def test_train_refuses_a_law_prior_it_cannot_use_in_one_line(role: str, extra: list[str], tmp_path: Path) -> None:
+    command = [sys.executable, "-m", "khepera_lab.cli", "train", role, "--steps", "10", "--out", str(tmp_path / "run")]
+    done = subprocess.run(
+        [*command, *extra],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode != 0 and "Traceback" not in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and re.search("init_law|init_wait_form", done.stderr), done.stderr
+    assert not (tmp_path / "run" / "policy.safetensors").exists()

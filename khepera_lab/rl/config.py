@@ -182,6 +182,14 @@ class TaskConfig:
     """Leader, with ``init_policy``: the warm start waits, its wheel speeds divided by
     ``1 + init_wait_gain·d_s`` (1/m), fitted into the network before training
     (:mod:`khepera_lab.rl.prior`); 0 starts from ``init_policy`` as it is, ignoring d_s."""
+    init_wait_form: Literal["divide", "subtract"] = "divide"
+    """Leader, with ``init_wait_gain``: ``divide`` as above; ``subtract``, paper eq. 6, the wheels scaled
+    by min(v_max, K_p·d − init_wait_gain·d_s) / min(v_max, K_p·d) with K_p = wheel_limit / 0.05 m: the
+    leader drives on far from its goal and waits near it."""
+    init_law: Literal["none", "villela"] = "none"
+    """Follower: ``villela`` starts the actor fitted to Villela's law at the wheel limit (v_max =
+    ``wheel_limit``, K_r 0.05 m, ω_max π/2) on the task's own states (:func:`khepera_lab.rl.prior.
+    fit_law_prior`); ``anchor_weight`` then keeps fine-tuning near it. ``none``: from scratch."""
     rewards: dict[str, float] = field(default_factory=lambda: RewardWeights().model_dump())
     """The paper's reward weights (SPEC §5)."""
     distance_weight: Annotated[float, Field(ge=0.0, le=1e4)] = 10.0

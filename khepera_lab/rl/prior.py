@@ -14,10 +14,22 @@ leader task's own states. DDPG then fine-tunes it on the cooperative reward, and
 the best snapshot, the start included; a run's ``config.json`` says which (``kept_step``) and how close
 the fit came (``prior``). The policy stays one MLP of the usual shape, so every export path (numpy,
 ONNX, C) carries the waiting with it.
+
+Two forms of waiting (``TaskConfig.init_wait_form``): ``divide``, both wheels divided by
+``1 + gain·d_s`` (the recipe's default), which slows the leader as much far from its goal as near it;
+and ``subtract``, eq. 6 itself, the wheels scaled by min(v_max, K_p·d − gain·d_s) / min(v_max, K_p·d),
+which lets a leader far from its goal drive on and makes it wait where d is small, as Villela's
+cooperative leader does.
+
+A follower can be started the same way from a law (``TaskConfig.init_law``): its network fitted to
+Villela's law at the wheel limit (:func:`fit_law_prior`), a follower that keeps up with a slot moving
+at full speed, which the recipe's followers trained from scratch do not (``benchmarks/obstacles_bar.py``).
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -26,29 +38,68 @@ import torch
 from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor
 from khepera_lab.rl.ddpg import Actor, copy_matching
 
-__all__ = ["fit_waiting_prior", "waiting_actions"]
+__all__ = ["fit_law_prior", "fit_waiting_prior", "villela_actions", "waiting_actions"]
 
 EXPLORATION_SIGMA = 0.2
 """Gaussian noise on the prior's actions while its states are collected (a share of the wheel
 limit): the fit covers states next to the prior's own path, where fine-tuning starts from."""
 
 
-def waiting_actions(follower: NumpyActor, names: tuple[str, ...], observations: np.ndarray, gain: float) -> np.ndarray:
+LAW_DOCKING_RADIUS = 0.05
+"""K_r (m) of the laws the priors use: Villela's default, so K_p = wheel_limit / K_r."""
+LAW_TURN_RATE = math.pi / 2
+"""ω_max (rad/s) of the follower's law prior (Villela's law at the wheel limit)."""
+LAW_STOP_RADIUS = 0.005
+"""The follower law prior stops within this distance (m) of its target, as the scenarios' followers."""
+
+
+def waiting_actions(
+    follower: NumpyActor,
+    names: tuple[str, ...],
+    observations: np.ndarray,
+    gain: float,
+    form: str = "divide",
+) -> np.ndarray:
     """The prior's wheel speeds (N × 2, m/s) at leader observations (N × len(names)): the follower's
-    action on the inputs it knows, both wheels divided by ``1 + gain·d_s``. Forward speed and turning
-    rate fall together, so the leader keeps the follower's path (the same curvature, so the same
-    clearance of obstacles) and only goes along it more slowly; in the leader's frame its turning also
-    swings its followers' slots (ρ·ω), which a forward-only slow-down would leave at full rate."""
+    action on the inputs it knows, both wheels scaled by the waiting factor of ``form`` (``divide``:
+    1 / (1 + gain·d_s); ``subtract``: eq. 6's share of the free speed, see the module). Forward speed
+    and turning rate fall together, so the leader keeps the follower's path (the same curvature, so the
+    same clearance of obstacles) and only goes along it more slowly; in the leader's frame its turning
+    also swings its followers' slots (ρ·ω), which a forward-only slow-down would leave at full rate."""
     columns = [names.index(name) for name in follower.observation_names]
     wheels = np.atleast_2d(follower(observations[:, columns]))
-    slowing = 1.0 + gain * np.maximum(observations[:, names.index("d_s")], 0.0)
-    return wheels / slowing[:, None]
+    d_s = np.maximum(observations[:, names.index("d_s")], 0.0)
+    if form == "divide":
+        factor = 1.0 / (1.0 + gain * d_s)
+    elif form == "subtract":
+        limit = follower.spec.wheel_limit
+        d = np.maximum(observations[:, names.index("d")], 0.0)
+        free = np.minimum(limit, limit / LAW_DOCKING_RADIUS * d)
+        slowed = np.clip(limit / LAW_DOCKING_RADIUS * d - gain * d_s, 0.0, limit)
+        factor = np.where(free > 0.0, slowed / np.maximum(free, 1e-12), 0.0)
+    else:
+        raise ValueError(f"init_wait_form {form!r}: 'divide' or 'subtract'")
+    return wheels * factor[:, None]
 
 
-def _collect(
-    env: Any, follower: NumpyActor, names: tuple[str, ...], gain: float, episodes: int, seed: int
+def villela_actions(
+    names: tuple[str, ...], observations: np.ndarray, wheel_limit: float, axle_length: float
 ) -> np.ndarray:
-    """The leader's observations over ``episodes`` episodes of ``env`` driven by the prior (plus noise)."""
+    """Villela's law at the wheel limit (v_max = ``wheel_limit``, K_r :data:`LAW_DOCKING_RADIUS`,
+    ω_max :data:`LAW_TURN_RATE`, stop radius :data:`LAW_STOP_RADIUS`), saturated as the lab saturates
+    it: the wheel speeds (N × 2, m/s) at follower observations (N × len(names), with e and d)."""
+    e = observations[:, names.index("e")]
+    d = np.maximum(observations[:, names.index("d")], 0.0)
+    v = np.minimum(wheel_limit, wheel_limit / LAW_DOCKING_RADIUS * d)
+    omega = LAW_TURN_RATE * np.sin(e)
+    half = 0.5 * omega * axle_length
+    wheels = np.clip(np.stack([v - half, v + half], axis=1), -wheel_limit, wheel_limit)
+    return np.where((d < LAW_STOP_RADIUS)[:, None], 0.0, wheels)
+
+
+def _collect(env: Any, teacher: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int) -> np.ndarray:
+    """The observations over ``episodes`` episodes of ``env`` driven by ``teacher`` (observations N × k
+    to wheel speeds N × 2, m/s) plus Gaussian noise of :data:`EXPLORATION_SIGMA` of the wheel limit."""
     rng = np.random.default_rng(seed)
     limit = env.wheel_limit
     states = []
@@ -57,11 +108,42 @@ def _collect(
         done = False
         while not done:
             states.append(np.asarray(observation, dtype=np.float64))
-            action = waiting_actions(follower, names, states[-1][None, :], gain)[0]
+            action = teacher(states[-1][None, :])[0]
             action = np.clip(action + rng.normal(0.0, EXPLORATION_SIGMA * limit, 2), -limit, limit)
             observation, _, terminated, truncated, _ = env.step(action.astype(np.float32))
             done = terminated or truncated
     return np.array(states)
+
+
+def _regress(
+    spec: ActorSpec,
+    inputs: np.ndarray,
+    targets: np.ndarray,
+    fit: np.ndarray,
+    seed: int,
+    updates: int,
+    batch_size: int,
+    learning_rate: float,
+    start: NumpyActor | None = None,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The layers of an actor of ``spec`` (from ``start``'s matching weights, if given) fitted by Adam to
+    the tanh outputs ``targets`` (in [-1, 1]) at ``inputs``, on the rows ``fit``; seeded by ``seed``."""
+    torch.manual_seed(seed)
+    actor = Actor(spec)
+    if start is not None:
+        copy_matching(actor, spec, start)
+    optimiser = torch.optim.Adam(actor.parameters(), lr=learning_rate)
+    x = torch.as_tensor(inputs, dtype=torch.float32)
+    y = torch.as_tensor(targets, dtype=torch.float32)
+    generator = torch.Generator().manual_seed(seed)
+    fit_index = torch.as_tensor(fit)
+    for _ in range(updates):
+        batch = fit_index[torch.randint(len(fit), (batch_size,), generator=generator)]
+        loss = ((actor(x[batch]) - y[batch]) ** 2).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return actor.layers()
 
 
 def fit_waiting_prior(
@@ -74,6 +156,7 @@ def fit_waiting_prior(
     updates: int = 4000,
     batch_size: int = 256,
     learning_rate: float = 1e-3,
+    form: str = "divide",
 ) -> tuple[NumpyActor, dict[str, float]]:
     """The leader network (``spec``, the follower's hidden sizes) fitted to the prior; and the fit's
     report: states, and the RMS wheel-speed error (m/s) on a tenth of the rows held out of the fit,
@@ -86,48 +169,80 @@ def fit_waiting_prior(
     fit sees every d_s at every place) and with d_s = 0 (the formation in place, where the prior is the
     follower and must drive as well as it does). The network starts from the follower's weights (d_s
     column zero) and is fitted by Adam on the mean squared error of its tanh outputs. Seeded by
-    ``seed``."""
+    ``seed``. ``form`` is the waiting's form (:func:`waiting_actions`)."""
     if spec.output != "wheels" or follower.spec.output != "wheels":
         raise ValueError(f"init_wait_gain: the prior is fitted to wheel outputs, not {spec.output!r}")
     if "d_s" not in spec.observation_names:
         raise ValueError("init_wait_gain: the policy has no d_s input (only a cooperative leader waits)")
     names = tuple(spec.observation_names)
     column = names.index("d_s")
-    states = _collect(env, follower, names, gain, episodes, seed)
+
+    def prior(observations: np.ndarray) -> np.ndarray:
+        return waiting_actions(follower, names, observations, gain, form)
+
+    states = _collect(env, prior, episodes, seed)
     rng = np.random.default_rng(seed)
     redrawn, formed = states.copy(), states.copy()
     redrawn[:, column] = rng.uniform(0.0, spec.observation_high[column], len(states))
     formed[:, column] = 0.0
     inputs = np.concatenate([states, redrawn, formed])
-    targets = np.clip(waiting_actions(follower, names, inputs, gain) / spec.wheel_limit, -0.999, 0.999)
+    targets = np.clip(prior(inputs) / spec.wheel_limit, -0.999, 0.999)
     order = rng.permutation(len(inputs))
     held = order[: len(order) // 10]
     fit = order[len(order) // 10 :]
+    layers = _regress(spec, inputs, targets, fit, seed, updates, batch_size, learning_rate, start=follower)
 
-    torch.manual_seed(seed)
-    actor = Actor(spec)
-    copy_matching(actor, spec, follower)
-    optimiser = torch.optim.Adam(actor.parameters(), lr=learning_rate)
-    x = torch.as_tensor(inputs, dtype=torch.float32)
-    y = torch.as_tensor(targets, dtype=torch.float32)
-    generator = torch.Generator().manual_seed(seed)
-    fit_index = torch.as_tensor(fit)
-    for _ in range(updates):
-        batch = fit_index[torch.randint(len(fit), (batch_size,), generator=generator)]
-        loss = ((actor(x[batch]) - y[batch]) ** 2).mean()
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-
-    fitted = NumpyActor(spec, actor.layers(), "waiting prior")
+    fitted = NumpyActor(spec, layers, "waiting prior")
     error = (fitted(inputs[held]) - targets[held] * spec.wheel_limit) ** 2
     at_rest = inputs[held].copy()
     at_rest[:, column] = 0.0
-    rest_error = (fitted(at_rest) - waiting_actions(follower, names, at_rest, gain)) ** 2
+    rest_error = (fitted(at_rest) - prior(at_rest)) ** 2
     report = {
         "wait_gain": gain,
+        "wait_form": form,
         "states": len(inputs),
         "fit_rms_m_s": round(float(np.sqrt(error.mean())), 5),
         "fit_rms_at_d_s_0_m_s": round(float(np.sqrt(rest_error.mean())), 5),
+    }
+    return fitted, report
+
+
+def fit_law_prior(
+    spec: ActorSpec,
+    env: Any,
+    seed: int,
+    axle_length: float,
+    episodes: int = 40,
+    updates: int = 8000,
+    batch_size: int = 256,
+    learning_rate: float = 1e-3,
+) -> tuple[NumpyActor, dict[str, Any]]:
+    """A follower network (``spec``) fitted to Villela's law at the wheel limit (:func:`villela_actions`)
+    on the follower task's own states (``env``, episodes driven by the law plus noise); and the fit's
+    report (the law, states, the RMS wheel-speed error in m/s on a tenth of the states held out).
+    Seeded by ``seed``."""
+    if spec.output != "wheels":
+        raise ValueError(f"init_law: the prior is fitted to wheel outputs, not {spec.output!r}")
+    names = tuple(spec.observation_names)
+    if "e" not in names or "d" not in names or "d_s" in names:
+        raise ValueError("init_law: a follower policy with e and d inputs is fitted to the law")
+
+    def law(observations: np.ndarray) -> np.ndarray:
+        return villela_actions(names, observations, spec.wheel_limit, axle_length)
+
+    inputs = _collect(env, law, episodes, seed)
+    targets = np.clip(law(inputs) / spec.wheel_limit, -0.999, 0.999)
+    order = np.random.default_rng(seed).permutation(len(inputs))
+    held, fit = order[: len(order) // 10], order[len(order) // 10 :]
+    layers = _regress(spec, inputs, targets, fit, seed, updates, batch_size, learning_rate)
+    fitted = NumpyActor(spec, layers, "law prior")
+    error = (fitted(inputs[held]) - law(inputs[held])) ** 2
+    report = {
+        "law": "villela",
+        "v_max_m_s": spec.wheel_limit,
+        "k_r_m": LAW_DOCKING_RADIUS,
+        "omega_max_rad_s": round(LAW_TURN_RATE, 6),
+        "states": len(inputs),
+        "fit_rms_m_s": round(float(np.sqrt(error.mean())), 5),
     }
     return fitted, report

@@ -28,6 +28,7 @@ import numpy as np
 from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor, check_role, load_policy, save_actor_checkpoint
 from khepera_lab.controllers.features import CLIP_SETTINGS, policy_bounds, with_d_s
 from khepera_lab.model.assets import resolve_policy
+from khepera_lab.model.robot import KheperaIV
 from khepera_lab.model.scenario import Scenario
 from khepera_lab.rl.config import DDPGConfig, Role, TaskConfig, default_ddpg, default_task
 from khepera_lab.rl.envs import CooperativeLeaderEnv, GoToTargetEnv
@@ -420,13 +421,21 @@ def run_training(
     env = make_env(task)
     spec = actor_spec(task, config.actor_hidden)
     initial = check_role(load_policy(task.init_policy), cooperative=False) if task.init_policy else None
-    prior: dict[str, float] = {}
+    prior: dict[str, Any] = {}
     if task.init_wait_gain > 0:
         if role != "leader" or initial is None:
             raise ValueError(f"task.init_wait_gain {task.init_wait_gain}: only a leader started from init_policy waits")
         from khepera_lab.rl.prior import fit_waiting_prior
 
-        initial, prior = fit_waiting_prior(initial, spec, make_env(task), task.init_wait_gain, seed)
+        initial, prior = fit_waiting_prior(
+            initial, spec, make_env(task), task.init_wait_gain, seed, form=task.init_wait_form
+        )
+    if task.init_law != "none":
+        if role != "follower" or initial is not None:
+            raise ValueError(f"task.init_law {task.init_law!r}: only a follower without init_policy starts from a law")
+        from khepera_lab.rl.prior import fit_law_prior
+
+        initial, prior = fit_law_prior(spec, make_env(task), seed, KheperaIV().axle_length)
     validating = task.validate_every > 0 and task.validation_layouts > 0
     runs = Validations(task, out, workers=validation_workers, observer=observer, nice=validation_nice)
 
