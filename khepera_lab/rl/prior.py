@@ -157,7 +157,7 @@ def fit_waiting_prior(
     batch_size: int = 256,
     learning_rate: float = 1e-3,
     form: str = "divide",
-) -> tuple[NumpyActor, dict[str, float]]:
+) -> tuple[NumpyActor, dict[str, Any]]:
     """The leader network (``spec``, the follower's hidden sizes) fitted to the prior; and the fit's
     report: states, and the RMS wheel-speed error (m/s) on a tenth of the rows held out of the fit,
     overall and with their d_s set to 0 (where the prior is the follower itself). A held-out row's
