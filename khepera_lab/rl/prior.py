@@ -35,7 +35,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from khepera_lab.controllers.base import Observation
 from khepera_lab.controllers.ddpg import ActorSpec, NumpyActor
+from khepera_lab.controllers.villela import VillelaController
+from khepera_lab.model.robot import saturate_wheels
+from khepera_lab.model.scenario import VillelaControllerConfig
 from khepera_lab.rl.ddpg import Actor, copy_matching
 
 __all__ = ["fit_law_prior", "fit_waiting_prior", "villela_actions", "waiting_actions"]
@@ -86,15 +90,20 @@ def villela_actions(
     names: tuple[str, ...], observations: np.ndarray, wheel_limit: float, axle_length: float
 ) -> np.ndarray:
     """Villela's law at the wheel limit (v_max = ``wheel_limit``, K_r :data:`LAW_DOCKING_RADIUS`,
-    ω_max :data:`LAW_TURN_RATE`, stop radius :data:`LAW_STOP_RADIUS`), saturated as the lab saturates
-    it: the wheel speeds (N × 2, m/s) at follower observations (N × len(names), with e and d)."""
-    e = observations[:, names.index("e")]
-    d = np.maximum(observations[:, names.index("d")], 0.0)
-    v = np.minimum(wheel_limit, wheel_limit / LAW_DOCKING_RADIUS * d)
-    omega = LAW_TURN_RATE * np.sin(e)
-    half = 0.5 * omega * axle_length
-    wheels = np.clip(np.stack([v - half, v + half], axis=1), -wheel_limit, wheel_limit)
-    return np.where((d < LAW_STOP_RADIUS)[:, None], 0.0, wheels)
+    ω_max :data:`LAW_TURN_RATE`, stop radius :data:`LAW_STOP_RADIUS`), the lab's own controller,
+    saturated as the lab saturates it: the wheel speeds (N × 2, m/s) at follower observations
+    (N × len(names), with e and d)."""
+    config = VillelaControllerConfig(
+        v_max=wheel_limit, k_r=LAW_DOCKING_RADIUS, omega_max=LAW_TURN_RATE, stop_radius=LAW_STOP_RADIUS
+    )
+    law = VillelaController(config, axle_length)
+    e, d = names.index("e"), names.index("d")
+    return np.array(
+        [
+            saturate_wheels(*law.wheel_speeds(Observation(d=float(row[d]), e=float(row[e]))), wheel_limit)
+            for row in np.atleast_2d(observations)
+        ]
+    ).reshape(-1, 2)
 
 
 def _collect(env: Any, teacher: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int) -> np.ndarray:
