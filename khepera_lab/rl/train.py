@@ -418,21 +418,22 @@ def run_training(
         config.total_steps = steps
         config.learning_starts = min(config.learning_starts, max(steps // 4, 1))
         config.critic_warmup_updates = min(config.critic_warmup_updates, steps // 4)
+    # The warm starts' settings are checked before any work (a prior's fit takes seconds).
+    if task.init_wait_gain > 0 and (role != "leader" or not task.init_policy):
+        raise ValueError(f"task.init_wait_gain {task.init_wait_gain}: only a leader started from init_policy waits")
+    if task.init_law != "none" and (role != "follower" or task.init_policy):
+        raise ValueError(f"task.init_law {task.init_law!r}: only a follower without init_policy starts from a law")
     env = make_env(task)
     spec = actor_spec(task, config.actor_hidden)
     initial = check_role(load_policy(task.init_policy), cooperative=False) if task.init_policy else None
     prior: dict[str, Any] = {}
-    if task.init_wait_gain > 0:
-        if role != "leader" or initial is None:
-            raise ValueError(f"task.init_wait_gain {task.init_wait_gain}: only a leader started from init_policy waits")
+    if initial is not None and task.init_wait_gain > 0:
         from khepera_lab.rl.prior import fit_waiting_prior
 
         initial, prior = fit_waiting_prior(
             initial, spec, make_env(task), task.init_wait_gain, seed, form=task.init_wait_form
         )
     if task.init_law != "none":
-        if role != "follower" or initial is not None:
-            raise ValueError(f"task.init_law {task.init_law!r}: only a follower without init_policy starts from a law")
         from khepera_lab.rl.prior import fit_law_prior
 
         initial, prior = fit_law_prior(spec, make_env(task), seed, KheperaIV().axle_length)
