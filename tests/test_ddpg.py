@@ -37,7 +37,7 @@ def _tiny_config() -> DDPGConfig:
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("tiny") / "follower"
     task = default_task("follower")
-    task.episode_steps = 100
+    task.episode_steps, task.init_law = 100, "none"  # DDPG from scratch (the law prior: test_prior.py)
     summary = run_training(
         "follower", out, seed=5, task=task, ddpg=_tiny_config(), progress=False, eval_episodes=2
     )
@@ -65,7 +65,7 @@ def test_training_writes_weights_config_and_learning_curve(tiny_run: tuple[Path,
 def test_training_is_deterministic_by_seed(tiny_run: tuple[Path, dict], tmp_path: Path) -> None:
     out, _ = tiny_run
     task = default_task("follower")
-    task.episode_steps = 100
+    task.episode_steps, task.init_law = 100, "none"  # DDPG from scratch (the law prior: test_prior.py)
     run_training(
         "follower", tmp_path, seed=5, task=task, ddpg=_tiny_config(), progress=False, eval_episodes=0
     )

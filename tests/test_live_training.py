@@ -104,6 +104,12 @@ def test_a_lesson_is_a_train_command_line_and_nothing_else() -> None:
     leader_words = lesson_command(lesson_settings({"role": "leader"}), Path("/tmp/l"))
     leader = training_plan(build_parser().parse_args(leader_words[1:]))
     assert leader["task"].init_wait_gain == 0.0 and leader["ddpg"].anchor_weight == 0.0
+    assert leader["task"].init_law == "none" and leader["task"].init_policy == "follower"
+    assert leader["command_line"] == shlex.join(leader_words)
+    # A follower lesson learns from scratch, at DDPG's usual pace (the recipe fine-tunes a law prior).
+    follower = training_plan(build_parser().parse_args(lesson_command(lesson_settings({}), Path("/tmp/f"))[1:]))
+    assert follower["task"].init_law == "none" and follower["task"].init_policy is None
+    assert follower["ddpg"].anchor_weight == 0.0 and follower["ddpg"].critic_warmup_updates == 0
     assert default_task("leader").init_wait_gain > 0 and default_ddpg("leader").anchor_weight > 0
 
 
@@ -176,7 +182,7 @@ def test_validating_in_a_worker_process_keeps_the_same_actor_as_in_line(tmp_path
     summaries = {}
     for workers in (0, 1):
         task = default_task("follower")
-        task.validate_every, task.validation_layouts = 300, 1
+        task.validate_every, task.validation_layouts, task.init_law = 300, 1, "none"
         ddpg = default_ddpg("follower")
         ddpg.learning_starts, ddpg.envs = 200, 1  # the single env: an episode (and a validation) every 300 steps
         summaries[workers] = run_training(

@@ -16,7 +16,7 @@ def test_the_weights_file_is_the_same_from_two_folders_and_keeps_no_machine_valu
     for name in ("first", "some/other/place"):
         out = tmp_path / name
         task = default_task("follower")
-        task.validate_every = 0
+        task.validate_every, task.init_law = 0, "none"
         run_training("follower", out, seed=1, steps=300, task=task, progress=False, eval_episodes=0,
                      command_line=f"khepera-lab train follower --seed 1 --steps 300 --out {out}")
         files.append(out / "policy.safetensors")

@@ -16,7 +16,7 @@ from khepera_lab.controllers.ddpg import load_policy
 from khepera_lab.controllers.villela import VillelaController
 from khepera_lab.model.robot import KheperaIV, saturate_wheels
 from khepera_lab.model.scenario import VillelaControllerConfig
-from khepera_lab.rl.config import default_task
+from khepera_lab.rl.config import LEADER_WAIT_FLOOR, LEADER_WAIT_GAIN, TaskConfig, default_task
 from khepera_lab.rl.prior import (
     LAW_DOCKING_RADIUS,
     LAW_STOP_RADIUS,
@@ -124,14 +124,78 @@ def test_the_law_prior_drives_a_follower_network_as_villela_at_the_wheel_limit()
     assert float(fitted(x).mean()) > 0.09  # it drives at (nearly) the wheel limit towards a far slot
     again, _ = fit_law_prior(spec, make_env(task), seed=3, axle_length=axle, episodes=2, updates=1500)
     assert all(np.array_equal(a[0], b[0]) for a, b in zip(fitted.layers, again.layers, strict=True))
+    unicycle = TaskConfig(role="follower", action="unicycle")
     with pytest.raises(ValueError, match="init_law"):
-        fit_law_prior(actor_spec(default_task("leader"), (64, 64)), make_env(task), seed=0, axle_length=axle)
+        fit_law_prior(actor_spec(unicycle, (64, 64)), make_env(unicycle), seed=0, axle_length=axle)
+
+
+def test_a_leaders_law_prior_is_eq_6_the_lab_controller_waiting_with_k_f() -> None:
+    task = default_task("leader")
+    spec = actor_spec(task, (64, 64))
+    names = tuple(spec.observation_names)
+    robot = KheperaIV()
+    config = VillelaControllerConfig(
+        v_max=0.1, k_r=LAW_DOCKING_RADIUS, omega_max=LAW_TURN_RATE, stop_radius=LAW_STOP_RADIUS, k_f=2.4
+    )
+    law = VillelaController(config, robot.axle_length)
+    rng = np.random.default_rng(4)
+    states = rng.uniform(spec.observation_low, spec.observation_high, (300, len(names)))
+    ours = villela_actions(names, states, 0.1, robot.axle_length, k_f=2.4)
+    for row, wheels in zip(states, ours, strict=True):
+        seen = Observation(d=row[names.index("d")], e=row[names.index("e")], d_s=row[names.index("d_s")])
+        assert np.allclose(wheels, saturate_wheels(*law.wheel_speeds(seen), 0.1), atol=1e-12)
+    # The floor: where eq. 6 stands the leader still (2·0.3 − 2.4·0.5 < 0) it creeps at the floor, along
+    # its free path; at its goal it still stops, and it never goes faster than free.
+    probe = np.zeros((3, len(names)))
+    probe[:, names.index("e")] = [0.0, 0.4, 0.0]
+    probe[:, names.index("d")] = [0.3, 0.3, 0.004]
+    probe[:, names.index("d_s")] = 0.5
+    plain = villela_actions(names, probe, 0.1, robot.axle_length, k_f=2.4)
+    creeping = villela_actions(names, probe, 0.1, robot.axle_length, k_f=2.4, floor=0.01)
+    turn = law.omega_max * np.sin(0.4) * robot.axle_length / 2  # the free law's wheel difference / 2
+    assert np.allclose(plain, 0.0) and np.allclose(creeping[0], [0.01, 0.01])
+    assert np.allclose(creeping[1], [0.01 - 0.1 * turn, 0.01 + 0.1 * turn]) and np.allclose(creeping[2], 0.0)
+    # Fitted on the leader task's states, each also with d_s redrawn and with d_s = 0.
+    fitted, report = fit_law_prior(spec, make_env(task), seed=5, axle_length=robot.axle_length, k_f=2.4,
+                                   episodes=2, updates=3000)  # fmt: skip
+    assert report["k_f"] == 2.4 and report["floor_m_s"] == 0.0 and report["states"] == 3 * 2 * task.episode_steps
+    assert 0.0 < report["fit_rms_m_s"] < 0.02
+    # 0.3 m from its goal, straight ahead: full speed with the formation in place; with d_s = 0.5 m eq. 6
+    # leaves 2·0.3 − 2.4·0.5 < 0, so it waits.
+    values = {"e": 0.0, "d": 0.3, "d_fine": 0.1, "d_s": 0.0}
+    x = np.array([values.get(n, spec.observation_high[i]) for i, n in enumerate(names)])
+    free = float(fitted(x).mean())
+    x[names.index("d_s")] = 0.5
+    assert free > 0.08 and float(fitted(x).mean()) < 0.2 * free
+
+
+def test_train_plans_the_recipes_starts() -> None:
+    """The default leader starts from eq. 6 (no init_policy); ``--init`` or ``init_law=none`` start it from
+    a policy instead, its follower when none is named."""
+    from khepera_lab.cli.command import build_parser
+    from khepera_lab.cli.train import training_plan
+
+    def plan(*words: str) -> TaskConfig:
+        return training_plan(build_parser().parse_args(["train", *words]))["task"]
+
+    leader = plan("leader", "--follower", "runs/f/policy.safetensors")
+    assert leader.init_law == "villela" and leader.init_policy is None and leader.init_wait_gain == LEADER_WAIT_GAIN
+    assert leader.init_wait_floor == LEADER_WAIT_FLOOR
+    assert leader.follower_policy == "runs/f/policy.safetensors"
+    started = plan("leader", "--follower", "runs/f/policy.safetensors", "--task", "init_law=none")
+    assert started.init_law == "none" and started.init_policy == "runs/f/policy.safetensors"
+    assert started.init_wait_floor == 0.0  # the law prior's floor goes with it
+    given = plan("leader", "--init", "follower")
+    assert given.init_law == "none" and given.init_policy == "follower"
+    assert plan("follower").init_law == "villela" and plan("follower", "--init", "none").init_law == "none"
 
 
 @pytest.mark.parametrize(
     ("role", "extra"),
-    [("leader", ["--task", "init_law=villela"]), ("follower", ["--task", "init_law=villela", "--init", "follower"]),
-     ("follower", ["--task", "init_law=everything"]), ("leader", ["--task", "init_wait_form=sideways"])],
+    [("leader", ["--task", "init_wait_form=subtract"]), ("leader", ["--task", "init_policy=follower"]),
+     ("follower", ["--task", "init_law=villela", "--init", "follower"]), ("follower", ["--task", "init_wait_gain=2"]),
+     ("follower", ["--task", "init_law=everything"]), ("leader", ["--task", "init_wait_form=sideways"]),
+     ("leader", ["--task", "init_law=none", "--task", "init_wait_floor=0.02"])],
 )  # fmt: skip
 def test_train_refuses_a_law_prior_it_cannot_use_in_one_line(role: str, extra: list[str], tmp_path: Path) -> None:
     command = [sys.executable, "-m", "khepera_lab.cli", "train", role, "--steps", "10", "--out", str(tmp_path / "run")]
@@ -140,5 +204,6 @@ def test_train_refuses_a_law_prior_it_cannot_use_in_one_line(role: str, extra: l
         capture_output=True, text=True, timeout=120, cwd=ROOT,
     )  # fmt: skip
     assert done.returncode != 0 and "Traceback" not in done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1 and re.search("init_law|init_wait_form", done.stderr), done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert re.search("init_law|init_wait_form|init_wait_gain|init_wait_floor", done.stderr), done.stderr
     assert not (tmp_path / "run" / "policy.safetensors").exists()

@@ -30,7 +30,7 @@ TINY_SWEEP = {
     "steps": 200,
     "seeds": [3],
     "parameters": {"task.distance_weight": [5.0, 10.0]},
-    "fixed": {"task.validate_every": 0},
+    "fixed": {"task.validate_every": 0, "task.init_law": "none"},
     "evaluation": {"layouts": 2, "modes": ["on"]},
     "eval_episodes": 2,
 }

@@ -135,9 +135,9 @@ def training_plan(args: argparse.Namespace) -> dict[str, Any]:
     task = default_task(args.role)
     if args.role == "leader":
         task.follower_policy = args.follower
-        task.init_policy = args.follower
-    if args.init is not None:
+    if args.init is not None:  # a start given replaces the recipe's law prior
         task.init_policy = None if args.init == "none" else args.init
+        task.init_law = "none"
     if args.obstacle_probability is not None:
         task.obstacle_probability = args.obstacle_probability
         task.avoidance = task.avoidance or args.obstacle_probability > 0
@@ -153,6 +153,12 @@ def training_plan(args: argparse.Namespace) -> dict[str, Any]:
     ddpg = default_ddpg(args.role)
     task_settings = apply_overrides(task, args.task, "task")
     ddpg_settings = apply_overrides(ddpg, args.ddpg, "ddpg")
+    given = {assignment.partition("=")[0].strip() for assignment in args.task}
+    if args.role == "leader" and task.init_law == "none":
+        if args.init is None and "init_policy" not in given:
+            task.init_policy = args.follower  # without the law prior a leader starts from its follower
+        if "init_wait_floor" not in given:
+            task.init_wait_floor = 0.0  # the floor is the law prior's
     words = ["khepera-lab", "train", args.role, "--seed", str(args.seed)]
     if args.steps is not None:
         words += ["--steps", str(args.steps)]

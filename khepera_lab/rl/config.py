@@ -179,17 +179,24 @@ class TaskConfig:
     """Start the actor from this trained policy (shipped name or path); inputs it lacks (d_s) start
     with zero weights."""
     init_wait_gain: Annotated[float, Field(ge=0.0, le=100.0)] = 0.0
-    """Leader, with ``init_policy``: the warm start waits, its wheel speeds divided by
-    ``1 + init_wait_gain·d_s`` (1/m), fitted into the network before training
-    (:mod:`khepera_lab.rl.prior`); 0 starts from ``init_policy`` as it is, ignoring d_s."""
+    """Leader: how much the warm start waits. With ``init_law``, K_f of eq. 6 (1/s); with
+    ``init_policy``, its wheel speeds divided by ``1 + init_wait_gain·d_s`` (1/m, or eq. 6's form, see
+    ``init_wait_form``), fitted into the network before training (:mod:`khepera_lab.rl.prior`); 0 with
+    ``init_policy`` starts from it as it is, ignoring d_s."""
     init_wait_form: Literal["divide", "subtract"] = "divide"
-    """Leader, with ``init_wait_gain``: ``divide`` as above; ``subtract``, paper eq. 6, the wheels scaled
-    by min(v_max, K_p·d − init_wait_gain·d_s) / min(v_max, K_p·d) with K_p = wheel_limit / 0.05 m: the
-    leader drives on far from its goal and waits near it."""
+    """Leader, with ``init_policy`` and ``init_wait_gain``: ``divide`` as above; ``subtract``, paper eq. 6,
+    the wheels scaled by min(v_max, K_p·d − init_wait_gain·d_s) / min(v_max, K_p·d) with K_p =
+    wheel_limit / 0.05 m: the leader drives on far from its goal and waits near it."""
+    init_wait_floor: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0
+    """Leader, with ``init_law``: the slowest eq. 6 lets the leader go while the formation is apart
+    (m/s; never above its free speed, so it still stops at its goal). 0 is eq. 6 as the paper writes
+    it, which stands a leader still wherever K_f·d_s ≥ K_p·d (see :func:`khepera_lab.rl.prior.
+    villela_actions`)."""
     init_law: Literal["none", "villela"] = "none"
-    """Follower: ``villela`` starts the actor fitted to Villela's law at the wheel limit (v_max =
-    ``wheel_limit``, K_r 0.05 m, ω_max π/2) on the task's own states (:func:`khepera_lab.rl.prior.
-    fit_law_prior`); ``anchor_weight`` then keeps fine-tuning near it. ``none``: from scratch."""
+    """``villela`` starts the actor fitted to Villela's law at the wheel limit (v_max = ``wheel_limit``,
+    K_r 0.05 m, ω_max π/2; a leader's is eq. 6 with K_f = ``init_wait_gain``) on the task's own states
+    (:func:`khepera_lab.rl.prior.fit_law_prior`); ``anchor_weight`` then keeps fine-tuning near it.
+    ``none``: from scratch, or from ``init_policy`` (the two are exclusive). The recipe's default."""
     rewards: dict[str, float] = field(default_factory=lambda: RewardWeights().model_dump())
     """The paper's reward weights (SPEC §5)."""
     distance_weight: Annotated[float, Field(ge=0.0, le=1e4)] = 10.0
@@ -222,17 +229,35 @@ class TaskConfig:
     the warm start, which ignores d_s."""
 
 
+LEADER_WAIT_GAIN = 2.4
+"""K_f (1/s) of the recipe leader's law prior (paper eq. 6 at the wheel limit): chosen on the `obstacles`
+and `formation` bars together (``benchmarks/obstacles_bar.py``, ``README.md``)."""
+LEADER_WAIT_FLOOR = 0.01
+"""The recipe leader's law prior never slows below this (m/s, a tenth of the wheel limit) while its
+formation is apart, so a formation that cannot close where it stands does not hold it there for good
+(``README.md``: the stalls of eq. 6 without it)."""
+
+
 def default_ddpg(role: Role) -> DDPGConfig:
-    """The recipe's DDPG settings: from scratch for the follower, on 4 batched worlds (80,000
-    transitions, 20,000 updates: ``envs``); for the leader, fine-tuning from the follower (critic-only
-    updates first, a smaller actor rate, the actor anchored to its start so that fine-tuning does not
-    drop the start's waiting) on the single pymunk env. Both explore with Ornstein-Uhlenbeck
-    noise (the authors' keras-rl choice; θ 0.15, σ 0.3), and both carry CAPS smoothness terms (0.2, 0.2),
-    so that the policies do not flip their wheels step to step."""
+    """The recipe's DDPG settings. Both roles fine-tune a law prior (``TaskConfig.init_law``):
+    critic-only updates first, a smaller actor rate, the actor anchored to its start (so that
+    fine-tuning improves on the law rather than forgetting it); the follower on 4 batched worlds
+    (80,000 transitions, 20,000 updates: ``envs``), the leader on the single pymunk env. Both explore
+    with Ornstein-Uhlenbeck noise (the authors' keras-rl choice; θ 0.15, σ 0.3 follower, 0.2 leader),
+    and both carry CAPS smoothness terms (0.2, 0.2), so that the policies do not flip their wheels step
+    to step."""
     smooth = {"smooth_temporal": 0.2, "smooth_spatial": 0.2}
     if role == "follower":
         return DDPGConfig(
-            total_steps=80_000, learning_starts=3_000, noise="ou", noise_sigma=0.3, envs=4, **smooth
+            total_steps=80_000,
+            learning_starts=3_000,
+            critic_warmup_updates=4_000,
+            actor_lr=1e-4,
+            noise="ou",
+            noise_sigma=0.3,
+            envs=4,
+            anchor_weight=5.0,
+            **smooth,
         )
     return DDPGConfig(
         total_steps=30_000,
@@ -249,15 +274,16 @@ def default_ddpg(role: Role) -> DDPGConfig:
 def default_task(role: Role) -> TaskConfig:
     """The task settings the shipped policies were trained with (see ``assets/policies/README.md``).
 
-    * ``follower``: the go-to-target env with IR inputs and the avoidance layer on, obstacles and
-      robot-sized bystanders in 70 % of the episodes, half of the targets moving like slots;
-    * ``leader``: started from the follower with the waiting prior fitted in (wheel speeds divided by
-      1 + 4·d_s, :mod:`khepera_lab.rl.prior`); formation episodes with followers (driven by the
-      follower) up to 0.8 m off their slots, one failing in 30 % of them, and obstacles across their
-      lanes; the actor anchored to that start (``anchor_weight`` 5).
+    * ``follower``: started from Villela's law at the wheel limit (:mod:`khepera_lab.rl.prior`); the
+      go-to-target env with IR inputs and the avoidance layer on, obstacles and robot-sized bystanders
+      in 70 % of the episodes, half of the targets moving like slots;
+    * ``leader``: started from eq. 6 at the wheel limit with K_f :data:`LEADER_WAIT_GAIN` and a floor of
+      :data:`LEADER_WAIT_FLOOR`; formation
+      episodes with followers (driven by the follower policy) up to 0.8 m off their slots, one failing
+      in 30 % of them, and obstacles across their lanes.
     """
     if role == "follower":
-        return TaskConfig(role="follower")
+        return TaskConfig(role="follower", init_law="villela")
     return TaskConfig(
         role="leader",
         episode_steps=600,
@@ -267,8 +293,9 @@ def default_task(role: Role) -> TaskConfig:
         max_obstacles=2,
         distance_weight=10.0,
         d_s_weight=0.0,
-        init_policy="follower",
-        init_wait_gain=4.0,
+        init_law="villela",
+        init_wait_gain=LEADER_WAIT_GAIN,
+        init_wait_floor=LEADER_WAIT_FLOOR,
         follower_fault_probability=0.3,
     )
 

@@ -51,9 +51,15 @@ layer avoids obstacles, as in the paper), a validation every 1,000 steps on 4 la
 LESSON_DDPG = ("learning_starts=1000", "smooth_temporal=0", "smooth_spatial=0", "fast_updates=true", "envs=1")
 """A lesson's DDPG settings: 1,000 random steps first, no CAPS terms (they cost a fifth of an update),
 fused updates (see ``DDPGConfig.fast_updates``), the single pymunk env (a lesson's steps are its updates)."""
-LEADER_LESSON = ("--task", "init_wait_gain=0.0", "--ddpg", "anchor_weight=0.0")
-"""A leader lesson starts from the follower as it is, without the recipe's waiting prior and anchor
-(:mod:`khepera_lab.rl.prior`): what the class sees the leader learn is what the reward taught it."""
+LESSON_START = {
+    "follower": (("init_law=none",), ("anchor_weight=0.0", "critic_warmup_updates=0", "actor_lr=0.001")),
+    "leader": (("init_law=none", "init_wait_gain=0.0"), ("anchor_weight=0.0",)),
+}
+"""A lesson's start, by role, as (task, DDPG) settings: it learns from its reward alone, without the
+recipe's law prior and anchor (:mod:`khepera_lab.rl.prior`), so that what the class sees learnt is what
+the reward taught. A follower learns from scratch, the actor from the first update at DDPG's usual rate
+(the recipe's slower start is for fine-tuning its prior); a leader starts from the follower as it is,
+without a waiting prior."""
 MAX_LESSON_STEPS = 200_000
 WEIGHT_RANGE = (0.0, 10_000.0)
 
@@ -155,12 +161,11 @@ def lesson_command(settings: LessonSettings, out: Path) -> list[str]:
             words += ["--task", f"{name}={value!r}"]
     if settings.action != "wheels":
         words += ["--task", f"action={settings.action}"]
-    for setting in LESSON_TASK:
+    task_start, ddpg_start = LESSON_START[settings.role]
+    for setting in (*LESSON_TASK, *task_start):
         words += ["--task", setting]
-    for setting in LESSON_DDPG:
+    for setting in (*LESSON_DDPG, *ddpg_start):
         words += ["--ddpg", setting]
-    if settings.role == "leader":
-        words += [*LEADER_LESSON]
     return words
 
 

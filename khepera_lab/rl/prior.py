@@ -1,29 +1,26 @@
-"""A cooperative leader's warm start that already waits for its followers.
+"""The warm starts of the recipe: networks fitted to a control law before DDPG fine-tunes them.
 
-The recipe starts the leader from the follower policy, whose network has no d_s input: the new d_s
-column starts at zero weights, so the start ignores the formation. Fine-tuning on the cooperative
-reward was meant to grow that column, and on the recipe's five seeds it never did in a kept snapshot:
-the validation kept the warm start every time (``README.md``, "the recipe's seeds"). Waiting costs
-about as much of the leader's error as it saves of the followers', and the learning signal for it
-comes through d_s's later fall, many steps after the action.
+**The law priors (the recipe's default, ``TaskConfig.init_law = "villela"``).** The follower's
+network is first fitted by regression to Villela's law at the wheel limit (v_max = the wheel limit,
+K_r 0.05 m, ω_max π/2) on the follower task's own states, and the cooperative leader's to the paper's
+eq. 6 at the wheel limit, V = sat(K_p·d − K_f·d_s) with its turn rate scaled alike, K_f =
+``init_wait_gain`` (:func:`fit_law_prior`). DDPG then fine-tunes each on its reward, anchored to its
+start (``DDPGConfig.anchor_weight``), and the validation keeps the best snapshot, the start included;
+a run's ``config.json`` says which (``kept_step``) and how close the fit came (``prior``). Why: the
+recipe's followers trained from scratch never drove their wheels at the limit (0.0875 m/s 0.3 m behind
+a slot), so no leader fast enough for the `obstacles` ISE bar could be followed
+(``benchmarks/obstacles_bar.py``); and fine-tuning alone never grew a waiting leader out of a
+follower, whose network has no d_s input (``README.md``, the recipe's history).
 
-So the start is given the cooperation of the paper's own law (eq. 6: the leader's speed falls with
-d_s) as a prior: the follower's wheel speeds divided by ``1 + gain·d_s`` (its path, more slowly),
-fitted into the leader's network (the follower's weights, with the d_s column) by regression on the
-leader task's own states. DDPG then fine-tunes it on the cooperative reward, and the validation keeps
-the best snapshot, the start included; a run's ``config.json`` says which (``kept_step``) and how close
-the fit came (``prior``). The policy stays one MLP of the usual shape, so every export path (numpy,
-ONNX, C) carries the waiting with it.
+**The waiting priors (``init_policy`` with ``init_wait_gain``, the recipe before turn 43).** A leader
+started from a trained follower is fitted to that follower's wheel speeds scaled by a waiting factor
+(:func:`fit_waiting_prior`), in one of two forms (``TaskConfig.init_wait_form``): ``divide``, both
+wheels divided by ``1 + gain·d_s``, which slows the leader as much far from its goal as near it; and
+``subtract``, eq. 6's share of the free speed, min(v_max, K_p·d − gain·d_s) / min(v_max, K_p·d), which
+lets a leader far from its goal drive on and makes it wait where d is small.
 
-Two forms of waiting (``TaskConfig.init_wait_form``): ``divide``, both wheels divided by
-``1 + gain·d_s`` (the recipe's default), which slows the leader as much far from its goal as near it;
-and ``subtract``, eq. 6 itself, the wheels scaled by min(v_max, K_p·d − gain·d_s) / min(v_max, K_p·d),
-which lets a leader far from its goal drive on and makes it wait where d is small, as Villela's
-cooperative leader does.
-
-A follower can be started the same way from a law (``TaskConfig.init_law``): its network fitted to
-Villela's law at the wheel limit (:func:`fit_law_prior`), a follower that keeps up with a slot moving
-at full speed, which the recipe's followers trained from scratch do not (``benchmarks/obstacles_bar.py``).
+Either way the policy stays one MLP of the usual shape, so every export path (numpy, ONNX, C) carries
+the law and the waiting with it.
 """
 
 from __future__ import annotations
@@ -87,22 +84,42 @@ def waiting_actions(
 
 
 def villela_actions(
-    names: tuple[str, ...], observations: np.ndarray, wheel_limit: float, axle_length: float
+    names: tuple[str, ...],
+    observations: np.ndarray,
+    wheel_limit: float,
+    axle_length: float,
+    k_f: float = 0.0,
+    floor: float = 0.0,
 ) -> np.ndarray:
     """Villela's law at the wheel limit (v_max = ``wheel_limit``, K_r :data:`LAW_DOCKING_RADIUS`,
     ω_max :data:`LAW_TURN_RATE`, stop radius :data:`LAW_STOP_RADIUS`), the lab's own controller,
-    saturated as the lab saturates it: the wheel speeds (N × 2, m/s) at follower observations
-    (N × len(names), with e and d)."""
+    saturated as the lab saturates it: the wheel speeds (N × 2, m/s) at observations (N × len(names),
+    with e and d).
+
+    With a d_s input it is the cooperative leader's eq. 6 with gain ``k_f`` (1/s), whose forward speed
+    V and turn rate fall together (V / V_0 of its free speed V_0), except that V stays at least
+    min(``floor``, V_0): eq. 6 alone stands a leader still wherever K_f·d_s ≥ K_p·d, and a formation whose
+    slots are out of reach where it stands (behind a wall, say) then never closes and never frees it."""
     config = VillelaControllerConfig(
-        v_max=wheel_limit, k_r=LAW_DOCKING_RADIUS, omega_max=LAW_TURN_RATE, stop_radius=LAW_STOP_RADIUS
+        v_max=wheel_limit, k_r=LAW_DOCKING_RADIUS, omega_max=LAW_TURN_RATE, stop_radius=LAW_STOP_RADIUS, k_f=k_f
     )
     law = VillelaController(config, axle_length)
     e, d = names.index("e"), names.index("d")
+    d_s = names.index("d_s") if "d_s" in names else None
+
+    def wheels(row: np.ndarray) -> tuple[float, float]:
+        free = law.wheel_speeds(Observation(d=float(row[d]), e=float(row[e])))
+        waiting = 0.0 if d_s is None else max(float(row[d_s]), 0.0)
+        if waiting == 0.0:
+            return free
+        free_speed = law.linear_speed(float(row[d]))
+        if free_speed <= 0.0:
+            return free
+        speed = max(law.linear_speed(float(row[d]), waiting), min(floor, free_speed))
+        return free[0] * speed / free_speed, free[1] * speed / free_speed
+
     return np.array(
-        [
-            saturate_wheels(*law.wheel_speeds(Observation(d=float(row[d]), e=float(row[e]))), wheel_limit)
-            for row in np.atleast_2d(observations)
-        ]
+        [saturate_wheels(*wheels(row), wheel_limit) for row in np.atleast_2d(observations)]
     ).reshape(-1, 2)
 
 
@@ -221,27 +238,41 @@ def fit_law_prior(
     env: Any,
     seed: int,
     axle_length: float,
+    k_f: float = 0.0,
+    floor: float = 0.0,
     episodes: int = 40,
     updates: int = 8000,
     batch_size: int = 256,
     learning_rate: float = 1e-3,
 ) -> tuple[NumpyActor, dict[str, Any]]:
-    """A follower network (``spec``) fitted to Villela's law at the wheel limit (:func:`villela_actions`)
-    on the follower task's own states (``env``, episodes driven by the law plus noise); and the fit's
-    report (the law, states, the RMS wheel-speed error in m/s on a tenth of the states held out).
-    Seeded by ``seed``."""
+    """A network (``spec``) fitted to Villela's law at the wheel limit (:func:`villela_actions`) on the
+    task's own states (``env``, episodes driven by the law plus noise); and the fit's report (the law,
+    states, the RMS wheel-speed error in m/s on a tenth of the states held out). Seeded by ``seed``.
+
+    A follower's network (inputs e and d) is fitted to eq. 4. A cooperative leader's (a d_s input too)
+    is fitted to eq. 6 with gain ``k_f`` and the speed ``floor`` (m/s, :func:`villela_actions`): as
+    :func:`fit_waiting_prior` does, every state also appears
+    with d_s redrawn uniformly up to its clip and with d_s = 0, so the fit sees every d_s at every place
+    and the leader with its formation in place drives as the follower law does."""
     if spec.output != "wheels":
         raise ValueError(f"init_law: the prior is fitted to wheel outputs, not {spec.output!r}")
     names = tuple(spec.observation_names)
-    if "e" not in names or "d" not in names or "d_s" in names:
-        raise ValueError("init_law: a follower policy with e and d inputs is fitted to the law")
+    if "e" not in names or "d" not in names:
+        raise ValueError("init_law: a policy with e and d inputs is fitted to the law")
 
     def law(observations: np.ndarray) -> np.ndarray:
-        return villela_actions(names, observations, spec.wheel_limit, axle_length)
+        return villela_actions(names, observations, spec.wheel_limit, axle_length, k_f, floor)
 
     inputs = _collect(env, law, episodes, seed)
+    rng = np.random.default_rng(seed)
+    if "d_s" in names:
+        column = names.index("d_s")
+        redrawn, formed = inputs.copy(), inputs.copy()
+        redrawn[:, column] = rng.uniform(0.0, spec.observation_high[column], len(inputs))
+        formed[:, column] = 0.0
+        inputs = np.concatenate([inputs, redrawn, formed])
     targets = np.clip(law(inputs) / spec.wheel_limit, -0.999, 0.999)
-    order = np.random.default_rng(seed).permutation(len(inputs))
+    order = rng.permutation(len(inputs))
     held, fit = order[: len(order) // 10], order[len(order) // 10 :]
     layers = _regress(spec, inputs, targets, fit, seed, updates, batch_size, learning_rate)
     fitted = NumpyActor(spec, layers, "law prior")
@@ -251,6 +282,7 @@ def fit_law_prior(
         "v_max_m_s": spec.wheel_limit,
         "k_r_m": LAW_DOCKING_RADIUS,
         "omega_max_rad_s": round(LAW_TURN_RATE, 6),
+        **({"k_f": k_f, "floor_m_s": floor} if "d_s" in names else {}),
         "states": len(inputs),
         "fit_rms_m_s": round(float(np.sqrt(error.mean())), 5),
     }

@@ -419,10 +419,22 @@ def run_training(
         config.learning_starts = min(config.learning_starts, max(steps // 4, 1))
         config.critic_warmup_updates = min(config.critic_warmup_updates, steps // 4)
     # The warm starts' settings are checked before any work (a prior's fit takes seconds).
-    if task.init_wait_gain > 0 and (role != "leader" or not task.init_policy):
-        raise ValueError(f"task.init_wait_gain {task.init_wait_gain}: only a leader started from init_policy waits")
-    if task.init_law != "none" and (role != "follower" or task.init_policy):
-        raise ValueError(f"task.init_law {task.init_law!r}: only a follower without init_policy starts from a law")
+    if task.init_wait_gain > 0 and (role != "leader" or not (task.init_policy or task.init_law != "none")):
+        raise ValueError(
+            f"task.init_wait_gain {task.init_wait_gain}: only a leader started from init_policy or init_law waits"
+        )
+    if task.init_law != "none" and task.init_policy:
+        raise ValueError(
+            f"task.init_law {task.init_law!r}: a run starts from a law or from init_policy "
+            f"{task.init_policy!r}, not both (set init_law=none)"
+        )
+    if task.init_wait_floor > 0 and (role != "leader" or task.init_law == "none"):
+        raise ValueError(f"task.init_wait_floor {task.init_wait_floor}: only a leader started from init_law has it")
+    if task.init_law != "none" and task.init_wait_form != "divide":
+        raise ValueError(
+            f"task.init_wait_form {task.init_wait_form!r}: shapes init_policy's prior; a leader started from "
+            "init_law waits by eq. 6 itself"
+        )
     env = make_env(task)
     spec = actor_spec(task, config.actor_hidden)
     initial = check_role(load_policy(task.init_policy), cooperative=False) if task.init_policy else None
@@ -436,7 +448,9 @@ def run_training(
     if task.init_law != "none":
         from khepera_lab.rl.prior import fit_law_prior
 
-        initial, prior = fit_law_prior(spec, make_env(task), seed, KheperaIV().axle_length)
+        initial, prior = fit_law_prior(
+            spec, make_env(task), seed, KheperaIV().axle_length, task.init_wait_gain, task.init_wait_floor
+        )
     validating = task.validate_every > 0 and task.validation_layouts > 0
     runs = Validations(task, out, workers=validation_workers, observer=observer, nice=validation_nice)
 
