@@ -1,8 +1,8 @@
 """Does the default DDPG recipe work for every seed? Train seeds 0..N-1, evaluate each pair on the suite.
 
-For each seed: ``khepera-lab train follower --seed S`` then ``khepera-lab train leader --seed S`` with that
-follower as the leader's followers and warm start (the documented recipe with every other setting at its
-default); then the pair runs the seeded evaluation suite (``khepera-lab evaluate``'s layouts, both
+For each seed: ``khepera-lab train follower --seed S`` then ``khepera-lab train leader --seed S --follower
+<that follower>`` (the documented recipe with every other setting at its default: each role starts from
+its law prior, ``khepera_lab/rl/prior.py``); then the pair runs the seeded evaluation suite (``khepera-lab evaluate``'s layouts, both
 cooperation modes) beside Villela. Reported per seed and over seeds (mean with a 95 % percentile
 bootstrap interval over seeds, and rliable's interquartile mean when rliable is installed), as Henderson
 et al. (AAAI 2018) and Agarwal et al. (NeurIPS 2021) ask: beats-Villela rate, median total-IAE ratio,
@@ -46,10 +46,7 @@ def train_pair(seed: int, out: Path, extra: list[str]) -> dict[str, float]:
         ("follower", []),
         (
             "leader",
-            [
-                "--task", f"follower_policy={follower / 'policy.safetensors'}",
-                "--task", f"init_policy={follower / 'policy.safetensors'}",
-            ],
+            ["--follower", str(follower / "policy.safetensors")],
         ),
     ):
         target = folder / role

@@ -6,7 +6,8 @@ Measures, in one run on this machine:
 * gradient updates/s of our DDPG (batch and network sizes of the shipped follower);
 * wall time until the greedy policy reaches the target (d < 5 cm) in >= 95 % of 100 seeded random
   go-to-target episodes (static targets, 300 steps = 15 s each), for our DDPG with the shipped follower's
-  settings and for SB3 ``DDPG("MlpPolicy", env)`` with its defaults, on the same environment and reward.
+  settings (from scratch, without its law prior) and for SB3 ``DDPG("MlpPolicy", env)`` with its
+  defaults, on the same environment and reward.
   The policy is evaluated every ``--eval-every`` steps; evaluation time is not counted.
 
 Run: ``.venv/bin/pip install -e '.[bench]'`` then ``.venv/bin/python benchmarks/training.py``.
@@ -95,6 +96,8 @@ def ours_time_to_target(max_steps: int, eval_every: int, seed: int) -> dict:
     task = default_task("follower")
     config = default_ddpg("follower")
     config.seed, config.total_steps = seed, max_steps
+    # From scratch, as SB3 starts: the recipe's slower start and anchor serve its law prior, not used here.
+    config.critic_warmup_updates, config.actor_lr, config.anchor_weight = 0, 1e-3, 0.0
     spec = actor_spec(task, config.actor_hidden)
     clock = _Clock()
     history: list[tuple[int, float, float]] = []
