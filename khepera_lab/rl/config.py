@@ -246,29 +246,15 @@ def default_ddpg(role: Role) -> DDPGConfig:
     with Ornstein-Uhlenbeck noise (the authors' keras-rl choice; θ 0.15, σ 0.3 follower, 0.2 leader),
     and both carry CAPS smoothness terms (0.2, 0.2), so that the policies do not flip their wheels step
     to step."""
-    smooth = {"smooth_temporal": 0.2, "smooth_spatial": 0.2}
+    # Shared: fine-tuning a law prior (critic-only updates first, a slower actor, the anchor), OU
+    # exploration and the CAPS terms.
+    shared = {
+        "critic_warmup_updates": 4_000, "actor_lr": 1e-4, "anchor_weight": 5.0, "noise": "ou",
+        "smooth_temporal": 0.2, "smooth_spatial": 0.2,
+    }  # fmt: skip
     if role == "follower":
-        return DDPGConfig(
-            total_steps=80_000,
-            learning_starts=3_000,
-            critic_warmup_updates=4_000,
-            actor_lr=1e-4,
-            noise="ou",
-            noise_sigma=0.3,
-            envs=4,
-            anchor_weight=5.0,
-            **smooth,
-        )
-    return DDPGConfig(
-        total_steps=30_000,
-        learning_starts=2_000,
-        critic_warmup_updates=4_000,
-        actor_lr=1e-4,
-        noise="ou",
-        noise_sigma=0.2,
-        anchor_weight=5.0,
-        **smooth,
-    )
+        return DDPGConfig(total_steps=80_000, learning_starts=3_000, noise_sigma=0.3, envs=4, **shared)
+    return DDPGConfig(total_steps=30_000, learning_starts=2_000, noise_sigma=0.2, **shared)
 
 
 def default_task(role: Role) -> TaskConfig:
