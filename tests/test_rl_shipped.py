@@ -25,6 +25,10 @@ def test_ddpg_beats_villela_on_the_cooperative_obstacle_run() -> None:
     villela, ddpg = (row.metrics for row in compare(scenario, ["villela", "ddpg"]))
     assert ddpg.cooperative and villela.cooperative
     assert ddpg.leader.iae < villela.leader.iae and ddpg.leader.ise < villela.leader.ise
+    # Issue 18's ISE line: within 1.15x of the straight-line limit at the 0.1 m/s wheel limit (52.2).
+    # Of its follower lines the shipped pair meets follower_2's; follower_1's it misses (README).
+    assert ddpg.leader.ise <= 1.15 * 52.2
+    assert ddpg.robots[2].iae < villela.robots[2].iae
     assert ddpg.iae_total < villela.iae_total and ddpg.ise_total < villela.ise_total
     assert ddpg.collisions == 0
     assert ddpg.settle_time is not None  # the wedge re-forms at the target
