@@ -3,11 +3,12 @@
 For each seed: ``khepera-lab train follower --seed S`` then ``khepera-lab train leader --seed S --follower
 <that follower>`` (the documented recipe with every other setting at its default: each role starts from
 its law prior, ``khepera_lab/rl/prior.py``); then the pair runs the seeded evaluation suite
-(``khepera-lab evaluate``'s layouts, both cooperation modes) beside Villela. Reported per seed and over seeds (mean with a 95 % percentile
-bootstrap interval over seeds, and rliable's interquartile mean when rliable is installed), as Henderson
-et al. (AAAI 2018) and Agarwal et al. (NeurIPS 2021) ask: beats-Villela rate, median total-IAE ratio,
-arrivals, collisions, stalls, wheel-sign flips per second. The seed whose figures sit at the median is
-named, so the shipped policy can be that one rather than the best.
+(``khepera-lab evaluate``'s layouts, both cooperation modes) beside Villela. Reported per seed and
+over seeds (mean with a 95 % percentile bootstrap interval over seeds, and rliable's interquartile
+mean when rliable is installed), as Henderson et al. (AAAI 2018) and Agarwal et al. (NeurIPS 2021)
+ask: beats-Villela rate, median total-IAE ratio, arrivals, collisions, stalls, wheel-sign flips per
+second. The seed whose figures sit at the median is named, so the shipped policy can be that one
+rather than the best.
 
 Run: ``.venv/bin/python benchmarks/seeds.py --seeds 0 1 2 3 4 --layouts 20 --out runs/seeds``
 (``--jobs 2`` trainings at once, one torch thread each; about 5 minutes of CPU per seed to train, and the
