@@ -264,9 +264,8 @@ def default_task(role: Role) -> TaskConfig:
       go-to-target env with IR inputs and the avoidance layer on, obstacles and robot-sized bystanders
       in 70 % of the episodes, half of the targets moving like slots;
     * ``leader``: started from eq. 6 at the wheel limit with K_f :data:`LEADER_WAIT_GAIN` and a floor of
-      :data:`LEADER_WAIT_FLOOR`; formation
-      episodes with followers (driven by the follower policy) up to 0.8 m off their slots, one failing
-      in 30 % of them, and obstacles across their lanes.
+      :data:`LEADER_WAIT_FLOOR`; formation episodes with followers (driven by the follower policy) up
+      to 0.8 m off their slots, one failing in 30 % of them, and obstacles across their lanes.
     """
     if role == "follower":
         return TaskConfig(role="follower", init_law="villela")

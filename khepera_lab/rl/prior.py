@@ -251,9 +251,9 @@ def fit_law_prior(
 
     A follower's network (inputs e and d) is fitted to eq. 4. A cooperative leader's (a d_s input too)
     is fitted to eq. 6 with gain ``k_f`` and the speed ``floor`` (m/s, :func:`villela_actions`): as
-    :func:`fit_waiting_prior` does, every state also appears
-    with d_s redrawn uniformly up to its clip and with d_s = 0, so the fit sees every d_s at every place
-    and the leader with its formation in place drives as the follower law does."""
+    :func:`fit_waiting_prior` does, every state also appears with d_s redrawn uniformly up to its clip
+    and with d_s = 0, so the fit sees every d_s at every place and the leader with its formation in
+    place drives as the follower law does."""
     if spec.output != "wheels":
         raise ValueError(f"init_law: the prior is fitted to wheel outputs, not {spec.output!r}")
     names = tuple(spec.observation_names)
