@@ -34,7 +34,11 @@ def test_surface_csv_matches_the_controller_and_png_is_written(tmp_path: Path) -
 
 
 def test_ddpg_surface_is_sharper_than_villelas() -> None:
-    """Paper Fig. 18-19: the trained policy reacts more strongly to the same errors (larger gradients)."""
+    """Paper Fig. 18-19: the trained policy reacts more strongly to the same errors (larger gradients).
+
+    Since turn 43 the shipped follower starts from Villela's law at the wheel limit (twice the default
+    law's v_max and ω_max), so its steepest slope is about 2.1x the default law's; the pairs before,
+    trained from scratch, were over 5x (README, the DDPG section)."""
     robot = KheperaIV()
     surfaces = {
         name: control_surface(make_controller(config, robot), wheel_limit=0.1)
@@ -50,7 +54,7 @@ def test_ddpg_surface_is_sharper_than_villelas() -> None:
         slopes = np.abs(np.diff(np.stack([surface.v_left, surface.v_right]), axis=2)) / step
         return float(np.percentile(slopes, 99))
 
-    assert steepest(surfaces["ddpg"]) > 5 * steepest(surfaces["villela"])
+    assert steepest(surfaces["ddpg"]) > 1.5 * steepest(surfaces["villela"])
 
 
 def test_surface_rejects_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
