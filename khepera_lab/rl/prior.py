@@ -172,6 +172,15 @@ def _regress(
     return actor.layers()
 
 
+def _every_d_s(states: np.ndarray, spec: ActorSpec, column: int, rng: np.random.Generator) -> np.ndarray:
+    """A leader's fit rows: ``states`` as collected, then each with d_s (``column``) redrawn uniformly up
+    to its clip, then each with d_s = 0, so that the fit sees every d_s at every place."""
+    redrawn, formed = states.copy(), states.copy()
+    redrawn[:, column] = rng.uniform(0.0, spec.observation_high[column], len(states))
+    formed[:, column] = 0.0
+    return np.concatenate([states, redrawn, formed])
+
+
 def fit_waiting_prior(
     follower: NumpyActor,
     spec: ActorSpec,
@@ -208,10 +217,7 @@ def fit_waiting_prior(
 
     states = _collect(env, prior, episodes, seed)
     rng = np.random.default_rng(seed)
-    redrawn, formed = states.copy(), states.copy()
-    redrawn[:, column] = rng.uniform(0.0, spec.observation_high[column], len(states))
-    formed[:, column] = 0.0
-    inputs = np.concatenate([states, redrawn, formed])
+    inputs = _every_d_s(states, spec, column, rng)
     targets = np.clip(prior(inputs) / spec.wheel_limit, -0.999, 0.999)
     order = rng.permutation(len(inputs))
     held = order[: len(order) // 10]
@@ -266,11 +272,7 @@ def fit_law_prior(
     inputs = _collect(env, law, episodes, seed)
     rng = np.random.default_rng(seed)
     if "d_s" in names:
-        column = names.index("d_s")
-        redrawn, formed = inputs.copy(), inputs.copy()
-        redrawn[:, column] = rng.uniform(0.0, spec.observation_high[column], len(inputs))
-        formed[:, column] = 0.0
-        inputs = np.concatenate([inputs, redrawn, formed])
+        inputs = _every_d_s(inputs, spec, names.index("d_s"), rng)
     targets = np.clip(law(inputs) / spec.wheel_limit, -0.999, 0.999)
     order = rng.permutation(len(inputs))
     held, fit = order[: len(order) // 10], order[len(order) // 10 :]
