@@ -18,11 +18,14 @@ from khepera_lab.model.robot import KheperaIV, saturate_wheels
 from khepera_lab.model.scenario import VillelaControllerConfig
 from khepera_lab.rl.config import LEADER_WAIT_FLOOR, LEADER_WAIT_GAIN, TaskConfig, default_task
 from khepera_lab.rl.prior import (
+    FOLLOWER_FIT,
     LAW_DOCKING_RADIUS,
     LAW_STOP_RADIUS,
     LAW_TURN_RATE,
+    LEADER_FIT,
     fit_law_prior,
     fit_waiting_prior,
+    keep_turn,
     villela_actions,
     waiting_actions,
 )
@@ -119,6 +122,7 @@ def test_the_law_prior_drives_a_follower_network_as_villela_at_the_wheel_limit()
     fitted, report = fit_law_prior(spec, make_env(task), seed=3, axle_length=axle, episodes=2, updates=1500)
     assert report["law"] == "villela" and report["v_max_m_s"] == 0.1
     assert report["states"] == 2 * task.episode_steps and 0.0 < report["fit_rms_m_s"] < 0.015
+    assert (report["fit_learning_rate"], report["fit_schedule"]) == (FOLLOWER_FIT["learning_rate"], "constant")
     values = {"e": 0.0, "d": 0.5, "d_fine": 0.1}
     x = np.array([values.get(n, spec.observation_high[i]) for i, n in enumerate(spec.observation_names)])
     assert float(fitted(x).mean()) > 0.09  # it drives at (nearly) the wheel limit towards a far slot
@@ -158,8 +162,16 @@ def test_a_leaders_law_prior_is_eq_6_the_lab_controller_waiting_with_k_f() -> No
     # Fitted on the leader task's states, each also with d_s redrawn and with d_s = 0.
     fitted, report = fit_law_prior(spec, make_env(task), seed=5, axle_length=robot.axle_length, k_f=2.4,
                                    episodes=2, updates=3000)  # fmt: skip
-    assert report["k_f"] == 2.4 and report["floor_m_s"] == 0.0 and report["states"] == 3 * 2 * task.episode_steps
+    # ... and each also with its heading and d_s redrawn (the goal behind it, every d_s).
+    assert report["k_f"] == 2.4 and report["floor_m_s"] == 0.0 and report["states"] == 4 * 2 * task.episode_steps
+    assert report["saturation"] == "turn first"
     assert 0.0 < report["fit_rms_m_s"] < 0.02
+    # A leader's fit is the longer, annealed one unless told otherwise (here only its length is).
+    assert (report["fit_updates"], report["fit_learning_rate"], report["fit_schedule"]) == (
+        3000, LEADER_FIT["learning_rate"], "cosine"
+    )
+    with pytest.raises(ValueError, match="schedule 'linear'"):
+        fit_law_prior(spec, make_env(task), seed=5, axle_length=robot.axle_length, schedule="linear")
     # 0.3 m from its goal, straight ahead: full speed with the formation in place; with d_s = 0.5 m eq. 6
     # leaves 2·0.3 − 2.4·0.5 < 0, so it waits.
     values = {"e": 0.0, "d": 0.3, "d_fine": 0.1, "d_s": 0.0}
@@ -167,6 +179,25 @@ def test_a_leaders_law_prior_is_eq_6_the_lab_controller_waiting_with_k_f() -> No
     free = float(fitted(x).mean())
     x[names.index("d_s")] = 0.5
     assert free > 0.08 and float(fitted(x).mean()) < 0.2 * free
+
+
+def test_a_leaders_law_keeps_its_turn_at_the_wheel_limit_and_gives_up_forward_speed() -> None:
+    """Clipped wheel by wheel, Villela's law at the wheel limit turns at half its rate with its goal
+    behind it; the leader's prior keeps the turn and slows instead."""
+    assert keep_turn(0.135, 0.065, 0.1) == pytest.approx((0.1, 0.03))
+    assert keep_turn(-0.135, -0.065, 0.1) == pytest.approx((-0.1, -0.03))
+    assert keep_turn(-0.2, 0.25, 0.1) == pytest.approx((-0.1, 0.1))  # beyond the limit: on the spot
+    assert keep_turn(0.05, 0.07, 0.1) == (0.05, 0.07)  # within it: unchanged
+    task = default_task("leader")
+    names = tuple(actor_spec(task, (64, 64)).observation_names)
+    robot = KheperaIV()
+    behind = np.zeros((1, len(names)))
+    behind[0, names.index("e")], behind[0, names.index("d")] = -2.7, 1.5
+    clipped = villela_actions(names, behind, 0.1, robot.axle_length, k_f=2.4)[0]
+    first = villela_actions(names, behind, 0.1, robot.axle_length, k_f=2.4, turn_first=True)[0]
+    turn = LAW_TURN_RATE * np.sin(-2.7) * robot.axle_length / 2  # the law's half wheel difference
+    assert (clipped[1] - clipped[0]) / 2 == pytest.approx(turn / 2, rel=0.25)  # half the turn is lost
+    assert (first[1] - first[0]) / 2 == pytest.approx(turn) and max(abs(first)) == pytest.approx(0.1)
 
 
 def test_train_plans_the_recipes_starts() -> None:

@@ -39,7 +39,7 @@ from khepera_lab.model.robot import saturate_wheels
 from khepera_lab.model.scenario import VillelaControllerConfig
 from khepera_lab.rl.ddpg import Actor, copy_matching
 
-__all__ = ["fit_law_prior", "fit_waiting_prior", "villela_actions", "waiting_actions"]
+__all__ = ["fit_law_prior", "fit_waiting_prior", "keep_turn", "villela_actions", "waiting_actions"]
 
 EXPLORATION_SIGMA = 0.2
 """Gaussian noise on the prior's actions while its states are collected (a share of the wheel
@@ -52,6 +52,15 @@ LAW_TURN_RATE = math.pi / 2
 """ω_max (rad/s) of the follower's law prior (Villela's law at the wheel limit)."""
 LAW_STOP_RADIUS = 0.005
 """The follower law prior stops within this distance (m) of its target, as the scenarios' followers."""
+
+FOLLOWER_FIT = {"updates": 8_000, "learning_rate": 1e-3, "schedule": "constant"}
+"""How the follower's network is fitted to eq. 4 (Adam updates of 256 rows, its rate, constant)."""
+LEADER_FIT = {"updates": 30_000, "learning_rate": 3e-3, "schedule": "cosine"}
+"""How the cooperative leader's network is fitted to eq. 6: longer, from a higher rate annealed to 0
+(cosine). Eq. 6 is a ramp in d and d_s both, and the fit sees three times the rows. With the
+follower's settings the fitted leader drove 9.4 mm/s (RMS) off eq. 6 along its own `obstacles` path
+and waited less than eq. 6 where d_s > 0.6 m, enough to lift follower_1's IAE from eq. 6's 8.06 to
+10.76 (Villela's is 9.22); with these, 1.2 mm/s and 7.82 (``README.md``, measured once on seed 0)."""
 
 
 def waiting_actions(
@@ -83,6 +92,20 @@ def waiting_actions(
     return wheels * factor[:, None]
 
 
+def keep_turn(v_left: float, v_right: float, limit: float) -> tuple[float, float]:
+    """Wheel speeds within ``limit`` that keep the commanded turn rate, giving up forward speed instead
+    (clipping each wheel alone, as the motors do, gives up the turn: at the wheel limit Villela's law
+    then turns at half its rate and loops a robot whose goal lies behind it far away before it comes
+    back). A turn beyond the limit itself is turned on the spot at the limit."""
+    forward, half = 0.5 * (v_left + v_right), 0.5 * (v_right - v_left)
+    if abs(half) >= limit:
+        half = math.copysign(limit, half)
+        return -half, half
+    if abs(forward) + abs(half) > limit:
+        forward = math.copysign(limit - abs(half), forward)
+    return forward - half, forward + half
+
+
 def villela_actions(
     names: tuple[str, ...],
     observations: np.ndarray,
@@ -90,6 +113,7 @@ def villela_actions(
     axle_length: float,
     k_f: float = 0.0,
     floor: float = 0.0,
+    turn_first: bool = False,
 ) -> np.ndarray:
     """Villela's law at the wheel limit (v_max = ``wheel_limit``, K_r :data:`LAW_DOCKING_RADIUS`,
     ω_max :data:`LAW_TURN_RATE`, stop radius :data:`LAW_STOP_RADIUS`), the lab's own controller,
@@ -99,7 +123,8 @@ def villela_actions(
     With a d_s input it is the cooperative leader's eq. 6 with gain ``k_f`` (1/s), whose forward speed
     V and turn rate fall together (V / V_0 of its free speed V_0), except that V stays at least
     min(``floor``, V_0): eq. 6 alone stands a leader still wherever K_f·d_s ≥ K_p·d, and a formation whose
-    slots are out of reach where it stands (behind a wall, say) then never closes and never frees it."""
+    slots are out of reach where it stands (behind a wall, say) then never closes and never frees it.
+    ``turn_first`` saturates by :func:`keep_turn` instead of wheel by wheel."""
     config = VillelaControllerConfig(
         v_max=wheel_limit, k_r=LAW_DOCKING_RADIUS, omega_max=LAW_TURN_RATE, stop_radius=LAW_STOP_RADIUS, k_f=k_f
     )
@@ -118,9 +143,8 @@ def villela_actions(
         speed = max(law.linear_speed(float(row[d]), waiting), min(floor, free_speed))
         return free[0] * speed / free_speed, free[1] * speed / free_speed
 
-    return np.array(
-        [saturate_wheels(*wheels(row), wheel_limit) for row in np.atleast_2d(observations)]
-    ).reshape(-1, 2)
+    saturate = keep_turn if turn_first else saturate_wheels
+    return np.array([saturate(*wheels(row), wheel_limit) for row in np.atleast_2d(observations)]).reshape(-1, 2)
 
 
 def _collect(env: Any, teacher: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int) -> np.ndarray:
@@ -151,14 +175,17 @@ def _regress(
     batch_size: int,
     learning_rate: float,
     start: NumpyActor | None = None,
+    schedule: str = "constant",
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """The layers of an actor of ``spec`` (from ``start``'s matching weights, if given) fitted by Adam to
-    the tanh outputs ``targets`` (in [-1, 1]) at ``inputs``, on the rows ``fit``; seeded by ``seed``."""
+    the tanh outputs ``targets`` (in [-1, 1]) at ``inputs``, on the rows ``fit``; seeded by ``seed``.
+    ``schedule``: the rate stays ``learning_rate`` (``constant``) or falls from it to 0 (``cosine``)."""
     torch.manual_seed(seed)
     actor = Actor(spec)
     if start is not None:
         copy_matching(actor, spec, start)
     optimiser = torch.optim.Adam(actor.parameters(), lr=learning_rate)
+    annealing = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, updates) if schedule == "cosine" else None
     x = torch.as_tensor(inputs, dtype=torch.float32)
     y = torch.as_tensor(targets, dtype=torch.float32)
     generator = torch.Generator().manual_seed(seed)
@@ -169,6 +196,8 @@ def _regress(
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
+        if annealing is not None:
+            annealing.step()
     return actor.layers()
 
 
@@ -247,13 +276,16 @@ def fit_law_prior(
     k_f: float = 0.0,
     floor: float = 0.0,
     episodes: int = 40,
-    updates: int = 8000,
+    updates: int | None = None,
     batch_size: int = 256,
-    learning_rate: float = 1e-3,
+    learning_rate: float | None = None,
+    schedule: str | None = None,
 ) -> tuple[NumpyActor, dict[str, Any]]:
     """A network (``spec``) fitted to Villela's law at the wheel limit (:func:`villela_actions`) on the
     task's own states (``env``, episodes driven by the law plus noise); and the fit's report (the law,
-    states, the RMS wheel-speed error in m/s on a tenth of the states held out). Seeded by ``seed``.
+    states, the regression's settings, the RMS wheel-speed error in m/s on a tenth of the states held
+    out). Seeded by ``seed``. The regression's ``updates``,
+    ``learning_rate`` and ``schedule`` default to the role's (:data:`FOLLOWER_FIT`, :data:`LEADER_FIT`).
 
     A follower's network (inputs e and d) is fitted to eq. 4. A cooperative leader's (a d_s input too)
     is fitted to eq. 6 with gain ``k_f`` and the speed ``floor`` (m/s, :func:`villela_actions`): as
@@ -266,17 +298,35 @@ def fit_law_prior(
     if "e" not in names or "d" not in names:
         raise ValueError("init_law: a policy with e and d inputs is fitted to the law")
 
-    def law(observations: np.ndarray) -> np.ndarray:
-        return villela_actions(names, observations, spec.wheel_limit, axle_length, k_f, floor)
+    leader = "d_s" in names
 
-    inputs = _collect(env, law, episodes, seed)
+    def law(observations: np.ndarray) -> np.ndarray:
+        return villela_actions(names, observations, spec.wheel_limit, axle_length, k_f, floor, turn_first=leader)
+
+    settings = dict(LEADER_FIT if leader else FOLLOWER_FIT)
+    settings.update(
+        {key: value for key, value in (("updates", updates), ("learning_rate", learning_rate), ("schedule", schedule))
+         if value is not None}
+    )  # fmt: skip
+    if settings["schedule"] not in ("constant", "cosine"):
+        raise ValueError(f"schedule {settings['schedule']!r}: 'constant' or 'cosine'")
+    collected = _collect(env, law, episodes, seed)
     rng = np.random.default_rng(seed)
-    if "d_s" in names:
-        inputs = _every_d_s(inputs, spec, names.index("d_s"), rng)
+    inputs = collected
+    if leader:
+        # Every d_s at every place, and every heading: a leader its followers' avoidance turned round,
+        # its goal behind it, is rare on the law's own path and was where the fit was worst.
+        headings = collected.copy()
+        headings[:, names.index("e")] = rng.uniform(-math.pi, math.pi, len(collected))
+        headings[:, names.index("d_s")] = rng.uniform(0.0, spec.observation_high[names.index("d_s")], len(collected))
+        inputs = np.concatenate([_every_d_s(collected, spec, names.index("d_s"), rng), headings])
     targets = np.clip(law(inputs) / spec.wheel_limit, -0.999, 0.999)
     order = rng.permutation(len(inputs))
     held, fit = order[: len(order) // 10], order[len(order) // 10 :]
-    layers = _regress(spec, inputs, targets, fit, seed, updates, batch_size, learning_rate)
+    layers = _regress(
+        spec, inputs, targets, fit, seed, settings["updates"], batch_size, settings["learning_rate"],
+        schedule=settings["schedule"],
+    )  # fmt: skip
     fitted = NumpyActor(spec, layers, "law prior")
     error = (fitted(inputs[held]) - law(inputs[held])) ** 2
     report = {
@@ -284,8 +334,11 @@ def fit_law_prior(
         "v_max_m_s": spec.wheel_limit,
         "k_r_m": LAW_DOCKING_RADIUS,
         "omega_max_rad_s": round(LAW_TURN_RATE, 6),
-        **({"k_f": k_f, "floor_m_s": floor} if "d_s" in names else {}),
+        **({"k_f": k_f, "floor_m_s": floor, "saturation": "turn first"} if leader else {}),
         "states": len(inputs),
+        "fit_updates": settings["updates"],
+        "fit_learning_rate": settings["learning_rate"],
+        "fit_schedule": settings["schedule"],
         "fit_rms_m_s": round(float(np.sqrt(error.mean())), 5),
     }
     return fitted, report

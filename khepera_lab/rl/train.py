@@ -446,8 +446,11 @@ def run_training(
             initial, spec, make_env(task), task.init_wait_gain, seed, form=task.init_wait_form
         )
     if task.init_law != "none":
+        import torch
+
         from khepera_lab.rl.prior import fit_law_prior
 
+        torch.set_num_threads(config.threads)  # as training does: two runs at once do not fight for cores
         initial, prior = fit_law_prior(
             spec, make_env(task), seed, KheperaIV().axle_length, task.init_wait_gain, task.init_wait_floor
         )
