@@ -194,7 +194,8 @@ class TaskConfig:
     villela_actions`)."""
     init_law: Literal["none", "villela"] = "none"
     """``villela`` starts the actor fitted to Villela's law at the wheel limit (v_max = ``wheel_limit``,
-    K_r 0.05 m, ω_max π/2; a leader's is eq. 6 with K_f = ``init_wait_gain``) on the task's own states
+    K_r 0.05 m, ω_max π/2; a leader's is eq. 6 with K_f = ``init_wait_gain``, its turn kept at the wheel
+    limit, on every heading too) on the task's own states
     (:func:`khepera_lab.rl.prior.fit_law_prior`); ``anchor_weight`` then keeps fine-tuning near it.
     ``none``: from scratch, or from ``init_policy`` (the two are exclusive). The recipe's default."""
     rewards: dict[str, float] = field(default_factory=lambda: RewardWeights().model_dump())
