@@ -25,10 +25,10 @@ def test_ddpg_beats_villela_on_the_cooperative_obstacle_run() -> None:
     villela, ddpg = (row.metrics for row in compare(scenario, ["villela", "ddpg"]))
     assert ddpg.cooperative and villela.cooperative
     assert ddpg.leader.iae < villela.leader.iae and ddpg.leader.ise < villela.leader.ise
-    # Issue 18's ISE line: within 1.15x of the straight-line limit at the 0.1 m/s wheel limit (52.2).
-    # Of its follower lines the shipped pair meets follower_2's; follower_1's it misses (README).
+    # Issue 18's lines: the ISE within 1.15x of the straight-line limit at the 0.1 m/s wheel limit
+    # (52.2), and each follower's IAE below Villela's.
     assert ddpg.leader.ise <= 1.15 * 52.2
-    assert ddpg.robots[2].iae < villela.robots[2].iae
+    assert all(ours.iae < theirs.iae for ours, theirs in zip(ddpg.robots[1:], villela.robots[1:], strict=True))
     assert ddpg.iae_total < villela.iae_total and ddpg.ise_total < villela.ise_total
     assert ddpg.collisions == 0
     assert ddpg.settle_time is not None  # the wedge re-forms at the target

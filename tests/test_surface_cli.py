@@ -37,7 +37,8 @@ def test_ddpg_surface_is_sharper_than_villelas() -> None:
     """Paper Fig. 18-19: the trained policy reacts more strongly to the same errors (larger gradients).
 
     Since turn 43 the shipped follower starts from Villela's law at the wheel limit (twice the default
-    law's v_max and ω_max), so its steepest slope is about 2.1x the default law's; the pairs before,
+    law's v_max and ω_max), so its steepest slope is about 2x the default law's (2.1x for turn 43's
+    seed 0, 2.3x for turn 44's seed 4); the pairs before,
     trained from scratch, were over 5x (README, the DDPG section)."""
     robot = KheperaIV()
     surfaces = {
