@@ -57,7 +57,7 @@ FOLLOWER_FIT = {"updates": 8_000, "learning_rate": 1e-3, "schedule": "constant"}
 """How the follower's network is fitted to eq. 4 (Adam updates of 256 rows, its rate, constant)."""
 LEADER_FIT = {"updates": 30_000, "learning_rate": 3e-3, "schedule": "cosine"}
 """How the cooperative leader's network is fitted to eq. 6: longer, from a higher rate annealed to 0
-(cosine). Eq. 6 is a ramp in d and d_s both, and the fit sees three times the rows. With the
+(cosine). Eq. 6 is a ramp in d and d_s both, and the fit sees four times the rows. With the
 follower's settings the fitted leader drove 9.4 mm/s (RMS) off eq. 6 along its own `obstacles` path
 and waited less than eq. 6 where d_s > 0.6 m, enough to lift follower_1's IAE from eq. 6's 8.06 to
 10.76 (Villela's is 9.22); with these, 1.2 mm/s and 7.82 (``README.md``, measured once on seed 0)."""
