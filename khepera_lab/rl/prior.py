@@ -1,16 +1,16 @@
 """The warm starts of the recipe: networks fitted to a control law before DDPG fine-tunes them.
 
-**The law priors (the recipe's default, ``TaskConfig.init_law = "villela"``).** The follower's
-network is first fitted by regression to Villela's law at the wheel limit (v_max = the wheel limit,
-K_r 0.05 m, ω_max π/2) on the follower task's own states, and the cooperative leader's to the paper's
-eq. 6 at the wheel limit, V = sat(K_p·d − K_f·d_s) with its turn rate scaled alike, K_f =
-``init_wait_gain`` (:func:`fit_law_prior`). DDPG then fine-tunes each on its reward, anchored to its
-start (``DDPGConfig.anchor_weight``), and the validation keeps the best snapshot, the start included;
-a run's ``config.json`` says which (``kept_step``) and how close the fit came (``prior``). Why: the
-recipe's followers trained from scratch never drove their wheels at the limit (0.0875 m/s 0.3 m behind
-a slot), so no leader fast enough for the `obstacles` ISE bar could be followed
-(``benchmarks/obstacles_bar.py``); and fine-tuning alone never grew a waiting leader out of a
-follower, whose network has no d_s input (``README.md``, the recipe's history).
+**The law priors (the recipe's default, ``TaskConfig.init_law = "villela"``).** The follower's network
+is first fitted by regression to Villela's law at the wheel limit (v_max = the wheel limit, K_r 0.05 m,
+ω_max π/2) on the follower task's own states, and the cooperative leader's to the paper's eq. 6 at the
+wheel limit, V = sat(K_p·d − K_f·d_s) with its turn rate scaled alike, K_f = ``init_wait_gain``, its
+turn kept at the wheel limit (:func:`keep_turn`, :func:`fit_law_prior`). DDPG then fine-tunes each on
+its reward, anchored to its start (``DDPGConfig.anchor_weight``), and the validation keeps the best
+snapshot, the start included; a run's ``config.json`` says which (``kept_step``) and how close the fit
+came (``prior``). Why: the recipe's followers trained from scratch never drove their wheels at the limit
+(0.0875 m/s 0.3 m behind a slot), so no leader fast enough for the `obstacles` ISE bar could be followed
+(``benchmarks/obstacles_bar.py``); and fine-tuning alone never grew a waiting leader out of a follower,
+whose network has no d_s input (``README.md``, the recipe's history).
 
 **The waiting priors (``init_policy`` with ``init_wait_gain``, the recipe before turn 43).** A leader
 started from a trained follower is fitted to that follower's wheel speeds scaled by a waiting factor
@@ -201,11 +201,16 @@ def _regress(
     return actor.layers()
 
 
+def _redraw_d_s(rows: np.ndarray, spec: ActorSpec, column: int, rng: np.random.Generator) -> np.ndarray:
+    """``rows`` with d_s (``column``) redrawn uniformly from 0 up to its clip (in place; returned)."""
+    rows[:, column] = rng.uniform(0.0, spec.observation_high[column], len(rows))
+    return rows
+
+
 def _every_d_s(states: np.ndarray, spec: ActorSpec, column: int, rng: np.random.Generator) -> np.ndarray:
     """A leader's fit rows: ``states`` as collected, then each with d_s (``column``) redrawn uniformly up
     to its clip, then each with d_s = 0, so that the fit sees every d_s at every place."""
-    redrawn, formed = states.copy(), states.copy()
-    redrawn[:, column] = rng.uniform(0.0, spec.observation_high[column], len(states))
+    redrawn, formed = _redraw_d_s(states.copy(), spec, column, rng), states.copy()
     formed[:, column] = 0.0
     return np.concatenate([states, redrawn, formed])
 
@@ -288,10 +293,11 @@ def fit_law_prior(
     ``learning_rate`` and ``schedule`` default to the role's (:data:`FOLLOWER_FIT`, :data:`LEADER_FIT`).
 
     A follower's network (inputs e and d) is fitted to eq. 4. A cooperative leader's (a d_s input too)
-    is fitted to eq. 6 with gain ``k_f`` and the speed ``floor`` (m/s, :func:`villela_actions`): as
-    :func:`fit_waiting_prior` does, every state also appears with d_s redrawn uniformly up to its clip
-    and with d_s = 0, so the fit sees every d_s at every place and the leader with its formation in
-    place drives as the follower law does."""
+    is fitted to eq. 6 with gain ``k_f`` and the speed ``floor`` (m/s), its turn kept at the wheel limit
+    (:func:`villela_actions` with ``turn_first``): as :func:`fit_waiting_prior` does, every state also
+    appears with d_s redrawn uniformly up to its clip and with d_s = 0, so the fit sees every d_s at
+    every place and the leader with its formation in place drives as the follower law does; and once
+    more with its heading and d_s redrawn, so the fit sees a leader turned away from its goal."""
     if spec.output != "wheels":
         raise ValueError(f"init_law: the prior is fitted to wheel outputs, not {spec.output!r}")
     names = tuple(spec.observation_names)
@@ -303,30 +309,27 @@ def fit_law_prior(
     def law(observations: np.ndarray) -> np.ndarray:
         return villela_actions(names, observations, spec.wheel_limit, axle_length, k_f, floor, turn_first=leader)
 
-    settings = dict(LEADER_FIT if leader else FOLLOWER_FIT)
-    settings.update(
-        {key: value for key, value in (("updates", updates), ("learning_rate", learning_rate), ("schedule", schedule))
-         if value is not None}
-    )  # fmt: skip
-    if settings["schedule"] not in ("constant", "cosine"):
-        raise ValueError(f"schedule {settings['schedule']!r}: 'constant' or 'cosine'")
+    role_fit = LEADER_FIT if leader else FOLLOWER_FIT
+    updates = role_fit["updates"] if updates is None else updates
+    learning_rate = role_fit["learning_rate"] if learning_rate is None else learning_rate
+    schedule = role_fit["schedule"] if schedule is None else schedule
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"schedule {schedule!r}: 'constant' or 'cosine'")
     collected = _collect(env, law, episodes, seed)
     rng = np.random.default_rng(seed)
     inputs = collected
     if leader:
         # Every d_s at every place, and every heading: a leader its followers' avoidance turned round,
         # its goal behind it, is rare on the law's own path and was where the fit was worst.
+        column = names.index("d_s")
         headings = collected.copy()
         headings[:, names.index("e")] = rng.uniform(-math.pi, math.pi, len(collected))
-        headings[:, names.index("d_s")] = rng.uniform(0.0, spec.observation_high[names.index("d_s")], len(collected))
-        inputs = np.concatenate([_every_d_s(collected, spec, names.index("d_s"), rng), headings])
+        headings = _redraw_d_s(headings, spec, column, rng)
+        inputs = np.concatenate([_every_d_s(collected, spec, column, rng), headings])
     targets = np.clip(law(inputs) / spec.wheel_limit, -0.999, 0.999)
     order = rng.permutation(len(inputs))
     held, fit = order[: len(order) // 10], order[len(order) // 10 :]
-    layers = _regress(
-        spec, inputs, targets, fit, seed, settings["updates"], batch_size, settings["learning_rate"],
-        schedule=settings["schedule"],
-    )  # fmt: skip
+    layers = _regress(spec, inputs, targets, fit, seed, updates, batch_size, learning_rate, schedule=schedule)
     fitted = NumpyActor(spec, layers, "law prior")
     error = (fitted(inputs[held]) - law(inputs[held])) ** 2
     report = {
@@ -336,9 +339,9 @@ def fit_law_prior(
         "omega_max_rad_s": round(LAW_TURN_RATE, 6),
         **({"k_f": k_f, "floor_m_s": floor, "saturation": "turn first"} if leader else {}),
         "states": len(inputs),
-        "fit_updates": settings["updates"],
-        "fit_learning_rate": settings["learning_rate"],
-        "fit_schedule": settings["schedule"],
+        "fit_updates": updates,
+        "fit_learning_rate": learning_rate,
+        "fit_schedule": schedule,
         "fit_rms_m_s": round(float(np.sqrt(error.mean())), 5),
     }
     return fitted, report

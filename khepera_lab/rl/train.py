@@ -439,6 +439,10 @@ def run_training(
     spec = actor_spec(task, config.actor_hidden)
     initial = check_role(load_policy(task.init_policy), cooperative=False) if task.init_policy else None
     prior: dict[str, Any] = {}
+    if (initial is not None and task.init_wait_gain > 0) or task.init_law != "none":
+        import torch
+
+        torch.set_num_threads(config.threads)  # the prior's fit as training: two runs at once share the cores
     if initial is not None and task.init_wait_gain > 0:
         from khepera_lab.rl.prior import fit_waiting_prior
 
@@ -446,11 +450,8 @@ def run_training(
             initial, spec, make_env(task), task.init_wait_gain, seed, form=task.init_wait_form
         )
     if task.init_law != "none":
-        import torch
-
         from khepera_lab.rl.prior import fit_law_prior
 
-        torch.set_num_threads(config.threads)  # as training does: two runs at once do not fight for cores
         initial, prior = fit_law_prior(
             spec, make_env(task), seed, KheperaIV().axle_length, task.init_wait_gain, task.init_wait_floor
         )
