@@ -302,10 +302,13 @@ def test_a_ddpg_follower_that_stalled_at_an_obstacle_now_gets_on() -> None:
     """Suite layout 13, non-cooperative, the earlier pair: its follower_1 pivots towards its slot while the
     avoidance layer turns it back by as much (its front-left sensor sees an obstacle at 10 cm), and it
     stood there for the rest of the run (measured, with the slots in the leader's frame: in the route
-    frame it does not get there). With the fallback it is not stalled."""
-    layout = generate_layout(2025, 13, SuiteConfig(formation_frame="leader"))
+    frame it does not get there; nor, giving way, does it). With the fallback it is not stalled."""
+    layout = generate_layout(2025, 13, SuiteConfig(formation_frame="leader", pass_clearance=0.0))
     without = run_layout(
-        generate_layout(2025, 13, SuiteConfig(fallback=False, formation_frame="leader")), 13, earlier_pair(), False
+        generate_layout(2025, 13, SuiteConfig(fallback=False, formation_frame="leader", pass_clearance=0.0)),
+        13,
+        earlier_pair(),
+        False,
     )
     with_fallback = run_layout(layout, 13, earlier_pair(), False)
     assert "follower_1" in without.stalled
@@ -395,11 +398,17 @@ def test_with_pass_by_the_fallback_gets_the_ddpg_follower_round_its_cylinder_soo
 def test_with_pass_by_the_suites_last_stall_is_gone() -> None:
     """Suite layout 40, cooperative, the earlier pair: follower_1 pivoted beside a cylinder between it and
     its slot, the fallback's law pivoted there too, and the leader stood for it over 10 s while d_s
-    grew (a stall by the suite's rule). With the pass the follower drives round and no robot stalls."""
+    grew (a stall by the suite's rule). With the pass the follower drives round and no robot stalls
+    (measured before the followers gave way and the fallback's law had a floor: the suite's layout as it
+    was then). With the floor, the fallback creeps the leader on, and it does not stall even without the pass."""
 
-    def run(pass_by: bool):
-        return run_layout(generate_layout(2025, 40, SuiteConfig(pass_by=pass_by)), 40, earlier_pair(), True)
+    def run(pass_by: bool, floor: float = 0.0):
+        layout = generate_layout(2025, 40, SuiteConfig(pass_by=pass_by, pass_clearance=0.0))
+        law = layout.fallback.controller.model_copy(update={"floor": floor})
+        layout = layout.model_copy(update={"fallback": layout.fallback.model_copy(update={"controller": law})})
+        return run_layout(layout, 40, earlier_pair(), True)
 
     without, with_pass = run(False), run(True)
     assert without.stalled == ("leader",)
     assert with_pass.stalled == () and with_pass.arrived and with_pass.collisions == 0
+    assert run(False, floor=FallbackConfig().controller.floor).stalled == ()

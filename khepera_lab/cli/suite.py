@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from khepera_lab.cli.options import SEED, CliError, fault_arguments, faults_from, policy_controllers
-from khepera_lab.experiments.layouts import FORMATION_FRAME, REVERSAL_HOLD, SLOT_TOLERANCE
+from khepera_lab.experiments.layouts import FORMATION_FRAME, PASS_CLEARANCE, REVERSAL_HOLD, SLOT_TOLERANCE
 from khepera_lab.model.validation import cli_float, cli_int, cli_path
 
 
@@ -74,7 +74,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 def suite_arguments(parser: argparse.ArgumentParser) -> None:
     """The suite's settings as options (``evaluate`` and ``benchmarks/seeds.py``): the liveness fallback,
-    the reversal hysteresis, the slot tolerance and the formation's frame; :func:`suite_settings` reads
+    the reversal hysteresis, the slot tolerance, the formation's frame and its giving way; :func:`suite_settings` reads
     them back."""
     parser.add_argument(
         "--no-fallback",
@@ -117,6 +117,14 @@ def suite_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"every layout's formation.frame (default: {FORMATION_FRAME}, the slots face the route to the "
         "goal; leader: the paper's, they turn with the leader)",
     )
+    parser.add_argument(
+        "--pass-clearance",
+        type=cli_float("--pass-clearance", 0.0, 0.35),
+        default=PASS_CLEARANCE,
+        metavar="M",
+        help=f"every layout's formation.pass_clearance, metres (default: {PASS_CLEARANCE}: a follower whose "
+        "leader is in the way to its slot goes round the leader's back; 0: straight at its slot)",
+    )
 
 
 def suite_settings(args: argparse.Namespace) -> dict:
@@ -128,6 +136,7 @@ def suite_settings(args: argparse.Namespace) -> dict:
         "reversal_hold": args.reversal_hold,
         "slot_tolerance": args.slot_tolerance,
         "formation_frame": args.formation_frame,
+        "pass_clearance": args.pass_clearance,
     }
 
 

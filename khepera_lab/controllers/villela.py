@@ -1,14 +1,16 @@
 """Villela's position control law (paper eq. 4-5) and its cooperative leader form (paper eq. 6).
 
-    V = sat_[0, V_max](K_p·d - K_f·d_s),  K_p = V_max / K_r     (with d_s = 0: V_max if d > K_r,
-    omega = omega_max · sin(e) · V / V_0                        else V_max·d/K_r, paper eq. 4)
+    V = max(sat_[0, V_max](K_p·d - K_f·d_s), min(floor, V_0)),  K_p = V_max / K_r
+    omega = omega_max · sin(e) · V / V_0           (with d_s = 0: V_max if d > K_r, else V_max·d/K_r, eq. 4)
     v_left, v_right = V ∓ omega·L/2                             (CCW-positive omega)
 
 V_0 is eq. 4's speed (d_s = 0), so V / V_0 is 1 for a follower or a leader that need not wait. A waiting
 cooperative leader (V / V_0 < 1) also turns that much slower, and stands still while V = 0: turning in
 place would swing every slot around it (the followers would chase slots that keep moving) and, with the
 Braitenberg layer reacting to a follower beside it, can cancel out into a standstill that never ends.
-The robot stops (both wheels 0) inside ``stop_radius`` of its target.
+The robot stops (both wheels 0) inside ``stop_radius`` of its target. ``floor`` (0 by default: the
+paper's law) keeps a waiting leader creeping instead, as the DDPG leader's law prior does; the liveness
+fallback's law has it (``FallbackConfig``).
 """
 
 from __future__ import annotations
@@ -29,12 +31,17 @@ class VillelaController:
         self.k_r = config.k_r
         self.k_p = config.v_max / config.k_r
         self.k_f = config.k_f
+        self.floor = config.floor
         self.stop_radius = config.stop_radius
         self.axle_length = axle_length
 
     def linear_speed(self, d: float, d_s: float = 0.0) -> float:
-        """V of eq. 4, or of eq. 6 when d_s > 0 (only a cooperative leader is given d_s)."""
-        return min(self.v_max, max(0.0, self.k_p * d - self.k_f * d_s))
+        """V of eq. 4, or of eq. 6 when d_s > 0 (only a cooperative leader is given d_s), at least
+        min(``floor``, V of eq. 4) then."""
+        speed = min(self.v_max, max(0.0, self.k_p * d - self.k_f * d_s))
+        if d_s <= 0.0 or self.floor <= 0.0:
+            return speed
+        return max(speed, min(self.floor, self.v_max, self.k_p * d))
 
     def wheel_speeds(self, observation: Observation) -> tuple[float, float]:
         if observation.d < self.stop_radius:

@@ -413,7 +413,8 @@ def write_evaluation(
         f"# Evaluation: {config.layouts} layouts, seed {config.seed}, liveness fallback "
         f"{fallback_words(config)}, "
         f"reversal hold {config.reversal_hold:g} s, "
-        f"slot tolerance {config.slot_tolerance:g} m, formation frame {config.formation_frame}\n\n"
+        f"slot tolerance {config.slot_tolerance:g} m, formation frame {config.formation_frame}, "
+        f"pass clearance {config.pass_clearance:g} m\n\n"
         + markdown_table(SUMMARY_HEADER, summary_rows(summaries))
         + "\n"
     )

@@ -43,6 +43,10 @@ FORMATION_FRAME = "route"
 heading the layouts' final slots are checked at (inside the arena, off every obstacle); in the leader's
 frame (the paper's) they swing round with every turn of the leader, and the final ones can land in a
 wall or an obstacle (README, "The formation's frame")."""
+PASS_CLEARANCE = 0.25
+"""The suite's ``formation.pass_clearance`` (m): a follower whose leader is in the way to its slot goes
+round the leader's back, this far from its centre (a 0.11 m gap between the bodies), instead of driving
+alongside it (README, "Giving way")."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,9 @@ class SuiteConfig:
     formation_frame: str = FORMATION_FRAME
     """Every layout's ``formation.frame`` (``route`` or ``leader``). Training validations keep
     ``leader``, as the recipe was trained and chosen with."""
+    pass_clearance: float = PASS_CLEARANCE
+    """Every layout's ``formation.pass_clearance`` (m; 0: followers steer straight at their slots).
+    Training validations keep 0, as the recipe was trained and chosen with."""
 
 
 def _inside(x: float, y: float, half_w: float, half_h: float, margin: float) -> bool:
@@ -162,7 +169,7 @@ def generate_layout(seed: int, index: int, config: SuiteConfig | None = None) ->
                 "robots": robots,
                 "formation": {
                     "shape": shape, "spacing": spacing, "cooperative": False, "slot_tolerance": config.slot_tolerance,
-                    "frame": config.formation_frame,
+                    "frame": config.formation_frame, "pass_clearance": config.pass_clearance,
                 },
                 "target": {"x": goal[0], "y": goal[1]},
                 "obstacles": obstacles,

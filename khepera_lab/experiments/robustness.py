@@ -126,6 +126,7 @@ def write_robustness(rows: Sequence[RobustnessRow], out: str | Path, suite: Suit
         json.dumps({"seed": suite.seed, "layouts": suite.layouts, "fallback": suite.fallback,
                     "pass_by": suite.pass_by, "drift": suite.drift, "reversal_hold": suite.reversal_hold,
                     "slot_tolerance": suite.slot_tolerance, "formation_frame": suite.formation_frame,
+                    "pass_clearance": suite.pass_clearance,
                     "rows": [asdict(r) for r in rows]}, indent=2) + "\n"
     )
     table = markdown_table(

@@ -109,6 +109,20 @@ class VillelaControllerConfig(_Model):
     k_f: float = Field(
         2.0, ge=0.0, le=100.0, description="cooperative gain on d_s (paper eq. 6), used by a leader"
     )
+    floor: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="a waiting leader's V never falls below this (m/s; 0: paper eq. 6, which stands it still)",
+    )
+
+
+LIVENESS_LAW_FLOOR = 0.01
+"""The fallback law's floor (m/s): the floor of the DDPG leader's law prior
+(:data:`khepera_lab.rl.config.LEADER_WAIT_FLOOR`), so that a learned leader taken over while it creeps
+towards its goal is crept on, not stood still for the whole ``hold``."""
+
+
+def _liveness_law() -> VillelaControllerConfig:
+    return VillelaControllerConfig(floor=LIVENESS_LAW_FLOOR)
 
 
 class DDPGControllerConfig(_Model):
@@ -272,7 +286,9 @@ class FallbackConfig(_Model):
     it is not handed back for a ``retreat`` (facing away from its target, the law turns it round driving
     forward, which first takes it farther).
     Then ``controller`` (Villela's law, which drives forward while it turns, so that the avoidance layer
-    slides it along what it meets) drives the robot, until it is ``progress`` closer to its target than
+    slides it along what it meets; by default with the DDPG leader prior's floor, so that a waiting
+    cooperative leader it takes over creeps on as its own network would, instead of standing for the
+    whole ``hold``) drives the robot, until it is ``progress`` closer to its target than
     when it got stuck, reaches ``arrived``, is ``retreat`` farther from where its target was when it got
     stuck (the law drove it the wrong way: its controller tries again from there; a follower's slot moves
     with its leader, so the slot's position then is the reference), or ``hold`` seconds have passed.
@@ -306,7 +322,7 @@ class FallbackConfig(_Model):
         description="hand back once this much farther from where the target was when stuck (m; 0: never)",
     )
     hold: float = Field(10.0, gt=0.0, le=600.0, description="hand back after this long at the latest (s)")
-    controller: VillelaControllerConfig = Field(default_factory=VillelaControllerConfig)
+    controller: VillelaControllerConfig = Field(default_factory=_liveness_law)
     standing: Literal["law", "own"] = Field(
         "law", description="who says a robot stands still by choice: the fallback law too, or its own controller"
     )
@@ -362,6 +378,12 @@ class FormationConfig(_Model):
     leader stood when the goal was set (the run's start, a reset, or a new target), so a leader that
     pivots at an obstacle, or on the spot at its start, does not swing every slot round with it; the
     slots move only as the leader moves (a virtual structure on the route, not on the leader's body).
+
+    With ``pass_clearance`` > 0 a follower whose leader stands in the way to its slot (the straight path
+    passes within that distance of the leader's centre, and the follower is within 0.4 m of it) aims
+    first at the point that distance beside the leader, behind it, and so goes round the leader's back
+    (:func:`khepera_lab.sim.formation.give_way_point`, from the leader's pose as the follower heard it).
+    Only the follower's own aim changes: its slot, its d, d_s and every metric are the slot's.
     """
 
     shape: FormationShape | None = "wedge"
@@ -382,6 +404,11 @@ class FormationConfig(_Model):
     )
     frame: Literal["leader", "route"] = Field(
         "leader", description="the slots' frame: the leader's heading, or the route to its goal"
+    )
+    pass_clearance: float = Field(
+        0.0, ge=0.0, le=0.35,
+        description="a follower whose leader is in the way to its slot aims this far (m) behind the leader first "
+        "(0: straight at its slot, the paper's)",
     )
 
     @model_validator(mode="after")

@@ -138,12 +138,17 @@ class _Drive:
 
 def validation_layout(index: int) -> Scenario:
     """Formation layout ``index`` of the validation seed, without the liveness fallback, the reversal
-    hysteresis and the suite's slot tolerance, and in the leader's frame: a policy is chosen on its own
+    hysteresis, the suite's slot tolerance and its giving way, and in the leader's frame: a policy is chosen on its own
     behaviour (and the recipe's validations are the ones its weights were kept by)."""
     from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
 
     own = SuiteConfig(
-        seed=VALIDATION_LAYOUT_SEED, fallback=False, reversal_hold=0.0, slot_tolerance=0.0, formation_frame="leader"
+        seed=VALIDATION_LAYOUT_SEED,
+        fallback=False,
+        reversal_hold=0.0,
+        slot_tolerance=0.0,
+        formation_frame="leader",
+        pass_clearance=0.0,
     )
     return generate_layout(VALIDATION_LAYOUT_SEED, index, own)
 

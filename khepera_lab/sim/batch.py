@@ -581,9 +581,9 @@ class BatchedSimulation:
     it, the leader from the last reports it received). They are visited only in the worlds that have
     them (a Python loop over those worlds: a fault-free batch stays whole-array). What it leaves out,
     and so what a scenario must not need: the shield, the liveness fallback, the acceleration limit, the
-    wheel-reversal hysteresis and the route frame (see :func:`unbatched_needs`, and :func:`batch_ready` for a layout
-    without them); faults a lab command throws at a running world (only the scheduled ones).
-    The layer is the additive one without per-robot state (see
+    wheel-reversal hysteresis, the route frame and the giving way (see :func:`unbatched_needs`, and
+    :func:`batch_ready` for a layout without them); faults a lab command throws at a running world
+    (only the scheduled ones). The layer is the additive one without per-robot state (see
     :func:`~khepera_lab.controllers.braitenberg.batch_layer_refusal`).
     Controllers stay outside: :meth:`step` takes the wheels every robot commands."""
 
@@ -760,13 +760,14 @@ def unbatched_needs(scenario: Scenario) -> str | None:
         (scenario.robot.limit_acceleration, "robot.limit_acceleration"),
         (scenario.smoothing.reversal_hold > 0, "smoothing.reversal_hold"),
         (scenario.formation.frame != "leader", "formation.frame 'route'"),
+        (scenario.formation.pass_clearance > 0, "formation.pass_clearance"),
     )
     return next((what for needed, what in checks if needed), None)
 
 
 def batch_ready(scenario: Scenario) -> Scenario:
     """``scenario`` with every setting :func:`unbatched_needs` names turned off (the shield, the
-    fallback, the acceleration limit, the reversal hysteresis, the route frame): a suite layout as the
+    fallback, the acceleration limit, the reversal hysteresis, the route frame, the giving way): a suite layout as the
     batch runs it."""
     return scenario.model_copy(
         update={
@@ -774,7 +775,7 @@ def batch_ready(scenario: Scenario) -> Scenario:
             "fallback": scenario.fallback.model_copy(update={"enabled": False}),
             "robot": scenario.robot.model_copy(update={"limit_acceleration": False}),
             "smoothing": scenario.smoothing.model_copy(update={"reversal_hold": 0.0}),
-            "formation": scenario.formation.model_copy(update={"frame": "leader"}),
+            "formation": scenario.formation.model_copy(update={"frame": "leader", "pass_clearance": 0.0}),
         }
     )
 

@@ -111,6 +111,51 @@ def position_errors(
     return maths.hypot(dx, dy), maths.wrap(maths.atan2(dy, dx) - theta)
 
 
+GIVE_WAY_REACH = 0.4
+"""A follower farther than this (m, centre to centre) from its leader steers straight at its slot, whatever
+lies between: it has room to go round (``FormationConfig.pass_clearance``)."""
+_PARALLEL = 0.2
+"""Below this |cos| between the leader's heading and the bypass direction, "behind the leader" is no
+side: the bypass keeps the side the straight path already passes on."""
+
+
+def give_way_point(
+    follower: Sequence[float], leader: Sequence[float], slot: Sequence[float], clearance: float
+) -> tuple[float, float] | None:
+    """Where a follower at ``follower`` (x, y) aims instead of its ``slot`` (x, y) while its leader at
+    ``leader`` (x, y, theta) stands in the way, or None when it does not.
+
+    The leader is in the way when the follower is within :data:`GIVE_WAY_REACH` of it and the straight
+    path to the slot passes within ``clearance`` of the leader's centre, between the two. The aim is then
+    the point ``clearance`` beside the leader, perpendicular to that path, on the side behind the leader's
+    heading: the follower goes round the leader's back instead of driving alongside it. Without it a
+    follower whose slot is across its leader runs beside it at its speed, each robot's avoidance layer
+    turning it away from the other, and the leader is steered off its goal by its own follower (suite
+    2025, layout 28: 60 s of it, and the leader did not arrive). Recomputed every step, the aim turns
+    round the leader as the follower does, and gives way to the slot once the path is clear."""
+    fx, fy = follower[0], follower[1]
+    lx, ly, heading = leader[0], leader[1], leader[2]
+    vx, vy = slot[0] - fx, slot[1] - fy
+    length_sq = vx * vx + vy * vy
+    if clearance <= 0.0 or length_sq < 1e-12 or math.hypot(lx - fx, ly - fy) > GIVE_WAY_REACH:
+        return None
+    along = ((lx - fx) * vx + (ly - fy) * vy) / length_sq
+    if not 0.0 < along < 1.0:
+        return None
+    nearest_x, nearest_y = fx + along * vx, fy + along * vy
+    miss = math.hypot(lx - nearest_x, ly - nearest_y)
+    if miss >= clearance:
+        return None
+    length = math.sqrt(length_sq)
+    nx, ny = -vy / length, vx / length
+    behind = -(nx * math.cos(heading) + ny * math.sin(heading))
+    if abs(behind) > _PARALLEL or miss < 1e-3:
+        side = 1.0 if behind >= 0.0 else -1.0
+    else:
+        side = 1.0 if (nearest_x - lx) * nx + (nearest_y - ly) * ny >= 0.0 else -1.0
+    return lx + side * clearance * nx, ly + side * clearance * ny
+
+
 class FormationErrors(NamedTuple):
     """Every robot's target point and errors at one instant (lists, one entry per robot, leader first)."""
 

@@ -44,7 +44,14 @@ from khepera_lab.sim.commands import (
 from khepera_lab.sim.cooperation import WaitGuard
 from khepera_lab.sim.fallback import LivenessFallback, PassBy
 from khepera_lab.sim.faults import Radio, RobotFaults, SensorFaults
-from khepera_lab.sim.formation import formation_errors, formation_slots, route_heading, shape_slots
+from khepera_lab.sim.formation import (
+    formation_errors,
+    formation_slots,
+    give_way_point,
+    position_errors,
+    route_heading,
+    shape_slots,
+)
 from khepera_lab.sim.frame import Event, FormationState, Frame, PhysicsError, StepProfile, WorldView, frozen
 from khepera_lab.sim.rewards import step_rewards
 from khepera_lab.sim.sensors import IRNoise, IRResponse, PositionSensor
@@ -389,6 +396,10 @@ class Simulation:
         assert radio is not None
         own_targets, own_d, own_e, reported_d = radio.exchange(self.step_index, self.time, pose_rows, self.goal,
                                                                slots, (targets, d, e), self.frame_heading)
+        if scenario.formation.pass_clearance > 0.0:
+            own_targets, own_d, own_e = self._give_way(
+                pose_rows, (own_targets, own_d, own_e), scenario.formation.pass_clearance
+            )
         silent = radio.silent(self.time)
         for k, now in radio.changes(silent, self._silent):
             name = self.names[k + 1]
@@ -603,6 +614,26 @@ class Simulation:
         target = (observation.target_x, observation.target_y)
         law = self._fallback_law.wheel_speeds(observation)
         return law if fallback.decide(index, self.time, position, target, observation.d, command, law) else None
+
+    def _give_way(
+        self, pose_rows: list[list[float]], own: tuple[Sequence, Sequence, Sequence], clearance: float
+    ) -> tuple[list[tuple[float, float]], list[float], list[float]]:
+        """Every robot's own aim, d and e (``own``: what the radio left each robot) after
+        :func:`~khepera_lab.sim.formation.give_way_point`: a follower whose leader (at the pose it last
+        heard) is in the way to its slot aims round the leader's back instead
+        (``FormationConfig.pass_clearance``). New lists: what the leader was told and the Frames keep the
+        slots'."""
+        radio = self.radio
+        assert radio is not None
+        aims, d, e = list(own[0]), list(own[1]), list(own[2])
+        for i in range(1, len(pose_rows)):
+            x, y, theta = pose_rows[i]
+            leader = radio.leader_pose_at_follower[i - 1] or pose_rows[0]
+            aim = give_way_point((x, y), leader, aims[i], clearance)
+            if aim is not None:
+                aims[i] = aim
+                d[i], e[i] = position_errors(x, y, theta, aim[0], aim[1])
+        return aims, d, e
 
     def _route_heading(self, leader: list[float] | tuple[float, float, float]) -> float | None:
         """The slots' heading from the leader at ``leader`` (x, y, theta) to the goal in the ``route``
