@@ -244,7 +244,10 @@ def test_failing_followers_and_the_wait_guard_are_the_single_envs(avoidance: boo
             expected, reward, end, cut = _single_step(env, finished, k, actions[k])
             if not touched[k]:
                 assert np.allclose(observation[k], expected, rtol=0.0, atol=1e-6)
-                assert rewards[k] == pytest.approx(reward, rel=1e-9, abs=1e-9)
+                # Rounding only: the followers' policy reads the IR, so the two worlds' last-digit
+                # differences (analytic rays against Chipmunk's queries) feed back step by step, and the
+                # reward multiplies d's by 12/Ts. Measured: at most 3.5e-8 with turn 45's follower.
+                assert rewards[k] == pytest.approx(reward, rel=1e-8, abs=1e-7)
                 assert (terminated[k], truncated[k]) == (end, cut)
                 compared += 1
             if cut:

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
+
+from khepera_lab.experiments.evaluation import run_layout
+from khepera_lab.experiments.layouts import SuiteConfig, generate_layout
 from khepera_lab.experiments.runs import compare
 from khepera_lab.model.scenario import load_scenario
 
@@ -40,3 +44,13 @@ def test_ddpg_reaches_the_target_sooner_from_the_same_start() -> None:
     assert ddpg.leader_arrival_time is not None and villela.leader_arrival_time is not None
     assert ddpg.leader_arrival_time < villela.leader_arrival_time
     assert ddpg.leader.iae < villela.leader.iae
+
+
+@pytest.mark.parametrize(("layout", "cooperative"), [(18, True), (28, False)], ids=["18-coop", "28-alone"])
+def test_the_suite_layouts_turn_44_missed_arrive_without_a_stall(layout: int, cooperative: bool) -> None:
+    """Suite 2025 as it runs (the fallback's law with a floor, followers giving way): turn 44's shipped
+    pair stalled in layout 18 (the fallback's eq. 6 stood its waiting leader still for 10 s) and did not
+    arrive in layout 28 (a follower beside its leader steered it off its goal). The shipped pair arrives in
+    both, with no stall and no collision."""
+    run = run_layout(generate_layout(2025, layout, SuiteConfig()), layout, "ddpg", cooperative)
+    assert run.arrived and run.stalled == () and run.collisions == 0
