@@ -17,7 +17,7 @@ trained before. Writes ``OUT/seeds.json`` and
 ``OUT/seeds.md`` and, with ``--results``, ``benchmarks/results/seeds_hold_tolerance.json`` (the suite
 as shipped: its reversal hysteresis and slot tolerance; ``seeds.json`` with ``--reversal-hold 0
 --slot-tolerance 0``, ``seeds_hold.json`` with ``--slot-tolerance 0``, ``seeds_no_fallback*.json`` with
-``--no-fallback``).
+``--no-fallback``, a ``_straight`` suffix with ``--pass-clearance 0``).
 """
 
 from __future__ import annotations
@@ -132,7 +132,8 @@ def main() -> int:
     if args.results:
         name = ("seeds_no_fallback" if args.no_fallback else "seeds") + ("_hold" if args.reversal_hold > 0 else "")
         name += "_tolerance" if args.slot_tolerance > 0 else ""
-        name += ("_route" if args.formation_frame == "route" else "") + ".json"
+        name += "_route" if args.formation_frame == "route" else ""
+        name += ("_straight" if args.pass_clearance == 0 else "") + ".json"
         Path(__file__).with_name("results").joinpath(name).write_text(json.dumps(result, indent=2))
     return 0
 

@@ -10,9 +10,11 @@ import pytest
 
 from khepera_lab.controllers.base import Observation
 from khepera_lab.controllers.villela import VillelaController
+from khepera_lab.deploy.policy import ExportError
+from khepera_lab.deploy.sil import check_portable
 from khepera_lab.experiments.layouts import PASS_CLEARANCE, SuiteConfig, generate_layout
 from khepera_lab.model.robot import KheperaIV
-from khepera_lab.model.scenario import FallbackConfig, Slot, VillelaControllerConfig
+from khepera_lab.model.scenario import DDPGControllerConfig, FallbackConfig, Slot, VillelaControllerConfig
 from khepera_lab.rl.config import LEADER_WAIT_FLOOR
 from khepera_lab.rl.train import validation_layout
 from khepera_lab.sim.batch import batch_ready, unbatched_needs
@@ -75,7 +77,10 @@ def _sideways(sim: Simulation, seconds: float) -> list[float]:
     for _ in range(round(seconds / sim.scenario.control_period)):
         frame = sim.step()
         leader = frame.poses[0]
-        assert frame.target_points[1] == pytest.approx(slot_position(leader[0], leader[1], leader[2], slot))
+        at_slot = slot_position(leader[0], leader[1], leader[2], slot)
+        assert frame.target_points[1] == pytest.approx(at_slot)
+        assert frame.distance_error[1] == pytest.approx(math.dist(frame.poses[1, :2], at_slot))
+        assert frame.d_s == pytest.approx(frame.distance_error[1])
         assert not frame.collisions.any()
         offsets.append(float(frame.poses[1, 1] - leader[1]))
     return offsets
@@ -90,6 +95,44 @@ def test_in_a_world_the_follower_goes_round_its_leader_and_without_it_runs_along
     assert crossed * sim.scenario.control_period < 16.0  # measured: 14 s
     straight = _sideways(_beside(0.0), 30.0)
     assert min(straight) > 0.15  # the whole 30 s on the leader's left, beside it
+
+
+def test_beside_a_parked_leader_the_follower_drives_on_round_it_to_its_slot() -> None:
+    """The point a follower steers by is not a place to stop: beside a leader parked at its goal, with
+    no avoidance layer to push it on, it goes round the leader's back and docks at its slot."""
+    sim = Simulation(
+        scenario(
+            robots=[
+                {"name": "leader", "role": "leader", "x": 0.0, "y": 0.0, "theta": 0.0},
+                {"name": "f1", "role": "follower", "x": -0.1, "y": 0.35, "theta": -math.pi / 2},
+            ],
+            target={"x": 0.0, "y": 0.0},
+            formation={"slots": [{"rho": 0.495, "phi": -3 * math.pi / 4}], "pass_clearance": PASS_CLEARANCE},
+            controllers={"leader": {"type": "villela"}, "follower": {"type": "villela", "stop_radius": 0.005}},
+            avoidance={"enabled": False},
+            duration=60.0,
+        )
+    )
+    frames = sim.run()
+    assert frames[-1].distance_error[1] < 0.01
+    assert not frames[-1].collisions.any()
+
+
+def test_a_ddpg_follower_giving_way_is_not_taken_for_drifting_by_the_fallback() -> None:
+    """The liveness fallback judges a follower by its slot, not by the point it steers by (whose
+    distance jumps back to the slot's when the path clears)."""
+    base = _beside(PASS_CLEARANCE)
+    config = base.scenario.model_copy(
+        update={
+            "controllers": base.scenario.controllers.model_copy(
+                update={"follower": DDPGControllerConfig(cooperative_policy=None)}
+            ),
+            "fallback": FallbackConfig(enabled=True),
+        }
+    )
+    frames = Simulation(config).run()
+    assert not [e for f in frames for e in f.events if e.kind == "fallback_on"]
+    assert frames[-1].distance_error[1] < 0.1
 
 
 def test_the_suite_gives_way_and_training_validations_do_not() -> None:
@@ -127,5 +170,25 @@ def test_villela_with_no_floor_is_eq_6_and_a_floor_keeps_a_waiting_leader_creepi
     assert creeping.linear_speed(0.003, 0.5) == pytest.approx(paper.linear_speed(0.003))  # never above V_0
 
 
-def test_the_fallback_law_creeps_at_the_ddpg_leader_priors_floor() -> None:
+def test_the_fallback_law_creeps_at_the_ddpg_leader_priors_floor_unless_told_otherwise() -> None:
     assert FallbackConfig().controller.floor == LEADER_WAIT_FLOOR
+    assert FallbackConfig.model_validate({"controller": {"k_f": 3.0}}).controller.floor == LEADER_WAIT_FLOOR
+    assert FallbackConfig.model_validate({"controller": {"floor": 0.0}}).controller.floor == 0.0
+    assert VillelaControllerConfig().floor == 0.0  # a robot's own Villela law is the paper's
+
+
+@pytest.mark.parametrize("value", [-0.01, 2.0, "fast"])
+def test_a_bad_floor_is_refused_naming_it(value: object) -> None:
+    assert "floor" in refusal_of(f"controllers: {{leader: {{type: villela, floor: {value}}}}}")
+
+
+def test_a_pass_clearance_a_follower_cannot_keep_is_refused() -> None:
+    message = refusal_of("formation: {shape: wedge, pass_clearance: 0.1}")
+    assert "pass_clearance 0.1" in message and "two body radii" in message
+
+
+def test_software_in_the_loop_refuses_giving_way_and_the_fallback() -> None:
+    layout = generate_layout(2025, 0, SuiteConfig(formation_frame="leader"))
+    with pytest.raises(ExportError, match="pass_clearance") as refused:
+        check_portable(layout)
+    assert "fallback.enabled" in str(refused.value)

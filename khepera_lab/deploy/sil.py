@@ -48,7 +48,7 @@ def check_portable(scenario: Scenario) -> None:
     """Refuse a scenario whose settings the robot program does not port (one line naming them): it runs
     the authors' additive avoidance layer with its default weights, the IR shield with its default gap,
     the reversal hysteresis with its default speed, the wait guard without the closing rule, and slots
-    in the leader's frame."""
+    in the leader's frame; it has neither the followers' giving way nor the liveness fallback."""
     problems = []
     avoidance = scenario.avoidance.model_dump(exclude={"enabled"})
     if avoidance != BraitenbergConfig().model_dump(exclude={"enabled"}):
@@ -59,6 +59,10 @@ def check_portable(scenario: Scenario) -> None:
         problems.append("safety.min_gap or safety.decay other than the defaults")
     if scenario.formation.closing_timeout is not None:
         problems.append("formation.closing_timeout (the closing rule is not ported)")
+    if scenario.formation.pass_clearance > 0:
+        problems.append("formation.pass_clearance (the robot program steers straight at its slot)")
+    if scenario.fallback.enabled:
+        problems.append("fallback.enabled (the liveness fallback is not ported)")
     if scenario.formation.frame != "leader":
         problems.append("formation.frame 'route' (the robot program places slots in the leader's frame)")
     if scenario.robot.limit_acceleration:

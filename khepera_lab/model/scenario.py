@@ -121,8 +121,14 @@ LIVENESS_LAW_FLOOR = 0.01
 towards its goal is crept on, not stood still for the whole ``hold``."""
 
 
-def _liveness_law() -> VillelaControllerConfig:
-    return VillelaControllerConfig(floor=LIVENESS_LAW_FLOOR)
+class FallbackLawConfig(VillelaControllerConfig):
+    """The liveness fallback's law: Villela's, with :data:`LIVENESS_LAW_FLOOR` as its floor unless the
+    file says otherwise (a fallback section that changes only ``k_f`` keeps the floor)."""
+
+    floor: float = Field(
+        LIVENESS_LAW_FLOOR, ge=0.0, le=1.0,
+        description="a waiting leader's V never falls below this (m/s; 0: paper eq. 6, which stands it still)",
+    )
 
 
 class DDPGControllerConfig(_Model):
@@ -322,7 +328,7 @@ class FallbackConfig(_Model):
         description="hand back once this much farther from where the target was when stuck (m; 0: never)",
     )
     hold: float = Field(10.0, gt=0.0, le=600.0, description="hand back after this long at the latest (s)")
-    controller: VillelaControllerConfig = Field(default_factory=_liveness_law)
+    controller: FallbackLawConfig = Field(default_factory=FallbackLawConfig)
     standing: Literal["law", "own"] = Field(
         "law", description="who says a robot stands still by choice: the fallback law too, or its own controller"
     )
@@ -379,11 +385,12 @@ class FormationConfig(_Model):
     pivots at an obstacle, or on the spot at its start, does not swing every slot round with it; the
     slots move only as the leader moves (a virtual structure on the route, not on the leader's body).
 
-    With ``pass_clearance`` > 0 a follower whose leader stands in the way to its slot (the straight path
-    passes within that distance of the leader's centre, and the follower is within 0.4 m of it) aims
-    first at the point that distance beside the leader, behind it, and so goes round the leader's back
-    (:func:`khepera_lab.sim.formation.give_way_point`, from the leader's pose as the follower heard it).
-    Only the follower's own aim changes: its slot, its d, d_s and every metric are the slot's.
+    With ``pass_clearance`` > 0 (0 or at least two body radii) a follower whose leader stands in the way
+    to its slot (the straight path passes within that distance of the leader's centre, and the follower
+    is within 0.4 m of it) steers towards the point that distance beside the leader, behind it, and so
+    goes round the leader's back (:func:`khepera_lab.sim.formation.give_way_point`, from the leader's
+    pose as the follower heard it). Only the heading it steers by changes: its target, its d, what it
+    reports, d_s, the liveness fallback's tests and every metric are the slot's.
     """
 
     shape: FormationShape | None = "wedge"
@@ -407,7 +414,7 @@ class FormationConfig(_Model):
     )
     pass_clearance: float = Field(
         0.0, ge=0.0, le=0.35,
-        description="a follower whose leader is in the way to its slot aims this far (m) behind the leader first "
+        description="a follower whose leader is in the way to its slot steers this far (m) behind the leader first "
         "(0: straight at its slot, the paper's)",
     )
 
@@ -538,6 +545,12 @@ class Scenario(_Model):
         for fault in self.faults.robot_faults:
             if fault.kind == "kidnap" and not self.arena.contains(fault.x, fault.y, self.robot.body_radius):
                 raise ValueError(f"faults: kidnap of '{fault.robot}' to ({fault.x}, {fault.y}) is outside the arena")
+        clearance, contact = self.formation.pass_clearance, 2.0 * self.robot.body_radius
+        if 0.0 < clearance < contact:
+            raise ValueError(
+                f"formation.pass_clearance {clearance:g}: below two body radii ({contact:.3f} m) a follower "
+                "giving way would steer into its leader (0 turns giving way off)"
+            )
         margin = self.robot.body_radius
         for robot in self.robots:
             if not self.arena.contains(robot.x, robot.y, margin):

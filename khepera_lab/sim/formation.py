@@ -122,16 +122,18 @@ side: the bypass keeps the side the straight path already passes on."""
 def give_way_point(
     follower: Sequence[float], leader: Sequence[float], slot: Sequence[float], clearance: float
 ) -> tuple[float, float] | None:
-    """Where a follower at ``follower`` (x, y) aims instead of its ``slot`` (x, y) while its leader at
-    ``leader`` (x, y, theta) stands in the way, or None when it does not.
+    """The point a follower at ``follower`` (x, y) steers towards instead of its ``slot`` (x, y) while its
+    leader at ``leader`` (x, y, theta) stands in the way, or None when it does not.
 
     The leader is in the way when the follower is within :data:`GIVE_WAY_REACH` of it and the straight
     path to the slot passes within ``clearance`` of the leader's centre, between the two. The aim is then
     the point ``clearance`` beside the leader, perpendicular to that path, on the side behind the leader's
-    heading: the follower goes round the leader's back instead of driving alongside it. Without it a
+    heading: the follower goes round the leader's back instead of driving alongside it. It is a heading
+    to steer by, not a place to stop at: the Simulation keeps the slot's distance as the follower's d,
+    so it drives on past the point (which moves round the leader as it does). Without it a
     follower whose slot is across its leader runs beside it at its speed, each robot's avoidance layer
     turning it away from the other, and the leader is steered off its goal by its own follower (suite
-    2025, layout 28: 60 s of it, and the leader did not arrive). Recomputed every step, the aim turns
+    2025, layout 28: 60 s of it, and the leader did not arrive). Recomputed every step, the point turns
     round the leader as the follower does, and gives way to the slot once the path is clear."""
     fx, fy = follower[0], follower[1]
     lx, ly, heading = leader[0], leader[1], leader[2]

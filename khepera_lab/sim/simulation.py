@@ -397,9 +397,7 @@ class Simulation:
         own_targets, own_d, own_e, reported_d = radio.exchange(self.step_index, self.time, pose_rows, self.goal,
                                                                slots, (targets, d, e), self.frame_heading)
         if scenario.formation.pass_clearance > 0.0:
-            own_targets, own_d, own_e = self._give_way(
-                pose_rows, (own_targets, own_d, own_e), scenario.formation.pass_clearance
-            )
+            own_e = self._give_way(pose_rows, own_targets, own_e, scenario.formation.pass_clearance)
         silent = radio.silent(self.time)
         for k, now in radio.changes(silent, self._silent):
             name = self.names[k + 1]
@@ -615,25 +613,22 @@ class Simulation:
         law = self._fallback_law.wheel_speeds(observation)
         return law if fallback.decide(index, self.time, position, target, observation.d, command, law) else None
 
-    def _give_way(
-        self, pose_rows: list[list[float]], own: tuple[Sequence, Sequence, Sequence], clearance: float
-    ) -> tuple[list[tuple[float, float]], list[float], list[float]]:
-        """Every robot's own aim, d and e (``own``: what the radio left each robot) after
-        :func:`~khepera_lab.sim.formation.give_way_point`: a follower whose leader (at the pose it last
-        heard) is in the way to its slot aims round the leader's back instead
-        (``FormationConfig.pass_clearance``). New lists: what the leader was told and the Frames keep the
-        slots'."""
+    def _give_way(self, pose_rows: list[list[float]], targets: Sequence, e: Sequence, clearance: float) -> list[float]:
+        """Every robot's own heading error ``e`` after :func:`~khepera_lab.sim.formation.give_way_point`:
+        a follower whose leader (at the pose it last heard) is in the way to its slot steers round the
+        leader's back instead (``FormationConfig.pass_clearance``). Only the heading it steers by
+        changes: its target and d stay the slot's, so it never slows for, stops or settles at the point
+        it steers by, and the liveness fallback judges it by its slot. A new list."""
         radio = self.radio
         assert radio is not None
-        aims, d, e = list(own[0]), list(own[1]), list(own[2])
+        steer = list(e)
         for i in range(1, len(pose_rows)):
             x, y, theta = pose_rows[i]
             leader = radio.leader_pose_at_follower[i - 1] or pose_rows[0]
-            aim = give_way_point((x, y), leader, aims[i], clearance)
+            aim = give_way_point((x, y), leader, targets[i], clearance)
             if aim is not None:
-                aims[i] = aim
-                d[i], e[i] = position_errors(x, y, theta, aim[0], aim[1])
-        return aims, d, e
+                steer[i] = position_errors(x, y, theta, aim[0], aim[1])[1]
+        return steer
 
     def _route_heading(self, leader: list[float] | tuple[float, float, float]) -> float | None:
         """The slots' heading from the leader at ``leader`` (x, y, theta) to the goal in the ``route``
