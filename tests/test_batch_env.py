@@ -246,7 +246,8 @@ def test_failing_followers_and_the_wait_guard_are_the_single_envs(avoidance: boo
                 assert np.allclose(observation[k], expected, rtol=0.0, atol=1e-6)
                 # Rounding only: the followers' policy reads the IR, so the two worlds' last-digit
                 # differences (analytic rays against Chipmunk's queries) feed back step by step, and the
-                # reward multiplies d's by 12/Ts. Measured: at most 3.5e-8 with turn 45's follower.
+                # reward multiplies d's by 12/Ts. Measured: at most 4.8e-10 with the shipped follower
+                # (seed 4), 3.5e-8 with seed 3's, so the bound leaves room for a retrained one.
                 assert rewards[k] == pytest.approx(reward, rel=1e-8, abs=1e-7)
                 assert (terminated[k], truncated[k]) == (end, cut)
                 compared += 1

@@ -38,7 +38,7 @@ def test_ddpg_surface_is_sharper_than_villelas() -> None:
 
     Since turn 43 the shipped follower starts from Villela's law at the wheel limit (twice the default
     law's v_max and ω_max), so its steepest slope is about 2x the default law's (2.1x for turn 43's
-    seed 0, 2.3x for turn 44's seed 4, 2.4x for turn 45's seed 3); the pairs before,
+    seed 0, 2.3x for turn 44's seed 4); the pairs before,
     trained from scratch, were over 5x (README, the DDPG section)."""
     robot = KheperaIV()
     surfaces = {
