@@ -72,6 +72,13 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_evaluate)
 
 
+def _bounded_option(
+    parser: argparse.ArgumentParser, flag: str, bounds: tuple[float, float], default: float, metavar: str, text: str
+) -> None:
+    """A number option of the suite, refused in one line outside ``bounds`` (inclusive)."""
+    parser.add_argument(flag, type=cli_float(flag, *bounds), default=default, metavar=metavar, help=text)
+
+
 def suite_arguments(parser: argparse.ArgumentParser) -> None:
     """The suite's settings as options (``evaluate`` and ``benchmarks/seeds.py``): the liveness fallback,
     the reversal hysteresis, the slot tolerance, the formation's frame and its giving way; :func:`suite_settings` reads
@@ -94,20 +101,14 @@ def suite_arguments(parser: argparse.ArgumentParser) -> None:
         help="the fallback without its drift test (a robot that drives away from its target is left to its "
         "controller; see FallbackConfig.drift)",
     )
-    parser.add_argument(
-        "--reversal-hold",
-        type=cli_float("--reversal-hold", 0.0, 5.0),
-        default=REVERSAL_HOLD,
-        metavar="S",
-        help=f"the wheel-reversal hysteresis of every layout, seconds (default: {REVERSAL_HOLD}; 0: off, the "
+    _bounded_option(
+        parser, "--reversal-hold", (0.0, 5.0), REVERSAL_HOLD, "S",
+        f"the wheel-reversal hysteresis of every layout, seconds (default: {REVERSAL_HOLD}; 0: off, the "
         "controllers' own commands; see SmoothingConfig)",
     )
-    parser.add_argument(
-        "--slot-tolerance",
-        type=cli_float("--slot-tolerance", 0.0, 1.0),
-        default=SLOT_TOLERANCE,
-        metavar="M",
-        help=f"every layout's formation.slot_tolerance, metres (default: {SLOT_TOLERANCE}, the distance the "
+    _bounded_option(
+        parser, "--slot-tolerance", (0.0, 1.0), SLOT_TOLERANCE, "M",
+        f"every layout's formation.slot_tolerance, metres (default: {SLOT_TOLERANCE}, the distance the "
         "suite counts as arrived; 0: the leader is told eq. 7's d_s exactly)",
     )
     parser.add_argument(
@@ -117,12 +118,9 @@ def suite_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"every layout's formation.frame (default: {FORMATION_FRAME}, the slots face the route to the "
         "goal; leader: the paper's, they turn with the leader)",
     )
-    parser.add_argument(
-        "--pass-clearance",
-        type=cli_float("--pass-clearance", 0.0, 0.35),
-        default=PASS_CLEARANCE,
-        metavar="M",
-        help=f"every layout's formation.pass_clearance, metres (default: {PASS_CLEARANCE}: a follower whose "
+    _bounded_option(
+        parser, "--pass-clearance", (0.0, 0.35), PASS_CLEARANCE, "M",
+        f"every layout's formation.pass_clearance, metres (default: {PASS_CLEARANCE}: a follower whose "
         "leader is in the way to its slot goes round the leader's back; 0: straight at its slot)",
     )
 

@@ -124,7 +124,11 @@ def villela_actions(
     V and turn rate fall together (V / V_0 of its free speed V_0), except that V stays at least
     min(``floor``, V_0): eq. 6 alone stands a leader still wherever K_f·d_s ≥ K_p·d, and a formation whose
     slots are out of reach where it stands (behind a wall, say) then never closes and never frees it.
-    ``turn_first`` saturates by :func:`keep_turn` instead of wheel by wheel."""
+    ``turn_first`` saturates by :func:`keep_turn` instead of wheel by wheel.
+
+    The floor is the rule of ``VillelaControllerConfig.floor``, computed here by scaling eq. 4's wheels
+    rather than through the controller: the two differ by up to 1.4e-17 m/s (rounding), and the
+    shipped weights were fitted to these targets, which their bit-for-bit reproduction needs."""
     config = VillelaControllerConfig(
         v_max=wheel_limit, k_r=LAW_DOCKING_RADIUS, omega_max=LAW_TURN_RATE, stop_radius=LAW_STOP_RADIUS, k_f=k_f
     )
